@@ -14,6 +14,8 @@ PYBIND11_MODULE(_ext, m) {
   m.attr("__version__") = OAAFORMER_VERSION;
   m.def("hardware_threads", &oaaformer::hardware_threads);
   m.def("have_openmp", &oaaformer::have_openmp);
+  m.def("serial_after_fork", &oaaformer::serial_after_fork,
+        "True in a process forked after a parallel region ran (the ops run serially there)");
 #ifdef NDEBUG
   m.attr("build_type") = "Release";
 #else

@@ -150,7 +150,7 @@ GridSubsampleResult grid_subsample(PointsView points, LengthsView lengths, doubl
   std::vector<char> ok(static_cast<size_t>(B), 1);
   if (B > 1 && threads > 1) {
     // Clouds are independent: parallel over clouds, each serial inside.
-#pragma omp parallel for num_threads(threads) schedule(dynamic, 1)
+#pragma omp parallel for num_threads(threads) if (threads > 1) schedule(dynamic, 1)
     for (Index b = 0; b < B; ++b) {
       ok[b] = subsample_cloud(points.row(offsets[b]), lengths[b], voxel_size, 1, per_cloud[b]);
     }

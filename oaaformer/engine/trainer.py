@@ -206,11 +206,12 @@ class Trainer:
 
     # ------------------------------------------------------------------ loops
     def _loader(self, dataset, sampler, batch_size: int, workers: int) -> DataLoader:
-        from ..data import collate
+        from ..data import collate, worker_init_fn
         g = torch.Generator()
         g.manual_seed(self.cfg.train.seed)  # keeps DataLoader seeding off the global RNG
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
                           collate_fn=partial(collate, cfg=self.cfg), generator=g,
+                          worker_init_fn=worker_init_fn if workers > 0 else None,
                           persistent_workers=False, drop_last=True)
 
     def _autocast(self):
