@@ -1,8 +1,11 @@
 #!/usr/bin/env python3
-"""Plot a run's training curves (loss terms per step, validation IR/RR per epoch) from
-``<run>/history.jsonl`` into a PNG.
+"""Plot training curves from ``<run>/history.jsonl`` into a PNG.
+
+One run: loss terms per step and validation RR/IR/FMR per epoch. Several runs (an ablation under
+the same budget): total loss per step and validation RR/IR per epoch of each run, overlaid.
 
     python tools/plot_training.py runs/objects-tiny-cpu docs/figures/objects-tiny-cpu.png
+    python tools/plot_training.py runs/abl-full runs/abl-geotr docs/figures/ablation.png --labels OAAFormer GeoTr
 """
 from __future__ import annotations
 
@@ -24,40 +27,66 @@ def smooth(values, window: int):
     return np.convolve(values, kernel, mode="valid")
 
 
+def load(run: Path):
+    records = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if line]
+    return [r for r in records if r["tag"] == "train"], [r for r in records if r["tag"] == "val"]
+
+
+def plot_losses(ax, train, keys, window, label_prefix=""):
+    steps = np.array([r["step"] for r in train])
+    for key in keys:
+        vals = [r[key] for r in train if key in r]
+        if vals and any(v != 0 for v in vals):
+            sm = smooth(vals, window)
+            ax.plot(steps[len(steps) - len(sm):], sm, label=label_prefix + key)
+
+
+def plot_validation(ax, val, keys, label_prefix="", **style):
+    if not val:
+        return
+    epochs = [r["epoch"] for r in val]
+    for key in keys:
+        if key in val[0]:
+            ax.plot(epochs, [100 * r[key] for r in val], marker="o", label=label_prefix + key, **style)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run")
-    p.add_argument("out")
+    p.add_argument("paths", nargs="+", metavar="RUN... OUT.png", help="run folder(s), then the PNG to write")
+    p.add_argument("--labels", nargs="+", help="one label per run (default: folder names)")
     p.add_argument("--window", type=int, default=20, help="moving-average window over logged steps")
     a = p.parse_args()
-    records = [json.loads(line) for line in (Path(a.run) / "history.jsonl").read_text().splitlines() if line]
-    train = [r for r in records if r["tag"] == "train"]
-    val = [r for r in records if r["tag"] == "val"]
+    if len(a.paths) < 2:
+        p.error("give at least one run folder and the output PNG")
+    runs, out = [Path(x) for x in a.paths[:-1]], Path(a.paths[-1])
+    labels = a.labels or [r.name for r in runs]
+    if len(labels) != len(runs):
+        p.error(f"--labels: expected {len(runs)} labels, got {len(labels)}")
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    steps = np.array([r["step"] for r in train])
-    for key in ("loss", "coarse", "fine", "overlap"):
-        vals = [r[key] for r in train if key in r]
-        if vals:
-            sm = smooth(vals, a.window)
-            axes[0].plot(steps[len(steps) - len(sm):], sm, label=key)
+    if len(runs) == 1:
+        train, val = load(runs[0])
+        plot_losses(axes[0], train, ("loss", "coarse", "fine", "overlap"), a.window)
+        plot_validation(axes[1], val, ("RR", "IR", "FMR"))
+        title = f"training curves: {labels[0]}"
+    else:
+        for run, label in zip(runs, labels):
+            train, val = load(run)
+            plot_losses(axes[0], train, ("loss",), a.window, label_prefix=f"{label} ")
+            plot_validation(axes[1], val, ("RR",), label_prefix=f"{label} ")
+            plot_validation(axes[1], val, ("IR",), label_prefix=f"{label} ", linestyle="--")
+        title = "training curves: " + " vs ".join(labels)
     axes[0].set_xlabel("step")
     axes[0].set_ylabel(f"training loss (moving average of {a.window} logged steps)")
-    axes[0].legend()
-    axes[0].grid(alpha=0.3)
-    if val:
-        epochs = [r["epoch"] for r in val]
-        for key in ("RR", "IR", "FMR"):
-            if key in val[0]:
-                axes[1].plot(epochs, [100 * r[key] for r in val], marker="o", label=key)
-        axes[1].set_xlabel("epoch")
-        axes[1].set_ylabel("validation (%)")
-        axes[1].legend()
-        axes[1].grid(alpha=0.3)
-    fig.suptitle(f"training curves: {Path(a.run).name}")
+    axes[1].set_xlabel("epoch")
+    axes[1].set_ylabel("validation (%)")
+    for ax in axes:
+        ax.legend()
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
     fig.tight_layout()
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(a.out, dpi=110)
-    print(f"wrote {a.out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":
