@@ -1,0 +1,110 @@
+#!/usr/bin/env python3
+"""Register the real 3DMatch fragment pairs of ``../shared/data/3dmatch/pairs`` with a model and,
+side by side in the same run, with FPFH + RANSAC-50k; print a markdown table.
+
+No ground truth goes into any registration call; it is only used afterwards for the errors.
+Success follows the 3DMatch protocol (information-matrix RMSE < 0.2 m with the pair's gt.info
+entry) and, for reference, RRE < 15 deg and RTE < 0.3 m.
+
+    python tools/eval_real_pairs.py --weights oaaformer/weights/scenes-tiny.pth --estimators fsr lgr
+    python tools/eval_real_pairs.py --weights scenes --no-fpfh          # bundled name, model rows only
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from oaaformer.metrics import info_rmse_squared, transform_errors  # noqa: E402
+
+RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
+FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
+RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), SPEC §6.5
+
+
+def data_root() -> Path:
+    env = os.environ.get("OAAFORMER_DATA")
+    return Path(env) if env else REPO.parent / "shared" / "data"
+
+
+def pairs(root: Path):
+    """Yield ``(name, src (N,3) float64, ref (M,3) float64, T_gt (4,4), info (6,6), overlap)``."""
+    from oaaformer.io import read_points
+    for d in sorted((root / "3dmatch" / "pairs").iterdir()):
+        gt_file = d / "gt.json"
+        if not gt_file.is_file():
+            continue
+        gt = json.loads(gt_file.read_text())
+        src = np.asarray(read_points(d / gt["source"]["file"]), np.float64)
+        ref = np.asarray(read_points(d / gt["target"]["file"]), np.float64)
+        yield (d.name, src, ref, np.asarray(gt["T_source_to_target"], np.float64),
+               np.asarray(gt["info_matrix_6x6_gt_info"], np.float64), gt["overlap"]["gt_overlap_log"],
+               gt.get("benchmark_membership", "?"))
+
+
+def score(T_est, T_gt, info):
+    rre, rte = transform_errors(T_est, T_gt)
+    rmse = float(np.sqrt(info_rmse_squared(T_est, T_gt, info)))
+    return {"rre": rre, "rte": rte, "rmse": rmse, "rr": rmse < RMSE_THRESHOLD,
+            "rr_rre_rte": bool(rre < 15.0 and rte < 0.3)}
+
+
+def run_model(src, ref, weights, estimator, device):
+    import oaaformer
+    t0 = time.perf_counter()
+    res = oaaformer.register(src, ref, weights=weights, estimator=estimator, device=device)
+    return res.transform, time.perf_counter() - t0, res
+
+
+def run_fpfh_ransac(src, ref, seed):
+    from oaaformer.registration import fpfh_correspondences, ransac
+    t0 = time.perf_counter()
+    s, r, _, _ = fpfh_correspondences(src, ref, FPFH_VOXEL)
+    T = ransac(s, r, RANSAC_DIST, 50000, 0.999, seed=seed).transform
+    return np.asarray(T, np.float64), time.perf_counter() - t0
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--weights", required=True, help="bundled name or checkpoint path")
+    p.add_argument("--estimators", nargs="+", default=["fsr", "lgr"], choices=["fsr", "lgr", "svd", "ransac"])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH + RANSAC-50k rows")
+    p.add_argument("--seeds", type=int, default=3, help="RANSAC seeds per pair (successes are counted over seeds)")
+    p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    a = p.parse_args()
+    root = data_root()
+    if not (root / "3dmatch" / "pairs").is_dir():
+        sys.exit(f"eval_real_pairs: no 3dmatch/pairs under {root} (set OAAFORMER_DATA)")
+    import warnings
+    warnings.simplefilter("ignore")  # the API's units/interim-weights warnings are not results
+    rows = []
+    for name, src, ref, T_gt, info, overlap, member in pairs(root):
+        for est in a.estimators:
+            T, dt, res = run_model(src, ref, a.weights, est, a.device)
+            rows.append({"pair": name, "benchmark": member, "overlap": overlap, "method": f"{a.weights} + {est.upper()}",
+                         "time_s": dt, "success_signal": bool(res.success), **score(T, T_gt, info)})
+        if not a.no_fpfh:
+            for seed in range(a.seeds):
+                T, dt = run_fpfh_ransac(src, ref, seed)
+                rows.append({"pair": name, "benchmark": member, "overlap": overlap,
+                             "method": f"FPFH + RANSAC-50k (seed {seed})", "time_s": dt, **score(T, T_gt, info)})
+    print("| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | time (s) |")
+    print("|---|---|---:|---|---:|---:|---:|---|---:|")
+    for r in rows:
+        print(f"| {r['pair']} | {r['benchmark']} | {r['overlap']:.2f} | {r['method']} | {r['rre']:.2f} | "
+              f"{r['rte']:.3f} | {r['rmse']:.3f} | {'yes' if r['rr'] else 'no'} | {r['time_s']:.1f} |")
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
