@@ -1,4 +1,4 @@
-# A very small scene-scale model (2.5 cm voxels) that trains on a CPU: interim weights and smoke runs (not a paper configuration).
+# A very small scene-scale model (2.5 cm voxels) for CPU smoke runs at scene scale (not a paper configuration).
 base: synthetic-scenes
 name: tiny-scenes
 backbone: {init_dim: 16, output_dim: 32, group_norm: 8}
