@@ -1,7 +1,9 @@
 """oaaformer.io.checkpoint: round trip, self-description, atomic writes, readable failures."""
 from __future__ import annotations
 
+import os
 import re
+import stat
 
 import pytest
 import torch
@@ -160,3 +162,16 @@ def test_checkpoint_config_named_for_bare_state(tmp_path):
         load_state_checked(Toy(cfg_b), ck["model"], checkpoint_config=ck["config"])
     with pytest.raises(CheckpointMismatchError, match="checkpoint \\(config unknown\\) does not fit"):
         load_state_checked(Toy(cfg_b), ck["model"])
+
+
+@pytest.mark.parametrize("umask, expected", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_checkpoint_mode_follows_the_umask(tmp_path, umask, expected):
+    """Checkpoints get the mode open() would give (not mkstemp's private 0600): a shared run
+    folder stays readable by the group when the user's umask says so."""
+    cfg = load_config("tiny")
+    old = os.umask(umask)
+    try:
+        path = save_checkpoint(tmp_path / "ckpt.pth", Toy(cfg), cfg, step=1)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == expected

@@ -10,16 +10,23 @@ from typing import IO, Iterator, Optional, Union
 __all__ = ["atomic_write"]
 
 
+def _umask_mode() -> int:
+    umask = os.umask(0)  # reading the umask means setting it; restore at once
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_write(path: Union[str, os.PathLike], mode: str = "wb", *, prefix: Optional[str] = None,
                  suffix: str = ".tmp", newline: Optional[str] = None, fsync: bool = False,
-                 chmod: Optional[int] = 0o644) -> Iterator[IO]:
+                 chmod: Optional[int] = None) -> Iterator[IO]:
     """Open a temporary file next to ``path``; a clean exit moves it onto ``path``.
 
     Readers see the old file or the new one, never a partial one (``os.replace`` is atomic on
     POSIX and Windows); on an exception the temporary file is removed and ``path`` is untouched.
-    The folder must exist. ``chmod`` sets the final mode (``tempfile.mkstemp`` creates 0600;
-    None keeps that); ``fsync`` flushes to disk before the rename.
+    The folder must exist. ``chmod`` sets the final mode; None gives what ``open()`` would
+    (0666 minus the umask) instead of ``tempfile.mkstemp``'s private 0600. ``fsync`` flushes to
+    disk before the rename.
     """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}." if prefix is None else prefix, suffix=suffix,
@@ -30,8 +37,7 @@ def atomic_write(path: Union[str, os.PathLike], mode: str = "wb", *, prefix: Opt
             if fsync:
                 fh.flush()
                 os.fsync(fh.fileno())
-        if chmod is not None:
-            os.chmod(tmp, chmod)
+        os.chmod(tmp, _umask_mode() if chmod is None else chmod)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

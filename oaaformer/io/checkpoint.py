@@ -121,7 +121,7 @@ def save_checkpoint(path: PathLike, model, cfg, *, step: Optional[int] = None, o
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path, "wb", fsync=True, chmod=None) as fh:
+    with atomic_write(path, "wb", fsync=True) as fh:
         torch.save(ckpt, fh)
     return path
 
