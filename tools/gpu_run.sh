@@ -11,6 +11,7 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 log() { echo "[$(date +%H:%M:%S)] $*"; }
 TRAIN_SECONDS=${TRAIN_SECONDS:-420}
+# DEVICE=cpu dry-runs the training stages here (with a small TRAIN_SECONDS) before GPU time is spent
 WORKERS=${WORKERS:-10}
 
 setup() {
@@ -25,7 +26,7 @@ setup() {
 train() {  # name workers "extra args"
   local cfg=synthetic; [ "$1" = scenes ] && cfg=synthetic-scenes
   local resume=""; [ -f "runs/$1/last.pth" ] && resume=--resume
-  python3 -m oaaformer.train --config "$cfg" --out "runs/$1" --device cuda --workers "$2" \
+  python3 -m oaaformer.train --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
     --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 $resume $3 2>&1 | tail -5
   cp "runs/$1/train.log" "$OUT/$1_train.log"; cp "runs/$1/history.jsonl" "$OUT/$1_history.jsonl"
   python3 tools/export_weights.py "runs/$1/last.pth" "$OUT/$1" --split-mb 15
@@ -42,7 +43,7 @@ run_stage() {
     both)
       train objects "$((WORKERS / 2))" "${OBJECTS_ARGS:-}" > "$OUT/objects_stdout.txt" 2>&1 &
       train scenes "$((WORKERS / 2))" "${SCENES_ARGS:-}" > "$OUT/scenes_stdout.txt" 2>&1 &
-      wait; tail -3 "$OUT"/objects_stdout.txt "$OUT"/scenes_stdout.txt ;;
+      wait; tail -n 3 "$OUT"/objects_stdout.txt "$OUT"/scenes_stdout.txt ;;
     pack) (cd "$OUT" && tar czf logs.tar.gz --remove-files $(ls | grep -v -e '\.part' -e '^logs.tar.gz$')); ls -la "$OUT" ;;
     *) echo "unknown stage $1"; return 2 ;;
   esac
