@@ -26,17 +26,17 @@ import torch
 from oaaformer.config import load_config
 from oaaformer.data import ThreeDMatch, build_dataloader, collate
 
-REPO = Path(__file__).resolve().parent.parent
+from _common import data_root
+
 PAIRS = {"regtr_redkitchen_0_5": (0, 5), "predator_demo_redkitchen_21_34": (21, 34)}
 SCENE = "7-scenes-redkitchen"
 
 
-def data_root() -> Path:
-    env = os.environ.get("OAAFORMER_DATA")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "data"]:
-        if cand.is_dir():
-            return cand
-    sys.exit("bench_data: real sample data not found (set OAAFORMER_DATA)")
+def shared_data() -> Path:
+    root = data_root()
+    if not root.is_dir():
+        sys.exit(f"bench_data: real sample data not found at {root} (set OAAFORMER_DATA)")
+    return root
 
 
 def build_tree(shared: Path, root: Path) -> None:
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     warnings.filterwarnings("ignore", message="ThreeDMatch: .*Sigma_00 = 0")  # Predator copy of gt.info
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "3DMatch"
-        build_tree(data_root(), root)
+        build_tree(shared_data(), root)
         if args.train:
             base = ThreeDMatch(root, split="train")
             idx = [0, 1]

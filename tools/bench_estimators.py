@@ -44,11 +44,9 @@ sys.path.insert(0, str(REPO))
 
 from oaaformer.registration import fpfh_correspondences, fsr, ransac, weighted_svd  # noqa: E402
 
-PAIRS = {
-    "regtr_redkitchen_0_5": ("cloud_bin_5.pth", "cloud_bin_0.pth"),
-    "teaser_fullres_redkitchen_0_4": ("cloud_bin_4.ply", "cloud_bin_0.ply"),
-    "predator_demo_redkitchen_21_34": ("cloud_bin_34.pth", "cloud_bin_21.pth"),
-}
+from _common import cpu_name, data_root, read_real_pair  # noqa: E402
+
+PAIRS = ("regtr_redkitchen_0_5", "teaser_fullres_redkitchen_0_4", "predator_demo_redkitchen_21_34")
 SIZES = (250, 1000, 2500, 5000)
 RATIOS = (0.05, 0.10, 0.30, 0.60)
 METHODS = ("fsr", "fsr_noscore", "ransac50k", "ransac_chk", "wsvd")
@@ -59,24 +57,10 @@ LABELS = {"fsr": "FSR (noisy scores)", "fsr_noscore": "FSR (no scores)",
 RANSAC_DIST = 0.05
 
 
-def data_root() -> Path:
-    env = os.environ.get("OAAFORMER_DATA")
-    return Path(env) if env else REPO.parent / "shared" / "data"
-
-
-def load_cloud(path: Path) -> np.ndarray:
-    if path.suffix == ".ply":
-        import open3d as o3d
-        return np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
-    import torch
-    return np.asarray(torch.load(path, weights_only=False), dtype=np.float64)
-
-
 def load_pair(name: str):
-    d = data_root() / "3dmatch" / "pairs" / name
-    s, r = PAIRS[name]
-    T = np.asarray(json.loads((d / "gt.json").read_text())["T_source_to_target"], np.float64)
-    return load_cloud(d / s), load_cloud(d / r), T
+    """``(src (N,3), ref (M,3), T_source_to_target (4,4))`` float64 of a real pair folder."""
+    pair = read_real_pair(data_root() / "3dmatch" / "pairs" / name)
+    return pair["src_points"], pair["ref_points"], pair["transform"]
 
 
 def apply(T, p):
@@ -185,15 +169,7 @@ def real_part(args, log):
 
 
 def machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+    return f"{cpu_name()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
 
 
 def markdown(syn, real, meta) -> str:

@@ -15,7 +15,6 @@ Not a test; results go to docs/benchmarks.md ("## Fine level (issue 4)").
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
@@ -24,6 +23,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from oaaformer.modules.fine.ltm import LinearTransformer
+
+from _common import cpu_name, cuda_sync
 
 
 class SoftmaxLayer(nn.Module):
@@ -62,22 +63,6 @@ class SoftmaxTransformer(nn.Module):
         return ref, src
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "cpu"
-
-
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def time_model(model, n, d, device, repeats, train, dtype=torch.float32):
     g = torch.Generator().manual_seed(n)
     ref = torch.randn(n, d, generator=g).to(device, dtype)
@@ -97,7 +82,7 @@ def time_model(model, n, d, device, repeats, train, dtype=torch.float32):
                 model(ref, src, rp, sp)
 
     step()  # warm-up
-    _sync(device)
+    cuda_sync(device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     # On CPU, process CPU time (single thread by default) is robust to other jobs sharing the
@@ -105,10 +90,10 @@ def time_model(model, n, d, device, repeats, train, dtype=torch.float32):
     clock = time.perf_counter if device.type == "cuda" else time.process_time
     times = []
     for _ in range(repeats):
-        _sync(device)
+        cuda_sync(device)
         t0 = clock()
         step()
-        _sync(device)
+        cuda_sync(device)
         times.append(clock() - t0)
     peak = torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda" else float("nan")
     return statistics.median(times), peak
@@ -139,7 +124,7 @@ def main(argv=None):
     ltm.train(args.train)
     soft.train(args.train)
 
-    dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else _cpu_name()
+    dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     mode = "forward+backward" if args.train else "forward (no_grad)"
     print(f"# LTM d={args.d} h={args.heads} blocks=[self,cross]x3 pe={args.pe}; {mode}; device={device} "
           f"({dev_name}); threads={torch.get_num_threads()}; torch {torch.__version__}; median of {args.repeats}; "

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import threading
 import time
@@ -46,25 +45,11 @@ from oaaformer.config import available_presets
 from oaaformer.data import collate
 from oaaformer.modules.partition import Partition
 
-DEFAULT_PAIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "3dmatch" / "pairs" / \
-    "regtr_redkitchen_0_5"
+from _common import cpu_name, cuda_sync, data_root, read_real_pair
+
+DEFAULT_PAIR = data_root() / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
 GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo limits (SPEC §2.6)
 STAGES = ("input", "backbone", "coarse", "fine", "estimator")
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "cpu"
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 class RSSSampler:
@@ -107,16 +92,9 @@ def load_pair(path):
         it = SyntheticPairs(kind="scenes", num_pairs=index + 1, seed=0, split="test")[index]
         return {"src_points": it["src_points"], "ref_points": it["ref_points"], "transform": it["transform"],
                 "name": f"synthetic scene {index}"}
-    path = Path(path)
-
-    def pts(name):
-        return np.asarray(torch.load(path / name, weights_only=False), dtype=np.float32)
-    import json
-    gt = json.loads((path / "gt.json").read_text())
-    src = pts(gt["source"]["file"])
-    ref = pts(gt["target"]["file"])
-    return {"src_points": src, "ref_points": ref, "transform": np.asarray(gt["T_source_to_target"]),
-            "name": path.name}
+    pair = read_real_pair(Path(path))
+    return {"src_points": pair["src_points"].astype(np.float32), "ref_points": pair["ref_points"].astype(np.float32),
+            "transform": pair["transform"], "name": pair["name"]}
 
 
 def build(cfg, device):
@@ -162,7 +140,7 @@ def run_forward(model, item, cfg, device, repeats, label):
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         sampler = RSSSampler() if device.type == "cpu" else None
-        sync(device)
+        cuda_sync(device)
         t1 = clock()
         if sampler:
             with sampler, torch.no_grad():
@@ -170,7 +148,7 @@ def run_forward(model, item, cfg, device, repeats, label):
         else:
             with torch.no_grad():
                 out = model(batch)
-        sync(device)
+        cuda_sync(device)
         t_total = clock() - t1
         if r == 0:
             continue  # warm-up
@@ -279,16 +257,16 @@ def section_scaling(args, cfg, device, item):
         clock = time.process_time if device.type == "cpu" else time.perf_counter
         for r in range(args.repeats + 1):
             o2 = dict(o)
-            sync(device)
+            cuda_sync(device)
             t0 = clock()
             with torch.no_grad():
                 model._fine_stage(o2, st["ref_part"], st["src_part"], None, ro_k, so_k, rf_k, sf_k)
-            sync(device)
+            cuda_sync(device)
             t1 = clock()
             with torch.no_grad():
                 model.ltm(rf_k[o2["ref_region"]], sf_k[o2["src_region"]], st["ref_points_f"][o2["ref_region"]],
                           st["src_points_f"][o2["src_region"]])
-            sync(device)
+            cuda_sync(device)
             if r:
                 ts.append(t1 - t0)
                 tl.append(clock() - t1)

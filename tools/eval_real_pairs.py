@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -25,27 +24,21 @@ sys.path.insert(0, str(REPO))
 
 from oaaformer.metrics import info_rmse_squared, transform_errors  # noqa: E402
 
+from _common import data_root, read_real_pair  # noqa: E402
+
 RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
 FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
 RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), SPEC §6.5
 
 
-def data_root() -> Path:
-    env = os.environ.get("OAAFORMER_DATA")
-    return Path(env) if env else REPO.parent / "shared" / "data"
-
-
 def pairs(root: Path):
-    """Yield ``(name, src (N,3) float64, ref (M,3) float64, T_gt (4,4), info (6,6), overlap)``."""
-    from oaaformer.io import read_points
+    """Yield ``(name, src (N,3), ref (M,3), T_gt (4,4), info (6,6), overlap, benchmark)``, float64."""
     for d in sorted((root / "3dmatch" / "pairs").iterdir()):
-        gt_file = d / "gt.json"
-        if not gt_file.is_file():
+        if not (d / "gt.json").is_file():
             continue
-        gt = json.loads(gt_file.read_text())
-        src = np.asarray(read_points(d / gt["source"]["file"]), np.float64)
-        ref = np.asarray(read_points(d / gt["target"]["file"]), np.float64)
-        yield (d.name, src, ref, np.asarray(gt["T_source_to_target"], np.float64),
+        pair = read_real_pair(d)
+        gt = pair["gt"]
+        yield (pair["name"], pair["src_points"], pair["ref_points"], pair["transform"],
                np.asarray(gt["info_matrix_6x6_gt_info"], np.float64), gt["overlap"]["gt_overlap_log"],
                gt.get("benchmark_membership", "?"))
 

@@ -52,4 +52,4 @@ def test_forked_child_after_parallel_region_does_not_hang():
         np.testing.assert_array_equal(sub_lens, expected[1])
         np.testing.assert_array_equal(idx, expected[2])
     finally:
-        set_num_threads(None if before is None else before)
+        set_num_threads(before)
