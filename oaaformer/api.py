@@ -125,6 +125,30 @@ def _is_bundled_name(weights: str) -> bool:
     return os.sep not in weights and "/" not in weights and not Path(weights).suffix
 
 
+def weights_path(weights: str, caller: str = "load_model") -> Path:
+    """The file behind a bundled weights name (``'scenes'``, ``'objects'``, ...) or a checkpoint path.
+
+    Raises:
+        WeightsNotAvailableError: a bundled name whose file is not shipped in this installation.
+        FileNotFoundError: a path that does not exist.
+    """
+    if _is_bundled_name(weights):
+        path = WEIGHTS_DIR / f"{weights}.pth"
+        if not path.is_file():
+            have = sorted(bundled_weights())
+            known = ", ".join(repr(n) for n in BUNDLED)
+            raise WeightsNotAvailableError(
+                f"{caller}: bundled weights {weights!r} are not available in this installation "
+                f"({path} is missing; bundled now: {', '.join(have) if have else 'none yet'}; "
+                f"planned: {known}); pass weights=<checkpoint.pth> (CLI: --weights), e.g. one "
+                f"trained with `python -m oaaformer.train`")
+        return path
+    path = Path(weights)
+    if not path.exists():
+        raise FileNotFoundError(f"{caller}: weights file {str(path)!r} does not exist")
+    return path
+
+
 def load_model(weights: Union[str, os.PathLike, None] = None, config=None, device=None) -> torch.nn.Module:
     """Build the network and load its weights, in eval mode on ``device``.
 
@@ -172,22 +196,8 @@ def load_model(weights: Union[str, os.PathLike, None] = None, config=None, devic
                          None, __version__)
         return _cache(key, _finish_model(model, info, dev))
 
-    if _is_bundled_name(weights):
-        path = WEIGHTS_DIR / f"{weights}.pth"
-        if not path.is_file():
-            have = sorted(bundled_weights())
-            known = ", ".join(repr(n) for n in BUNDLED)
-            raise WeightsNotAvailableError(
-                f"load_model: bundled weights {weights!r} are not available in this installation "
-                f"({path} is missing; bundled now: {', '.join(have) if have else 'none yet'}; "
-                f"planned: {known}); pass weights=<checkpoint.pth> (CLI: --weights), e.g. one "
-                f"trained with `python -m oaaformer.train`")
-        label = weights
-    else:
-        path = Path(weights)
-        label = str(path)
-    if not path.exists():
-        raise FileNotFoundError(f"load_model: weights file {str(path)!r} does not exist")
+    path = weights_path(weights, caller="load_model")
+    label = weights if _is_bundled_name(weights) else str(path)
     stat = path.stat()
     key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size, cfg_key, str(dev))
     if key in _MODEL_CACHE:

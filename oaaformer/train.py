@@ -5,6 +5,7 @@ Examples::
     python -m oaaformer.train --config synthetic --out runs/objects
     python -m oaaformer.train --config 3dmatch --data-root /data/3DMatch --out runs/3dm --device cuda
     python -m oaaformer.train --config synthetic --out runs/objects --resume
+    python -m oaaformer.train --config synthetic --out runs/ft --init-weights objects train.lr=5e-5
     torchrun --nproc_per_node=4 -m oaaformer.train --config synthetic --out runs/objects-ddp
 
 Extra ``key=value`` arguments override the config (``train.lr=5e-5 soft_matching=false``).
@@ -25,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-root", default=None, help="dataset root (not needed for synthetic presets)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pth")
+    p.add_argument("--init-weights", default=None, metavar="W",
+                   help="fine-tune: start from these model weights (a checkpoint, exported weights or a bundled "
+                        "name such as 'objects'); fresh optimiser and schedule; ignored with --resume")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
     p.add_argument("--batch-size", type=int, default=None, help="pairs per process and step")
@@ -79,7 +83,8 @@ def main(argv=None) -> int:
     try:
         trainer = Trainer(cfg, out, device=device, data_root=args.data_root, resume=args.resume, dist_info=info,
                           max_steps=args.max_steps, time_limit=args.time_limit, checkpoint_every=args.checkpoint_every,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress,
+                          init_weights=None if args.resume else args.init_weights)
         trainer.fit(epochs=args.epochs)
     except KeyboardInterrupt:
         print(f"oaaformer.train: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",

@@ -92,7 +92,8 @@ class Trainer:
     def __init__(self, cfg: Config, run_dir: Path, device: str = "cpu", data_root: Optional[str] = None,
                  resume: bool = False, dist_info: DistInfo = DistInfo(), max_steps: Optional[int] = None,
                  checkpoint_every: int = 200, log_every: int = 10, progress: bool = True,
-                 train_dataset=None, val_dataset=None, time_limit: Optional[float] = None):
+                 train_dataset=None, val_dataset=None, time_limit: Optional[float] = None,
+                 init_weights: Optional[str] = None):
         from ..data import build_dataset
         from ..losses import compute_loss
         from ..models import build_model
@@ -140,8 +141,11 @@ class Trainer:
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
         self.scheduler = build_scheduler(self.optimizer, cfg, self.steps_per_epoch)
         self.state = TrainState()
+        self.init_weights = None
         if resume_ckpt is not None:
             self._restore(resume_ckpt)
+        elif init_weights is not None:
+            self.init_weights = self._load_init_weights(init_weights)
         if self.logger:
             self.logger.info(f"config {cfg.name}: {json.dumps(config_to_dict(cfg))}")
             self.logger.info(f"parameters: {sum(p.numel() for p in model.parameters())}; device {self.device}; "
@@ -182,6 +186,7 @@ class Trainer:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         extra = ckpt.get("extra", {})
+        self.init_weights = extra.get("init_weights")  # provenance survives resuming
         st = extra.get("train_state", {})
         self.state = TrainState(**st)
         rng = extra.get("rng")
@@ -192,6 +197,21 @@ class Trainer:
             if torch.cuda.is_available() and rng.get("cuda") is not None and self.device.type == "cuda":
                 torch.cuda.set_rng_state(rng["cuda"], self.device)
 
+    def _load_init_weights(self, weights: str) -> Dict[str, Any]:
+        """Fine-tuning: start from another run's model weights (checkpoint, exported fp16 weights or
+        a bundled name) with a fresh optimiser, schedule and step count. The architecture must match
+        (a readable key listing otherwise); loss, data and training settings may differ."""
+        from ..api import weights_path
+        from ..io.checkpoint import load_checkpoint, load_state_checked
+        path = weights_path(str(weights), caller="train --init-weights")
+        ckpt = load_checkpoint(path, map_location="cpu")
+        load_state_checked(self.model, ckpt, checkpoint_config=ckpt.get("config"))
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        source = {"path": str(path), "sha256": digest, "step": ckpt.get("step")}
+        if self.logger:
+            self.logger.info(f"initialised the model from {path} (step {ckpt.get('step')}, sha256 {digest[:16]})")
+        return source
+
     def save(self, name: str) -> Optional[Path]:
         if not self.dist.is_main:
             return None
@@ -201,7 +221,8 @@ class Trainer:
         path = self.run_dir / f"{name}.pth"
         save_checkpoint(path, self.model, self.cfg, step=self.state.global_step, optimizer=self.optimizer,
                         scheduler=self.scheduler,
-                        extra={"train_state": self.state.__dict__.copy(), "rng": rng})
+                        extra={"train_state": self.state.__dict__.copy(), "rng": rng,
+                               "init_weights": self.init_weights})
         return path
 
     # ------------------------------------------------------------------ loops

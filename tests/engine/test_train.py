@@ -130,3 +130,61 @@ def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig):
     from oaaformer.io.checkpoint import load_checkpoint
     ckpt = load_checkpoint(run / "last.pth")
     assert ckpt["step"] >= 1 and ckpt["extra"]["train_state"]["global_step"] == ckpt["step"]
+
+
+def _exported_fp16(trainer, path):
+    """The trained model as bundled-style weights: fp16, no optimiser state (tools/export_weights.py)."""
+    import copy
+
+    from oaaformer.io.checkpoint import save_checkpoint
+    save_checkpoint(path, copy.deepcopy(trainer.model).half(), trainer.cfg, step=trainer.state.global_step)
+    return path
+
+
+def test_init_weights_fine_tunes_from_exported_weights(tmp_path):
+    from oaaformer.io.checkpoint import load_checkpoint
+
+    data = _Fixed(2)
+    source = Trainer(_cfg(), tmp_path / "src", train_dataset=data, val_dataset=data, progress=False,
+                     max_steps=2, checkpoint_every=10 ** 6)
+    source.fit(epochs=1)
+    weights = _exported_fp16(source, tmp_path / "w.pth")
+
+    tuned = Trainer(_cfg("train.lr=1e-4"), tmp_path / "ft", train_dataset=data, val_dataset=data, progress=False,
+                    max_steps=1, checkpoint_every=10 ** 6, init_weights=str(weights))
+    # the weights are the source's, to fp16 precision; the step count and optimiser start afresh
+    src_state, own = source.model.state_dict(), tuned.model.state_dict()
+    for key, value in src_state.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(own[key], value.half().float(), rtol=0, atol=0)
+    assert tuned.state.global_step == 0 and not tuned.optimizer.state
+    assert tuned.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    tuned.fit(epochs=1)
+    provenance = load_checkpoint(tmp_path / "ft" / "last.pth")["extra"]["init_weights"]
+    assert provenance["path"] == str(weights) and provenance["step"] == 2 and len(provenance["sha256"]) == 64
+    # resuming keeps the provenance (and ignores the initial weights: the run's own state wins)
+    resumed = Trainer(_cfg("train.lr=1e-4"), tmp_path / "ft", train_dataset=data, val_dataset=data,
+                      progress=False, resume=True)
+    assert resumed.init_weights == provenance and resumed.state.global_step == 1
+
+
+def test_init_weights_of_another_architecture_are_refused(tmp_path):
+    from oaaformer.io.checkpoint import CheckpointMismatchError
+
+    data = _Fixed(1)
+    source = Trainer(_cfg(), tmp_path / "src", train_dataset=data, val_dataset=data, progress=False)
+    weights = _exported_fp16(source, tmp_path / "w.pth")
+    with pytest.raises(CheckpointMismatchError, match="shape mismatch"):
+        Trainer(_cfg("coarse.hidden_dim=64"), tmp_path / "ft", train_dataset=data, val_dataset=data,
+                progress=False, init_weights=str(weights))
+
+
+def test_train_cli_names_missing_init_weights(tmp_path, capsys):
+    from oaaformer.train import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["--config", "tiny", "--out", str(tmp_path / "run"), "--device", "cpu", "--workers", "0",
+              "--init-weights", str(tmp_path / "nope.pth"), TINY_LIMITS, "train.iterations_per_epoch=2"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--init-weights" in err and "nope.pth" in err and "does not exist" in err
