@@ -29,6 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-weights", default=None, metavar="W",
                    help="fine-tune: start from these model weights (a checkpoint, exported weights or a bundled "
                         "name such as 'objects'); fresh optimiser and schedule; ignored with --resume")
+    p.add_argument("--resume-weights", default=None, metavar="W",
+                   help="continue a run from compact weights that record its position (tools/export_weights.py "
+                        "output) when the full last.pth is not at hand: same config, step, schedule and data order; "
+                        "the optimiser's moments start afresh")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
     p.add_argument("--batch-size", type=int, default=None, help="pairs per process and step")
@@ -62,6 +66,8 @@ def main(argv=None) -> int:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
         _fail("--device cuda was requested but no CUDA device is available; use --device cpu")
+    if args.init_weights and args.resume_weights:
+        _fail("--init-weights (fine-tune, fresh schedule) and --resume-weights (continue a run) exclude each other")
     out = Path(args.out)
     if out.exists() and (out / "last.pth").exists() and not args.resume:
         _fail(f"{out} already holds a run (last.pth); pass --resume to continue it or choose another --out")
@@ -84,7 +90,8 @@ def main(argv=None) -> int:
         trainer = Trainer(cfg, out, device=device, data_root=args.data_root, resume=args.resume, dist_info=info,
                           max_steps=args.max_steps, time_limit=args.time_limit, checkpoint_every=args.checkpoint_every,
                           progress=not args.no_progress,
-                          init_weights=None if args.resume else args.init_weights)
+                          init_weights=None if args.resume else args.init_weights,
+                          resume_weights=None if args.resume else args.resume_weights)
         trainer.fit(epochs=args.epochs)
     except KeyboardInterrupt:
         print(f"oaaformer.train: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",

@@ -26,8 +26,11 @@ def export(src: Path, dest: Path, split_mb: float | None) -> None:
     model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
     model.half()  # inference weights: fp16 halves the size; load_state_dict casts back to fp32
-    extra = {"exported_from": str(src), "train_state": ckpt.get("extra", {}).get("train_state"),
-             "dtype": "float16"}
+    # the run's position and RNG states travel too, so `train --resume-weights` can continue the run
+    # on another machine (only the optimiser state, 2x the model's size, stays behind)
+    stored = ckpt.get("extra", {})
+    extra = {"exported_from": str(src), "train_state": stored.get("train_state"), "rng": stored.get("rng"),
+             "init_weights": stored.get("init_weights"), "dtype": "float16"}
     target = dest if dest.suffix == ".pth" else dest.with_name(dest.name + ".pth")
     target.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(target, model, cfg, step=ckpt.get("step"), extra=extra)

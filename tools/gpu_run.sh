@@ -5,6 +5,8 @@
 #   usage: bash tools/gpu_run.sh <stage...>   stages: setup tests bench objects scenes both pack
 # `both` trains objects and scenes side by side on the one GPU (small object clouds leave it mostly
 # idle); `pack` bundles every log into $OUT/logs.tar.gz (the device returns at most 8 files).
+# Between sessions: join the returned parts into .whl/state/<name>.pth; the next fresh machine
+# continues from them (`train --resume-weights`).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -33,7 +35,11 @@ setup() {
 
 train() {  # name workers "extra args"
   local cfg=synthetic; [ "$1" = scenes ] && cfg=synthetic-scenes
-  local resume=""; [ -f "runs/$1/last.pth" ] && resume=--resume
+  # resume a warm machine's run; on a fresh machine, continue from the fp16 weights of an earlier
+  # session carried in .whl/state/ (the full checkpoint is too large to travel)
+  local resume=""
+  if [ -f "runs/$1/last.pth" ]; then resume=--resume
+  elif [ -f ".whl/state/$1.pth" ]; then resume="--resume-weights .whl/state/$1.pth"; fi
   python3 -m oaaformer.train --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
     --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 $resume $3 2>&1 | tail -5
   cp "runs/$1/train.log" "$OUT/$1_train.log"; cp "runs/$1/history.jsonl" "$OUT/$1_history.jsonl"

@@ -93,7 +93,7 @@ class Trainer:
                  resume: bool = False, dist_info: DistInfo = DistInfo(), max_steps: Optional[int] = None,
                  checkpoint_every: int = 200, log_every: int = 10, progress: bool = True,
                  train_dataset=None, val_dataset=None, time_limit: Optional[float] = None,
-                 init_weights: Optional[str] = None):
+                 init_weights: Optional[str] = None, resume_weights: Optional[str] = None):
         from ..data import build_dataset
         from ..losses import compute_loss
         from ..models import build_model
@@ -117,6 +117,9 @@ class Trainer:
         resume_ckpt = None
         if resume:
             resume_ckpt = self._read_resume_checkpoint()
+            cfg = self._config_of(resume_ckpt, cfg)
+        elif resume_weights is not None:
+            resume_ckpt = self._read_compact_checkpoint(resume_weights)
             cfg = self._config_of(resume_ckpt, cfg)
         if cfg.backbone.neighbor_limits is None:
             cfg = calibrated_config(cfg, data_root, self.run_dir, dist_info)
@@ -180,12 +183,37 @@ class Trainer:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
         return stored
 
+    @staticmethod
+    def _read_compact_checkpoint(weights: str):
+        """Weights that carry a run's position but no optimiser state (tools/export_weights.py output):
+        what survives a trip between machines when the full last.pth is too large to move."""
+        from ..api import weights_path
+        from ..io.checkpoint import load_checkpoint
+        path = weights_path(str(weights), caller="train --resume-weights")
+        ckpt = load_checkpoint(path, map_location="cpu")
+        if not (ckpt.get("extra") or {}).get("train_state"):
+            raise ValueError(f"train --resume-weights: {path} records no training position (extra.train_state); "
+                             f"use --init-weights to fine-tune from it instead")
+        if ckpt.get("config") is None:
+            raise ValueError(f"train --resume-weights: {path} stores no config")
+        return ckpt
+
     def _restore(self, ckpt) -> None:
         from ..io.checkpoint import load_state_checked
         load_state_checked(self.model, ckpt["model"], checkpoint_config=ckpt.get("config"))
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        self.scheduler.load_state_dict(ckpt["scheduler"])
         extra = ckpt.get("extra", {})
+        if ckpt.get("optimizer") is not None:
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+        else:
+            # compact weights: same position and learning rate, Adam's moments start afresh (its
+            # bias correction re-estimates them within a few hundred steps)
+            step = int(extra["train_state"]["global_step"])
+            for group, base, factor in zip(self.optimizer.param_groups, self.scheduler.base_lrs,
+                                           self.scheduler.lr_lambdas):
+                group["lr"] = base * factor(step)
+            self.scheduler.last_epoch = step
+            self.scheduler._last_lr = [group["lr"] for group in self.optimizer.param_groups]
         self.init_weights = extra.get("init_weights")  # provenance survives resuming
         st = extra.get("train_state", {})
         self.state = TrainState(**st)

@@ -188,3 +188,45 @@ def test_train_cli_names_missing_init_weights(tmp_path, capsys):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "--init-weights" in err and "nope.pth" in err and "does not exist" in err
+
+
+def test_resume_weights_continues_a_run_from_compact_fp16_weights(tmp_path):
+    """The cross-machine path: full last.pth stays behind, the fp16 export travels, the run goes on at
+    the same step, learning rate and data order (only Adam's moments restart)."""
+    data = _Fixed(4)
+    schedule = ("train.scheduler=cosine_warmup", "train.warmup_steps=2", "train.max_iterations=8")
+
+    def trainer(run, steps, **kw):
+        t = Trainer(_cfg(*schedule), tmp_path / run, train_dataset=data, val_dataset=data, progress=False,
+                    max_steps=steps, checkpoint_every=10 ** 6, **kw)
+        t.log_every = 1
+        return t
+
+    def step_record(run, step):
+        hist = [json.loads(line) for line in (tmp_path / run / "history.jsonl").read_text().splitlines()]
+        return next(r for r in hist if r["tag"] == "train" and r["step"] == step)
+
+    trainer("ref", 3).fit(epochs=1)
+    trainer("a", 2).fit(epochs=1)
+    export = [sys.executable, "tools/export_weights.py", str(tmp_path / "a" / "last.pth"), str(tmp_path / "w.pth")]
+    proc = subprocess.run(export, capture_output=True, text=True, timeout=120,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+    moved = trainer("b", 3, resume_weights=str(tmp_path / "w.pth"))
+    assert (moved.state.global_step, moved.state.step_in_epoch) == (2, 2)
+    assert not moved.optimizer.state  # fresh moments
+    moved.fit(epochs=1)
+    ref, got = step_record("ref", 3), step_record("b", 3)
+    assert got["lr"] == pytest.approx(ref["lr"], rel=1e-12)
+    # step 3's loss: the step-2 weights (fp16-rounded here), the same batch and the same sampled targets
+    assert got["loss"] == pytest.approx(ref["loss"], rel=2e-3), (got, ref)  # a fresh RNG: ~5 % off
+
+
+def test_resume_weights_without_a_training_position_are_refused(tmp_path):
+    data = _Fixed(1)
+    source = Trainer(_cfg(), tmp_path / "src", train_dataset=data, val_dataset=data, progress=False)
+    weights = _exported_fp16(source, tmp_path / "w.pth")  # saved without extra.train_state
+    with pytest.raises(ValueError, match="no training position"):
+        Trainer(_cfg(), tmp_path / "b", train_dataset=data, val_dataset=data, progress=False,
+                resume_weights=str(weights))
