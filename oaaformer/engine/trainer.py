@@ -153,6 +153,9 @@ class Trainer:
             self.logger.info(f"config {cfg.name}: {json.dumps(config_to_dict(cfg))}")
             self.logger.info(f"parameters: {sum(p.numel() for p in model.parameters())}; device {self.device}; "
                              f"world_size {dist_info.world_size}; steps/epoch {self.steps_per_epoch}")
+            if resume_weights is not None and not resume:
+                self.logger.info(f"continuing from compact weights {resume_weights} at step "
+                                 f"{self.state.global_step} (optimiser moments start afresh)")
 
     def _set_determinism(self, cfg: Config) -> None:
         # CPU scatter/index_add backward is order-dependent with several threads; the
