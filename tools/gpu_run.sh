@@ -49,9 +49,9 @@ train() {  # name workers "extra args"
 run_stage() {
   case "$1" in
     setup) setup ;;
-    tests) timeout 150 python3 -m pytest -q -m gpu tests 2>&1 | tail -15 | tee "$OUT/gpu_tests.txt" ;;
+    tests) timeout 120 python3 -m pytest -q -m gpu tests 2>&1 | tail -15 | tee "$OUT/gpu_tests.txt" ;;
     bench)
-      timeout 150 python3 tools/bench_model.py --device cuda --sections pair scaling large --repeats 3 2>&1 | tee "$OUT/bench_model_cuda.txt"
+      timeout 120 python3 tools/bench_model.py --device cuda --sections pair scaling large --repeats 3 2>&1 | tee "$OUT/bench_model_cuda.txt"
       timeout 60 python3 tools/bench_fine.py --device cuda 2>&1 | tail -20 | tee "$OUT/bench_fine_cuda.txt" ;;
     objects|scenes) train "$1" "$WORKERS" "${TRAIN_ARGS:-}" ;;
     both)
@@ -64,5 +64,7 @@ run_stage() {
 }
 
 export PYTHONPATH=/tmp/site:$PWD
+# sample data carried in .whl/data (a copy of ../shared/data's pair folders; never committed)
+[ -d .whl/data ] && export OAAFORMER_DATA=$PWD/.whl/data
 for stage in "$@"; do log "stage $stage"; run_stage "$stage"; done
 log done
