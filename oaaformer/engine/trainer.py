@@ -385,9 +385,10 @@ class Trainer:
         records = []
         for batch in loader:
             batch = move_to_device(batch, self.device)
-            with self._autocast():
-                # GT targets only feed the validation losses; the estimate never reads them
-                out = self.model(batch, compute_gt=True)
+            # float32 like `python -m oaaformer.eval` and the API, so validation numbers (and the choice
+            # of best.pth) match them; bf16 inference loses pairs (tests/models/test_autocast.py).
+            # GT targets only feed the validation losses; the estimate never reads them.
+            out = self.model(batch, compute_gt=True)
             record = pair_metrics(out, batch, self.cfg)
             losses = self.compute_loss(out, batch, self.cfg)
             record.update({k: float(losses[k]) for k in LOSS_KEYS if k in losses})

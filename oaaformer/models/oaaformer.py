@@ -197,7 +197,7 @@ class OAAFormer(nn.Module):
         with self._stage("fine"):
             self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
         if estimate:  # S13 pose (never reads the GT)
-            with self._stage("estimator"):
+            with self._stage("estimator"), _fp32(ref_points_c.device):  # SVD/LU have no bf16 kernels
                 result = self.estimate(out, method)
             out["transform"] = torch.tensor(np.array(result.transform), dtype=torch.float32,
                                             device=ref_points_c.device)
@@ -317,5 +317,9 @@ class OAAFormer(nn.Module):
         (``.transform (4, 4) float64``, inliers, status, time)."""
         from ..registration import estimate_transform
         method = self.cfg.pose.method if method is None else method
-        return estimate_transform(method, pair["src_corr_points"], pair["ref_corr_points"], pair["corr_scores"],
-                                  pair["src_corr_feats"], pair["ref_corr_feats"], pair["corr_patch"], self.cfg.pose)
+
+        def fp32(x):
+            return x.float() if torch.is_tensor(x) and x.is_floating_point() else x
+        return estimate_transform(method, fp32(pair["src_corr_points"]), fp32(pair["ref_corr_points"]),
+                                  fp32(pair["corr_scores"]), fp32(pair["src_corr_feats"]),
+                                  fp32(pair["ref_corr_feats"]), pair["corr_patch"], self.cfg.pose)
