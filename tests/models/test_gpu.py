@@ -44,3 +44,47 @@ def test_cpu_and_cuda_forward_agree(make_batch, overrides):
     losses = oaaformer.compute_loss(out, {**batch, "transform": batch["transform"].cuda()}, cfg)
     losses["loss"].backward()
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("method", ["lgr", "fsr", "svd"])
+def test_cuda_inference_with_each_estimator_matches_cpu(method):
+    """Trained weights, eval forward + estimator on CUDA vs CPU: the same pose to float noise."""
+    import numpy as np
+
+    from oaaformer.data import SyntheticPairs, collate
+    from oaaformer.metrics import transform_errors
+
+    item = SyntheticPairs("objects", "normal", num_pairs=1, seed=11, split="test")[0]
+    poses = {}
+    for device in ("cpu", "cuda"):
+        model = oaaformer.load_model("objects-tiny", device=device)
+        with torch.no_grad():
+            out = model(collate([item], model.cfg), method=method)
+        assert out["transform"].device.type == device
+        poses[device] = out["transform"].double().cpu().numpy()
+    rre, rte = transform_errors(poses["cuda"], poses["cpu"])
+    assert rre < 0.5 and rte < 0.01, (rre, rte)
+
+
+@pytest.mark.gpu
+def test_cuda_training_fit_with_bf16_and_validation(tmp_path, pair_items):
+    """The trainer's GPU path end to end: bf16 autocast steps, float32 validation, checkpoints."""
+    import numpy as np
+
+    from oaaformer.engine.trainer import Trainer
+
+    class Pairs(torch.utils.data.Dataset):
+        def __len__(self):
+            return 2
+
+        def __getitem__(self, i):
+            return pair_items[i]
+
+    cfg = oaaformer.load_config("tiny", "backbone.neighbor_limits=[13,23,32]", "train.num_workers=0",
+                                "train.iterations_per_epoch=2", "train.val_max_pairs=2")
+    trainer = Trainer(cfg, tmp_path / "run", device="cuda", train_dataset=Pairs(), val_dataset=Pairs(),
+                      progress=False)
+    state = trainer.fit(epochs=1)
+    assert state.global_step == 2 and np.isfinite(state.history[0]["loss"])
+    assert (tmp_path / "run" / "last.pth").is_file() and (tmp_path / "run" / "best.pth").is_file()
