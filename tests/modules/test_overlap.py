@@ -61,3 +61,29 @@ def test_mlp_head():
     torch.testing.assert_close(sq, ref)
     with pytest.raises(ValueError):
         build_overlap_head("attn", 8, 2)
+
+
+@pytest.mark.parametrize("head", ["odm", "mlp"])
+def test_scores_keep_their_gradient_under_bf16_autocast(head):
+    """A confidently wrong head (score logits ~ +8 on label-0 superpoints): in bf16 the sigmoid
+    would be exactly 1.0 and the clamped BCE would give no gradient; the scores run in float32, so
+    the bias gradient equals the float32 one (about +1 per superpoint, mean over them)."""
+    from oaaformer.losses.overlap import overlap_bce
+
+    torch.manual_seed(0)
+    module = build_overlap_head(head, 32, 4)
+    last = module.score if head == "odm" else module.out
+    with torch.no_grad():
+        last.weight.mul_(1e-3)
+        last.bias.fill_(8.0)
+    ref, src = torch.randn(20, 32), torch.randn(15, 32)
+    grads = {}
+    for mode in ("fp32", "bf16"):
+        module.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
+            _, _, ref_o, _ = module(ref, src)
+        assert ref_o.dtype == torch.float32
+        overlap_bce(ref_o, torch.zeros(20)).backward()
+        grads[mode] = float(last.bias.grad)
+    assert grads["fp32"] == pytest.approx(1.0, abs=1e-3)
+    assert grads["bf16"] == pytest.approx(grads["fp32"], rel=1e-2), grads

@@ -153,7 +153,12 @@ def patch_similarity(ref_feats: Tensor, src_feats: Tensor) -> Tensor:
     if ref_feats.dim() != 3 or src_feats.dim() != 3 or ref_feats.shape[::2] != src_feats.shape[::2]:
         raise ValueError(f"patch_similarity: expected (M, K, d) and (M, L, d), got "
                          f"{tuple(ref_feats.shape)} and {tuple(src_feats.shape)}")
-    return torch.einsum("mkd,mld->mkl", ref_feats, src_feats) / math.sqrt(ref_feats.shape[-1])
+    # float32 even under a bf16 autocast: the scores feed 100 Sinkhorn rounds (run in float32) and a
+    # bf16 product would round them by ~0.4 %; the product is small (M x K x L x d)
+    with torch.autocast(device_type=ref_feats.device.type, enabled=False):
+        dtype = torch.float64 if ref_feats.dtype == torch.float64 else torch.float32
+        return (torch.einsum("mkd,mld->mkl", ref_feats.to(dtype), src_feats.to(dtype))
+                / math.sqrt(ref_feats.shape[-1]))
 
 
 @torch.no_grad()

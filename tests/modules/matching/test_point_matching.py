@@ -162,3 +162,13 @@ def test_extraction_errors_and_empty(rng):
         extract_correspondences(torch.zeros(2, 4, 4), pb, topk=0)
     corr = extract_correspondences(torch.full((2, 4, 4), -20.0), pb)  # nothing above threshold
     assert corr.ref_corr_points.shape == (0, 3) and corr.corr_patch.shape == (0,)
+
+
+def test_patch_similarity_is_float32_under_bf16_autocast(rng):
+    a, b = rng.normal(size=(3, 16, 64)), rng.normal(size=(3, 12, 64))
+    ta, tb = torch.from_numpy(a).float(), torch.from_numpy(b).float()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = patch_similarity(ta, tb)
+    assert got.dtype == torch.float32
+    want = np.einsum("mkd,mld->mkl", a, b) / 8.0
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-5, atol=1e-5)  # bf16 would be off by ~1e-2
