@@ -46,7 +46,7 @@ BENCHMARKS = {
 }
 
 # Stream ids mixed into the seed tuple, one per independent random stream of an item.
-_STREAM_SHAPE, _STREAM_PROTOCOL, _STREAM_AUGMENT = 0, 1, 2
+_STREAM_SHAPE, _STREAM_PROTOCOL, _STREAM_AUGMENT, _STREAM_LIMIT = 0, 1, 2, 3
 
 
 def _check_choice(name: str, value, choices) -> None:
@@ -84,7 +84,8 @@ class SyntheticPairs(Dataset):
     """
 
     def __init__(self, kind: str = "objects", overlap: str = "normal", num_pairs: int = 1000, seed: int = 0,
-                 split: str = "train", augment: bool = False, augment_noise: float | None = None):
+                 split: str = "train", augment: bool = False, augment_noise: float | None = None,
+                 point_limit: int | None = None):
         _check_choice("kind", kind, KINDS)
         _check_choice("overlap", overlap, OVERLAPS if kind == "scenes" else tuple(P_KEEP))
         _check_choice("split", split, SPLITS)
@@ -101,6 +102,10 @@ class SyntheticPairs(Dataset):
         self.kind, self.overlap, self.split = kind, overlap, split
         self.num_pairs, self.seed, self.augment = int(num_pairs), int(seed), bool(augment)
         self.augment_noise = float(augment_noise)
+        if point_limit is not None and (isinstance(point_limit, bool) or not isinstance(point_limit, (int, np.integer))
+                                        or point_limit < 3):
+            raise ValueError(f"SyntheticPairs: point_limit expected None or an int >= 3, got {point_limit!r}")
+        self.point_limit = None if point_limit is None else int(point_limit)
         self.epoch = 0
 
     @classmethod
@@ -110,7 +115,8 @@ class SyntheticPairs(Dataset):
 
         train: ``cfg.train.iterations_per_epoch * batch_size`` pairs (1000 if unset), seed
         ``cfg.data.seed``; objects with p_keep 0.7 (one model serves both settings, D19), scenes
-        with overlap in [0.1, 0.7]; augmentation when ``cfg.data.augment_rotation == "full"``
+        with overlap in [0.1, 0.7], at most ``cfg.data.point_limit`` points per cloud (a random
+        subset, SPEC §9.1); augmentation when ``cfg.data.augment_rotation == "full"``
         (the 3DMatch-based scene preset), noise ``cfg.data.augment_noise``. Call ``set_epoch``
         each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
         fixed evaluation set of that name (``benchmark_dataset``).
@@ -128,7 +134,7 @@ class SyntheticPairs(Dataset):
         per_epoch = cfg.train.iterations_per_epoch or 1000
         return cls(kind, "normal" if kind == "objects" else "all", num_pairs=per_epoch * cfg.train.batch_size,
                    seed=cfg.data.seed, split="train", augment=cfg.data.augment_rotation == "full",
-                   augment_noise=cfg.data.augment_noise)
+                   augment_noise=cfg.data.augment_noise, point_limit=cfg.data.point_limit)
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch's pairs: item ``i`` of epoch ``e`` depends on ``(seed, e, i, ...)``, so
@@ -161,6 +167,8 @@ class SyntheticPairs(Dataset):
         if not 0 <= i < self.num_pairs:
             raise IndexError(f"SyntheticPairs: index {index} out of range for {self.num_pairs} pairs")
         item = self._objects(i) if self.kind == "objects" else self._scenes(i)
+        if self.point_limit is not None:
+            self._limit(item, i)
         if self.augment:
             self._augment(item, i)
         item["src_points"] = np.ascontiguousarray(item["src_points"], dtype=np.float32)
@@ -183,6 +191,15 @@ class SyntheticPairs(Dataset):
         pair = generate_scene_pair(rng, SCENE_OVERLAP_RANGE[self.overlap], room_rng=self._rng(i, _STREAM_SHAPE))
         return {"src_points": pair.src_points, "ref_points": pair.ref_points,
                 "transform": pair.transform, "overlap": pair.overlap}
+
+    def _limit(self, item: dict, i: int) -> None:
+        """SPEC §9.1: a random subset of ``point_limit`` points of a larger cloud (own RNG stream,
+        so pairs under the limit are unchanged)."""
+        rng = self._rng(i, _STREAM_LIMIT)
+        for key in ("ref_points", "src_points"):
+            pts = item[key]
+            if len(pts) > self.point_limit:
+                item[key] = pts[np.sort(rng.permutation(len(pts))[:self.point_limit])]
 
     def _augment(self, item: dict, i: int) -> None:
         rng = self._rng(i, _STREAM_AUGMENT, OVERLAPS.index(self.overlap))

@@ -131,8 +131,9 @@ def test_from_config_for_the_presets():
     scenes = load_config("synthetic-scenes")
     tr = SyntheticPairs.from_config(scenes, "train")
     assert (tr.kind, tr.overlap, tr.augment, tr.augment_noise) == ("scenes", "all", True, scenes.data.augment_noise)
+    assert tr.point_limit == scenes.data.point_limit == 30000
     val = SyntheticPairs.from_config(scenes, "val")
-    assert (val.kind, val.overlap, val.split) == ("scenes", "normal", "val")
+    assert (val.kind, val.overlap, val.split, val.point_limit) == ("scenes", "normal", "val", None)
     with pytest.raises(ValueError, match="from_config: cfg.data.dataset"):
         SyntheticPairs.from_config(load_config("3dmatch"), "train")
 
@@ -181,3 +182,21 @@ def test_bad_index_and_names():
     with pytest.raises(TypeError, match="augment expected a bool"):
         SyntheticPairs(augment="yes")
     assert len(list(iter(SyntheticPairs(num_pairs=2)))) == 2  # the sequence protocol stops cleanly
+
+
+def test_point_limit_keeps_a_random_subset_of_larger_clouds():
+    full = SyntheticPairs("objects", "normal", num_pairs=3, seed=5, split="train")
+    n = len(full[0]["ref_points"])
+    limited = SyntheticPairs("objects", "normal", num_pairs=3, seed=5, split="train", point_limit=n - 100)
+    roomy = SyntheticPairs("objects", "normal", num_pairs=3, seed=5, split="train", point_limit=10 * n)
+    for i in range(3):
+        a, b, c = full[i], limited[i], roomy[i]
+        assert _digest(c) == _digest(a)  # under the limit: unchanged
+        np.testing.assert_array_equal(b["transform"], a["transform"])
+        for key in ("ref_points", "src_points"):
+            assert len(b[key]) == min(len(a[key]), n - 100)
+            rows = {tuple(p) for p in a[key].tolist()}
+            assert all(tuple(p) in rows for p in b[key].tolist())  # a subset of the same points
+        assert _digest(limited[i]) == _digest(b)  # reproducible
+    with pytest.raises(ValueError, match="point_limit"):
+        SyntheticPairs("objects", point_limit=0)
