@@ -260,7 +260,7 @@ def section_scaling(args, cfg, device, item):
             cuda_sync(device)
             t0 = clock()
             with torch.no_grad():
-                model._fine_stage(o2, st["ref_part"], st["src_part"], None, ro_k, so_k, rf_k, sf_k)
+                model._fine_level(o2, st["ref_part"], st["src_part"], None, ro_k, so_k, rf_k, sf_k)
             cuda_sync(device)
             t1 = clock()
             with torch.no_grad():

@@ -305,16 +305,19 @@ class Trainer:
                            desc=f"epoch {self.state.epoch}", disable=not self.progress, dynamic_ncols=True)
                 t0 = time.perf_counter()
                 for batch in loader:
+                    waited = time.perf_counter() - t0  # input-bound when this is a large part of the step
                     values = self.train_step(batch)
                     self.state.global_step += 1
                     self.state.step_in_epoch += 1
-                    pairs_per_s = self.cfg.train.batch_size * self.dist.world_size / max(1e-9, time.perf_counter() - t0)
+                    step_s = max(1e-9, time.perf_counter() - t0)
+                    pairs_per_s = self.cfg.train.batch_size * self.dist.world_size / step_s
                     t0 = time.perf_counter()
                     bar.update(1)
                     bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()} | {"pairs/s": f"{pairs_per_s:.1f}"})
                     if self.logger and (self.state.global_step % self.log_every == 0 or self.state.global_step == 1):
                         lr = self.optimizer.param_groups[0]["lr"]
-                        self.logger.scalars("train", {**values, "lr": lr, "pairs_per_s": pairs_per_s},
+                        self.logger.scalars("train", {**values, "lr": lr, "pairs_per_s": pairs_per_s,
+                                                      "data_wait_fraction": waited / step_s},
                                             self.state.global_step, {"epoch": self.state.epoch})
                         self.logger.info(f"step {self.state.global_step} epoch {self.state.epoch} "
                                          + " ".join(f"{k}={v:.4f}" for k, v in values.items()) + f" lr={lr:.2e}")

@@ -169,14 +169,17 @@ class OAAFormer(nn.Module):
         def span(off, i):
             return (off[i - 1] if i > 0 else 0), off[i]
 
-        pairs: List[Dict[str, Any]] = []
+        fronts = []
         for b in range(num_pairs):
             (rc0, rc1), (sc0, sc1) = span(off_c, b), span(off_c, num_pairs + b)
             (rf0, rf1), (sf0, sf1) = span(off_f, b), span(off_f, num_pairs + b)
             transform = batch["transform"][b] if compute_gt else None
-            pairs.append(self._forward_pair(pts_c[rc0:rc1], pts_c[sc0:sc1], feats_c[rc0:rc1], feats_c[sc0:sc1],
-                                            pts_f[rf0:rf1], pts_f[sf0:sf1], feats_f[rf0:rf1], feats_f[sf0:sf1],
-                                            transform, estimate, method))
+            fronts.append(self._pair_until_transport(pts_c[rc0:rc1], pts_c[sc0:sc1], feats_c[rc0:rc1],
+                                                     feats_c[sc0:sc1], pts_f[rf0:rf1], pts_f[sf0:sf1],
+                                                     feats_f[rf0:rf1], feats_f[sf0:sf1], transform))
+        with self._stage("fine"):
+            scores = self._batched_transport(fronts)
+        pairs = [self._pair_after_transport(front, s, estimate, method) for front, s in zip(fronts, scores)]
         if num_pairs == 1:
             out = pairs[0]
         else:
@@ -187,15 +190,38 @@ class OAAFormer(nn.Module):
         return out
 
     # ------------------------------------------------------------------ one pair
-    def _forward_pair(self, ref_points_c, src_points_c, ref_feats_c, src_feats_c, ref_points_f, src_points_f,
-                      ref_feats_f, src_feats_f, transform: Optional[torch.Tensor], estimate: bool,
-                      method: Optional[str] = None) -> Dict[str, Any]:
+    def _pair_until_transport(self, ref_points_c, src_points_c, ref_feats_c, src_feats_c, ref_points_f,
+                              src_points_f, ref_feats_f, src_feats_f, transform: Optional[torch.Tensor]):
+        """S4-S11 of one pair up to the optimal transport: ``(out, pending)``, where ``pending`` holds
+        the patch batch, its similarity scores and the fine features for the hard matching."""
         out: Dict[str, Any] = {"ref_points_c": ref_points_c, "src_points_c": src_points_c,
                                "ref_points_f": ref_points_f, "src_points_f": src_points_f}
         with self._stage("coarse"):
             ref_part, src_part, gt, ref_o, src_o = self._coarse_stage(out, ref_feats_c, src_feats_c, transform)
         with self._stage("fine"):
-            self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
+            pending = self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
+        return out, pending
+
+    def _batched_transport(self, fronts) -> List[torch.Tensor]:
+        """S11's Sinkhorn for every pair of the batch in one call: patch pairs are independent and
+        share the (K, K) patch size, so stacking them along the patch axis gives each pair's result
+        unchanged while a batch of B pairs launches the 100 iterations once instead of B times
+        (GPU training is bound by kernel launches)."""
+        from ..modules.matching import patch_similarity
+        pbs = [pending["patches"] for _, pending in fronts]
+        sims = [patch_similarity(pb.ref_feats, pb.src_feats) for pb in pbs]
+        if len(pbs) == 1:
+            return [self.optimal_transport(sims[0], pbs[0].ref_masks, pbs[0].src_masks)]
+        scores = self.optimal_transport(torch.cat(sims), torch.cat([pb.ref_masks for pb in pbs]),
+                                        torch.cat([pb.src_masks for pb in pbs]))
+        return list(torch.split(scores, [s.shape[0] for s in sims]))
+
+    def _pair_after_transport(self, front, matching_scores: torch.Tensor, estimate: bool,
+                              method: Optional[str] = None) -> Dict[str, Any]:
+        out, pending = front
+        with self._stage("fine"):
+            self._hard_matching(out, pending, matching_scores)
+        ref_points_c = out["ref_points_c"]
         if estimate:  # S13 pose (never reads the GT)
             with self._stage("estimator"), _fp32(ref_points_c.device):  # SVD/LU have no bf16 kernels
                 result = self.estimate(out, method)
@@ -254,10 +280,14 @@ class OAAFormer(nn.Module):
                    coarse_fallback=coarse.fallback, num_coarse_raw=coarse.num_raw)
         return ref_part, src_part, gt, ref_o, src_o
 
+    def _fine_level(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f) -> None:
+        """S9-S12 of one pair: fine stage, optimal transport, hard matching (benchmarks use it)."""
+        pending = self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
+        self._hard_matching(out, pending, self._batched_transport([(out, pending)])[0])
+
     def _fine_stage(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f):
-        """S9-S12: (training: sampled GT matches), region + LTM, patches, OT, hard matching."""
-        from ..modules.matching import (extract_correspondences, gather_patches, patch_similarity,
-                                        scatter_region_features)
+        """S9-S11 up to the transport: (training: sampled GT matches), region + LTM, patches."""
+        from ..modules.matching import gather_patches
         cfg = self.cfg
         cm, ov = cfg.coarse_matching, cfg.overlap
         ref_points_f, src_points_f = out["ref_points_f"], out["src_points_f"]
@@ -287,16 +317,24 @@ class OAAFormer(nn.Module):
                                                           ref_points_f[ref_region], src_points_f[src_region])
             out.update(ref_region=ref_region, src_region=src_region,
                        region_guard=bool(ref_sel.guard_used or src_sel.guard_used))
-        # S11 patches + optimal transport
+        # S11 patches (the optimal transport runs batched over the pairs: _batched_transport)
         pb = gather_patches(fine_matches, ref_part.patch_idx, ref_part.patch_mask, src_part.patch_idx,
                             src_part.patch_mask, ref_points_f, src_points_f, ref_feats_f, src_feats_f,
                             ref_region, ref_region_feats, src_region, src_region_feats)
-        matching_scores = self.optimal_transport(patch_similarity(pb.ref_feats, pb.src_feats),
-                                                 pb.ref_masks, pb.src_masks)
-        out.update(matching_scores=matching_scores, ref_node_corr_knn_points=pb.ref_points,
-                   src_node_corr_knn_points=pb.src_points, ref_node_corr_knn_masks=pb.ref_masks,
-                   src_node_corr_knn_masks=pb.src_masks)
-        # S12 hard matching
+        out.update(ref_node_corr_knn_points=pb.ref_points, src_node_corr_knn_points=pb.src_points,
+                   ref_node_corr_knn_masks=pb.ref_masks, src_node_corr_knn_masks=pb.src_masks)
+        return {"patches": pb, "ref_feats_f": ref_feats_f, "src_feats_f": src_feats_f, "ref_region": ref_region,
+                "src_region": src_region, "ref_region_feats": ref_region_feats, "src_region_feats": src_region_feats}
+
+    def _hard_matching(self, out, pending, matching_scores):
+        """S12: correspondences from one pair's Sinkhorn output, with their fine features."""
+        from ..modules.matching import extract_correspondences, scatter_region_features
+        pb = pending["patches"]
+        ref_feats_f, src_feats_f = pending["ref_feats_f"], pending["src_feats_f"]
+        ref_region, src_region = pending["ref_region"], pending["src_region"]
+        ref_region_feats, src_region_feats = pending["ref_region_feats"], pending["src_region_feats"]
+        out["matching_scores"] = matching_scores
+        cfg = self.cfg
         pm = cfg.point_matching
         corr = extract_correspondences(matching_scores.detach(), pb, topk=pm.topk, threshold=pm.threshold,
                                        mutual=pm.mutual)
