@@ -329,7 +329,12 @@ def generate_object(rng: np.random.Generator, max_tries: int = 100) -> tuple:
 
 
 def crop_mask(points: np.ndarray, p_keep: float, rng: np.random.Generator) -> np.ndarray:
-    """Random half-space crop: keep ``(x - c)·n > percentile((x - c)·n, 100 (1 - p_keep))``."""
+    """Random half-space crop: keep ``(x - c)·n > percentile((x - c)·n, 100 (1 - p_keep))``.
+
+    Unlike the ModelNet loader (``augmentation.modelnet_crop``, SPEC §9.3: threshold 0 when
+    p_keep == 0.5, keeping 41-58 %), the percentile is used for p_keep 0.5 too, so every
+    ``synthetic-lo`` crop keeps exactly half of the points. Kept as is: the fixed benchmark and
+    every number reported on it were made with it."""
     phi = rng.uniform(0, 2 * np.pi)
     cos_t = rng.uniform(-1, 1)
     sin_t = np.sqrt(1 - cos_t * cos_t)
