@@ -187,13 +187,18 @@ class Trainer:
         return stored
 
     @staticmethod
-    def _read_compact_checkpoint(weights: str):
-        """Weights that carry a run's position but no optimiser state (tools/export_weights.py output):
-        what survives a trip between machines when the full last.pth is too large to move."""
+    def _read_weights(weights: str, caller: str):
+        """``(path, checkpoint)`` of a checkpoint path or bundled weights name."""
         from ..api import weights_path
         from ..io.checkpoint import load_checkpoint
-        path = weights_path(str(weights), caller="train --resume-weights")
-        ckpt = load_checkpoint(path, map_location="cpu")
+        path = weights_path(str(weights), caller=caller)
+        return path, load_checkpoint(path, map_location="cpu")
+
+    @classmethod
+    def _read_compact_checkpoint(cls, weights: str):
+        """Weights that carry a run's position but no optimiser state (tools/export_weights.py output):
+        what survives a trip between machines when the full last.pth is too large to move."""
+        path, ckpt = cls._read_weights(weights, "train --resume-weights")
         if not (ckpt.get("extra") or {}).get("train_state"):
             raise ValueError(f"train --resume-weights: {path} records no training position (extra.train_state); "
                              f"use --init-weights to fine-tune from it instead")
@@ -232,10 +237,8 @@ class Trainer:
         """Fine-tuning: start from another run's model weights (checkpoint, exported fp16 weights or
         a bundled name) with a fresh optimiser, schedule and step count. The architecture must match
         (a readable key listing otherwise); loss, data and training settings may differ."""
-        from ..api import weights_path
-        from ..io.checkpoint import load_checkpoint, load_state_checked
-        path = weights_path(str(weights), caller="train --init-weights")
-        ckpt = load_checkpoint(path, map_location="cpu")
+        from ..io.checkpoint import load_state_checked
+        path, ckpt = self._read_weights(weights, "train --init-weights")
         load_state_checked(self.model, ckpt, checkpoint_config=ckpt.get("config"))
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         source = {"path": str(path), "sha256": digest, "step": ckpt.get("step")}

@@ -30,14 +30,11 @@ from ..modules.ground_truth import overlap_labels, sample_gt_matches, superpoint
 from ..modules.kpconv import KPConvFPN
 from ..modules.overlap import build_overlap_head
 from ..modules.partition import gather_rows, point_to_node_partition
+from ..modules.precision import float32_region  # geometry, GT, matching and poses stay float32
 
 _BATCH_LISTS = ("points", "lengths", "neighbors", "subsampling", "upsampling")
 
 
-def _fp32(device: torch.device):
-    """Geometry, GT and matching run in float32 even under a bf16 autocast (coordinates in
-    bf16 would be off by centimetres)."""
-    return torch.autocast(device_type=device.type, enabled=False)
 
 
 class OAAFormer(nn.Module):
@@ -223,7 +220,7 @@ class OAAFormer(nn.Module):
             self._hard_matching(out, pending, matching_scores)
         ref_points_c = out["ref_points_c"]
         if estimate:  # S13 pose (never reads the GT)
-            with self._stage("estimator"), _fp32(ref_points_c.device):  # SVD/LU have no bf16 kernels
+            with self._stage("estimator"):
                 result = self.estimate(out, method)
             out["transform"] = torch.tensor(np.array(result.transform), dtype=torch.float32,
                                             device=ref_points_c.device)
@@ -246,7 +243,7 @@ class OAAFormer(nn.Module):
         # S5 ground truth (only when asked; never used by the estimate)
         gt = None
         if transform is not None:
-            with _fp32(dev):
+            with float32_region(dev):
                 gt = superpoint_overlaps(ref_points_c, src_points_c, gather_rows(ref_points_f, ref_part.patch_idx),
                                          gather_rows(src_points_f, src_part.patch_idx), ref_part.patch_mask,
                                          src_part.patch_mask, transform.float(), cfg.data.matching_radius)
@@ -265,7 +262,7 @@ class OAAFormer(nn.Module):
         ref_hn, src_hn = F.normalize(ref_h.float(), p=2, dim=1), F.normalize(src_h.float(), p=2, dim=1)
         out.update(ref_feats_c=ref_hn, src_feats_c=src_hn, ref_overlap=ref_overlap, src_overlap=src_overlap)
         # S8 coarse matching (no gradient)
-        with torch.no_grad(), _fp32(dev):
+        with torch.no_grad(), float32_region(dev):
             o_q = None if ref_o is None else ref_o.detach()
             o_p = None if src_o is None else src_o.detach()
             if cfg.model.soft_matching:
@@ -355,9 +352,7 @@ class OAAFormer(nn.Module):
         (``.transform (4, 4) float64``, inliers, status, time)."""
         from ..registration import estimate_transform
         method = self.cfg.pose.method if method is None else method
-
-        def fp32(x):
-            return x.float() if torch.is_tensor(x) and x.is_floating_point() else x
-        return estimate_transform(method, fp32(pair["src_corr_points"]), fp32(pair["ref_corr_points"]),
-                                  fp32(pair["corr_scores"]), fp32(pair["src_corr_feats"]),
-                                  fp32(pair["ref_corr_feats"]), pair["corr_patch"], self.cfg.pose)
+        with float32_region(pair["src_corr_points"].device):  # the estimators' SVD/LU have no bf16 kernels
+            return estimate_transform(method, pair["src_corr_points"], pair["ref_corr_points"], pair["corr_scores"],
+                                      pair["src_corr_feats"], pair["ref_corr_feats"], pair["corr_patch"],
+                                      self.cfg.pose)

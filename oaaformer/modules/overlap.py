@@ -13,6 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .geotransformer.attention import TransformerLayer
+from .precision import float32_region
 
 
 class OverlapRegionDetection(nn.Module):
@@ -52,17 +53,12 @@ class OverlapRegionDetection(nn.Module):
         return ref_o, src_o, self._scores(ref_o, ref_token), self._scores(src_o, src_token)
 
     def _scores(self, feats_o: torch.Tensor, own_token: torch.Tensor) -> torch.Tensor:
-        with _float32(feats_o):
+        # float32: bf16's sigmoid is exactly 1.0 from a logit of ~7 on, where the clamped BCE has no
+        # gradient, so confident false positives would never be corrected (fp32 saturates past ~17)
+        with float32_region(feats_o.device):
             feats_o, own_token = feats_o.float(), own_token.float()
             w = torch.sigmoid(self.logit_scale * (feats_o @ own_token.t()))              # (n, 1)
             return torch.sigmoid(self.score((1.0 + w) * feats_o)).squeeze(-1)
-
-
-def _float32(x: torch.Tensor):
-    """Scores in float32 even under a bf16 autocast: bf16's sigmoid is exactly 1.0 from a logit of
-    ~7 on, where the clamped BCE has no gradient, so confident false positives would never be
-    corrected (fp32 saturates only past ~17)."""
-    return torch.autocast(device_type=x.device.type, enabled=False)
 
 
 class OverlapMLPHead(nn.Module):
@@ -78,7 +74,7 @@ class OverlapMLPHead(nn.Module):
         """Same signature as :class:`OverlapRegionDetection`."""
         def score(h):
             hidden = F.relu(self.hidden(h))
-            with _float32(hidden):
+            with float32_region(hidden.device):  # as in OverlapRegionDetection._scores
                 return torch.sigmoid(self.out(hidden.float())).squeeze(-1)
         return ref_feats, src_feats, score(ref_feats), score(src_feats)
 

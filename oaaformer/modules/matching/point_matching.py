@@ -26,6 +26,8 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
+from ..precision import float32_region
+
 __all__ = ["PatchBatch", "Correspondences", "scatter_region_features", "gather_patches",
            "patch_similarity", "extract_correspondences", "PAD_COORDINATE"]
 
@@ -155,7 +157,7 @@ def patch_similarity(ref_feats: Tensor, src_feats: Tensor) -> Tensor:
                          f"{tuple(ref_feats.shape)} and {tuple(src_feats.shape)}")
     # float32 even under a bf16 autocast: the scores feed 100 Sinkhorn rounds (run in float32) and a
     # bf16 product would round them by ~0.4 %; the product is small (M x K x L x d)
-    with torch.autocast(device_type=ref_feats.device.type, enabled=False):
+    with float32_region(ref_feats.device):
         dtype = torch.float64 if ref_feats.dtype == torch.float64 else torch.float32
         return (torch.einsum("mkd,mld->mkl", ref_feats.to(dtype), src_feats.to(dtype))
                 / math.sqrt(ref_feats.shape[-1]))
