@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     info = init_distributed(device)
     if device.startswith("cuda") and info.enabled:
-        device = f"cuda:{info.local_rank}"
+        device = f"cuda:{info.gpu}"
     try:
         trainer = Trainer(cfg, out, device=device, data_root=args.data_root, resume=args.resume, dist_info=info,
                           max_steps=args.max_steps, time_limit=args.time_limit, checkpoint_every=args.checkpoint_every,

@@ -30,7 +30,8 @@ def export(src: Path, dest: Path, split_mb: float | None) -> None:
     # on another machine (only the optimiser state, 2x the model's size, stays behind)
     stored = ckpt.get("extra", {})
     extra = {"exported_from": str(src), "train_state": stored.get("train_state"), "rng": stored.get("rng"),
-             "init_weights": stored.get("init_weights"), "dtype": "float16"}
+             "init_weights": stored.get("init_weights"), "world_size": stored.get("world_size", 1),
+             "dtype": "float16"}
     target = dest if dest.suffix == ".pth" else dest.with_name(dest.name + ".pth")
     target.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(target, model, cfg, step=ckpt.get("step"), extra=extra)

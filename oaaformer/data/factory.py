@@ -8,13 +8,15 @@ __all__ = ["build_dataset", "DATASETS"]
 DATASETS = ("3dmatch", "kitti", "modelnet", "synthetic", "synthetic-scenes")
 
 
-def build_dataset(cfg, split: str, root: Optional[str] = None):
+def build_dataset(cfg, split: str, root: Optional[str] = None, world_size: int = 1):
     """Dataset for ``split`` ("train" | "val" | "test") from ``cfg.data``.
 
     ``root`` overrides ``cfg.data.root``. Real datasets take their options from ``cfg.data``
     (benchmark, rotated, overlap, data_dir, metadata_dir, point_limit, augment_*, seed); training
     augmentation is on for the train split only. The synthetic datasets come from
-    :mod:`oaaformer.data.synthetic` (``SyntheticPairs.from_config`` when it provides one).
+    :mod:`oaaformer.data.synthetic` (``SyntheticPairs.from_config`` when it provides one);
+    ``world_size`` (DDP ranks) sizes their generated train split (one epoch = the configured
+    number of optimiser steps).
     """
     d = cfg.data
     name = d.dataset
@@ -40,7 +42,4 @@ def build_dataset(cfg, split: str, root: Optional[str] = None):
         return ModelNet(root, split=split, overlap="normal" if train else d.overlap, seed=d.seed)
     from . import synthetic
     cls = synthetic.SyntheticPairs
-    if hasattr(cls, "from_config"):
-        return cls.from_config(cfg, split)
-    kind = "objects" if name == "synthetic" else "scenes"
-    return cls(kind=kind, overlap=d.overlap)
+    return cls.from_config(cfg, split, world_size=world_size)

@@ -109,11 +109,12 @@ class SyntheticPairs(Dataset):
         self.epoch = 0
 
     @classmethod
-    def from_config(cls, cfg, split: str) -> "SyntheticPairs":
+    def from_config(cls, cfg, split: str, world_size: int = 1) -> "SyntheticPairs":
         """The dataset ``oaaformer.data.build_dataset`` builds for ``cfg.data.dataset`` in
         (``"synthetic"`` -> objects, ``"synthetic-scenes"`` -> scenes).
 
-        train: ``cfg.train.iterations_per_epoch * batch_size`` pairs (1000 if unset), seed
+        train: ``cfg.train.iterations_per_epoch * batch_size * world_size`` pairs (iterations 1000
+        if unset; ``batch_size`` is per rank, so an epoch is that many optimiser steps), seed
         ``cfg.data.seed``; objects with p_keep 0.7 (one model serves both settings, D19), scenes
         with overlap in [0.1, 0.7], at most ``cfg.data.point_limit`` points per cloud (a random
         subset, SPEC §9.1); augmentation when ``cfg.data.augment_rotation == "full"``
@@ -131,8 +132,11 @@ class SyntheticPairs(Dataset):
             return synthetic_eval_set(kind, cfg.data.overlap)
         if split == "val":
             return cls(kind, cfg.data.overlap, num_pairs=VAL_PAIRS[kind], seed=cfg.data.seed, split="val")
+        if isinstance(world_size, bool) or not isinstance(world_size, (int, np.integer)) or world_size < 1:
+            raise ValueError(f"SyntheticPairs.from_config: world_size expected an int >= 1, got {world_size!r}")
         per_epoch = cfg.train.iterations_per_epoch or 1000
-        return cls(kind, "normal" if kind == "objects" else "all", num_pairs=per_epoch * cfg.train.batch_size,
+        return cls(kind, "normal" if kind == "objects" else "all",
+                   num_pairs=per_epoch * cfg.train.batch_size * int(world_size),
                    seed=cfg.data.seed, split="train", augment=cfg.data.augment_rotation == "full",
                    augment_noise=cfg.data.augment_noise, point_limit=cfg.data.point_limit)
 

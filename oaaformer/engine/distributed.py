@@ -14,6 +14,7 @@ class DistInfo:
     world_size: int = 1
     local_rank: int = 0
     backend: str = "none"
+    gpu: int = 0  # CUDA device index of this rank (ranks may share one GPU, see choose_backend)
 
     @property
     def is_main(self) -> bool:
@@ -24,23 +25,42 @@ class DistInfo:
         return self.world_size > 1
 
 
+def choose_backend(device: str, local_rank: int, local_world_size: int, gpu_count: int):
+    """``(backend, gpu)`` of one rank: gloo on CPU; on CUDA, NCCL when every rank of the host has a
+    GPU of its own, else gloo with the ranks spread round-robin over the GPUs.
+
+    Several ranks per GPU pay off when training is bound by the host (Python dispatching many small
+    kernels leaves the GPU mostly idle): each rank dispatches its own pairs. NCCL refuses two ranks
+    on one device, gloo reduces CUDA tensors through host memory.
+    """
+    if not device.startswith("cuda"):
+        return "gloo", 0
+    if gpu_count < 1:
+        raise ValueError(f"init_distributed: device {device!r} was requested but no CUDA device is visible")
+    if local_world_size <= gpu_count:
+        return "nccl", local_rank
+    return "gloo", local_rank % gpu_count
+
+
 def init_distributed(device: str) -> DistInfo:
-    """Join the process group that ``torchrun`` describes through RANK/WORLD_SIZE/LOCAL_RANK.
+    """Join the process group that ``torchrun`` describes through RANK/WORLD_SIZE/LOCAL_RANK
+    (and LOCAL_WORLD_SIZE); backend and GPU per :func:`choose_backend`.
 
     Without those variables (a plain ``python -m oaaformer.train``) nothing is initialised.
-    NCCL is used for CUDA devices, gloo otherwise.
     """
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size <= 1:
         return DistInfo()
     rank = int(os.environ["RANK"])
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    backend = "nccl" if device.startswith("cuda") else "gloo"
-    if device.startswith("cuda"):
-        torch.cuda.set_device(local_rank)
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world_size)))
+    cuda = device.startswith("cuda")
+    backend, gpu = choose_backend(device, local_rank, local_world, torch.cuda.device_count() if cuda else 0)
+    if cuda:
+        torch.cuda.set_device(gpu)
     if not dist.is_initialized():
         dist.init_process_group(backend=backend)
-    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, backend=backend)
+    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, backend=backend, gpu=gpu)
 
 
 def barrier(info: DistInfo) -> None:

@@ -125,7 +125,8 @@ class Trainer:
             cfg = calibrated_config(cfg, data_root, self.run_dir, dist_info)
         self.cfg = cfg
 
-        self.train_dataset = train_dataset if train_dataset is not None else build_dataset(cfg, "train", root=data_root)
+        self.train_dataset = train_dataset if train_dataset is not None else build_dataset(cfg, "train", root=data_root,
+                                                                                  world_size=dist_info.world_size)
         self.val_dataset = val_dataset if val_dataset is not None else build_dataset(cfg, "val", root=data_root)
         self.sampler = ResumableSampler(len(self.train_dataset), cfg.train.seed, dist_info.rank,
                                         dist_info.world_size, shuffle=True)
@@ -178,13 +179,23 @@ class Trainer:
             raise FileNotFoundError(f"train --resume: no checkpoint at {path}; start without --resume")
         return load_checkpoint(path, map_location="cpu")
 
-    @staticmethod
-    def _config_of(ckpt, cfg: Config) -> Config:
-        from ..config import config_from_dict
+    def _config_of(self, ckpt, cfg: Config) -> Config:
+        """The resumed run's stored config. Two settings come from this invocation: the DataLoader
+        workers, and the per-rank batch, which splits the stored pairs per step over this run's
+        ranks (so the data order, the epoch length and the schedule carry on unchanged)."""
+        from ..config import apply_overrides, config_from_dict
         stored = config_from_dict(ckpt["config"])
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
-        return stored
+        stored_world = int(ckpt.get("extra", {}).get("world_size", 1))
+        per_step = stored.train.batch_size * stored_world
+        world = self.dist.world_size
+        if per_step % world:
+            raise ValueError(f"train --resume: the run was trained on {per_step} pairs per step ({stored_world} "
+                             f"rank(s) x batch {stored.train.batch_size}), which {world} ranks cannot split "
+                             f"evenly; resume with a number of ranks that divides {per_step}")
+        return apply_overrides(stored, [f"train.batch_size={per_step // world}",
+                                        f"train.num_workers={cfg.train.num_workers}"])
 
     @staticmethod
     def _read_weights(weights: str, caller: str):
@@ -256,7 +267,7 @@ class Trainer:
         save_checkpoint(path, self.model, self.cfg, step=self.state.global_step, optimizer=self.optimizer,
                         scheduler=self.scheduler,
                         extra={"train_state": self.state.__dict__.copy(), "rng": rng,
-                               "init_weights": self.init_weights})
+                               "init_weights": self.init_weights, "world_size": self.dist.world_size})
         return path
 
     # ------------------------------------------------------------------ loops
@@ -328,7 +339,8 @@ class Trainer:
                         self.save("last")
                     if self.state.global_step >= total_steps:
                         break
-                    if self.time_limit is not None and time.perf_counter() - started > self.time_limit:
+                    if self.time_limit is not None and self._all_ranks_agree(
+                            time.perf_counter() - started > self.time_limit):
                         out_of_time = True
                         if self.logger:
                             self.logger.info(f"time limit {self.time_limit:.0f} s reached at step {self.state.global_step}")
@@ -349,6 +361,17 @@ class Trainer:
         finally:
             barrier(self.dist)
         return self.state
+
+    def _all_ranks_agree(self, flag: bool) -> bool:
+        """True on every rank when any rank's ``flag`` is: ranks that stopped at different steps
+        would wait forever in each other's gradient reduction."""
+        if not self.dist.enabled:
+            return flag
+        import torch.distributed as dist
+        t = torch.tensor([1.0 if flag else 0.0],
+                         device=self.device if self.dist.backend == "nccl" else torch.device("cpu"))
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
 
     def parameter_digest(self) -> str:
         return state_digest(self.model)

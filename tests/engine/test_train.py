@@ -107,6 +107,31 @@ def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
     assert state_digest(model) == digests["digests"][0]
 
 
+@pytest.mark.slow
+def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path):
+    """batch 2 on one process -> 2 gloo ranks of batch 1: same step, same pairs per step, and the
+    ranks agree on the weights afterwards."""
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1", OAAFORMER_NUM_THREADS="1")
+    common = ["-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
+              "--epochs", "1", "--workers", "0", "--no-progress", TINY_LIMITS,
+              "train.iterations_per_epoch=4", "train.val_max_pairs=2"]
+    first = subprocess.run([sys.executable, *common, "--max-steps", "2", "--batch-size", "2"],
+                           capture_output=True, text=True, timeout=600, env=env)
+    assert first.returncode == 0, first.stderr[-3000:]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29534",
+           *common, "--max-steps", "3", "--resume"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    digests = json.loads((run / "rank_digests.json").read_text())
+    assert digests["world_size"] == 2 and digests["global_step"] == 3
+    assert digests["digests"][0] == digests["digests"][1]
+    from oaaformer.io.checkpoint import load_checkpoint
+    ckpt = load_checkpoint(run / "last.pth")
+    assert ckpt["config"]["train"]["batch_size"] == 1 and ckpt["extra"]["world_size"] == 2
+    assert ckpt["extra"]["train_state"]["step_in_epoch"] == 3
+
+
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig):
     import signal
