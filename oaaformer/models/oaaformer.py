@@ -166,13 +166,20 @@ class OAAFormer(nn.Module):
         def span(off, i):
             return (off[i - 1] if i > 0 else 0), off[i]
 
+        ref_c = [span(off_c, b) for b in range(num_pairs)]
+        src_c = [span(off_c, num_pairs + b) for b in range(num_pairs)]
+        with self._stage("coarse"):  # S6 for all pairs at once
+            coarse_feats = self.transformer.forward_pairs([pts_c[r0:r1] for r0, r1 in ref_c],
+                                                          [pts_c[s0:s1] for s0, s1 in src_c],
+                                                          [feats_c[r0:r1] for r0, r1 in ref_c],
+                                                          [feats_c[s0:s1] for s0, s1 in src_c])
         fronts = []
         for b in range(num_pairs):
-            (rc0, rc1), (sc0, sc1) = span(off_c, b), span(off_c, num_pairs + b)
+            (rc0, rc1), (sc0, sc1) = ref_c[b], src_c[b]
             (rf0, rf1), (sf0, sf1) = span(off_f, b), span(off_f, num_pairs + b)
             transform = batch["transform"][b] if compute_gt else None
-            fronts.append(self._pair_until_transport(pts_c[rc0:rc1], pts_c[sc0:sc1], feats_c[rc0:rc1],
-                                                     feats_c[sc0:sc1], pts_f[rf0:rf1], pts_f[sf0:sf1],
+            fronts.append(self._pair_until_transport(pts_c[rc0:rc1], pts_c[sc0:sc1], coarse_feats[b],
+                                                     pts_f[rf0:rf1], pts_f[sf0:sf1],
                                                      feats_f[rf0:rf1], feats_f[sf0:sf1], transform))
         with self._stage("fine"):
             scores = self._batched_transport(fronts)
@@ -187,14 +194,16 @@ class OAAFormer(nn.Module):
         return out
 
     # ------------------------------------------------------------------ one pair
-    def _pair_until_transport(self, ref_points_c, src_points_c, ref_feats_c, src_feats_c, ref_points_f,
+    def _pair_until_transport(self, ref_points_c, src_points_c, coarse_feats, ref_points_f,
                               src_points_f, ref_feats_f, src_feats_f, transform: Optional[torch.Tensor]):
-        """S4-S11 of one pair up to the optimal transport: ``(out, pending)``, where ``pending`` holds
-        the patch batch, its similarity scores and the fine features for the hard matching."""
+        """S4-S11 of one pair up to the optimal transport, given its coarse transformer output
+        ``coarse_feats = (H^Q, H^P)``: ``(out, pending)``, where ``pending`` holds the patch batch,
+        its similarity scores and the fine features for the hard matching."""
         out: Dict[str, Any] = {"ref_points_c": ref_points_c, "src_points_c": src_points_c,
                                "ref_points_f": ref_points_f, "src_points_f": src_points_f}
         with self._stage("coarse"):
-            ref_part, src_part, gt, ref_o, src_o = self._coarse_stage(out, ref_feats_c, src_feats_c, transform)
+            ref_part, src_part, gt, ref_o, src_o = self._coarse_stage(out, None, None, transform,
+                                                                      coarse_feats=coarse_feats)
         with self._stage("fine"):
             pending = self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
         return out, pending
@@ -227,8 +236,9 @@ class OAAFormer(nn.Module):
             out["registration"] = result
         return out
 
-    def _coarse_stage(self, out, ref_feats_c, src_feats_c, transform):
-        """S4-S8: partition, GT (when asked), coarse transformer, overlap head, coarse matching."""
+    def _coarse_stage(self, out, ref_feats_c, src_feats_c, transform, coarse_feats=None):
+        """S4-S8: partition, GT (when asked), coarse transformer (unless its output
+        ``coarse_feats = (H^Q, H^P)`` is given), overlap head, coarse matching."""
         cfg = self.cfg
         cm, ov = cfg.coarse_matching, cfg.overlap
         ref_points_c, src_points_c = out["ref_points_c"], out["src_points_c"]
@@ -251,7 +261,9 @@ class OAAFormer(nn.Module):
             out.update(gt_node_corr_indices=gt.indices, gt_node_corr_overlaps=gt.overlaps,
                        ref_overlap_labels=ref_lab, src_overlap_labels=src_lab)
         # S6 coarse transformer, S7 overlap head
-        ref_h, src_h = self.transformer(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
+        if coarse_feats is None:
+            coarse_feats = self.transformer(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
+        ref_h, src_h = coarse_feats
         ref_o = src_o = None
         if self.overlap_head is not None:
             ref_h, src_h, ref_o, src_o = self.overlap_head(ref_h, src_h)

@@ -81,6 +81,36 @@ class MultiHeadAttention(nn.Module):
         out = outs[0] if len(outs) == 1 else torch.cat(outs, 1)
         return out.transpose(0, 1).reshape(n, self.d_model)
 
+    def forward_padded(self, x: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor,
+                       embedding: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Several sequences at once, zero-padded to one length (a batch of pairs in training).
+
+        Args:
+            x: ``(S, n, d)`` queries; memory: ``(S, m, d)``.
+            key_mask: ``(S, m)`` bool, True for real memory rows (padding gets no attention).
+            embedding: ``(S, n, m, d)`` geometric embedding (``position=True`` only).
+
+        Returns:
+            ``(S, n, d)``; each real query row equals :meth:`forward` on its unpadded sequence.
+        """
+        if (embedding is None) != (self.proj_p is None):
+            raise ValueError("MultiHeadAttention.forward_padded: embedding must be given exactly when position=True")
+        S, n, m = x.shape[0], x.shape[1], memory.shape[1]
+
+        def heads(t):
+            return t.reshape(S, t.shape[1], self.num_heads, self.head_dim).transpose(1, 2)  # (S, h, l, c)
+
+        q, k, v = heads(self.proj_q(x)), heads(self.proj_k(memory)), heads(self.proj_v(memory))
+        scores = torch.matmul(q, k.transpose(2, 3))                             # (S, h, n, m)
+        if embedding is not None:
+            w_p = self.proj_p.weight.reshape(self.num_heads, self.head_dim, self.d_model)
+            q_p = torch.einsum("shnc,hcd->shnd", q, w_p)
+            q_b = torch.einsum("shnc,hc->shn", q, self.proj_p.bias.reshape(self.num_heads, self.head_dim))
+            scores = scores + torch.einsum("shnd,snmd->shnm", q_p, embedding) + q_b.unsqueeze(-1)
+        scores = (scores * self.head_dim ** -0.5).masked_fill(~key_mask[:, None, None, :], float("-inf"))
+        out = torch.matmul(F.softmax(scores, dim=-1), v)                        # (S, h, n, c)
+        return out.transpose(1, 2).reshape(S, n, self.d_model)
+
     @staticmethod
     def _attend(q, k, v, scale, q_p, q_b, r):
         scores = torch.matmul(q, k.transpose(1, 2))                            # (h, c, m)
@@ -110,5 +140,14 @@ class TransformerLayer(nn.Module):
     def forward(self, x: torch.Tensor, memory: torch.Tensor,
                 embedding: Optional[GeometricEmbedding] = None) -> torch.Tensor:
         """``x (n, d)``, ``memory (m, d)`` -> ``(n, d)``."""
-        h = self.norm(x + self.linear(self.attention(x, memory, embedding)))
+        return self._feed_forward(x, self.attention(x, memory, embedding))
+
+    def forward_padded(self, x: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor,
+                       embedding: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``x (S, n, d)``, ``memory (S, m, d)``, ``key_mask (S, m)`` -> ``(S, n, d)``
+        (see :meth:`MultiHeadAttention.forward_padded`)."""
+        return self._feed_forward(x, self.attention.forward_padded(x, memory, key_mask, embedding))
+
+    def _feed_forward(self, x: torch.Tensor, attended: torch.Tensor) -> torch.Tensor:
+        h = self.norm(x + self.linear(attended))
         return self.norm_out(h + self.squeeze(F.relu(self.expand(h))))

@@ -1,7 +1,7 @@
 """Interleaved geometric transformer of the coarse level (SPEC §4.2)."""
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import torch
 import torch.nn as nn
@@ -67,3 +67,41 @@ class GeometricTransformer(nn.Module):
                 ref = layer(ref, src)
                 src = layer(src, ref)
         return self.out_proj(ref), self.out_proj(src)
+
+    def forward_pairs(self, ref_points: Sequence[torch.Tensor], src_points: Sequence[torch.Tensor],
+                      ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]
+                      ) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+        """:meth:`forward` of B pairs (lists of per-pair tensors) -> ``[(H^Q, H^P)] * B``.
+
+        With B > 1 and every cloud's embedding cacheable, all 2B clouds run as one zero-padded
+        batch with key masks, so each layer launches its kernels once per batch instead of 4B times
+        (GPU training is bound by kernel launches). The results equal the per-pair ones.
+        """
+        num_pairs = len(ref_points)
+        if not (len(src_points) == len(ref_feats) == len(src_feats) == num_pairs):
+            raise ValueError("GeometricTransformer.forward_pairs: the four lists must have one entry per pair")
+        clouds = list(ref_points) + list(src_points)
+        d = self.embedding.hidden_dim
+        need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.embedding.parameters())
+        n_max = max(p.shape[0] for p in clouds)
+        batched = num_pairs > 1 and (need_grad or len(clouds) * n_max ** 2 * d <= self.cache_elements)
+        if not batched:
+            return [self(*args) for args in zip(ref_points, src_points, ref_feats, src_feats)]
+        sizes = [p.shape[0] for p in clouds]
+        x = self.in_proj(torch.cat(list(ref_feats) + list(src_feats)))          # (sum n, d)
+        mask = torch.zeros(len(clouds), n_max, dtype=torch.bool, device=x.device)
+        emb = x.new_zeros(len(clouds), n_max, n_max, d)
+        for i, (pts, n) in enumerate(zip(clouds, sizes)):
+            mask[i, :n] = True
+            emb[i, :n, :n] = self.embedding.provider(pts, cache=True).full()
+        h = x.new_zeros(len(clouds), n_max, d)
+        h = h.masked_scatter(mask.unsqueeze(-1), x)                             # rows in cloud order
+        for kind, layer in zip(self.blocks, self.layers):
+            if kind == "self":
+                h = layer.forward_padded(h, h, mask, emb)
+            else:  # sequential: Q <- layer(Q, P), then P <- layer(P, Q_updated)
+                ref = layer.forward_padded(h[:num_pairs], h[num_pairs:], mask[num_pairs:])
+                src = layer.forward_padded(h[num_pairs:], ref, mask[:num_pairs])
+                h = torch.cat([ref, src])
+        out = self.out_proj(h[mask]).split(sizes)
+        return [(out[b], out[num_pairs + b]) for b in range(num_pairs)]
