@@ -178,10 +178,12 @@ class OAAFormer(nn.Module):
             (rc0, rc1), (sc0, sc1) = ref_c[b], src_c[b]
             (rf0, rf1), (sf0, sf1) = span(off_f, b), span(off_f, num_pairs + b)
             transform = batch["transform"][b] if compute_gt else None
-            fronts.append(self._pair_until_transport(pts_c[rc0:rc1], pts_c[sc0:sc1], coarse_feats[b],
-                                                     pts_f[rf0:rf1], pts_f[sf0:sf1],
-                                                     feats_f[rf0:rf1], feats_f[sf0:sf1], transform))
+            fronts.append(self._pair_until_regions(pts_c[rc0:rc1], pts_c[sc0:sc1], coarse_feats[b],
+                                                   pts_f[rf0:rf1], pts_f[sf0:sf1],
+                                                   feats_f[rf0:rf1], feats_f[sf0:sf1], transform))
         with self._stage("fine"):
+            self._batched_ltm(fronts)
+            fronts = [(out, self._fine_patches(out, ctx)) for out, ctx in fronts]
             scores = self._batched_transport(fronts)
         pairs = [self._pair_after_transport(front, s, estimate, method) for front, s in zip(fronts, scores)]
         if num_pairs == 1:
@@ -194,19 +196,32 @@ class OAAFormer(nn.Module):
         return out
 
     # ------------------------------------------------------------------ one pair
-    def _pair_until_transport(self, ref_points_c, src_points_c, coarse_feats, ref_points_f,
-                              src_points_f, ref_feats_f, src_feats_f, transform: Optional[torch.Tensor]):
-        """S4-S11 of one pair up to the optimal transport, given its coarse transformer output
-        ``coarse_feats = (H^Q, H^P)``: ``(out, pending)``, where ``pending`` holds the patch batch,
-        its similarity scores and the fine features for the hard matching."""
+    def _pair_until_regions(self, ref_points_c, src_points_c, coarse_feats, ref_points_f,
+                            src_points_f, ref_feats_f, src_feats_f, transform: Optional[torch.Tensor]):
+        """S4-S9 of one pair, given its coarse transformer output ``coarse_feats = (H^Q, H^P)``:
+        ``(out, ctx)``; ``ctx`` carries what the fine level needs (partitions, GT, overlap scores,
+        fine features, the fine matches and, with the LTM, the region point indices)."""
         out: Dict[str, Any] = {"ref_points_c": ref_points_c, "src_points_c": src_points_c,
                                "ref_points_f": ref_points_f, "src_points_f": src_points_f}
         with self._stage("coarse"):
             ref_part, src_part, gt, ref_o, src_o = self._coarse_stage(out, None, None, transform,
                                                                       coarse_feats=coarse_feats)
         with self._stage("fine"):
-            pending = self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
-        return out, pending
+            ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o)
+        ctx.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f)
+        return out, ctx
+
+    def _batched_ltm(self, fronts) -> None:
+        """S10 for every pair of the batch at once (one padded batch, see ``LinearTransformer.forward_pairs``)."""
+        if self.ltm is None:
+            return
+        ctxs = [ctx for _, ctx in fronts]
+        feats = self.ltm.forward_pairs([c["ref_feats_f"][c["ref_region"]] for c in ctxs],
+                                       [c["src_feats_f"][c["src_region"]] for c in ctxs],
+                                       [out["ref_points_f"][c["ref_region"]] for out, c in fronts],
+                                       [out["src_points_f"][c["src_region"]] for out, c in fronts])
+        for c, (ref_region_feats, src_region_feats) in zip(ctxs, feats):
+            c.update(ref_region_feats=ref_region_feats, src_region_feats=src_region_feats)
 
     def _batched_transport(self, fronts) -> List[torch.Tensor]:
         """S11's Sinkhorn for every pair of the batch in one call: patch pairs are independent and
@@ -295,12 +310,17 @@ class OAAFormer(nn.Module):
         self._hard_matching(out, pending, self._batched_transport([(out, pending)])[0])
 
     def _fine_stage(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f):
-        """S9-S11 up to the transport: (training: sampled GT matches), region + LTM, patches."""
-        from ..modules.matching import gather_patches
+        """S9-S11 of one pair up to the transport: (training: sampled GT matches), region + LTM, patches."""
+        ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o)
+        ctx.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f)
+        self._batched_ltm([(out, ctx)])
+        return self._fine_patches(out, ctx)
+
+    def _fine_regions(self, out, ref_part, src_part, gt, ref_o, src_o) -> Dict[str, Any]:
+        """S8'-S9: the fine stage's node matches (training: sampled GT matches, §4.5, §8.3) and,
+        with the LTM, the overlap-region point indices."""
         cfg = self.cfg
         cm, ov = cfg.coarse_matching, cfg.overlap
-        ref_points_f, src_points_f = out["ref_points_f"], out["src_points_f"]
-        # S8' training: the fine stage runs on sampled GT matches (§4.5, §8.3)
         if self.training:
             if gt is None:
                 raise ValueError("OAAFormer.forward: training needs GT (compute_gt=True)")
@@ -308,8 +328,9 @@ class OAAFormer(nn.Module):
         else:
             fine_matches = out["coarse_matches"]
         out["fine_matches"] = fine_matches
-        # S9-S10 region selection + LTM
-        ref_region = src_region = ref_region_feats = src_region_feats = None
+        ctx: Dict[str, Any] = {"ref_part": ref_part, "src_part": src_part, "fine_matches": fine_matches,
+                               "ref_region": None, "src_region": None,
+                               "ref_region_feats": None, "src_region_feats": None}
         if self.ltm is not None:
             from ..modules.fine import select_region
             source = cfg.fine.region_source if self.training else "pred"
@@ -321,19 +342,25 @@ class OAAFormer(nn.Module):
             src_sel = select_region(src_part.patch_idx, src_part.patch_mask, src_o, ov.theta_o, gt_nodes=gt_src,
                                     matched_nodes=fine_matches[:, 1], source=source,
                                     guard_ratio=cfg.fine.region_guard_ratio)
-            ref_region, src_region = ref_sel.indices, src_sel.indices
-            ref_region_feats, src_region_feats = self.ltm(ref_feats_f[ref_region], src_feats_f[src_region],
-                                                          ref_points_f[ref_region], src_points_f[src_region])
-            out.update(ref_region=ref_region, src_region=src_region,
+            ctx.update(ref_region=ref_sel.indices, src_region=src_sel.indices)
+            out.update(ref_region=ref_sel.indices, src_region=src_sel.indices,
                        region_guard=bool(ref_sel.guard_used or src_sel.guard_used))
-        # S11 patches (the optimal transport runs batched over the pairs: _batched_transport)
-        pb = gather_patches(fine_matches, ref_part.patch_idx, ref_part.patch_mask, src_part.patch_idx,
-                            src_part.patch_mask, ref_points_f, src_points_f, ref_feats_f, src_feats_f,
-                            ref_region, ref_region_feats, src_region, src_region_feats)
+        return ctx
+
+    def _fine_patches(self, out, ctx) -> Dict[str, Any]:
+        """S11 patches of one pair (the optimal transport runs batched over the pairs:
+        _batched_transport); returns what the hard matching needs."""
+        from ..modules.matching import gather_patches
+        ref_part, src_part = ctx["ref_part"], ctx["src_part"]
+        pb = gather_patches(ctx["fine_matches"], ref_part.patch_idx, ref_part.patch_mask, src_part.patch_idx,
+                            src_part.patch_mask, out["ref_points_f"], out["src_points_f"], ctx["ref_feats_f"],
+                            ctx["src_feats_f"], ctx["ref_region"], ctx["ref_region_feats"], ctx["src_region"],
+                            ctx["src_region_feats"])
         out.update(ref_node_corr_knn_points=pb.ref_points, src_node_corr_knn_points=pb.src_points,
                    ref_node_corr_knn_masks=pb.ref_masks, src_node_corr_knn_masks=pb.src_masks)
-        return {"patches": pb, "ref_feats_f": ref_feats_f, "src_feats_f": src_feats_f, "ref_region": ref_region,
-                "src_region": src_region, "ref_region_feats": ref_region_feats, "src_region_feats": src_region_feats}
+        return {"patches": pb, "ref_feats_f": ctx["ref_feats_f"], "src_feats_f": ctx["src_feats_f"],
+                "ref_region": ctx["ref_region"], "src_region": ctx["src_region"],
+                "ref_region_feats": ctx["ref_region_feats"], "src_region_feats": ctx["src_region_feats"]}
 
     def _hard_matching(self, out, pending, matching_scores):
         """S12: correspondences from one pair's Sinkhorn output, with their fine features."""

@@ -88,6 +88,55 @@ def test_batch_of_two_equals_single_pairs(make_batch):
         torch.testing.assert_close(p2["matching_scores"], p1["matching_scores"], rtol=1e-3, atol=1e-3)
 
 
+@pytest.mark.parametrize("overrides", [(), ("model.position_embedding=absolute",)])
+def test_training_batch_equals_single_pairs_with_gradients(make_batch, overrides):
+    """Training mode (sampled GT matches, padded coarse transformer and LTM batches): each pair of a
+    batch of three gets the same outputs as three single forwards drawing the same random samples,
+    and the batch loss is their mean with the mean of their gradients (float32: equal up to
+    summation order)."""
+    cfg = tiny_config(*overrides)
+    model = build(cfg).train()
+
+    def grads(loss):
+        model.zero_grad()
+        loss.backward()
+        return {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+
+    torch.manual_seed(5)
+    singles, losses = [], []
+    for i in range(3):
+        batch = make_batch([i], cfg)
+        singles.append(model(batch))
+        losses.append(compute_loss(singles[-1], batch, cfg)["loss"])
+    single_loss = sum(losses) / 3
+    single_grads = grads(single_loss)
+    torch.manual_seed(5)
+    batch = make_batch([0, 1, 2], cfg)
+    out = model(batch)
+    batched_loss = compute_loss(out, batch, cfg)["loss"]
+    batched_grads = grads(batched_loss)
+    for p3, p1 in zip(out["pairs"], singles):
+        for key in ("fine_matches", "ref_region", "src_region", "corr_patch"):
+            assert torch.equal(p3[key], p1[key]), key
+        for key in ("matching_scores", "ref_feats_c", "src_overlap", "ref_corr_feats"):
+            torch.testing.assert_close(p3[key], p1[key], rtol=1e-4, atol=1e-5, msg=key)
+    torch.testing.assert_close(batched_loss, single_loss, rtol=1e-5, atol=1e-6)
+    assert set(batched_grads) == set(single_grads)
+    largest = max(float(g.abs().max()) for g in single_grads.values())
+    for k in single_grads:
+        if is_softmax_invariant(k):  # exactly zero in exact arithmetic: only rounding noise
+            continue
+        # biases in front of a GroupNorm have zero gradient up to rounding: compare those at the
+        # scale of the model's gradients
+        scale = single_grads[k].abs().max().clamp(min=1e-3 * largest)
+        # the backbone normalises one pair with F.group_norm and a batch with the per-pair formula
+        # of segment_group_norm: float32 rounding of the two differs by ~5e-3 of the largest
+        # gradient there (both paths agree to 1e-6 when forced to the same formula); the layers
+        # batched here (coarse transformer, LTM, Sinkhorn) agree to ~6e-6
+        tol = 2e-2 if k.startswith("backbone.") else 1e-4
+        torch.testing.assert_close(batched_grads[k] / scale, single_grads[k] / scale, rtol=0, atol=tol, msg=k)
+
+
 # Parameters whose only effect is a per-query constant inside a softmax (exactly zero gradient):
 # the key bias and the position-projection bias of softmax attention, the GSE biases (constant
 # over all pairs), and the query/key projections of the ODM step-3 layer, whose attention has a

@@ -37,7 +37,8 @@ def elu_feature_map(x: Tensor) -> Tensor:
 
 
 def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: Optional[RopeCode] = None,
-                     k_rope: Optional[RopeCode] = None, eps: float = 1e-6) -> Tensor:
+                     k_rope: Optional[RopeCode] = None, eps: float = 1e-6,
+                     key_mask: Optional[Tensor] = None) -> Tensor:
     """Multi-head linear attention on pre-projected heads (``phi`` applied inside).
 
     Args:
@@ -47,6 +48,8 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: Optional[RopeCode]
         q_rope, k_rope: ``(cos, sin)`` of shape ``(..., L, P)`` / ``(..., S, P)`` from
             :func:`~oaaformer.modules.fine.rope.rope_cos_sin`, or both ``None`` (no RoPE).
         eps: added to the denominator (1e-6, SPEC §5.3).
+        key_mask: ``(..., S)`` bool, True for real keys (zero-padded batches of sequences); each
+            sequence then gives what it gives alone, zeros when it has no real key.
 
     Returns:
         ``(..., L, H, Dv)`` of ``q.dtype``. With ``S == 0`` the result is zeros.
@@ -67,14 +70,21 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: Optional[RopeCode]
         work = torch.float64 if q.dtype == torch.float64 else torch.float32
         q, k, v = q.to(work), k.to(work), v.to(work)
         phi_q, phi_k = elu_feature_map(q), elu_feature_map(k)
+        count = S
+        if key_mask is not None:
+            if key_mask.shape != k.shape[:-2]:
+                raise ValueError(f"linear_attention: key_mask must be {tuple(k.shape[:-2])}, "
+                                 f"got {tuple(key_mask.shape)}")
+            phi_k = phi_k * key_mask[..., None, None].to(work)  # padding adds nothing to any sum
+            count = key_mask.sum(-1).clamp(min=1).to(work)[..., None, None, None]
         denom = torch.einsum("...lhd,...hd->...lh", phi_q, phi_k.sum(dim=-3)) + eps
         if q_rope is not None:
             phi_q = apply_rope(phi_q, *q_rope)
             phi_k = apply_rope(phi_k, *k_rope)
-        v = v / S  # overflow guard; multiplied back below
+        v = v / count  # overflow guard; multiplied back below
         kv = torch.einsum("...shd,...shv->...hdv", phi_k, v)
         num = torch.einsum("...lhd,...hdv->...lhv", phi_q, kv)
-        out = num / denom.unsqueeze(-1) * S
+        out = num / denom.unsqueeze(-1) * count
     return out.to(out_dtype)
 
 
@@ -118,6 +128,19 @@ class MultiHeadLinearAttention(nn.Module):
         v = self.v_proj(m).view(m.shape[0], h, dh)
         out = linear_attention(q, k, v, x_rope, m_rope, eps=self.eps)  # (L, h, dh)
         return self.merge(out.reshape(x.shape[0], self.d_model))
+
+    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: Optional[RopeCode] = None,
+                       m_rope: Optional[RopeCode] = None, x_pe: Optional[Tensor] = None,
+                       m_pe: Optional[Tensor] = None) -> Tensor:
+        """Zero-padded batch: ``x (B, L, d)``, ``m (B, S, d)``, ``key_mask (B, S)`` bool, RoPE
+        ``(B, L, P)``/``(B, S, P)``, codes ``(B, L, d)``/``(B, S, d)``. Returns ``(B, L, d)``;
+        every real row equals :meth:`forward` of its own sequence."""
+        h, dh = self.num_heads, self.head_dim
+        q = self.q_proj(x if x_pe is None else x + x_pe).unflatten(-1, (h, dh))
+        k = self.k_proj(m if m_pe is None else m + m_pe).unflatten(-1, (h, dh))
+        v = self.v_proj(m).unflatten(-1, (h, dh))
+        out = linear_attention(q, k, v, x_rope, m_rope, eps=self.eps, key_mask=key_mask)  # (B, L, h, dh)
+        return self.merge(out.flatten(-2))
 
     def extra_repr(self) -> str:
         return f"d_model={self.d_model}, num_heads={self.num_heads}, eps={self.eps}"

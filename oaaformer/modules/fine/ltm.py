@@ -27,11 +27,12 @@ Usage::
 """
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
 
+from ..padding import pad_rows, sequence_mask
 from .linear_attention import MultiHeadLinearAttention, RopeCode
 from .rope import absolute_position_embedding, rope_cos_sin, rope_num_pairs
 
@@ -65,7 +66,17 @@ class LinearTransformerLayer(nn.Module):
                 m_pe: Optional[Tensor] = None) -> Tensor:
         """``x (L, d)`` queries, ``m (S, d)`` keys/values; optional RoPE ``(cos, sin)`` each
         ``(L, P)``/``(S, P)`` and absolute codes ``(L, d)``/``(S, d)``. Returns ``(L, d)``."""
-        msg = self.norm1(self.attention(x, m, x_rope, m_rope, x_pe, m_pe))
+        return self._update(x, self.attention(x, m, x_rope, m_rope, x_pe, m_pe))
+
+    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: Optional[RopeCode] = None,
+                       m_rope: Optional[RopeCode] = None, x_pe: Optional[Tensor] = None,
+                       m_pe: Optional[Tensor] = None) -> Tensor:
+        """Zero-padded batch ``x (B, L, d)``, ``m (B, S, d)``, ``key_mask (B, S)`` -> ``(B, L, d)``
+        (see :meth:`MultiHeadLinearAttention.forward_padded`)."""
+        return self._update(x, self.attention.forward_padded(x, m, key_mask, x_rope, m_rope, x_pe, m_pe))
+
+    def _update(self, x: Tensor, attended: Tensor) -> Tensor:
+        msg = self.norm1(attended)
         msg = self.norm2(self.mlp(torch.cat([x, msg], dim=-1)))
         return x + msg
 
@@ -175,6 +186,62 @@ class LinearTransformer(nn.Module):
                 ref_feats = layer(ref_feats, src_feats, rr, sr, ref_pe, src_pe)
                 src_feats = layer(src_feats, ref_feats, sr, rr, src_pe, ref_pe)
         return ref_feats, src_feats
+
+    def forward_pairs(self, ref_feats: Sequence[Tensor], src_feats: Sequence[Tensor],
+                      ref_points: Sequence[Tensor], src_points: Sequence[Tensor]) -> List[Tuple[Tensor, Tensor]]:
+        """:meth:`forward` of B pairs (lists of per-pair region tensors) -> ``[(ref, src)] * B``.
+
+        With B > 1 the 2B regions run as one zero-padded batch with key masks: each layer launches
+        its kernels once per batch instead of 4B times (GPU training is bound by kernel launches).
+        Each pair's result equals its own :meth:`forward`.
+        """
+        num_pairs = len(ref_feats)
+        if not (len(src_feats) == len(ref_points) == len(src_points) == num_pairs):
+            raise ValueError("LinearTransformer.forward_pairs: the four lists must have one entry per pair")
+        if num_pairs <= 1:
+            return [self(*args) for args in zip(ref_feats, src_feats, ref_points, src_points)]
+        for i in range(num_pairs):
+            self._check(ref_feats[i], ref_points[i], "ref")
+            self._check(src_feats[i], src_points[i], "src")
+        feats = list(ref_feats) + list(src_feats)
+        sizes = [f.shape[0] for f in feats]
+        mask = sequence_mask(sizes, feats[0].device)
+        x = pad_rows(torch.cat(feats), mask)                                   # (2B, L, d)
+        rope = pe = None
+        if self.pe != "none":
+            # coordinates relative to each pair's minimum corner (as forward), then one call for all
+            shifted = []
+            for r, s in zip(ref_points, src_points):
+                both = torch.cat([r, s], dim=0).detach()
+                origin = both.amin(dim=0) if both.shape[0] else both.new_zeros(3)
+                shifted.append((r.detach() - origin, s.detach() - origin))
+            flat = torch.cat([r for r, _ in shifted] + [s for _, s in shifted])
+            zero = flat.new_zeros(3)
+            if self.pe == "rope":
+                cos, sin = rope_cos_sin(flat, self.head_dim, self.pe_scale, zero)
+                rope = (pad_rows(cos, mask), pad_rows(sin, mask))
+            else:
+                code = absolute_position_embedding(flat, self.d, self.pe_scale, self.abs_pe_num_frequencies, zero)
+                pe = pad_rows(code.to(x.dtype), mask)
+
+        def half(t, second):
+            if t is None:
+                return None
+            if isinstance(t, tuple):
+                return tuple(half(u, second) for u in t)
+            return t[num_pairs:] if second else t[:num_pairs]
+
+        for block, layer in zip(self.blocks, self.layers):
+            if block == "self":
+                x = layer.forward_padded(x, x, mask, rope, rope, pe, pe)
+            else:  # sequential, ref first
+                rr, sr = (half(rope, False), half(rope, True)) if self.rope_in_cross else (None, None)
+                rp, sp = half(pe, False), half(pe, True)
+                ref = layer.forward_padded(x[:num_pairs], x[num_pairs:], mask[num_pairs:], rr, sr, rp, sp)
+                src = layer.forward_padded(x[num_pairs:], ref, mask[:num_pairs], sr, rr, sp, rp)
+                x = torch.cat([ref, src])
+        out = x[mask].split(sizes)
+        return [(out[b], out[num_pairs + b]) for b in range(num_pairs)]
 
     def extra_repr(self) -> str:
         return (f"d={self.d}, num_heads={self.num_heads}, blocks={self.blocks}, pe={self.pe!r}, "

@@ -136,5 +136,5 @@ def absolute_position_embedding(points: Tensor, dim: int, scale: float, num_freq
     u = _scaled_coordinates(points, scale, origin, "absolute_position_embedding")
     omega = position_frequencies(num_frequencies, device=u.device, dtype=u.dtype)
     theta = u[:, :, None] * omega[None, None, :]  # (N, 3, F)
-    code = torch.stack([torch.sin(theta), torch.cos(theta)], dim=-1).reshape(u.shape[0], -1)
+    code = torch.stack([torch.sin(theta), torch.cos(theta)], dim=-1).reshape(u.shape[0], 6 * num_frequencies)
     return torch.nn.functional.pad(code, (0, dim - code.shape[1]))

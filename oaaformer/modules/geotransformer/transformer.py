@@ -6,6 +6,7 @@ from typing import List, Sequence, Tuple
 import torch
 import torch.nn as nn
 
+from ..padding import pad_rows, sequence_mask
 from .attention import TransformerLayer
 from .embedding import GeometricStructureEmbedding
 
@@ -89,13 +90,11 @@ class GeometricTransformer(nn.Module):
             return [self(*args) for args in zip(ref_points, src_points, ref_feats, src_feats)]
         sizes = [p.shape[0] for p in clouds]
         x = self.in_proj(torch.cat(list(ref_feats) + list(src_feats)))          # (sum n, d)
-        mask = torch.zeros(len(clouds), n_max, dtype=torch.bool, device=x.device)
+        mask = sequence_mask(sizes, x.device)
         emb = x.new_zeros(len(clouds), n_max, n_max, d)
         for i, (pts, n) in enumerate(zip(clouds, sizes)):
-            mask[i, :n] = True
             emb[i, :n, :n] = self.embedding.provider(pts, cache=True).full()
-        h = x.new_zeros(len(clouds), n_max, d)
-        h = h.masked_scatter(mask.unsqueeze(-1), x)                             # rows in cloud order
+        h = pad_rows(x, mask)                                                   # (2B, n_max, d)
         for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":
                 h = layer.forward_padded(h, h, mask, emb)

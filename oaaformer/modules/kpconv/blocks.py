@@ -40,8 +40,11 @@ def segment_group_norm(x: torch.Tensor, num_groups: int, weight: torch.Tensor, b
     g = num_groups
     xg = x.reshape(n, g, c // g)
     count = torch.bincount(seg, minlength=num_segments).clamp(min=1).to(x.dtype) * (c // g)  # (S,)
-    sums = x.new_zeros((num_segments, g)).index_add_(0, seg, xg.sum(-1))
-    mean = sums / count.unsqueeze(1)                                                     # (S, G)
+    # the mean is summed in float64: a float32 sum over 10^4 rows loses ~1e-4 of the mean, which is
+    # most of the spread of a group whose mean is far from zero (early KPConv layers)
+    sums = torch.zeros((num_segments, g), dtype=torch.float64, device=x.device).index_add_(
+        0, seg, xg.sum(-1, dtype=torch.float64))
+    mean = (sums / count.unsqueeze(1).double()).to(x.dtype)                              # (S, G)
     centred = xg - mean[seg].unsqueeze(-1)
     var = x.new_zeros((num_segments, g)).index_add_(0, seg, (centred * centred).sum(-1)) / count.unsqueeze(1)
     out = centred * torch.rsqrt(var + eps)[seg].unsqueeze(-1)

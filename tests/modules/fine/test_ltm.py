@@ -170,3 +170,39 @@ def test_empty_cloud_is_handled():
     ref, src, rp, sp = _inputs()
     r, s = ltm(ref, src[:0], rp, sp[:0])
     assert r.shape == (37, 32) and s.shape == (0, 32) and torch.isfinite(r).all()
+
+
+@pytest.mark.parametrize("pe,rope_in_cross", [("rope", False), ("rope", True), ("absolute", False), ("none", False)])
+def test_forward_pairs_equals_per_pair_forward_and_gradients(pe, rope_in_cross):
+    """The zero-padded batch of 2B regions (sizes 0 to 11, far-apart pairs) gives every pair the
+    same features and the weights the same gradients as B separate forwards (float64)."""
+    torch.manual_seed(1)
+    ltm = LinearTransformer(d=36, num_heads=2, pe=pe, pe_scale=0.05, rope_in_cross=rope_in_cross).double()
+    ref_sizes, src_sizes = [5, 11, 0], [7, 3, 4]
+    ref_p = [torch.randn(n, 3, dtype=torch.float64) * 0.2 + 10 * i for i, n in enumerate(ref_sizes)]
+    src_p = [torch.randn(n, 3, dtype=torch.float64) * 0.2 - 5 * i for i, n in enumerate(src_sizes)]
+    ref_f = [torch.randn(n, 36, dtype=torch.float64) for n in ref_sizes]
+    src_f = [torch.randn(n, 36, dtype=torch.float64) for n in src_sizes]
+    weights = [torch.randn(n, 36, dtype=torch.float64) for n in ref_sizes + src_sizes]
+
+    def loss_and_grads(outputs):
+        flat = [o[0] for o in outputs] + [o[1] for o in outputs]
+        loss = sum((w * o).sum() for w, o in zip(weights, flat))
+        ltm.zero_grad()
+        loss.backward()
+        return flat, {k: p.grad.clone() for k, p in ltm.named_parameters()}
+
+    ref_out, ref_grads = loss_and_grads([ltm(*a) for a in zip(ref_f, src_f, ref_p, src_p)])
+    got_out, got_grads = loss_and_grads(ltm.forward_pairs(ref_f, src_f, ref_p, src_p))
+    for a, b in zip(got_out, ref_out):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    for k in ref_grads:
+        torch.testing.assert_close(got_grads[k], ref_grads[k], rtol=1e-9, atol=1e-10, msg=k)
+
+
+def test_linear_attention_key_mask_shape_is_checked():
+    from oaaformer.modules.fine.linear_attention import linear_attention
+    q = torch.randn(2, 4, 1, 6)
+    with pytest.raises(ValueError, match="key_mask"):
+        linear_attention(q, q, q, key_mask=torch.ones(2, 3, dtype=torch.bool))

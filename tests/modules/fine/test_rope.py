@@ -138,3 +138,10 @@ def test_absolute_pe_float32_and_errors():
         rope_cos_sin(pts, 64, 0.0)
     with pytest.raises(ValueError, match="apply_rope"):
         apply_rope(torch.rand(4, 2, 8), *rope_cos_sin(pts, 64, 0.05))
+
+
+def test_absolute_code_of_no_points_is_empty():
+    """An empty overlap region (it happens) gets a (0, dim) code, not a reshape error."""
+    from oaaformer.modules.fine.rope import absolute_position_embedding
+    code = absolute_position_embedding(torch.zeros(0, 3), 36, 0.05, 5, torch.zeros(3))
+    assert code.shape == (0, 36)
