@@ -168,11 +168,14 @@ class OAAFormer(nn.Module):
 
         ref_c = [span(off_c, b) for b in range(num_pairs)]
         src_c = [span(off_c, num_pairs + b) for b in range(num_pairs)]
-        with self._stage("coarse"):  # S6 for all pairs at once
+        with self._stage("coarse"):  # S6-S7 for all pairs at once
             coarse_feats = self.transformer.forward_pairs([pts_c[r0:r1] for r0, r1 in ref_c],
                                                           [pts_c[s0:s1] for s0, s1 in src_c],
                                                           [feats_c[r0:r1] for r0, r1 in ref_c],
                                                           [feats_c[s0:s1] for s0, s1 in src_c])
+            if self.overlap_head is not None:
+                coarse_feats = self.overlap_head.forward_pairs([h[0] for h in coarse_feats],
+                                                               [h[1] for h in coarse_feats])
         fronts = []
         for b in range(num_pairs):
             (rc0, rc1), (sc0, sc1) = ref_c[b], src_c[b]
@@ -252,8 +255,9 @@ class OAAFormer(nn.Module):
         return out
 
     def _coarse_stage(self, out, ref_feats_c, src_feats_c, transform, coarse_feats=None):
-        """S4-S8: partition, GT (when asked), coarse transformer (unless its output
-        ``coarse_feats = (H^Q, H^P)`` is given), overlap head, coarse matching."""
+        """S4-S8: partition, GT (when asked), coarse transformer and overlap head (unless their
+        output is given: ``coarse_feats = (H^Q, H^P)``, with the overlap head
+        ``(H_o^Q, H_o^P, O^Q, O^P)``), coarse matching."""
         cfg = self.cfg
         cm, ov = cfg.coarse_matching, cfg.overlap
         ref_points_c, src_points_c = out["ref_points_c"], out["src_points_c"]
@@ -278,11 +282,12 @@ class OAAFormer(nn.Module):
         # S6 coarse transformer, S7 overlap head
         if coarse_feats is None:
             coarse_feats = self.transformer(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
-        ref_h, src_h = coarse_feats
+            if self.overlap_head is not None:
+                coarse_feats = self.overlap_head(*coarse_feats)
+        ref_h, src_h = coarse_feats[:2]
         ref_o = src_o = None
         if self.overlap_head is not None:
-            ref_h, src_h, ref_o, src_o = self.overlap_head(ref_h, src_h)
-            ref_o, src_o = ref_o.float(), src_o.float()
+            ref_o, src_o = coarse_feats[2].float(), coarse_feats[3].float()
             ref_overlap, src_overlap = ref_o, src_o
         else:  # no prediction: every superpoint counts as overlapping
             ref_overlap, src_overlap = ref_h.new_ones(ref_h.shape[0]).float(), src_h.new_ones(src_h.shape[0]).float()

@@ -6,14 +6,15 @@ Both heads map the coarse features ``H^Q (a, d)``, ``H^P (b, d)`` to overlap-awa
 from __future__ import annotations
 
 import math
-from typing import Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from .geotransformer.attention import TransformerLayer
-from .precision import float32_region
+from .padding import pad_rows, sequence_mask
+from .precision import at_least_float32, float32_region
 
 
 class OverlapRegionDetection(nn.Module):
@@ -52,11 +53,37 @@ class OverlapRegionDetection(nn.Module):
         src_o = self.feature_layer(src_feats, ref_token)                                 # H_o^P
         return ref_o, src_o, self._scores(ref_o, ref_token), self._scores(src_o, src_token)
 
+    def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> List[Tuple]:
+        """:meth:`forward` of B pairs (lists) -> ``[(H_o^Q, H_o^P, O^Q, O^P)] * B``: the 2B clouds
+        run as one zero-padded batch (one kernel launch per op instead of 2B); equal results."""
+        num_pairs = len(ref_feats)
+        if len(src_feats) != num_pairs:
+            raise ValueError("OverlapRegionDetection.forward_pairs: ref_feats and src_feats need one entry per pair")
+        if num_pairs <= 1:
+            return [self(r, s) for r, s in zip(ref_feats, src_feats)]
+        feats = list(ref_feats) + list(src_feats)
+        sizes = [f.shape[0] for f in feats]
+        mask = sequence_mask(sizes, feats[0].device)
+        x = pad_rows(torch.cat(feats), mask)                                             # (2B, L, d)
+        pooled = x.masked_fill(~mask.unsqueeze(-1), float("-inf")).max(dim=1, keepdim=True)[0]
+        tokens = self.token_layer.forward_padded(pooled, x, mask)                        # (2B, 1, d)
+        other = torch.cat([tokens[num_pairs:], tokens[:num_pairs]])                      # the other cloud's token
+        one_key = mask.new_ones(len(feats), 1)
+        feats_o = self.feature_layer.forward_padded(x, other, one_key)                   # (2B, L, d)
+        own = tokens.expand(-1, x.shape[1], -1)[mask]                                    # (sum n, d)
+        flat_o = feats_o[mask]
+        with float32_region(flat_o.device):  # the per-row form of _scores
+            flat32 = at_least_float32(flat_o)
+            w = torch.sigmoid(self.logit_scale * (flat32 * at_least_float32(own)).sum(-1, keepdim=True))
+            scores = torch.sigmoid(self.score((1.0 + w) * flat32)).squeeze(-1)
+        h, o = flat_o.split(sizes), scores.split(sizes)
+        return [(h[b], h[num_pairs + b], o[b], o[num_pairs + b]) for b in range(num_pairs)]
+
     def _scores(self, feats_o: torch.Tensor, own_token: torch.Tensor) -> torch.Tensor:
         # float32: bf16's sigmoid is exactly 1.0 from a logit of ~7 on, where the clamped BCE has no
         # gradient, so confident false positives would never be corrected (fp32 saturates past ~17)
         with float32_region(feats_o.device):
-            feats_o, own_token = feats_o.float(), own_token.float()
+            feats_o, own_token = at_least_float32(feats_o), at_least_float32(own_token)
             w = torch.sigmoid(self.logit_scale * (feats_o @ own_token.t()))              # (n, 1)
             return torch.sigmoid(self.score((1.0 + w) * feats_o)).squeeze(-1)
 
@@ -75,8 +102,19 @@ class OverlapMLPHead(nn.Module):
         def score(h):
             hidden = F.relu(self.hidden(h))
             with float32_region(hidden.device):  # as in OverlapRegionDetection._scores
-                return torch.sigmoid(self.out(hidden.float())).squeeze(-1)
+                return torch.sigmoid(self.out(at_least_float32(hidden))).squeeze(-1)
         return ref_feats, src_feats, score(ref_feats), score(src_feats)
+
+    def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> List[Tuple]:
+        """:meth:`forward` of B pairs at once (row-wise, so all rows go through together)."""
+        num_pairs = len(ref_feats)
+        if len(src_feats) != num_pairs:
+            raise ValueError("OverlapMLPHead.forward_pairs: ref_feats and src_feats need one entry per pair")
+        feats = list(ref_feats) + list(src_feats)
+        sizes = [f.shape[0] for f in feats]
+        _, _, scores, _ = self(torch.cat(feats), feats[0][:0])
+        o = scores.split(sizes)
+        return [(ref_feats[b], src_feats[b], o[b], o[num_pairs + b]) for b in range(num_pairs)]
 
 
 def build_overlap_head(head: str, d_model: int, num_heads: int, logit_scale: Optional[float] = None) -> nn.Module:

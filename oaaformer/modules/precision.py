@@ -11,3 +11,8 @@ def float32_region(device: torch.device | str) -> torch.autocast:
     Sinkhorn's inputs, SVD/LU (no bf16 kernels)."""
     kind = device.type if isinstance(device, torch.device) else torch.device(device).type
     return torch.autocast(device_type=kind, enabled=False)
+
+
+def at_least_float32(t: torch.Tensor) -> torch.Tensor:
+    """``t`` in float32, or unchanged when it is already float64 (float64 references stay exact)."""
+    return t if t.dtype == torch.float64 else t.float()

@@ -87,3 +87,37 @@ def test_scores_keep_their_gradient_under_bf16_autocast(head):
         grads[mode] = float(last.bias.grad)
     assert grads["fp32"] == pytest.approx(1.0, abs=1e-3)
     assert grads["bf16"] == pytest.approx(grads["fp32"], rel=1e-2), grads
+
+
+@pytest.mark.parametrize("head", ["odm", "mlp"])
+def test_forward_pairs_equals_per_pair_forward_and_gradients(head):
+    """The padded batch of 2B clouds (1 to 9 superpoints) gives every pair the same features,
+    scores and gradients as B separate forwards (float64)."""
+    torch.manual_seed(2)
+    module = build_overlap_head(head, 16, 4).double()
+    ref = [torch.randn(n, 16, dtype=torch.float64, requires_grad=True) for n in (4, 9, 1)]
+    src = [torch.randn(n, 16, dtype=torch.float64, requires_grad=True) for n in (6, 2, 5)]
+    weights = [[torch.randn_like(t) for t in (r, s)] for r, s in zip(ref, src)]
+
+    def objective(outputs):
+        total = 0.0
+        for (h_r, h_s, o_r, o_s), (w_r, w_s) in zip(outputs, weights):
+            total = total + (w_r * h_r).sum() + (w_s * h_s).sum() + (o_r * w_r[:, 0]).sum() + (o_s * w_s[:, 0]).sum()
+        module.zero_grad()
+        for t in ref + src:
+            t.grad = None
+        total.backward()
+        return ([p.grad.clone() for p in module.parameters() if p.grad is not None],
+                [t.grad.clone() for t in ref + src])
+
+    single = [module(r, s) for r, s in zip(ref, src)]
+    want = objective(single)
+    batched = module.forward_pairs(ref, src)
+    got = objective(batched)
+    for a, b in zip(batched, single):
+        for x, y in zip(a, b):
+            torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-12)
+    for xs, ys in zip(got, want):
+        assert len(xs) == len(ys)
+        for x, y in zip(xs, ys):
+            torch.testing.assert_close(x, y, rtol=1e-9, atol=1e-12)
