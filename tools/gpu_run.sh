@@ -5,6 +5,8 @@
 #   usage: bash tools/gpu_run.sh <stage...>   stages: setup tests bench profile sweep objects scenes both pack
 # RANKS (objects/scenes) and OBJECTS_RANKS / SCENES_RANKS (both) run a preset as that many torchrun
 # ranks sharing the one GPU: training is host-bound, so each rank dispatches its own pairs.
+# OBJECTS_RUN / SCENES_RUN name the runs of `both` (runs/<name>, .whl/state/<name>.pth; default
+# objects / scenes; a name starting with scenes trains synthetic-scenes).
 # `both` trains objects and scenes side by side on the one GPU (small object clouds leave it mostly
 # idle); `pack` bundles every log into $OUT/logs.tar.gz (the device returns at most 8 files).
 # Between sessions: join the returned parts into .whl/state/<name>.pth; the next fresh machine
@@ -40,8 +42,8 @@ launcher() {  # ranks: one process, or that many torchrun ranks sharing the GPU 
   else echo "python3 -m oaaformer.train"; fi
 }
 
-train() {  # name workers-per-rank "extra args" ranks
-  local cfg=synthetic; [ "$1" = scenes ] && cfg=synthetic-scenes
+train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects* / scenes* runs
+  local cfg=synthetic; case "$1" in scenes*) cfg=synthetic-scenes ;; esac
   # resume a warm machine's run; on a fresh machine, continue from the fp16 weights of an earlier
   # session carried in .whl/state/ (the full checkpoint is too large to travel); a resume splits the
   # run's pairs per step over the ranks
@@ -86,22 +88,21 @@ run_stage() {
     profile)  # where a training step's time goes, each preset alone on the GPU
       timeout 120 python3 tools/profile_train.py --config synthetic --batch-size 4 --workers 7 2>&1 | tee "$OUT/profile_objects.txt"
       timeout 120 python3 tools/profile_train.py --config synthetic-scenes --workers 7 2>&1 | tee "$OUT/profile_scenes.txt" ;;
-    sweep)  # pairs/s of each preset alone for 1, 4 and 8 ranks on the one GPU (weights: .whl/state)
+    sweep)  # pairs/s of each preset alone, one process vs 4 ranks on the one GPU (weights: .whl/state)
       local o="--init-weights .whl/state/objects.pth backbone.neighbor_limits=[13,23,33]"
       local s="--init-weights .whl/state/scenes.pth backbone.neighbor_limits=[33,30,32,33]"
       local t=${SWEEP_SECONDS:-35}
       sweep_one objects_r1b4 synthetic 1 4 12 "$t" "$o"
-      sweep_one objects_r4b1 synthetic 4 1 3 "$t" "$o"
-      sweep_one objects_r8b1 synthetic 8 1 1 "$t" "$o"
+      sweep_one objects_r4b4 synthetic 4 4 3 "$t" "$o"
       sweep_one scenes_r1b1 synthetic-scenes 1 1 12 "$t" "$s"
       sweep_one scenes_r4b1 synthetic-scenes 4 1 3 "$t" "$s" ;;
     objects|scenes) train "$1" "$WORKERS" "${TRAIN_ARGS:-}" "${RANKS:-1}" ;;
     both)  # WORKERS in all, split over the two runs' ranks
-      local ro=${OBJECTS_RANKS:-1} rs=${SCENES_RANKS:-1}
+      local ro=${OBJECTS_RANKS:-1} rs=${SCENES_RANKS:-1} no=${OBJECTS_RUN:-objects} ns=${SCENES_RUN:-scenes}
       local w=$(( WORKERS / (ro + rs) )); [ "$w" -lt 1 ] && w=1
-      train objects "$w" "${OBJECTS_ARGS:-}" "$ro" > "$OUT/objects_stdout.txt" 2>&1 &
-      train scenes "$w" "${SCENES_ARGS:-}" "$rs" > "$OUT/scenes_stdout.txt" 2>&1 &
-      wait; tail -n 3 "$OUT"/objects_stdout.txt "$OUT"/scenes_stdout.txt ;;
+      train "$no" "$w" "${OBJECTS_ARGS:-}" "$ro" > "$OUT/${no}_stdout.txt" 2>&1 &
+      train "$ns" "$w" "${SCENES_ARGS:-}" "$rs" > "$OUT/${ns}_stdout.txt" 2>&1 &
+      wait; tail -n 3 "$OUT/${no}_stdout.txt" "$OUT/${ns}_stdout.txt" ;;
     pack) (cd "$OUT" && tar czf logs.tar.gz --remove-files $(ls | grep -v -e '\.part' -e '^logs.tar.gz$')); ls -la "$OUT" ;;
     *) echo "unknown stage $1"; return 2 ;;
   esac
