@@ -28,16 +28,18 @@ class _Pairs(torch.utils.data.Dataset):
         return self.items[i]
 
 
-def test_bf16_training_steps_run_and_validation_follows(tmp_path, monkeypatch, pair_items):
+@pytest.mark.parametrize("batch_size", [1, 2])  # 2: the padded per-batch layers under bf16
+def test_bf16_training_steps_run_and_validation_follows(tmp_path, monkeypatch, pair_items, batch_size):
     monkeypatch.setattr(Trainer, "_autocast", _bf16)
     cfg = oaaformer.load_config("tiny", "backbone.neighbor_limits=[13,23,32]", "train.num_workers=0",
-                                "train.iterations_per_epoch=2", "train.val_max_pairs=2")
+                                "train.iterations_per_epoch=2", "train.val_max_pairs=2",
+                                f"train.batch_size={batch_size}")
     data = _Pairs(pair_items[:2])
     trainer = Trainer(cfg, tmp_path / "run", train_dataset=data, val_dataset=data, progress=False,
                       checkpoint_every=10 ** 6)
     trainer.log_every = 1
-    state = trainer.fit(epochs=1)  # two steps, then a validation with the estimator
-    assert state.global_step == 2 and len(state.history) == 1
+    state = trainer.fit(epochs=1)  # two pairs, then a validation with the estimator
+    assert state.global_step == 2 // batch_size and len(state.history) == 1
     metrics = state.history[0]
     for key in ("loss", "coarse", "fine", "overlap", "RRE", "RTE", "IR"):
         assert np.isfinite(metrics[key]), (key, metrics)
