@@ -10,7 +10,7 @@ SWEEP_SECONDS=${SWEEP_SECONDS:-25} bash tools/gpu_run.sh setup sweep
 export TRAIN_SECONDS=${TRAIN_SECONDS:-300} WORKERS=${WORKERS:-12}
 if grep -q "^objects_r4b4: rc 0, [0-9]" "$OUT/sweep.txt" 2>/dev/null; then
   OBJECTS_RUN=objects2 OBJECTS_RANKS=4 SCENES_RUN=scenes2 SCENES_RANKS=4 \
-  OBJECTS_ARGS="--batch-size 4 --init-weights .whl/state/objects.pth train.lr=5e-4 train.grad_clip=10 train.iterations_per_epoch=1000 train.val_max_pairs=48 backbone.neighbor_limits=[13,23,33]" \
+  OBJECTS_ARGS="--batch-size 4 --init-weights .whl/state/objects.pth train.lr=4e-4 train.grad_clip=10 train.iterations_per_epoch=1000 train.val_max_pairs=48 backbone.neighbor_limits=[13,23,33]" \
   SCENES_ARGS="--batch-size 1 --init-weights .whl/state/scenes.pth train.lr=3e-4 train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24 backbone.neighbor_limits=[33,30,32,33]" \
     bash tools/gpu_run.sh both pack
 else
