@@ -130,6 +130,12 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
     ckpt = load_checkpoint(run / "last.pth")
     assert ckpt["config"]["train"]["batch_size"] == 1 and ckpt["extra"]["world_size"] == 2
     assert ckpt["extra"]["train_state"]["step_in_epoch"] == 3
+    # the compact export that travels between machines keeps the rank count
+    export = [sys.executable, "tools/export_weights.py", str(run / "last.pth"), str(tmp_path / "w.pth")]
+    proc = subprocess.run(export, capture_output=True, text=True, timeout=120,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert load_checkpoint(tmp_path / "w.pth")["extra"]["world_size"] == 2
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
