@@ -46,12 +46,12 @@ train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects
   local cfg=synthetic; case "$1" in scenes*) cfg=synthetic-scenes ;; esac
   # resume a warm machine's run; on a fresh machine, continue from the fp16 weights of an earlier
   # session carried in .whl/state/ (the full checkpoint is too large to travel); a resume splits the
-  # run's pairs per step over the ranks
-  local resume=""
-  if [ -f "runs/$1/last.pth" ]; then resume=--resume
-  elif [ -f ".whl/state/$1.pth" ]; then resume="--resume-weights .whl/state/$1.pth"; fi
+  # run's pairs per step over the ranks; the extra args (init weights, overrides) only start a run
+  local start="$3"
+  if [ -f "runs/$1/last.pth" ]; then start=--resume
+  elif [ -f ".whl/state/$1.pth" ]; then start="--resume-weights .whl/state/$1.pth"; fi
   $(launcher "${4:-1}") --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
-    --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 $resume $3 2>&1 | tail -5
+    --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 $start 2>&1 | tail -5
   cp "runs/$1/train.log" "$OUT/$1_train.log"; cp "runs/$1/history.jsonl" "$OUT/$1_history.jsonl"
   python3 tools/export_weights.py "runs/$1/last.pth" "$OUT/$1" --split-mb 15
 }

@@ -53,7 +53,9 @@ def init_distributed(device: str) -> DistInfo:
         return DistInfo()
     rank = int(os.environ["RANK"])
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world_size)))
+    # without LOCAL_WORLD_SIZE (launchers other than torchrun) assume one rank per GPU; every host
+    # of a multi-host job must have the same layout (one backend for the whole group)
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
     cuda = device.startswith("cuda")
     backend, gpu = choose_backend(device, local_rank, local_world, torch.cuda.device_count() if cuda else 0)
     if cuda:

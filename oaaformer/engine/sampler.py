@@ -52,3 +52,10 @@ class ResumableSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return -(-self.num_items // self.world_size) - self.start
+
+
+def steps_per_epoch(num_items: int, batch_size: int, world_size: int = 1) -> int:
+    """Complete optimiser steps of one epoch: ``num_items // (batch_size * world_size)``. The padded
+    tail of a rank's share (``ResumableSampler`` wraps around) is not trained, so the count, and with
+    it the schedule, only depends on the pairs per step, not on how they split over ranks."""
+    return int(num_items) // (int(batch_size) * int(world_size))

@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 from ..config import Config, config_to_dict
 from .distributed import DistInfo, all_reduce_mean, barrier
 from .run_logger import RunLogger
-from .sampler import ResumableSampler
+from .sampler import ResumableSampler, steps_per_epoch
 
 LOSS_KEYS = ("loss", "coarse", "fine", "overlap")
 
@@ -130,7 +130,7 @@ class Trainer:
         self.val_dataset = val_dataset if val_dataset is not None else build_dataset(cfg, "val", root=data_root)
         self.sampler = ResumableSampler(len(self.train_dataset), cfg.train.seed, dist_info.rank,
                                         dist_info.world_size, shuffle=True)
-        self.steps_per_epoch = len(self.sampler) // cfg.train.batch_size
+        self.steps_per_epoch = steps_per_epoch(len(self.train_dataset), cfg.train.batch_size, dist_info.world_size)
         if self.steps_per_epoch == 0:
             raise ValueError(f"train: the training set ({len(self.train_dataset)} pairs) is smaller than one "
                              f"batch per rank (batch_size={cfg.train.batch_size}, world_size={dist_info.world_size})")
@@ -187,9 +187,12 @@ class Trainer:
         stored = config_from_dict(ckpt["config"])
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
-        stored_world = int(ckpt.get("extra", {}).get("world_size", 1))
-        per_step = stored.train.batch_size * stored_world
         world = self.dist.world_size
+        if "world_size" not in ckpt.get("extra", {}):
+            # written before checkpoints recorded their rank count: keep the per-rank batch
+            return apply_overrides(stored, [f"train.num_workers={cfg.train.num_workers}"])
+        stored_world = int(ckpt["extra"]["world_size"])
+        per_step = stored.train.batch_size * stored_world
         if per_step % world:
             raise ValueError(f"train --resume: the run was trained on {per_step} pairs per step ({stored_world} "
                              f"rank(s) x batch {stored.train.batch_size}), which {world} ranks cannot split "
@@ -337,7 +340,7 @@ class Trainer:
                                          + " ".join(f"{k}={v:.4f}" for k, v in values.items()) + f" lr={lr:.2e}")
                     if self.state.global_step % self.checkpoint_every == 0:
                         self.save("last")
-                    if self.state.global_step >= total_steps:
+                    if self.state.global_step >= total_steps or self.state.step_in_epoch >= self.steps_per_epoch:
                         break
                     if self.time_limit is not None and self._all_ranks_agree(
                             time.perf_counter() - started > self.time_limit):

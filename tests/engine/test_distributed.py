@@ -8,7 +8,7 @@ import pytest
 
 from oaaformer.config import load_config
 from oaaformer.engine.distributed import DistInfo, choose_backend
-from oaaformer.engine.sampler import ResumableSampler
+from oaaformer.engine.sampler import ResumableSampler, steps_per_epoch
 from oaaformer.engine.trainer import Trainer
 
 
@@ -47,7 +47,8 @@ def test_split_batches_cover_the_same_pairs_per_step():
 def _resume_config(stored_batch, stored_world, world, workers=3):
     cfg = load_config("tiny", "train.num_workers=0", f"train.batch_size={stored_batch}")
     from oaaformer.config import config_to_dict
-    ckpt = {"config": config_to_dict(cfg), "extra": {"world_size": stored_world}}
+    extra = {} if stored_world is None else {"world_size": stored_world}
+    ckpt = {"config": config_to_dict(cfg), "extra": extra}
     fake_trainer = SimpleNamespace(dist=DistInfo(world_size=world))
     return Trainer._config_of(fake_trainer, ckpt, load_config("tiny", f"train.num_workers={workers}"))
 
@@ -59,6 +60,19 @@ def test_resume_splits_the_pairs_per_step_over_the_new_ranks():
     assert cfg.train.batch_size == 2
     cfg = _resume_config(stored_batch=2, stored_world=2, world=1)
     assert cfg.train.batch_size == 4
+
+
+def test_resume_of_a_checkpoint_without_a_rank_count_keeps_the_per_rank_batch():
+    """Written before checkpoints recorded world_size: the pairs per step are unknown, so nothing is
+    split (halving a 2-rank run's batch silently would be worse)."""
+    assert _resume_config(stored_batch=4, stored_world=None, world=2).train.batch_size == 4
+
+
+@pytest.mark.parametrize("num_items,per_step", [(15, 8), (10, 4), (20642, 16), (5112, 16)])
+def test_epoch_length_depends_on_pairs_per_step_only(num_items, per_step):
+    """Also when the dataset is not a multiple of the pairs per step (ranks' shares are padded)."""
+    counts = {steps_per_epoch(num_items, per_step // w, w) for w in (1, 2, 4, 8) if per_step % w == 0}
+    assert counts == {num_items // per_step}
 
 
 def test_resume_refuses_an_uneven_split():
