@@ -57,6 +57,8 @@ train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects
 }
 
 sweep_one() {  # name config ranks batch workers-per-rank seconds "extra args": training throughput
+  # SWEEP_ONLY="name ..." limits the sweep to those cases
+  if [ -n "${SWEEP_ONLY:-}" ] && [[ " $SWEEP_ONLY " != *" $1 "* ]]; then return; fi
   local dir=/tmp/sweep/$1
   rm -rf "$dir"
   $(launcher "$3") --config "$2" --out "$dir" --device "${DEVICE:-cuda}" --workers "$5" --batch-size "$4" \
