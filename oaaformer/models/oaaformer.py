@@ -210,8 +210,7 @@ class OAAFormer(nn.Module):
             ref_part, src_part, gt, ref_o, src_o = self._coarse_stage(out, None, None, transform,
                                                                       coarse_feats=coarse_feats)
         with self._stage("fine"):
-            ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o)
-        ctx.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f)
+            ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
         return out, ctx
 
     def _batched_ltm(self, fronts) -> None:
@@ -316,14 +315,13 @@ class OAAFormer(nn.Module):
 
     def _fine_stage(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f):
         """S9-S11 of one pair up to the transport: (training: sampled GT matches), region + LTM, patches."""
-        ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o)
-        ctx.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f)
+        ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
         self._batched_ltm([(out, ctx)])
         return self._fine_patches(out, ctx)
 
-    def _fine_regions(self, out, ref_part, src_part, gt, ref_o, src_o) -> Dict[str, Any]:
+    def _fine_regions(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f) -> Dict[str, Any]:
         """S8'-S9: the fine stage's node matches (training: sampled GT matches, §4.5, §8.3) and,
-        with the LTM, the overlap-region point indices."""
+        with the LTM, the overlap-region point indices; returns the pair's fine-level context."""
         cfg = self.cfg
         cm, ov = cfg.coarse_matching, cfg.overlap
         if self.training:
@@ -334,6 +332,7 @@ class OAAFormer(nn.Module):
             fine_matches = out["coarse_matches"]
         out["fine_matches"] = fine_matches
         ctx: Dict[str, Any] = {"ref_part": ref_part, "src_part": src_part, "fine_matches": fine_matches,
+                               "ref_feats_f": ref_feats_f, "src_feats_f": src_feats_f,
                                "ref_region": None, "src_region": None,
                                "ref_region_feats": None, "src_region_feats": None}
         if self.ltm is not None:
@@ -354,7 +353,7 @@ class OAAFormer(nn.Module):
 
     def _fine_patches(self, out, ctx) -> Dict[str, Any]:
         """S11 patches of one pair (the optimal transport runs batched over the pairs:
-        _batched_transport); returns what the hard matching needs."""
+        _batched_transport); returns the context with its ``patches`` (what the hard matching needs)."""
         from ..modules.matching import gather_patches
         ref_part, src_part = ctx["ref_part"], ctx["src_part"]
         pb = gather_patches(ctx["fine_matches"], ref_part.patch_idx, ref_part.patch_mask, src_part.patch_idx,
@@ -363,9 +362,8 @@ class OAAFormer(nn.Module):
                             ctx["src_region_feats"])
         out.update(ref_node_corr_knn_points=pb.ref_points, src_node_corr_knn_points=pb.src_points,
                    ref_node_corr_knn_masks=pb.ref_masks, src_node_corr_knn_masks=pb.src_masks)
-        return {"patches": pb, "ref_feats_f": ctx["ref_feats_f"], "src_feats_f": ctx["src_feats_f"],
-                "ref_region": ctx["ref_region"], "src_region": ctx["src_region"],
-                "ref_region_feats": ctx["ref_region_feats"], "src_region_feats": ctx["src_region_feats"]}
+        ctx["patches"] = pb
+        return ctx
 
     def _hard_matching(self, out, pending, matching_scores):
         """S12: correspondences from one pair's Sinkhorn output, with their fine features."""

@@ -72,19 +72,17 @@ class OverlapRegionDetection(nn.Module):
         feats_o = self.feature_layer.forward_padded(x, other, one_key)                   # (2B, L, d)
         own = tokens.expand(-1, x.shape[1], -1)[mask]                                    # (sum n, d)
         flat_o = feats_o[mask]
-        with float32_region(flat_o.device):  # the per-row form of _scores
-            flat32 = at_least_float32(flat_o)
-            w = torch.sigmoid(self.logit_scale * (flat32 * at_least_float32(own)).sum(-1, keepdim=True))
-            scores = torch.sigmoid(self.score((1.0 + w) * flat32)).squeeze(-1)
-        h, o = flat_o.split(sizes), scores.split(sizes)
+        h, o = flat_o.split(sizes), self._scores(flat_o, own).split(sizes)
         return [(h[b], h[num_pairs + b], o[b], o[num_pairs + b]) for b in range(num_pairs)]
 
     def _scores(self, feats_o: torch.Tensor, own_token: torch.Tensor) -> torch.Tensor:
+        """``feats_o (n, d)`` and the cloud's own token, ``(1, d)`` or one row per point ``(n, d)``
+        -> overlap scores ``(n,)``."""
         # float32: bf16's sigmoid is exactly 1.0 from a logit of ~7 on, where the clamped BCE has no
         # gradient, so confident false positives would never be corrected (fp32 saturates past ~17)
         with float32_region(feats_o.device):
             feats_o, own_token = at_least_float32(feats_o), at_least_float32(own_token)
-            w = torch.sigmoid(self.logit_scale * (feats_o @ own_token.t()))              # (n, 1)
+            w = torch.sigmoid(self.logit_scale * (feats_o * own_token).sum(-1, keepdim=True))  # (n, 1)
             return torch.sigmoid(self.score((1.0 + w) * feats_o)).squeeze(-1)
 
 

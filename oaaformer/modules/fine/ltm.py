@@ -165,8 +165,7 @@ class LinearTransformer(nn.Module):
         self._check(src_feats, src_points, "src")
         ref_rope = src_rope = ref_pe = src_pe = None
         if self.pe != "none":
-            both = torch.cat([ref_points, src_points], dim=0).detach()
-            origin = both.amin(dim=0) if both.shape[0] else both.new_zeros(3)  # per-pair corner
+            origin = _pair_corner(ref_points, src_points)
             if self.pe == "rope":
                 ref_rope = rope_cos_sin(ref_points.detach(), self.head_dim, self.pe_scale, origin)
                 src_rope = rope_cos_sin(src_points.detach(), self.head_dim, self.pe_scale, origin)
@@ -208,35 +207,26 @@ class LinearTransformer(nn.Module):
         mask = sequence_mask(sizes, feats[0].device)
         x = pad_rows(torch.cat(feats), mask)                                   # (2B, L, d)
         rope = pe = None
+        rr = sr = rp = sp = None  # the ref / src halves used by the cross layers
         if self.pe != "none":
             # coordinates relative to each pair's minimum corner (as forward), then one call for all
-            shifted = []
-            for r, s in zip(ref_points, src_points):
-                both = torch.cat([r, s], dim=0).detach()
-                origin = both.amin(dim=0) if both.shape[0] else both.new_zeros(3)
-                shifted.append((r.detach() - origin, s.detach() - origin))
-            flat = torch.cat([r for r, _ in shifted] + [s for _, s in shifted])
+            corners = [_pair_corner(r, s) for r, s in zip(ref_points, src_points)]
+            flat = torch.cat([r.detach() - o for r, o in zip(ref_points, corners)]
+                             + [s.detach() - o for s, o in zip(src_points, corners)])
             zero = flat.new_zeros(3)
             if self.pe == "rope":
-                cos, sin = rope_cos_sin(flat, self.head_dim, self.pe_scale, zero)
-                rope = (pad_rows(cos, mask), pad_rows(sin, mask))
+                rope = tuple(pad_rows(c, mask) for c in rope_cos_sin(flat, self.head_dim, self.pe_scale, zero))
+                if self.rope_in_cross:
+                    rr, sr = tuple(c[:num_pairs] for c in rope), tuple(c[num_pairs:] for c in rope)
             else:
                 code = absolute_position_embedding(flat, self.d, self.pe_scale, self.abs_pe_num_frequencies, zero)
                 pe = pad_rows(code.to(x.dtype), mask)
-
-        def half(t, second):
-            if t is None:
-                return None
-            if isinstance(t, tuple):
-                return tuple(half(u, second) for u in t)
-            return t[num_pairs:] if second else t[:num_pairs]
+                rp, sp = pe[:num_pairs], pe[num_pairs:]
 
         for block, layer in zip(self.blocks, self.layers):
             if block == "self":
                 x = layer.forward_padded(x, x, mask, rope, rope, pe, pe)
             else:  # sequential, ref first
-                rr, sr = (half(rope, False), half(rope, True)) if self.rope_in_cross else (None, None)
-                rp, sp = half(pe, False), half(pe, True)
                 ref = layer.forward_padded(x[:num_pairs], x[num_pairs:], mask[num_pairs:], rr, sr, rp, sp)
                 src = layer.forward_padded(x[num_pairs:], ref, mask[:num_pairs], sr, rr, sp, rp)
                 x = torch.cat([ref, src])
@@ -246,6 +236,13 @@ class LinearTransformer(nn.Module):
     def extra_repr(self) -> str:
         return (f"d={self.d}, num_heads={self.num_heads}, blocks={self.blocks}, pe={self.pe!r}, "
                 f"pe_scale={self.pe_scale}, rope_in_cross={self.rope_in_cross}")
+
+
+def _pair_corner(ref_points: Tensor, src_points: Tensor) -> Tensor:
+    """``(3,)`` minimum corner of a pair's two point sets (zeros when both are empty): the origin of
+    its position codes, shared by both clouds."""
+    both = torch.cat([ref_points, src_points], dim=0).detach()
+    return both.amin(dim=0) if both.shape[0] else both.new_zeros(3)
 
 
 def fine_pe_scale(cfg) -> float:
