@@ -34,6 +34,27 @@ def _cfg(*extra):
     return load_config("tiny", TINY_LIMITS, "train.num_workers=0", "train.lr=1e-3", *extra)
 
 
+SINGLE_THREAD_ENV = dict(os.environ, OMP_NUM_THREADS="1", OAAFORMER_NUM_THREADS="1")
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _run_ok(cmd, timeout=600, **kw):
+    """Run a subprocess (one op thread) and insist on exit code 0."""
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=SINGLE_THREAD_ENV, **kw)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _torchrun(nproc, port, *args):
+    return [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", f"--master_port={port}",
+            *args]
+
+
+def _export_weights(src, dest):
+    """tools/export_weights.py: the compact fp16 export that travels between machines."""
+    _run_ok([sys.executable, "tools/export_weights.py", str(src), str(dest)], timeout=120, cwd=REPO)
+
+
 def test_a_few_steps_lower_the_loss(tmp_path):
     data = _Fixed(1)
     trainer = Trainer(_cfg(), tmp_path / "run", train_dataset=data, val_dataset=data, progress=False,
@@ -86,13 +107,9 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
 @pytest.mark.slow
 def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
     run = tmp_path / "ddp"
-    env = dict(os.environ, OMP_NUM_THREADS="1", OAAFORMER_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
-           "-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
-           "--max-steps", "2", "--epochs", "1", "--workers", "0", "--no-progress",
-           TINY_LIMITS, "train.iterations_per_epoch=4", "train.val_max_pairs=2"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    _run_ok(_torchrun(2, 29533, "-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
+                      "--max-steps", "2", "--epochs", "1", "--workers", "0", "--no-progress",
+                      TINY_LIMITS, "train.iterations_per_epoch=4", "train.val_max_pairs=2"))
     digests = json.loads((run / "rank_digests.json").read_text())
     assert digests["world_size"] == 2 and digests["global_step"] == 2
     assert digests["digests"][0] == digests["digests"][1]
@@ -112,17 +129,11 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
     """batch 2 on one process -> 2 gloo ranks of batch 1: same step, same pairs per step, and the
     ranks agree on the weights afterwards."""
     run = tmp_path / "run"
-    env = dict(os.environ, OMP_NUM_THREADS="1", OAAFORMER_NUM_THREADS="1")
     common = ["-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
               "--epochs", "1", "--workers", "0", "--no-progress", TINY_LIMITS,
               "train.iterations_per_epoch=4", "train.val_max_pairs=2"]
-    first = subprocess.run([sys.executable, *common, "--max-steps", "2", "--batch-size", "2"],
-                           capture_output=True, text=True, timeout=600, env=env)
-    assert first.returncode == 0, first.stderr[-3000:]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29534",
-           *common, "--max-steps", "3", "--resume"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    _run_ok([sys.executable, *common, "--max-steps", "2", "--batch-size", "2"])
+    _run_ok(_torchrun(2, 29534, *common, "--max-steps", "3", "--resume"))
     digests = json.loads((run / "rank_digests.json").read_text())
     assert digests["world_size"] == 2 and digests["global_step"] == 3
     assert digests["digests"][0] == digests["digests"][1]
@@ -131,10 +142,7 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
     assert ckpt["config"]["train"]["batch_size"] == 1 and ckpt["extra"]["world_size"] == 2
     assert ckpt["extra"]["train_state"]["step_in_epoch"] == 3
     # the compact export that travels between machines keeps the rank count
-    export = [sys.executable, "tools/export_weights.py", str(run / "last.pth"), str(tmp_path / "w.pth")]
-    proc = subprocess.run(export, capture_output=True, text=True, timeout=120,
-                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    _export_weights(run / "last.pth", tmp_path / "w.pth")
     assert load_checkpoint(tmp_path / "w.pth")["extra"]["world_size"] == 2
 
 
@@ -144,11 +152,10 @@ def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig):
     import time
 
     run = tmp_path / "run"
-    env = dict(os.environ, OMP_NUM_THREADS="1", OAAFORMER_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
            "--workers", "0", "--no-progress", "--checkpoint-every", "100000", TINY_LIMITS,
            "train.iterations_per_epoch=1000"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=SINGLE_THREAD_ENV)
     log = run / "history.jsonl"
     deadline = time.time() + 240
     while not (log.is_file() and log.read_text().strip()) and time.time() < deadline and proc.poll() is None:
@@ -239,10 +246,7 @@ def test_resume_weights_continues_a_run_from_compact_fp16_weights(tmp_path):
 
     trainer("ref", 3).fit(epochs=1)
     trainer("a", 2).fit(epochs=1)
-    export = [sys.executable, "tools/export_weights.py", str(tmp_path / "a" / "last.pth"), str(tmp_path / "w.pth")]
-    proc = subprocess.run(export, capture_output=True, text=True, timeout=120,
-                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    _export_weights(tmp_path / "a" / "last.pth", tmp_path / "w.pth")
 
     moved = trainer("b", 3, resume_weights=str(tmp_path / "w.pth"))
     assert (moved.state.global_step, moved.state.step_in_epoch) == (2, 2)

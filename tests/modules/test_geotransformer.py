@@ -148,7 +148,7 @@ def test_geometric_transformer_sequential_blocks(rng):
     torch.testing.assert_close(o2[0], out_r.detach(), rtol=1e-5, atol=1e-5)
 
 
-def test_forward_pairs_equals_per_pair_forward_and_gradients():
+def test_forward_pairs_equals_per_pair_forward_and_gradients(assert_pairs_match_single):
     """The padded batch of 2B clouds (sizes from 2 points, below k_a + 1, up to 9) gives every pair
     the same features and the weights the same gradients as B separate forwards (float64)."""
     torch.manual_seed(0)
@@ -160,21 +160,8 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients():
     ref_f = [torch.randn(n, 8, dtype=torch.float64) for n in ref_sizes]
     src_f = [torch.randn(n, 8, dtype=torch.float64) for n in src_sizes]
     weights = [torch.randn(n, 12, dtype=torch.float64) for n in ref_sizes + src_sizes]
-
-    def loss_and_grads(outputs):
-        flat = [o[0] for o in outputs] + [o[1] for o in outputs]
-        loss = sum((w * o).sum() for w, o in zip(weights, flat))
-        model.zero_grad()
-        loss.backward()
-        return flat, {k: p.grad.clone() for k, p in model.named_parameters()}
-
-    ref_out, ref_grads = loss_and_grads([model(*a) for a in zip(ref_pts, src_pts, ref_f, src_f)])
-    got_out, got_grads = loss_and_grads(model.forward_pairs(ref_pts, src_pts, ref_f, src_f))
-    for a, b in zip(got_out, ref_out):
-        assert a.shape == b.shape
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
-    for k in ref_grads:
-        torch.testing.assert_close(got_grads[k], ref_grads[k], rtol=1e-9, atol=1e-10, msg=k)
+    assert_pairs_match_single(model, [model(*a) for a in zip(ref_pts, src_pts, ref_f, src_f)],
+                              model.forward_pairs(ref_pts, src_pts, ref_f, src_f), weights)
 
 
 def test_forward_pairs_checks_its_lists():

@@ -173,7 +173,7 @@ def test_empty_cloud_is_handled():
 
 
 @pytest.mark.parametrize("pe,rope_in_cross", [("rope", False), ("rope", True), ("absolute", False), ("none", False)])
-def test_forward_pairs_equals_per_pair_forward_and_gradients(pe, rope_in_cross):
+def test_forward_pairs_equals_per_pair_forward_and_gradients(pe, rope_in_cross, assert_pairs_match_single):
     """The zero-padded batch of 2B regions (sizes 0 to 11, far-apart pairs) gives every pair the
     same features and the weights the same gradients as B separate forwards (float64)."""
     torch.manual_seed(1)
@@ -184,21 +184,8 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients(pe, rope_in_cross):
     ref_f = [torch.randn(n, 36, dtype=torch.float64) for n in ref_sizes]
     src_f = [torch.randn(n, 36, dtype=torch.float64) for n in src_sizes]
     weights = [torch.randn(n, 36, dtype=torch.float64) for n in ref_sizes + src_sizes]
-
-    def loss_and_grads(outputs):
-        flat = [o[0] for o in outputs] + [o[1] for o in outputs]
-        loss = sum((w * o).sum() for w, o in zip(weights, flat))
-        ltm.zero_grad()
-        loss.backward()
-        return flat, {k: p.grad.clone() for k, p in ltm.named_parameters()}
-
-    ref_out, ref_grads = loss_and_grads([ltm(*a) for a in zip(ref_f, src_f, ref_p, src_p)])
-    got_out, got_grads = loss_and_grads(ltm.forward_pairs(ref_f, src_f, ref_p, src_p))
-    for a, b in zip(got_out, ref_out):
-        assert a.shape == b.shape
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
-    for k in ref_grads:
-        torch.testing.assert_close(got_grads[k], ref_grads[k], rtol=1e-9, atol=1e-10, msg=k)
+    assert_pairs_match_single(ltm, [ltm(*a) for a in zip(ref_f, src_f, ref_p, src_p)],
+                              ltm.forward_pairs(ref_f, src_f, ref_p, src_p), weights)
 
 
 def test_linear_attention_key_mask_shape_is_checked():
