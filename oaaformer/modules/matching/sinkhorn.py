@@ -13,6 +13,13 @@ For each patch pair (batch entry) with ``n_r`` valid rows and ``n_c`` valid colu
 Computed in float32 (float64 for float64 scores) with autocast disabled: 100 log-sum-exp rounds
 in bf16 would not converge. Degenerate pairs (no valid row and/or column) stay finite.
 
+The iterations run as one autograd node (:class:`_SinkhornIterations`) instead of 200
+log-sum-exp nodes: it keeps only the per-round log-sum-exps ``(T, M, K+1)`` and ``(T, M, L+1)``
+and recomputes each round's softmax in the backward pass. Unrolled autograd would keep two full
+``(M, K+1, L+1)`` inputs per round (6.8 GB for a batch of four ModelNet-preset pairs); the
+gradient is the same (tested against the unrolled graph in float64). On the CPU the rounds work
+in place in one buffer, which also saves the allocation of a full matrix per operation.
+
 Usage::
 
     ot = LearnableLogOptimalTransport(num_iterations=100)
@@ -97,12 +104,86 @@ class LearnableLogOptimalTransport(nn.Module):
         log_mu = log_mu.masked_fill(bad_rows, -inf)
         log_nu = log_nu.masked_fill(bad_cols, -inf)
 
-        u = torch.zeros_like(log_mu)
-        v = torch.zeros_like(log_nu)
-        for _ in range(self.num_iterations):
-            u = log_mu - torch.logsumexp(z + v.unsqueeze(1), dim=2)
-            v = log_nu - torch.logsumexp(z + u.unsqueeze(2), dim=1)
-        return z + u.unsqueeze(2) + v.unsqueeze(1) - norm.view(M, 1, 1)
+        # in place on the CPU; one fused op per log-sum-exp elsewhere (fewer dispatches for a
+        # host-bound GPU step, and the caching allocator makes its temporaries cheap)
+        in_place = z.device.type == "cpu"
+        return _SinkhornIterations.apply(z, log_mu, log_nu, self.num_iterations, in_place) - norm.view(M, 1, 1)
 
     def extra_repr(self) -> str:
         return f"num_iterations={self.num_iterations}"
+
+
+def _logsumexp_into(buf: Tensor, dim: int, out: Tensor, in_place: bool) -> Tensor:
+    """``out = LSE(buf, dim)``; ``in_place`` overwrites ``buf`` instead of allocating a temporary."""
+    if not in_place:
+        return torch.logsumexp(buf, dim=dim, out=out)
+    top = buf.amax(dim=dim, keepdim=True)  # finite: masked entries hold -1e12, not -inf
+    buf.sub_(top).exp_()
+    torch.sum(buf, dim=dim, out=out)
+    return out.log_().add_(top.squeeze(dim))
+
+
+class _SinkhornIterations(torch.autograd.Function):
+    """``T`` log-domain Sinkhorn rounds as one node (see the module docstring).
+
+    Forward, with ``v_0 = 0`` and for ``t = 1..T``::
+
+        r_t = LSE_j(Z + v_{t-1}),  u_t = log mu - r_t,   c_t = LSE_i(Z + u_t),  v_t = log nu - c_t
+
+    returns ``Z + u_T + v_T``. Backward: with ``P_t = exp(Z + v_{t-1} - r_t)`` and
+    ``Q_t = exp(Z + u_t - c_t)`` (the rounds' row and column softmaxes, recomputed from the stored
+    ``u, v, r, c``: bit-identical to the forward's), going from ``t = T`` down::
+
+        dZ -= gv * Q_t,  gu += -sum_j gv_j Q_t,  dZ -= gu * P_t,  gv_{t-1} = -sum_i gu_i P_t
+
+    Inputs: ``z (M, R, C)``, ``log_mu (M, R)``, ``log_nu (M, C)`` (constants), ``T``, and whether
+    the log-sum-exps work in place (see :func:`_logsumexp_into`).
+    Output: ``(M, R, C)``, same dtype.
+    """
+
+    @staticmethod
+    def forward(ctx, z: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int,
+                in_place: bool) -> Tensor:
+        M, R, C = z.shape
+        kept = num_iterations if ctx.needs_input_grad[0] else 1
+        rows, us = z.new_empty(kept, M, R), z.new_empty(kept, M, R)     # r_t, u_t
+        cols, vs = z.new_empty(kept, M, C), z.new_empty(kept + 1, M, C)  # c_t, v_t (vs[0] = v_0 = 0)
+        vs[0].zero_()
+        buf = torch.empty_like(z)
+        # per-round views made once (each view op costs a dispatch on a host-bound GPU step)
+        row_t, col_t = rows.unbind(0), cols.unbind(0)
+        u_t, u_col = us.unbind(0), us.unsqueeze(3).unbind(0)
+        v_t, v_row = vs.unbind(0), vs.unsqueeze(2).unbind(0)
+        for t in range(num_iterations):
+            i = min(t, kept - 1)  # without a backward, one slot is overwritten every round
+            torch.add(z, v_row[min(t, kept)], out=buf)
+            torch.sub(log_mu, _logsumexp_into(buf, 2, row_t[i], in_place), out=u_t[i])
+            torch.add(z, u_col[i], out=buf)
+            torch.sub(log_nu, _logsumexp_into(buf, 1, col_t[i], in_place), out=v_t[i + 1])
+        if kept == num_iterations:
+            ctx.save_for_backward(z, rows, cols, us, vs)
+        return torch.add(z, u_col[-1], out=buf).add_(v_row[-1])
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        z, rows, cols, us, vs = ctx.saved_tensors
+        grad_z = grad.clone()
+        grad_u = grad.sum(dim=2)  # of u_T and v_T, through the output
+        grad_v = grad.sum(dim=1)
+        buf = torch.empty_like(z)
+        r_col, c_row = rows.unsqueeze(3).unbind(0), cols.unsqueeze(2).unbind(0)
+        u_col, v_row = us.unsqueeze(3).unbind(0), vs.unsqueeze(2).unbind(0)
+        for t in range(rows.shape[0] - 1, -1, -1):
+            # v_t = log nu - LSE_i(Z + u_t)
+            torch.add(z, u_col[t], out=buf)
+            buf.sub_(c_row[t]).exp_().mul_(grad_v.unsqueeze(1))
+            grad_z.sub_(buf)
+            grad_u = grad_u.sub_(buf.sum(dim=2)) if grad_u is not None else buf.sum(dim=2).neg_()
+            # u_t = log mu - LSE_j(Z + v_{t-1})
+            torch.add(z, v_row[t], out=buf)
+            buf.sub_(r_col[t]).exp_().mul_(grad_u.unsqueeze(2))
+            grad_z.sub_(buf)
+            grad_v = buf.sum(dim=1).neg_()
+            grad_u = None  # u_{t-1} reaches the loss only through round t-1's column update
+        return grad_z, None, None, None, None

@@ -117,3 +117,97 @@ def test_errors():
         ot(torch.rand(2, 4, 3), None, torch.ones(2, 3))
     with pytest.raises(ValueError, match="num_iterations"):
         LearnableLogOptimalTransport(0)
+
+
+def _unrolled(ot, scores, rmask, cmask):
+    """The iterations as plain autograd ops (200 log-sum-exp nodes): the gradient reference."""
+    import oaaformer.modules.matching.sinkhorn as sk
+
+    def plain(z, log_mu, log_nu, iters, in_place):
+        v = torch.zeros_like(log_nu)
+        for _ in range(iters):
+            u = log_mu - torch.logsumexp(z + v.unsqueeze(1), dim=2)
+            v = log_nu - torch.logsumexp(z + u.unsqueeze(2), dim=1)
+        return z + u.unsqueeze(2) + v.unsqueeze(1)
+
+    original = sk._SinkhornIterations.apply
+    sk._SinkhornIterations.apply = plain
+    try:
+        return ot(scores, rmask, cmask)
+    finally:
+        sk._SinkhornIterations.apply = original
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_gradient_matches_unrolled_autograd(rng, dtype):
+    scores, rmask, cmask = _random_case(rng, M=5, K=7, L=6)
+    rmask[3] = False  # a pair with no valid row
+    cmask[4, 1:] = False
+    rmask, cmask = torch.from_numpy(rmask), torch.from_numpy(cmask)
+    weights = torch.from_numpy(rng.normal(size=(5, 8, 7))).to(dtype)
+    weights[~torch.cat([rmask, torch.ones(5, 1, dtype=torch.bool)], 1)] = 0  # a loss on valid entries
+    grads = []
+    for run in (lambda o, s: o(s, rmask, cmask), lambda o, s: _unrolled(o, s, rmask, cmask)):
+        ot = LearnableLogOptimalTransport(30)
+        with torch.no_grad():
+            ot.alpha.fill_(0.4)
+        s = torch.from_numpy(scores).to(dtype).requires_grad_(True)
+        out = run(ot, s)
+        (out * weights).sum().backward()
+        grads.append((out.detach(), s.grad, ot.alpha.grad))
+    tol = 1e-10 if dtype == torch.float64 else 1e-4
+    for got, want in zip(grads[0], grads[1]):
+        torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+    assert grads[0][2] != 0 and torch.isfinite(grads[0][1]).all()
+
+
+def test_gradcheck_float64(rng):
+    scores = torch.from_numpy(rng.normal(size=(2, 4, 3))).requires_grad_(True)
+    rmask = torch.tensor([[True, True, False, True], [True] * 4])
+    cmask = torch.tensor([[True, False, True], [True] * 3])
+    ot = LearnableLogOptimalTransport(8).double()
+    assert torch.autograd.gradcheck(lambda s: ot(s, rmask, cmask)[:, :-1].exp(), (scores,))
+
+
+def test_no_grad_forward_equals_training_forward(rng):
+    scores = torch.from_numpy(rng.normal(size=(3, 6, 5))).float()
+    ot = LearnableLogOptimalTransport(40)
+    with torch.no_grad():
+        plain = ot(scores)
+    tracked = ot(scores.clone().requires_grad_(True))
+    assert torch.equal(plain, tracked.detach())
+
+
+def test_fused_and_in_place_log_sum_exps_agree(rng):
+    """The GPU form (fused log-sum-exps) and the CPU form (in place) of the rounds, both on the CPU."""
+    import oaaformer.modules.matching.sinkhorn as sk
+    z = torch.from_numpy(rng.normal(size=(4, 6, 5))).requires_grad_(True)
+    z.data[1, 2] = -1e12  # a masked row
+    log_mu = torch.full((4, 6), -np.log(11.0), dtype=torch.float64)
+    log_nu = torch.full((4, 5), -np.log(11.0), dtype=torch.float64)
+    weights = torch.from_numpy(rng.normal(size=(4, 6, 5)))
+    results = []
+    for in_place in (True, False):
+        zz = z.detach().clone().requires_grad_(True)
+        out = sk._SinkhornIterations.apply(zz, log_mu, log_nu, 25, in_place)
+        (out.clamp(min=-50) * weights).sum().backward()
+        results.append((out.detach(), zz.grad))
+    for got, want in zip(*results):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.gpu
+def test_cuda_fused_path_matches_cpu_in_place_path(rng):
+    """CUDA runs the rounds with fused log-sum-exps, the CPU in place: same values and gradients."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
+    scores, rmask, cmask = _random_case(rng, M=6, K=9, L=8)
+    results = []
+    for device in ("cpu", "cuda"):
+        ot = LearnableLogOptimalTransport(50).to(device)
+        s = torch.from_numpy(scores).float().to(device).requires_grad_(True)
+        out = ot(s, torch.from_numpy(rmask).to(device), torch.from_numpy(cmask).to(device))
+        out[:, :-1, :-1].clamp(min=-30).sum().backward()
+        results.append([t.cpu() for t in (out.detach(), s.grad, ot.alpha.grad)])
+    for got, want in zip(results[1], results[0]):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
