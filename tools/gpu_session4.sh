@@ -15,10 +15,10 @@ four_ranks() {
     bash tools/gpu_run.sh both pack
 }
 if [ -f .whl/state/objects2.pth ] || [ -f runs/objects2/last.pth ]; then
-  bash tools/gpu_run.sh setup && four_ranks
+  bash tools/gpu_run.sh setup quicktests && four_ranks
   exit
 fi
-SWEEP_SECONDS=${SWEEP_SECONDS:-25} bash tools/gpu_run.sh setup sweep
+SWEEP_SECONDS=${SWEEP_SECONDS:-25} bash tools/gpu_run.sh setup quicktests sweep
 if grep -q "^objects_r4b4: rc 0, [0-9]" "$OUT/sweep.txt" 2>/dev/null; then
   four_ranks
 else
