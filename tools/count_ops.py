@@ -4,6 +4,10 @@ dispatch mode: what bounds GPU training when each op is a small kernel launch. N
 
     python tools/count_ops.py --config synthetic --batch-size 4
     python tools/count_ops.py --config tiny --batch-size 2 backbone.neighbor_limits=[12,16,20]
+    python tools/count_ops.py --config synthetic --batch-size 4 --gpu-path
+
+``--gpu-path`` counts the ops a CUDA step dispatches where the CPU path differs (the Sinkhorn's
+fused log-sum-exps instead of its in-place CPU form).
 """
 from __future__ import annotations
 
@@ -29,8 +33,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="synthetic")
     ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--gpu-path", action="store_true")
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args()
+    if a.gpu_path:
+        from oaaformer.modules.matching import sinkhorn
+        sinkhorn.IN_PLACE_DEVICES.clear()
     from oaaformer.config import apply_overrides, load_config
     from oaaformer.engine.trainer import Trainer
 
@@ -48,7 +56,8 @@ def main() -> None:
             phase[0] = "backward"
             losses["loss"].backward()
     total = sum(counts.values())
-    print(f"# {a.config}, batch {a.batch_size}: {total} aten ops per training step "
+    path = "GPU path" if a.gpu_path else "CPU path"
+    print(f"# {a.config}, batch {a.batch_size}, {path}: {total} aten ops per training step "
           f"(forward {counts['forward']}, loss {counts['loss']}, backward {counts['backward']}); "
           f"{total / a.batch_size:.0f} per pair")
 

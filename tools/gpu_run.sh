@@ -89,7 +89,8 @@ run_stage() {
         "tests/models/test_gpu.py::test_cpu_and_cuda_forward_agree" 2>&1 | tail -6 | tee "$OUT/gpu_quicktests.txt" ;;
     bench)
       timeout 120 python3 tools/bench_model.py --device cuda --sections pair scaling large --repeats 3 2>&1 | tee "$OUT/bench_model_cuda.txt"
-      timeout 60 python3 tools/bench_fine.py --device cuda 2>&1 | tail -20 | tee "$OUT/bench_fine_cuda.txt" ;;
+      timeout 60 python3 tools/bench_fine.py --device cuda 2>&1 | tail -20 | tee "$OUT/bench_fine_cuda.txt"
+      timeout 60 python3 tools/bench_sinkhorn.py --device cuda 2>&1 | tee "$OUT/bench_sinkhorn_cuda.txt" ;;
     profile)  # where a training step's time goes, each preset alone on the GPU
       timeout 120 python3 tools/profile_train.py --config synthetic --batch-size 4 --workers 7 2>&1 | tee "$OUT/profile_objects.txt"
       timeout 120 python3 tools/profile_train.py --config synthetic-scenes --workers 7 2>&1 | tee "$OUT/profile_scenes.txt" ;;

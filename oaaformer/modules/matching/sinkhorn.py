@@ -34,6 +34,10 @@ from torch import Tensor, nn
 
 __all__ = ["LearnableLogOptimalTransport"]
 
+# devices whose log-sum-exps work in place (tools/count_ops.py --gpu-path empties it to count
+# what a GPU step dispatches)
+IN_PLACE_DEVICES = {"cpu"}
+
 
 class LearnableLogOptimalTransport(nn.Module):
     """Sinkhorn with a learnable dustbin score ``alpha`` (a 0-d parameter, init 1.0).
@@ -106,7 +110,7 @@ class LearnableLogOptimalTransport(nn.Module):
 
         # in place on the CPU; one fused op per log-sum-exp elsewhere (fewer dispatches for a
         # host-bound GPU step, and the caching allocator makes its temporaries cheap)
-        in_place = z.device.type == "cpu"
+        in_place = z.device.type in IN_PLACE_DEVICES
         return _SinkhornIterations.apply(z, log_mu, log_nu, self.num_iterations, in_place) - norm.view(M, 1, 1)
 
     def extra_repr(self) -> str:
