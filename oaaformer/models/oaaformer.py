@@ -226,18 +226,24 @@ class OAAFormer(nn.Module):
             c.update(ref_region_feats=ref_region_feats, src_region_feats=src_region_feats)
 
     def _batched_transport(self, fronts) -> List[torch.Tensor]:
-        """S11's Sinkhorn for every pair of the batch in one call: patch pairs are independent and
-        share the (K, K) patch size, so stacking them along the patch axis gives each pair's result
-        unchanged while a batch of B pairs launches the 100 iterations once instead of B times
-        (GPU training is bound by kernel launches)."""
+        """S11's Sinkhorn for every pair of the batch in one call: patch pairs are independent, so
+        stacking them along the patch axis (padded to the batch's largest patch width, pads
+        masked: they carry no mass) gives each pair's result unchanged while a batch of B pairs
+        launches the 100 iterations once instead of B times (GPU training is bound by kernel
+        launches). Returns each pair's ``(M_i, K_i+1, L_i+1)`` log-assignment."""
         from ..modules.matching import patch_similarity
         pbs = [pending["patches"] for _, pending in fronts]
         sims = [patch_similarity(pb.ref_feats, pb.src_feats) for pb in pbs]
         if len(pbs) == 1:
             return [self.optimal_transport(sims[0], pbs[0].ref_masks, pbs[0].src_masks)]
-        scores = self.optimal_transport(torch.cat(sims), torch.cat([pb.ref_masks for pb in pbs]),
-                                        torch.cat([pb.src_masks for pb in pbs]))
-        return list(torch.split(scores, [s.shape[0] for s in sims]))
+        K = max(s.shape[1] for s in sims)
+        L = max(s.shape[2] for s in sims)
+        scores = self.optimal_transport(
+            torch.cat([F.pad(s, (0, L - s.shape[2], 0, K - s.shape[1])) for s in sims]),
+            torch.cat([F.pad(pb.ref_masks, (0, K - pb.ref_masks.shape[1])) for pb in pbs]),
+            torch.cat([F.pad(pb.src_masks, (0, L - pb.src_masks.shape[1])) for pb in pbs]))
+        return [_drop_padding(part, s.shape[1], s.shape[2])
+                for part, s in zip(torch.split(scores, [s.shape[0] for s in sims]), sims)]
 
     def _pair_after_transport(self, front, matching_scores: torch.Tensor, estimate: bool,
                               method: Optional[str] = None) -> Dict[str, Any]:
@@ -398,3 +404,12 @@ class OAAFormer(nn.Module):
             return estimate_transform(method, pair["src_corr_points"], pair["ref_corr_points"], pair["corr_scores"],
                                       pair["src_corr_feats"], pair["ref_corr_feats"], pair["corr_patch"],
                                       self.cfg.pose)
+
+
+def _drop_padding(scores: torch.Tensor, K: int, L: int) -> torch.Tensor:
+    """``(M, K'+1, L'+1)`` log-assignment of patches padded to ``K' >= K``, ``L' >= L`` ->
+    ``(M, K+1, L+1)``: the first K rows / L columns and the dustbins (the last row / column)."""
+    if scores.shape[1] == K + 1 and scores.shape[2] == L + 1:
+        return scores
+    rows = torch.cat([scores[:, :K], scores[:, -1:]], dim=1)
+    return torch.cat([rows[:, :, :L], rows[:, :, -1:]], dim=2)

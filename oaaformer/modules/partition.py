@@ -10,8 +10,11 @@ class Partition(NamedTuple):
     """One cloud's patches.
 
     ``point_to_node (m,) int64`` nearest superpoint of each fine point; ``node_masks (a,) bool``
-    (patch non-empty); ``patch_idx (a, K) int64`` the K nearest assigned points of each superpoint,
-    sorted by distance, padded with ``m``; ``patch_mask (a, K) bool`` (``patch_idx < m``).
+    (patch non-empty); ``patch_idx (a, K') int64`` the K nearest assigned points of each superpoint,
+    sorted by distance, padded with ``m``; ``patch_mask (a, K') bool`` (``patch_idx < m``). The
+    valid slots of a patch are a prefix, and the width ``K' = min(K, largest patch)`` drops the
+    columns that would be padding in every patch (e.g. ModelNet's K = 128 for patches of at most
+    ~20 points): everything downstream masks pads, so only the cost changes.
     """
     point_to_node: torch.Tensor
     node_masks: torch.Tensor
@@ -52,7 +55,8 @@ def point_to_node_partition(points: torch.Tensor, nodes: torch.Tensor, k: int) -
         k: patch size K (64 for 3DMatch; 128 for KITTI/ModelNet).
 
     Returns:
-        :class:`Partition`. Points assigned beyond the K nearest belong to no patch.
+        :class:`Partition` (patch tables ``(a, min(k, largest patch))``). Points assigned beyond
+        the K nearest belong to no patch.
     """
     if k < 1:
         raise ValueError(f"point_to_node_partition: k must be >= 1, got {k}")
@@ -71,7 +75,8 @@ def point_to_node_partition(points: torch.Tensor, nodes: torch.Tensor, k: int) -
     starts = torch.cumsum(counts, 0) - counts
     rank = torch.arange(m, device=dev) - starts[node_sorted]
     keep = rank < k
-    patch_idx = torch.full((a, k), m, dtype=torch.long, device=dev)
+    width = min(k, int(counts.max()))  # >= 1: m > 0 points are spread over the nodes
+    patch_idx = torch.full((a, width), m, dtype=torch.long, device=dev)
     patch_idx[node_sorted[keep], rank[keep]] = order[keep]
     return Partition(p2n, counts > 0, patch_idx, patch_idx < m)
 

@@ -33,10 +33,14 @@ def check_pair(p, cfg, training):
     m = p["coarse_matches"]
     assert m.dtype == torch.int64 and m.shape[1] == 2 and p["coarse_scores"].shape == (m.shape[0],)
     assert bool((m[:, 0] < a).all()) and bool((m[:, 1] < b).all())
+    # patch tables are as wide as the largest patch (at most K); no column is padding everywhere
     K = cfg.coarse_matching.num_points_in_patch
+    Kr, Ks = p["ref_patch_idx"].shape[1], p["src_patch_idx"].shape[1]
+    assert Kr <= K and Ks <= K
+    assert Kr == int(p["ref_patch_mask"].sum(1).max()) and Ks == int(p["src_patch_mask"].sum(1).max())
     mf = p["fine_matches"].shape[0]
-    assert p["matching_scores"].shape == (mf, K + 1, K + 1)
-    assert p["ref_node_corr_knn_points"].shape == (mf, K, 3)
+    assert p["matching_scores"].shape == (mf, Kr + 1, Ks + 1)
+    assert p["ref_node_corr_knn_points"].shape == (mf, Kr, 3)
     k = p["corr_scores"].shape[0]
     for key in ("ref_corr_points", "src_corr_points"):
         assert p[key].shape == (k, 3)
@@ -305,7 +309,13 @@ def test_all_off_is_geotransformer(make_batch):
         out = model(batch, estimate=False)
         matches, scores, corr = geotr_reference(model, batch, cfg)
     assert torch.equal(out["coarse_matches"], matches)
-    torch.testing.assert_close(out["matching_scores"], scores, rtol=1e-4, atol=1e-4)
+    # the model's patch tables stop at the largest patch; GeoTr pads every patch to K: the slots
+    # it has beyond are pads (no mass) and the rest agree
+    from oaaformer.models.oaaformer import _drop_padding
+    Kr, Ks = out["ref_patch_idx"].shape[1], out["src_patch_idx"].shape[1]
+    assert Kr < cfg.coarse_matching.num_points_in_patch
+    assert float(scores[:, Kr:-1].exp().max()) == 0 and float(scores[:, :, Ks:-1].exp().max()) == 0
+    torch.testing.assert_close(out["matching_scores"], _drop_padding(scores, Kr, Ks), rtol=1e-4, atol=1e-4)
     assert torch.equal(out["ref_corr_indices"], corr.ref_corr_indices)
     assert torch.equal(out["src_corr_indices"], corr.src_corr_indices)
     # and the full model is not the same computation

@@ -16,7 +16,8 @@ def partition_reference(points, nodes, k):
         mine = np.flatnonzero(p2n == j)
         order = mine[np.argsort(d[mine, j], kind="stable")][:k]
         idx[j, :len(order)] = order
-    return p2n, idx
+    width = min(k, np.bincount(p2n).max())  # no column that is padding in every patch
+    return p2n, idx[:, :width]
 
 
 @pytest.mark.parametrize("k", [1, 4, 50])
@@ -28,6 +29,7 @@ def test_partition_bruteforce(rng, k):
     np.testing.assert_array_equal(part.point_to_node.numpy(), p2n)
     np.testing.assert_array_equal(part.patch_idx.numpy(), idx)
     np.testing.assert_array_equal(part.patch_mask.numpy(), idx < 200)
+    assert idx.shape[1] == (k if k < 20 else np.bincount(p2n).max())  # 200 points on 12 nodes
     assert not bool(part.node_masks[-1]) and bool(part.node_masks[:-1].all())
 
 

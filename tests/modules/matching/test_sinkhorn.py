@@ -211,3 +211,22 @@ def test_cuda_fused_path_matches_cpu_in_place_path(rng):
         results.append([t.cpu() for t in (out.detach(), s.grad, ot.alpha.grad)])
     for got, want in zip(results[1], results[0]):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_padding_with_masked_slots_leaves_the_result_unchanged(rng):
+    """Patch tables trimmed to the largest patch (partition) and padded again to a batch's widest
+    pair (the model's batched transport) give the same log-assignment on the kept slots."""
+    from oaaformer.models.oaaformer import _drop_padding
+    scores, rmask, cmask = _random_case(rng, M=3, K=5, L=4)
+    ot = LearnableLogOptimalTransport(60).double()
+    s = torch.from_numpy(scores).requires_grad_(True)
+    plain = ot(s, torch.from_numpy(rmask), torch.from_numpy(cmask))
+    padded_scores = torch.nn.functional.pad(s, (0, 3, 0, 2), value=7.0)  # pads are masked
+    padded = ot(padded_scores, torch.nn.functional.pad(torch.from_numpy(rmask), (0, 2)),
+                torch.nn.functional.pad(torch.from_numpy(cmask), (0, 3)))
+    assert padded.shape == (3, 8, 8)
+    cropped = _drop_padding(padded, 5, 4)
+    torch.testing.assert_close(cropped, plain, rtol=1e-12, atol=1e-12)
+    g_plain, = torch.autograd.grad(plain[:, :-1, :-1].clamp(min=-40).sum(), s)
+    g_pad, = torch.autograd.grad(cropped[:, :-1, :-1].clamp(min=-40).sum(), s)
+    torch.testing.assert_close(g_pad, g_plain, rtol=1e-12, atol=1e-12)
