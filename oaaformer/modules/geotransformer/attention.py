@@ -106,7 +106,7 @@ class MultiHeadAttention(nn.Module):
             w_p = self.proj_p.weight.reshape(self.num_heads, self.head_dim, self.d_model)
             q_p = torch.einsum("shnc,hcd->shnd", q, w_p)
             q_b = torch.einsum("shnc,hc->shn", q, self.proj_p.bias.reshape(self.num_heads, self.head_dim))
-            scores = scores + torch.einsum("shnd,snmd->shnm", q_p, embedding) + q_b.unsqueeze(-1)
+            scores = scores + _position_logits(q_p, embedding) + q_b.unsqueeze(-1)
         scores = (scores * self.head_dim ** -0.5).masked_fill(~key_mask[:, None, None, :], float("-inf"))
         out = torch.matmul(F.softmax(scores, dim=-1), v)                        # (S, h, n, c)
         return out.transpose(1, 2).reshape(S, n, self.d_model)
@@ -115,9 +115,21 @@ class MultiHeadAttention(nn.Module):
     def _attend(q, k, v, scale, q_p, q_b, r):
         scores = torch.matmul(q, k.transpose(1, 2))                            # (h, c, m)
         if r is not None:
-            scores = scores + torch.einsum("hcd,cmd->hcm", q_p, r) + q_b.unsqueeze(-1)
+            scores = scores + _position_logits(q_p.unsqueeze(0), r.unsqueeze(0))[0] + q_b.unsqueeze(-1)
         attn = F.softmax(scores * scale, dim=-1)
         return torch.matmul(attn, v)                                           # (h, c, head_dim)
+
+
+def _position_logits(q_p: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+    """``(W_P^T q) . r_ij`` for every head: ``q_p (S, h, n, d)``, ``embedding (S, n, m, d)`` ->
+    ``(S, h, n, m)``. One bmm with the embedding as the left operand in its own layout, so that
+    the backward writes the embedding's ``(S, n, m, d)`` gradient contiguously (an einsum's
+    backward produced it as ``(.., d, m)`` and copied the whole tensor once per layer)."""
+    S, h, n, d = q_p.shape
+    m = embedding.shape[2]
+    q_cols = q_p.permute(0, 2, 3, 1).reshape(S * n, d, h)                         # small copy
+    logits = torch.bmm(embedding.reshape(S * n, m, d), q_cols)                    # (S n, m, h)
+    return logits.view(S, n, m, h).permute(0, 3, 1, 2)
 
 
 class TransformerLayer(nn.Module):

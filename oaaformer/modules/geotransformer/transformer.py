@@ -5,6 +5,7 @@ from typing import List, Sequence, Tuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ..padding import pad_rows, sequence_mask
 from .attention import TransformerLayer
@@ -91,9 +92,10 @@ class GeometricTransformer(nn.Module):
         sizes = [p.shape[0] for p in clouds]
         x = self.in_proj(torch.cat(list(ref_feats) + list(src_feats)))          # (sum n, d)
         mask = sequence_mask(sizes, x.device)
-        emb = x.new_zeros(len(clouds), n_max, n_max, d)
-        for i, (pts, n) in enumerate(zip(clouds, sizes)):
-            emb[i, :n, :n] = self.embedding.provider(pts, cache=True).full()
+        # stacked zero-padded embeddings; not slice assignments into one zero tensor, whose backward
+        # clones the whole (2B, n, n, d) gradient once per cloud
+        emb = torch.stack([F.pad(self.embedding.provider(pts, cache=True).full(), (0, 0, 0, n_max - n, 0, n_max - n))
+                           for pts, n in zip(clouds, sizes)])                    # (2B, n_max, n_max, d)
         h = pad_rows(x, mask)                                                   # (2B, n_max, d)
         for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":
