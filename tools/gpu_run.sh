@@ -95,7 +95,8 @@ run_stage() {
       timeout 120 python3 tools/profile_train.py --config synthetic --batch-size 4 --workers 7 2>&1 | tee "$OUT/profile_objects.txt"
       timeout 120 python3 tools/profile_train.py --config synthetic-scenes --workers 7 2>&1 | tee "$OUT/profile_scenes.txt" ;;
     sweep)  # pairs/s of each preset alone, one process vs 4 ranks on the one GPU (weights: .whl/state)
-      local o="--init-weights .whl/state/objects.pth backbone.neighbor_limits=[13,23,33]"
+      local ow=.whl/state/objects.pth; [ -f .whl/state/objects2.pth ] && ow=.whl/state/objects2.pth
+      local o="--init-weights $ow backbone.neighbor_limits=[13,23,33]"
       local s="--init-weights .whl/state/scenes.pth backbone.neighbor_limits=[33,30,32,33]"
       local t=${SWEEP_SECONDS:-35}
       sweep_one objects_r1b4 synthetic 1 4 12 "$t" "$o"
