@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop cleanly (checkpoint saved) after this many seconds; resume later with --resume")
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between last.pth saves")
+    p.add_argument("--log-every", type=int, default=10, help="steps between log lines / scalars (and step 1)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     return p
@@ -89,7 +90,7 @@ def main(argv=None) -> int:
     try:
         trainer = Trainer(cfg, out, device=device, data_root=args.data_root, resume=args.resume, dist_info=info,
                           max_steps=args.max_steps, time_limit=args.time_limit, checkpoint_every=args.checkpoint_every,
-                          progress=not args.no_progress,
+                          log_every=args.log_every, progress=not args.no_progress,
                           init_weights=None if args.resume else args.init_weights,
                           resume_weights=None if args.resume else args.resume_weights)
         trainer.fit(epochs=args.epochs)

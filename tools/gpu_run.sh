@@ -62,7 +62,7 @@ sweep_one() {  # name config ranks batch workers-per-rank seconds "extra args": 
   local dir=/tmp/sweep/$1
   rm -rf "$dir"
   $(launcher "$3") --config "$2" --out "$dir" --device "${DEVICE:-cuda}" --workers "$5" --batch-size "$4" \
-    --time-limit "$6" --no-progress --checkpoint-every 100000 $7 > "$OUT/sweep_$1.txt" 2>&1
+    --time-limit "$6" --no-progress --log-every 1 --checkpoint-every 100000 $7 > "$OUT/sweep_$1.txt" 2>&1
   local rc=$?
   python3 - "$dir/history.jsonl" "$1" "$rc" <<'PY' | tee -a "$OUT/sweep.txt"
 import json, statistics, sys
@@ -99,9 +99,10 @@ run_stage() {
       local o="--init-weights $ow backbone.neighbor_limits=[13,23,33]"
       local s="--init-weights .whl/state/scenes.pth backbone.neighbor_limits=[33,30,32,33]"
       local t=${SWEEP_SECONDS:-35}
-      sweep_one objects_r1b4 synthetic 1 4 12 "$t" "$o"
+      # 16 (objects) / 4 (scenes) pairs per step: one process with the whole batch vs 4 ranks
+      sweep_one objects_r1b16 synthetic 1 16 12 "$t" "$o"
       sweep_one objects_r4b4 synthetic 4 4 3 "$t" "$o"
-      sweep_one scenes_r1b1 synthetic-scenes 1 1 12 "$t" "$s"
+      sweep_one scenes_r1b4 synthetic-scenes 1 4 12 "$t" "$s"
       sweep_one scenes_r4b1 synthetic-scenes 4 1 3 "$t" "$s" ;;
     objects|scenes) train "$1" "$WORKERS" "${TRAIN_ARGS:-}" "${RANKS:-1}" ;;
     both)  # WORKERS in all, split over the two runs' ranks
