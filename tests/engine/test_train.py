@@ -132,7 +132,10 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
     common = ["-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
               "--epochs", "1", "--workers", "0", "--no-progress", TINY_LIMITS,
               "train.iterations_per_epoch=4", "train.val_max_pairs=2"]
-    _run_ok([sys.executable, *common, "--max-steps", "2", "--batch-size", "2"])
+    _run_ok([sys.executable, *common, "--max-steps", "2", "--batch-size", "2", "--log-every", "1"])
+    logged = [json.loads(line)["step"] for line in (run / "history.jsonl").read_text().splitlines()
+              if '"train"' in line]
+    assert logged == [1, 2]  # --log-every 1 (the default logs step 1 and every 10th)
     _run_ok(_torchrun(2, 29534, *common, "--max-steps", "3", "--resume"))
     digests = json.loads((run / "rank_digests.json").read_text())
     assert digests["world_size"] == 2 and digests["global_step"] == 3
