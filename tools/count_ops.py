@@ -6,8 +6,8 @@ dispatch mode: what bounds GPU training when each op is a small kernel launch. N
     python tools/count_ops.py --config tiny --batch-size 2 backbone.neighbor_limits=[12,16,20]
     python tools/count_ops.py --config synthetic --batch-size 4 --gpu-path
 
-``--gpu-path`` counts the ops a CUDA step dispatches where the CPU path differs (the Sinkhorn's
-fused log-sum-exps instead of its in-place CPU form).
+``--gpu-path`` counts the ops a CUDA step dispatches where the CPU path differs
+(``oaaformer/modules/device_strategy.py``: one padded embedding pass, fused log-sum-exps).
 """
 from __future__ import annotations
 
@@ -37,8 +37,8 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args()
     if a.gpu_path:
-        from oaaformer.modules.matching import sinkhorn
-        sinkhorn.IN_PLACE_DEVICES.clear()
+        from oaaformer.modules import device_strategy
+        device_strategy.CACHE_FRIENDLY_DEVICES.clear()
     from oaaformer.config import apply_overrides, load_config
     from oaaformer.engine.trainer import Trainer
 

@@ -148,13 +148,37 @@ def test_geometric_transformer_sequential_blocks(rng):
     torch.testing.assert_close(o2[0], out_r.detach(), rtol=1e-5, atol=1e-5)
 
 
-def test_forward_pairs_equals_per_pair_forward_and_gradients(assert_pairs_match_single):
-    """The padded batch of 2B clouds (sizes from 2 points, below k_a + 1, up to 9) gives every pair
-    the same features and the weights the same gradients as B separate forwards (float64)."""
+def test_padded_embedding_equals_per_cloud_embeddings(rng):
+    torch.manual_seed(0)
+    gse = GeometricStructureEmbedding(16, 0.2, 15.0, 3).double()
+    clouds = [torch.from_numpy(rng.normal(size=(n, 3))) for n in (6, 11, 4)]
+    batch = gse.padded(clouds)
+    assert batch.shape == (3, 11, 11, 16) and torch.isfinite(batch).all()
+    for s, p in enumerate(clouds):
+        n = p.shape[0]
+        torch.testing.assert_close(batch[s, :n, :n], gse(p), rtol=1e-12, atol=1e-12)
+    # a cloud of k_a points or fewer has fewer angle neighbours: no batch
+    assert gse.padded(clouds + [torch.zeros(3, 3, dtype=torch.float64)]) is None
+
+
+@pytest.mark.parametrize("ref_sizes, src_sizes, gpu_form", [
+    ([5, 9, 2], [7, 3, 6], False),   # per-cloud embeddings (the CPU form)
+    ([5, 9, 2], [7, 3, 6], True),    # GPU form, but clouds of <= k_a points: per cloud as well
+    ([5, 9, 4], [7, 12, 6], True)])  # GPU form: one padded embedding pass
+def test_forward_pairs_equals_per_pair_forward_and_gradients(assert_pairs_match_single, monkeypatch,
+                                                             ref_sizes, src_sizes, gpu_form):
+    """The padded batch of 2B clouds (sizes from 2 points, below k_a + 1, up to 12) gives every
+    pair the same features and the weights the same gradients as B separate forwards (float64),
+    in both device forms (``oaaformer/modules/device_strategy.py``)."""
+    from oaaformer.modules import device_strategy
+    if gpu_form:
+        monkeypatch.setattr(device_strategy, "CACHE_FRIENDLY_DEVICES", set())
     torch.manual_seed(0)
     model = GeometricTransformer(8, 12, 16, 4, ["self", "cross", "self", "cross"], sigma_d=0.3, sigma_a=15.0,
                                  angle_k=3).double()
-    ref_sizes, src_sizes = [5, 9, 2], [7, 3, 6]
+    calls = []
+    padded = model.embedding.padded
+    monkeypatch.setattr(model.embedding, "padded", lambda clouds: calls.append(padded(clouds)) or calls[-1])
     ref_pts = [torch.randn(n, 3, dtype=torch.float64) for n in ref_sizes]
     src_pts = [torch.randn(n, 3, dtype=torch.float64) for n in src_sizes]
     ref_f = [torch.randn(n, 8, dtype=torch.float64) for n in ref_sizes]
@@ -162,6 +186,8 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients(assert_pairs_match_
     weights = [torch.randn(n, 12, dtype=torch.float64) for n in ref_sizes + src_sizes]
     assert_pairs_match_single(model, [model(*a) for a in zip(ref_pts, src_pts, ref_f, src_f)],
                               model.forward_pairs(ref_pts, src_pts, ref_f, src_f), weights)
+    # which embedding form ran
+    assert [c is not None for c in calls] == ([min(ref_sizes + src_sizes) > 3] if gpu_form else [])
 
 
 def test_forward_pairs_checks_its_lists():

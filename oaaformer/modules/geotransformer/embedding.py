@@ -11,7 +11,7 @@ rows at a time so that large superpoint sets never hold ``(n, n, k, d)`` (or eve
 from __future__ import annotations
 
 import math
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
@@ -30,19 +30,21 @@ def sinusoidal_embedding(u: torch.Tensor, dim: int) -> torch.Tensor:
 @torch.no_grad()
 def angle_knn(points: torch.Tensor, k: int) -> torch.Tensor:
     """Indices ``(n, k') int64`` of the k' = min(k, n-1) nearest other points of each point
-    (self excluded, ties to the lower index)."""
-    n = points.shape[0]
+    (self excluded, ties to the lower index). ``points (S, n, 3)`` gives ``(S, n, k')``."""
+    if points.dim() == 2:
+        return angle_knn(points.unsqueeze(0), k)[0]
+    S, n = points.shape[0], points.shape[1]
     k = min(k, max(n - 1, 0))
     if k == 0:
-        return torch.zeros((n, 0), dtype=torch.long, device=points.device)
+        return torch.zeros((S, n, 0), dtype=torch.long, device=points.device)
     out = []
-    chunk = max(1, (1 << 24) // max(1, 3 * n))
+    chunk = max(1, (1 << 24) // max(1, 3 * n * S))
     for s in range(0, n, chunk):
-        d2 = ((points[s:s + chunk, None, :] - points[None, :, :]) ** 2).sum(-1)  # (c, n)
+        d2 = ((points[:, s:s + chunk, None, :] - points[:, None, :, :]) ** 2).sum(-1)  # (S, c, n)
         rows = torch.arange(s, min(s + chunk, n), device=points.device)
-        d2[torch.arange(rows.numel(), device=points.device), rows] = float("inf")
-        out.append(torch.sort(d2, dim=1, stable=True)[1][:, :k])
-    return torch.cat(out, 0)
+        d2[:, torch.arange(rows.numel(), device=points.device), rows] = float("inf")
+        out.append(torch.sort(d2, dim=2, stable=True)[1][:, :, :k])
+    return torch.cat(out, 1)
 
 
 @torch.no_grad()
@@ -51,19 +53,24 @@ def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: 
     """Distance and angle indices of rows ``start:end``.
 
     Args:
-        points: ``(n, 3)`` superpoints of one cloud.
-        knn: ``(n, k)`` from :func:`angle_knn`.
+        points: ``(n, 3)`` superpoints of one cloud (or ``(S, n, 3)``, S clouds of n points).
+        knn: ``(n, k)`` from :func:`angle_knn` (``(S, n, k)``).
 
     Returns:
-        ``rho (c, n)`` and ``alpha (c, n, k)`` (already divided by sigma_d / sigma_a degrees).
+        ``rho (c, n)`` and ``alpha (c, n, k)`` (already divided by sigma_d / sigma_a degrees;
+        with a leading S for batched input).
     """
-    anchors = points[start:end]                                            # (c, 3)
-    b = points.unsqueeze(0) - anchors.unsqueeze(1)                         # (c, n, 3)
+    if points.dim() == 2:
+        rho, alpha = embedding_indices(points.unsqueeze(0), knn.unsqueeze(0), start, end, sigma_d, sigma_a)
+        return rho[0], alpha[0]
+    anchors = points[:, start:end]                                         # (S, c, 3)
+    b = points.unsqueeze(1) - anchors.unsqueeze(2)                         # (S, c, n, 3)
     rho = torch.linalg.norm(b, dim=-1) / sigma_d
-    a = points[knn[start:end]] - anchors.unsqueeze(1)                      # (c, k, 3)
-    a = a.unsqueeze(1)                                                     # (c, 1, k, 3)
-    bb = b.unsqueeze(2)                                                    # (c, n, 1, 3)
-    sin = torch.linalg.norm(torch.linalg.cross(a, bb), dim=-1)            # (c, n, k)
+    near = torch.gather(points, 1, knn[:, start:end].reshape(points.shape[0], -1, 1).expand(-1, -1, 3))
+    a = near.view(*knn[:, start:end].shape, 3) - anchors.unsqueeze(2)      # (S, c, k, 3)
+    a = a.unsqueeze(2)                                                     # (S, c, 1, k, 3)
+    bb = b.unsqueeze(3)                                                    # (S, c, n, 1, 3)
+    sin = torch.linalg.norm(torch.linalg.cross(a, bb), dim=-1)            # (S, c, n, k)
     cos = (a * bb).sum(-1)
     alpha = torch.atan2(sin, cos) * (180.0 / (math.pi * sigma_a))
     return rho, alpha
@@ -126,6 +133,24 @@ class GeometricStructureEmbedding(nn.Module):
 
     def provider(self, points: torch.Tensor, cache: bool) -> "GeometricEmbedding":
         return GeometricEmbedding(self, points, cache)
+
+    def padded(self, clouds: Sequence[torch.Tensor]) -> Optional[torch.Tensor]:
+        """Full embeddings of S clouds as one zero-padded batch ``(S, n_max, n_max, d_h)``, in one
+        pass (a handful of kernels instead of a pass per cloud); None when a cloud has no more
+        than ``angle_k`` points (its angle code has fewer neighbours: use :meth:`provider`).
+
+        Entry ``[s, i, j]`` with ``i, j < n_s`` equals ``provider(clouds[s]).full()[i, j]``. Pad
+        points sit together far away (``1e6``), so no real point takes one as an angle neighbour;
+        pad rows and columns hold finite values that a caller masks (keys) or drops (queries)."""
+        if any(p.shape[0] <= self.angle_k for p in clouds):
+            return None
+        n_max = max(p.shape[0] for p in clouds)
+        points = clouds[0].new_full((len(clouds), n_max, 3), 1e6)
+        for s, p in enumerate(clouds):
+            points[s, :p.shape[0]] = p.detach()
+        knn = angle_knn(points, self.angle_k)
+        rho, alpha = embedding_indices(points, knn, 0, n_max, self.sigma_d, self.sigma_a)
+        return self.embed(rho, alpha)
 
 
 class GeometricEmbedding:

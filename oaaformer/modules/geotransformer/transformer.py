@@ -7,6 +7,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..device_strategy import fewest_ops
 from ..padding import pad_rows, sequence_mask
 from .attention import TransformerLayer
 from .embedding import GeometricStructureEmbedding
@@ -92,10 +93,13 @@ class GeometricTransformer(nn.Module):
         sizes = [p.shape[0] for p in clouds]
         x = self.in_proj(torch.cat(list(ref_feats) + list(src_feats)))          # (sum n, d)
         mask = sequence_mask(sizes, x.device)
-        # stacked zero-padded embeddings; not slice assignments into one zero tensor, whose backward
-        # clones the whole (2B, n, n, d) gradient once per cloud
-        emb = torch.stack([F.pad(self.embedding.provider(pts, cache=True).full(), (0, 0, 0, n_max - n, 0, n_max - n))
-                           for pts, n in zip(clouds, sizes)])                    # (2B, n_max, n_max, d)
+        # one padded embedding pass for all clouds where ops are what costs (GPU), else per cloud;
+        # stacked, not slice-assigned into one zero tensor (whose backward clones the whole
+        # gradient once per cloud)
+        emb = self.embedding.padded(clouds) if fewest_ops(x.device) else None  # (2B, n_max, n_max, d)
+        if emb is None:  # CPU, or a cloud of <= k_a superpoints
+            emb = torch.stack([F.pad(self.embedding.provider(pts, cache=True).full(),
+                                     (0, 0, 0, n_max - n, 0, n_max - n)) for pts, n in zip(clouds, sizes)])
         h = pad_rows(x, mask)                                                   # (2B, n_max, d)
         for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":

@@ -32,11 +32,9 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LearnableLogOptimalTransport"]
+from ..device_strategy import fewest_ops
 
-# devices whose log-sum-exps work in place (tools/count_ops.py --gpu-path empties it to count
-# what a GPU step dispatches)
-IN_PLACE_DEVICES = {"cpu"}
+__all__ = ["LearnableLogOptimalTransport"]
 
 
 class LearnableLogOptimalTransport(nn.Module):
@@ -110,7 +108,7 @@ class LearnableLogOptimalTransport(nn.Module):
 
         # in place on the CPU; one fused op per log-sum-exp elsewhere (fewer dispatches for a
         # host-bound GPU step, and the caching allocator makes its temporaries cheap)
-        in_place = z.device.type in IN_PLACE_DEVICES
+        in_place = not fewest_ops(z.device)
         return _SinkhornIterations.apply(z, log_mu, log_nu, self.num_iterations, in_place) - norm.view(M, 1, 1)
 
     def extra_repr(self) -> str:
