@@ -33,7 +33,8 @@ if [ -z "${SKIP_SWEEP:-}" ] && [ ! -f runs/objects2/last.pth ]; then
 else
   bash tools/gpu_run.sh setup quicktests
 fi
-ro=$(pick objects); rs=$(pick scenes)
+if [ -f runs/ranks.txt ]; then read -r ro rs < runs/ranks.txt  # this machine's earlier choice
+else ro=$(pick objects); rs=$(pick scenes); mkdir -p runs; echo "$ro $rs" > runs/ranks.txt; fi
 echo "ranks: objects2 $ro, scenes2 $rs"
 OBJECTS_RUN=objects2 OBJECTS_RANKS=$ro SCENES_RUN=scenes2 SCENES_RANKS=$rs \
 OBJECTS_ARGS="--batch-size $((16 / ro)) --init-weights .whl/state/objects.pth train.lr=4e-4 train.grad_clip=10 train.iterations_per_epoch=1000 train.val_max_pairs=48 backbone.neighbor_limits=[13,23,33]" \
