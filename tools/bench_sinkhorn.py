@@ -18,10 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
-import subprocess
-import sys
 import time
 
 import torch
@@ -29,7 +26,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 import oaaformer.modules.matching.sinkhorn as sinkhorn
 
-from _common import cpu_name, cuda_sync
+from _common import cuda_sync, device_label, peak_rss_mib, side_by_side
 
 CASES = {  # name: (M patch pairs, K points per patch)
     "modelnet preset, batch 4 (4 x 128 patches of 128)": (512, 128),
@@ -94,7 +91,7 @@ def measure(method: str, M: int, K: int, device: torch.device, iterations: int, 
     if device.type == "cuda":
         peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
     else:
-        peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+        peak_mib = peak_rss_mib()
     ops = _step(method, M, K, device, iterations, count=True)
     return {"seconds": statistics.median(times), "peak_mib": peak_mib, "ops": ops}
 
@@ -111,24 +108,16 @@ def main() -> None:
         method, M, K = args.one
         print(json.dumps(measure(method, int(M), int(K), device, args.iterations, args.repeats)))
         return
-    what = torch.cuda.get_device_name(device) if device.type == "cuda" else \
-        f"{cpu_name()}, {torch.get_num_threads()} threads"
-    print(f"# Sinkhorn, {args.iterations} rounds, forward + backward, {what}, torch {torch.__version__}")
+    print(f"# Sinkhorn, {args.iterations} rounds, forward + backward, {device_label(device)}, "
+          f"torch {torch.__version__}")
     print("| case | method | time (s) | peak memory (MiB) | dispatched ops |")
     print("|---|---|---:|---:|---:|")
-    for name, (M, K) in CASES.items():
-        for method, label in (("unrolled", "unrolled autograd (peer)"), ("node", "one autograd node")):
-            if device.type == "cpu":
-                line = subprocess.run([sys.executable, __file__, "--device", "cpu", "--iterations",
-                                       str(args.iterations), "--repeats", str(args.repeats), "--one",
-                                       method, str(M), str(K)], check=True, capture_output=True,
-                                      text=True).stdout.strip().splitlines()[-1]
-                row = json.loads(line)
-            else:
-                row = measure(method, M, K, device, args.iterations, args.repeats)
-                torch.cuda.empty_cache()
-            print(f"| {name} | {label} | {row['seconds']:.3f} | {row['peak_mib']:.0f} | {row['ops']} |",
-                  flush=True)
+    methods = [("unrolled", "unrolled autograd (peer)"), ("node", "one autograd node")]
+    rows = side_by_side(__file__, device, CASES, methods,
+                        ["--iterations", args.iterations, "--repeats", args.repeats],
+                        lambda method, M, K: measure(method, M, K, device, args.iterations, args.repeats))
+    for name, label, row in rows:
+        print(f"| {name} | {label} | {row['seconds']:.3f} | {row['peak_mib']:.0f} | {row['ops']} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -42,12 +42,21 @@ launcher() {  # ranks: one process, or that many torchrun ranks sharing the GPU 
   else echo "python3 -m oaaformer.train"; fi
 }
 
+state_step() {  # checkpoint or fp16 export -> its global step
+  python3 -c "import sys, torch; c = torch.load(sys.argv[1], map_location='cpu', weights_only=False); \
+print(c['extra']['train_state']['global_step'])" "$1"
+}
+
 train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects* / scenes* runs
   local cfg=synthetic; case "$1" in scenes*) cfg=synthetic-scenes ;; esac
   # resume a warm machine's run; on a fresh machine, continue from the fp16 weights of an earlier
   # session carried in .whl/state/ (the full checkpoint is too large to travel); a resume splits the
   # run's pairs per step over the ranks; the extra args (init weights, overrides) only start a run
   local start="$3"
+  if [ -f "runs/$1/last.pth" ] && [ -f ".whl/state/$1.pth" ] && \
+     [ "$(state_step ".whl/state/$1.pth")" -gt "$(state_step "runs/$1/last.pth")" ]; then
+    mv "runs/$1" "runs/$1.superseded.$(date +%s)"  # the carried state (e.g. a CPU chunk) is further on
+  fi
   if [ -f "runs/$1/last.pth" ]; then start=--resume
   elif [ -f ".whl/state/$1.pth" ]; then start="--resume-weights .whl/state/$1.pth"; fi
   $(launcher "${4:-1}") --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
@@ -97,7 +106,8 @@ run_stage() {
     sweep)  # pairs/s of each preset alone, one process vs 4 ranks on the one GPU (weights: .whl/state)
       local ow=.whl/state/objects.pth; [ -f .whl/state/objects2.pth ] && ow=.whl/state/objects2.pth
       local o="--init-weights $ow backbone.neighbor_limits=[13,23,33]"
-      local s="--init-weights .whl/state/scenes.pth backbone.neighbor_limits=[33,30,32,33]"
+      local sw=.whl/state/scenes.pth; [ -f .whl/state/scenes2.pth ] && sw=.whl/state/scenes2.pth
+      local s="--init-weights $sw backbone.neighbor_limits=[33,30,32,33]"
       local t=${SWEEP_SECONDS:-35}
       # 16 (objects) / 4 (scenes) pairs per step: one process with the whole batch vs 4 ranks
       sweep_one objects_r1b16 synthetic 1 16 12 "$t" "$o"

@@ -20,18 +20,22 @@ path, preset = sys.argv[1:]
 rate = {}
 try:
     for line in open(path):
-        m = re.match(r"(\w+)_r(\d)b\d+: rc 0, ([0-9.]+) pairs/s", line)
-        if m and m.group(1) == preset:
-            rate[int(m.group(2))] = float(m.group(3))
+        m = re.match(r"(\w+)_r(\d)b\d+: rc (\d+), ([0-9.]+)? ?", line)
+        if m and m.group(1) == preset:  # a failed case counts as 0 pairs/s
+            rate[int(m.group(2))] = float(m.group(4)) if m.group(3) == "0" and m.group(4) else 0.0
 except OSError:
     pass
-print(4 if not rate or rate.get(4, 0.0) >= rate.get(1, 0.0) else 1)
+if not any(rate.values()):  # no sweep ran: 4 ranks; it ran but no case of this preset trained: 1
+    import os
+    print(1 if os.path.exists(path) else 4, end="")
+    sys.exit()
+print(4 if rate.get(4, 0.0) >= rate.get(1, 0.0) else 1, end="")
 PY
 }
 if [ -z "${SKIP_SWEEP:-}" ] && [ ! -f runs/objects2/last.pth ]; then
   SWEEP_SECONDS=${SWEEP_SECONDS:-25} bash tools/gpu_run.sh setup quicktests sweep
-else
-  bash tools/gpu_run.sh setup quicktests
+else  # a follow-up chunk: the quick tests ran on this machine's first call
+  bash tools/gpu_run.sh setup
 fi
 if [ -f runs/ranks.txt ]; then read -r ro rs < runs/ranks.txt  # this machine's earlier choice
 else ro=$(pick objects); rs=$(pick scenes); mkdir -p runs; echo "$ro $rs" > runs/ranks.txt; fi

@@ -63,8 +63,9 @@ def point_to_node_partition(points: torch.Tensor, nodes: torch.Tensor, k: int) -
     m, a = points.shape[0], nodes.shape[0]
     dev = points.device
     if a == 0 or m == 0:
+        # one pad column (like the trimmed tables), so an empty cloud does not widen a batch's patches
         return Partition(torch.zeros((m,), dtype=torch.long, device=dev), torch.zeros((a,), dtype=torch.bool, device=dev),
-                         torch.full((a, k), m, dtype=torch.long, device=dev), torch.zeros((a, k), dtype=torch.bool, device=dev))
+                         torch.full((a, 1), m, dtype=torch.long, device=dev), torch.zeros((a, 1), dtype=torch.bool, device=dev))
     p2n, d2 = nearest_node(points, nodes)
     # order points by (node, distance, index): stable sort by distance, then stable sort by node
     o1 = torch.sort(d2, stable=True)[1]

@@ -157,6 +157,13 @@ def test_padded_embedding_equals_per_cloud_embeddings(rng):
     for s, p in enumerate(clouds):
         n = p.shape[0]
         torch.testing.assert_close(batch[s, :n, :n], gse(p), rtol=1e-12, atol=1e-12)
+    # pads never become angle neighbours, wherever a cloud lies (here around the pads' origin and
+    # far from it)
+    far = [clouds[0] + 1e6, clouds[1] * 0.01]
+    batch = gse.padded(far)
+    for s, p in enumerate(far):
+        n = p.shape[0]
+        torch.testing.assert_close(batch[s, :n, :n], gse(p), rtol=1e-12, atol=1e-12)
     # a cloud of k_a points or fewer has fewer angle neighbours: no batch
     assert gse.padded(clouds + [torch.zeros(3, 3, dtype=torch.float64)]) is None
 
@@ -194,3 +201,43 @@ def test_forward_pairs_checks_its_lists():
     model = GeometricTransformer(8, 12, 16, 4, ["self"], sigma_d=0.3, sigma_a=15.0, angle_k=3)
     with pytest.raises(ValueError, match="one entry per pair"):
         model.forward_pairs([torch.randn(3, 3)], [], [torch.randn(3, 8)], [torch.randn(3, 8)])
+
+
+@pytest.mark.parametrize("reduction", ["max", "mean"])
+def test_embedding_node_gradients_match_plain_autograd(rng, reduction):
+    """The memory-lean embedding node (codes recomputed in the backward, max winners as bytes) gives
+    the weights the gradients of the explicit formula run through plain autograd (float64)."""
+    torch.manual_seed(0)
+    gse = GeometricStructureEmbedding(16, 0.2, 15.0, 3, reduction_a=reduction).double()
+    pts = torch.from_numpy(rng.normal(size=(12, 3)))
+    weights = torch.from_numpy(rng.normal(size=(12, 12, 16)))
+    rho, alpha = embedding_indices(pts, angle_knn(pts, 3), 0, 12, 0.2, 15.0)
+    angle = gse.proj_a(sinusoidal_embedding(alpha, 16))
+    explicit = gse.proj_d(sinusoidal_embedding(rho, 16)) + (angle.max(dim=2)[0] if reduction == "max"
+                                                            else angle.mean(dim=2))
+    want = torch.autograd.grad((explicit * weights).sum(), list(gse.parameters()))
+    out = gse(pts)
+    torch.testing.assert_close(out, explicit.detach(), rtol=1e-12, atol=1e-12)
+    got = torch.autograd.grad((out * weights).sum(), list(gse.parameters()))
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-10, atol=1e-10)
+
+
+def test_embedding_node_under_bfloat16_autocast(rng):
+    """Under CPU bf16 autocast the projections run in bf16 like the Linear layers around them; the
+    weight gradients come back in the weights' float32 and stay close to the float32 ones."""
+    torch.manual_seed(0)
+    gse = GeometricStructureEmbedding(32, 0.2, 15.0, 3)
+    pts = torch.from_numpy(rng.normal(size=(20, 3)).astype(np.float32))
+    full = gse(pts)
+    (full.square().mean()).backward()
+    want = [p.grad.clone() for p in gse.parameters()]
+    gse.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = gse(pts)
+    assert half.dtype == torch.bfloat16
+    (half.float().square().mean()).backward()
+    for p, w in zip(gse.parameters(), want):
+        assert p.grad.dtype == torch.float32
+        assert float((p.grad - w).norm() / w.norm()) < 0.05
+    torch.testing.assert_close(half.float(), full, rtol=0.05, atol=0.05)

@@ -33,6 +33,13 @@ def test_partition_bruteforce(rng, k):
     assert not bool(part.node_masks[-1]) and bool(part.node_masks[:-1].all())
 
 
+def test_partition_of_an_empty_cloud_has_one_pad_column():
+    part = point_to_node_partition(torch.zeros(0, 3), torch.rand(4, 3), 64)
+    assert part.patch_idx.shape == (4, 1) and not bool(part.patch_mask.any()) and not bool(part.node_masks.any())
+    part = point_to_node_partition(torch.rand(5, 3), torch.zeros(0, 3), 64)
+    assert part.patch_idx.shape == (0, 1) and part.point_to_node.shape == (5,)
+
+
 def test_nearest_node_chunked_and_ties():
     nodes = torch.tensor([[0.0, 0, 0], [2.0, 0, 0]])
     pts = torch.tensor([[1.0, 0, 0], [1.9, 0, 0], [-3.0, 0, 0]])  # first is a tie -> lower index

@@ -21,16 +21,15 @@ def sinusoidal_embedding(u: torch.Tensor, dim: int) -> torch.Tensor:
     """Interleaved sinusoidal code of ``u (*)`` -> ``(*, dim)`` (``dim`` even)."""
     if dim % 2 != 0:
         raise ValueError(f"sinusoidal_embedding: dim must be even, got {dim}")
-    omega = torch.exp(torch.arange(0, dim, 2, device=u.device, dtype=torch.float32)
-                      * (-math.log(10000.0) / dim)).to(u.dtype)           # (dim/2,)
-    phase = u.unsqueeze(-1) * omega
+    phase = u.unsqueeze(-1) * _frequencies(dim, u.device, u.dtype)
     return torch.stack([torch.sin(phase), torch.cos(phase)], dim=-1).reshape(*u.shape, dim)
 
 
 @torch.no_grad()
-def angle_knn(points: torch.Tensor, k: int) -> torch.Tensor:
+def angle_knn(points: torch.Tensor, k: int, lengths: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Indices ``(n, k') int64`` of the k' = min(k, n-1) nearest other points of each point
-    (self excluded, ties to the lower index). ``points (S, n, 3)`` gives ``(S, n, k')``."""
+    (self excluded, ties to the lower index). ``points (S, n, 3)`` gives ``(S, n, k')``; with
+    ``lengths (S,)`` only the first ``lengths[s]`` points of cloud s can be neighbours (padding)."""
     if points.dim() == 2:
         return angle_knn(points.unsqueeze(0), k)[0]
     S, n = points.shape[0], points.shape[1]
@@ -43,6 +42,8 @@ def angle_knn(points: torch.Tensor, k: int) -> torch.Tensor:
         d2 = ((points[:, s:s + chunk, None, :] - points[:, None, :, :]) ** 2).sum(-1)  # (S, c, n)
         rows = torch.arange(s, min(s + chunk, n), device=points.device)
         d2[:, torch.arange(rows.numel(), device=points.device), rows] = float("inf")
+        if lengths is not None:
+            d2.masked_fill_(torch.arange(n, device=points.device) >= lengths.view(-1, 1, 1), float("inf"))
         out.append(torch.sort(d2, dim=2, stable=True)[1][:, :, :k])
     return torch.cat(out, 1)
 
@@ -97,35 +98,15 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(hidden_dim, hidden_dim)
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
 
-    @staticmethod
-    def _project(linear: nn.Linear, u: torch.Tensor) -> torch.Tensor:
-        """``linear(sinusoidal_embedding(u, d))`` without building the interleaved code: the sin and
-        cos halves meet the even and odd weight columns (same numbers, no (c, n, d) copy)."""
-        d = linear.in_features
-        omega = torch.exp(torch.arange(0, d, 2, device=u.device, dtype=torch.float32)
-                          * (-math.log(10000.0) / d)).to(u.dtype)
-        phase = u.unsqueeze(-1) * omega
-        w = linear.weight
-        return torch.addmm(linear.bias, torch.sin(phase).reshape(-1, d // 2), w[:, 0::2].t()).add_(
-            torch.cos(phase).reshape(-1, d // 2) @ w[:, 1::2].t()).reshape(*u.shape, -1)
-
     def embed(self, rho: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-        """``rho (c, n)``, ``alpha (c, n, k)`` -> ``(c, n, d_h)``."""
-        out = self._project(self.proj_d, rho)
-        if alpha.shape[-1] == 0:
-            return out
-        red = None
-        for m in range(alpha.shape[-1]):  # one neighbour at a time: never (c, n, k, d) at once
-            e = self._project(self.proj_a, alpha[..., m])
-            if red is None:
-                red = e
-            elif self.reduction_a == "max":
-                red = torch.maximum(red, e)
-            else:
-                red = red + e
-        if self.reduction_a == "mean":
-            red = red / alpha.shape[-1]
-        return out + red
+        """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`)."""
+        device_type = rho.device.type
+        dtype = (torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type)
+                 else self.proj_d.weight.dtype)
+        out = _EmbeddingProjection.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), self.proj_d.weight,
+                                         self.proj_d.bias, self.proj_a.weight, self.proj_a.bias, self.reduction_a,
+                                         dtype)
+        return out.view(*rho.shape, -1)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``points (n, 3)`` -> full embedding ``(n, n, d_h)``."""
@@ -140,17 +121,104 @@ class GeometricStructureEmbedding(nn.Module):
         than ``angle_k`` points (its angle code has fewer neighbours: use :meth:`provider`).
 
         Entry ``[s, i, j]`` with ``i, j < n_s`` equals ``provider(clouds[s]).full()[i, j]``. Pad
-        points sit together far away (``1e6``), so no real point takes one as an angle neighbour;
-        pad rows and columns hold finite values that a caller masks (keys) or drops (queries)."""
+        points (at the origin) are never angle neighbours (``angle_knn(lengths=)``); pad rows and
+        columns hold finite values that a caller masks (keys) or drops (queries)."""
         if any(p.shape[0] <= self.angle_k for p in clouds):
             return None
         n_max = max(p.shape[0] for p in clouds)
-        points = clouds[0].new_full((len(clouds), n_max, 3), 1e6)
+        points = clouds[0].new_zeros((len(clouds), n_max, 3))
         for s, p in enumerate(clouds):
             points[s, :p.shape[0]] = p.detach()
-        knn = angle_knn(points, self.angle_k)
+        lengths = torch.tensor([p.shape[0] for p in clouds], device=points.device)
+        knn = angle_knn(points, self.angle_k, lengths)
         rho, alpha = embedding_indices(points, knn, 0, n_max, self.sigma_d, self.sigma_a)
         return self.embed(rho, alpha)
+
+
+def _frequencies(d: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """``w_i = 10000^(-2i/d)``, ``(d/2,)``."""
+    return torch.exp(torch.arange(0, d, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / d)).to(dtype)
+
+
+def _sinusoid_codes(u: torch.Tensor, d: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The sin and cos halves of the interleaved code of ``u (N,)``: two ``(N, d/2)`` in ``dtype``."""
+    phase = u.unsqueeze(1) * _frequencies(d, u.device, u.dtype)
+    return torch.sin(phase).to(dtype), torch.cos(phase).to(dtype)
+
+
+def _sinusoid_linear(u: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``Linear(e(u))`` for ``u (N,)`` -> ``(N, d_out)``: the sin and cos halves meet the even and odd
+    weight columns (the same numbers as the interleaved code, which is never built)."""
+    sin, cos = _sinusoid_codes(u, weight.shape[1], dtype)
+    out = torch.addmm(bias.to(dtype), sin, weight[:, 0::2].t().to(dtype))
+    return out.addmm_(cos, weight[:, 1::2].t().to(dtype))
+
+
+def _sinusoid_weight_grad(u: torch.Tensor, grad: torch.Tensor, d_in: int) -> torch.Tensor:
+    """Gradient of ``Linear(e(u))``'s weight for the output gradient ``grad (N, d_out)``: ``(d_out, d_in)``."""
+    sin, cos = _sinusoid_codes(u, d_in, grad.dtype)
+    out = grad.new_empty(grad.shape[1], d_in)
+    out[:, 0::2] = grad.t() @ sin
+    out[:, 1::2] = grad.t() @ cos
+    return out
+
+
+class _EmbeddingProjection(torch.autograd.Function):
+    """``r = W_D e(rho) + b_D + red_m (W_A e(alpha_m) + b_A)`` (red = max or mean over the k angle
+    neighbours) for ``rho (N,)``, ``alpha (N, k)`` -> ``(N, d)``, computed one neighbour at a time.
+
+    Autograd on these ops would keep each projection's phase, sin and cos codes and both inputs of
+    every maximum: ~3000 floats per entry, 9 GB for a batch of 16 object pairs (2 x 16 clouds of
+    ~150 superpoints). This node keeps ``rho``, ``alpha`` and, for max, which neighbour won each
+    channel (one byte), and recomputes the codes in the backward pass. Ties go to the first
+    neighbour; tied neighbours of equal angle (e.g. the diagonal, where every angle is 0) have
+    equal codes, so the weight gradient is the same as for any split. ``rho`` and ``alpha`` are
+    geometry (no gradient). ``dtype``: the matmuls' compute dtype (autocast's, else the weights').
+    """
+
+    @staticmethod
+    def forward(ctx, rho, alpha, w_d, b_d, w_a, b_a, reduction: str, dtype: torch.dtype):
+        out = _sinusoid_linear(rho, w_d, b_d, dtype)
+        k = alpha.shape[1]
+        winner = None
+        if k:
+            red = _sinusoid_linear(alpha[:, 0], w_a, b_a, dtype)
+            track = reduction == "max" and ctx.needs_input_grad[4]
+            if track:
+                winner = torch.zeros(red.shape, dtype=torch.uint8, device=red.device)
+            for m in range(1, k):
+                e = _sinusoid_linear(alpha[:, m], w_a, b_a, dtype)
+                if reduction == "max":
+                    if track:
+                        winner.masked_fill_(e > red, m)
+                    torch.maximum(red, e, out=red)
+                else:
+                    red.add_(e)
+            if reduction != "max":
+                red.div_(k)
+            out.add_(red)
+        ctx.save_for_backward(rho, alpha, winner)
+        ctx.reduction, ctx.compute_dtype = reduction, dtype
+        ctx.weight_dtypes = (w_d.dtype, b_d.dtype, w_a.dtype, b_a.dtype)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        rho, alpha, winner = ctx.saved_tensors
+        grad = grad.to(ctx.compute_dtype)
+        d_in = grad.shape[1]
+        g_wd, g_bd = _sinusoid_weight_grad(rho, grad, d_in), grad.sum(0)
+        g_wa = g_ba = None
+        k = alpha.shape[1]
+        if k:
+            g_wa, g_ba = grad.new_zeros(grad.shape[1], d_in), grad.new_zeros(grad.shape[1])
+            for m in range(k):
+                g_m = grad.masked_fill(winner != m, 0) if ctx.reduction == "max" else grad / k
+                g_wa += _sinusoid_weight_grad(alpha[:, m], g_m, d_in)
+                g_ba += g_m.sum(0)
+        grads = [g if g is None else g.to(t) for g, t in zip((g_wd, g_bd, g_wa, g_ba), ctx.weight_dtypes)]
+        return (None, None, *grads, None, None)
 
 
 class GeometricEmbedding:
