@@ -9,10 +9,11 @@ from typing import Any, Dict
 
 import torch
 
-from .circle import overlap_aware_circle_loss
-from .overlap import overlap_bce, overlap_loss
+from .circle import overlap_aware_circle_loss, overlap_aware_circle_loss_pairs
+from .overlap import overlap_bce, overlap_loss, overlap_loss_pairs
 
-__all__ = ["compute_loss", "overlap_aware_circle_loss", "overlap_bce", "overlap_loss"]
+__all__ = ["compute_loss", "overlap_aware_circle_loss", "overlap_aware_circle_loss_pairs", "overlap_bce",
+           "overlap_loss", "overlap_loss_pairs"]
 
 _GT_KEYS = ("gt_node_corr_indices", "gt_node_corr_overlaps", "ref_overlap_labels", "src_overlap_labels")
 
@@ -40,23 +41,26 @@ def compute_loss(out: Dict[str, Any], batch: Dict[str, Any], cfg) -> Dict[str, t
                          f"training mode or with compute_gt=True")
     lc = cfg.loss
     transforms = batch["transform"]
-    coarse, fine, overlap = [], [], []
+    # coarse and overlap terms of all pairs in one padded pass each (each entry equals the
+    # per-pair loss; GPU steps are bound by kernel launches); the fine term per pair
+    l_c = overlap_aware_circle_loss_pairs(
+        [p["ref_feats_c"] for p in pairs], [p["src_feats_c"] for p in pairs],
+        [p["gt_node_corr_indices"] for p in pairs], [p["gt_node_corr_overlaps"] for p in pairs],
+        lc.positive_margin, lc.negative_margin, lc.positive_optimal, lc.negative_optimal, lc.log_scale,
+        lc.positive_overlap, lc.strict_mask).mean()
+    fine = []
     for b, p in enumerate(pairs):
-        coarse.append(overlap_aware_circle_loss(
-            p["ref_feats_c"], p["src_feats_c"], p["gt_node_corr_indices"], p["gt_node_corr_overlaps"],
-            lc.positive_margin, lc.negative_margin, lc.positive_optimal, lc.negative_optimal, lc.log_scale,
-            lc.positive_overlap, lc.strict_mask))
         t = transforms[b].to(p["matching_scores"].device)
         fine.append(point_matching_loss(p["matching_scores"], p["ref_node_corr_knn_points"],
                                         p["src_node_corr_knn_points"], p["ref_node_corr_knn_masks"],
                                         p["src_node_corr_knn_masks"], t, lc.positive_radius))
-        if cfg.model.overlap_detection:
-            overlap.append(overlap_loss(p["ref_overlap"], p["src_overlap"], p["ref_overlap_labels"],
-                                        p["src_overlap_labels"], p["ref_node_masks"], p["src_node_masks"],
-                                        lc.overlap_pos_weight))
-    l_c = torch.stack(coarse).mean()
     l_f = torch.stack(fine).mean()
-    l_o = torch.stack(overlap).mean() if overlap else l_c.new_zeros(())
+    l_o = l_c.new_zeros(())
+    if cfg.model.overlap_detection:
+        l_o = overlap_loss_pairs([p["ref_overlap"] for p in pairs], [p["src_overlap"] for p in pairs],
+                                 [p["ref_overlap_labels"] for p in pairs], [p["src_overlap_labels"] for p in pairs],
+                                 [p["ref_node_masks"] for p in pairs], [p["src_node_masks"] for p in pairs],
+                                 lc.overlap_pos_weight).mean()
     total = lc.weight_coarse * l_c + lc.weight_fine * l_f
     if cfg.model.overlap_detection:
         total = total + lc.weight_overlap * l_o

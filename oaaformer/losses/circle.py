@@ -1,6 +1,8 @@
 """Overlap-aware circle loss on the coarse features (SPEC §7 ``L_c``, D16: post-ODM ``H_o``)."""
 from __future__ import annotations
 
+from typing import List
+
 import torch
 import torch.nn.functional as F
 
@@ -57,3 +59,46 @@ def overlap_aware_circle_loss(ref_feats: torch.Tensor, src_feats: torch.Tensor, 
     if not terms:
         return d.sum() * 0.0
     return sum(terms) / 2.0 if len(terms) == 2 else terms[0] / 2.0
+
+
+def overlap_aware_circle_loss_pairs(ref_feats: List[torch.Tensor], src_feats: List[torch.Tensor],
+                                    gt_indices: List[torch.Tensor], gt_overlaps: List[torch.Tensor],
+                                    positive_margin: float = 0.1, negative_margin: float = 1.4,
+                                    positive_optimal: float = 0.1, negative_optimal: float = 1.4,
+                                    log_scale: float = 24.0, positive_overlap: float = 0.1,
+                                    strict_mask: bool = False) -> torch.Tensor:
+    """:func:`overlap_aware_circle_loss` of B pairs at once (lists of the per-pair arguments) ->
+    ``(B,)``, each entry equal to the per-pair loss. The pairs' distance matrices are zero-padded
+    to one ``(B, a_max, b_max)`` batch whose pads are left out of every log-sum-exp and mean, so a
+    batch costs a fixed number of kernels and no host synchronisation (GPU steps are host-bound)."""
+    B = len(ref_feats)
+    a = torch.tensor([f.shape[0] for f in ref_feats], device=ref_feats[0].device)
+    b = torch.tensor([f.shape[0] for f in src_feats], device=ref_feats[0].device)
+    R = torch.nn.utils.rnn.pad_sequence(list(ref_feats), batch_first=True)       # (B, a_max, d)
+    S = torch.nn.utils.rnn.pad_sequence(list(src_feats), batch_first=True)       # (B, b_max, d)
+    d = torch.sqrt(torch.clamp(2.0 - 2.0 * torch.bmm(R, S.transpose(1, 2)), min=1e-12))
+    rows_ok = torch.arange(R.shape[1], device=d.device) < a.unsqueeze(1)          # (B, a_max)
+    cols_ok = torch.arange(S.shape[1], device=d.device) < b.unsqueeze(1)          # (B, b_max)
+    valid = rows_ok.unsqueeze(2) & cols_ok.unsqueeze(1)
+    o = d.new_zeros(d.shape)
+    pair = torch.cat([torch.full((g.shape[0],), i, dtype=torch.long, device=d.device)
+                      for i, g in enumerate(gt_indices)])
+    gi = torch.cat(list(gt_indices))
+    o[pair, gi[:, 0], gi[:, 1]] = torch.cat(list(gt_overlaps)).to(d.dtype)
+    pos = o > positive_overlap
+    neg = (o == 0) & valid
+    with torch.no_grad():
+        w_pos = torch.sqrt(o) * torch.clamp(d - positive_optimal, min=0.0) * pos
+        w_neg = torch.clamp(negative_optimal - d, min=0.0) * neg
+    lp = log_scale * w_pos * (d - positive_margin)
+    ln = log_scale * w_neg * (negative_margin - d)
+    # pads never enter a log-sum-exp (the per-pair matrix has no such entries); the masked_fill
+    # backward zeroes whatever an all-masked row's log-sum-exp sends back
+    lp = lp.masked_fill(~pos if strict_mask else ~valid, float("-inf"))
+    ln = ln.masked_fill(~neg if strict_mask else ~valid, float("-inf"))
+    terms = []
+    for dim, ok in ((2, pos.any(2) & neg.any(2)), (1, pos.any(1) & neg.any(1))):  # rows, then columns
+        loss = F.softplus(torch.logsumexp(lp, dim) + torch.logsumexp(ln, dim)) / log_scale
+        count = ok.sum(1)
+        terms.append(torch.where(ok, loss, 0.0).sum(1) / count.clamp(min=1))       # 0 where none qualifies
+    return (terms[0] + terms[1]) / 2.0 + d.sum() * 0.0

@@ -1,7 +1,7 @@
 """Overlap BCE (SPEC §7 ``L_o``): ``(L_o^P + L_o^Q) / 2`` over superpoints with non-empty patches."""
 from __future__ import annotations
 
-from typing import Optional
+from typing import List, Optional
 
 import torch
 
@@ -36,3 +36,26 @@ def overlap_loss(ref_scores: torch.Tensor, src_scores: torch.Tensor, ref_labels:
     """``L_o = (L_o^P + L_o^Q) / 2`` (``(a,)`` ref and ``(b,)`` src scores / labels / masks)."""
     return 0.5 * (overlap_bce(src_scores, src_labels, src_mask, pos_weight)
                   + overlap_bce(ref_scores, ref_labels, ref_mask, pos_weight))
+
+
+def overlap_loss_pairs(ref_scores: List[torch.Tensor], src_scores: List[torch.Tensor],
+                       ref_labels: List[torch.Tensor], src_labels: List[torch.Tensor],
+                       ref_masks: List[torch.Tensor], src_masks: List[torch.Tensor],
+                       pos_weight: Optional[float] = None, eps: float = 1e-7) -> torch.Tensor:
+    """:func:`overlap_loss` of B pairs at once (lists of the per-pair arguments; masks required)
+    -> ``(B,)``: all 2B clouds' superpoints in one pass, per-cloud masked means by segment sums
+    (no boolean indexing, so no host synchronisation)."""
+    B = len(ref_scores)
+    clouds = list(src_scores) + list(ref_scores)
+    scores = torch.cat(clouds)
+    labels = torch.cat(list(src_labels) + list(ref_labels)).to(scores.dtype)
+    mask = torch.cat(list(src_masks) + list(ref_masks)).to(scores.dtype)
+    cloud = torch.repeat_interleave(torch.arange(2 * B, device=scores.device),
+                                    torch.tensor([c.shape[0] for c in clouds], device=scores.device))
+    o = torch.clamp(scores, eps, 1.0 - eps)
+    w = 1.0 if pos_weight is None else float(pos_weight)
+    term = -(w * labels * torch.log(o) + (1.0 - labels) * torch.log(1.0 - o)) * mask
+    total = scores.new_zeros(2 * B).index_add(0, cloud, term)
+    count = scores.new_zeros(2 * B).index_add(0, cloud, mask)
+    bce = total / count.clamp(min=1.0)                                   # 0 for a cloud with no superpoint
+    return 0.5 * (bce[:B] + bce[B:]) + scores.sum() * 0.0

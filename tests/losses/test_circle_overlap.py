@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from oaaformer import losses
 from oaaformer.losses import overlap_aware_circle_loss, overlap_bce, overlap_loss
 
 
@@ -84,3 +85,52 @@ def test_overlap_bce_reference():
     assert float(both) == pytest.approx(0.5 * (ref + float(overlap_bce(o[:3], y[:3]))), rel=1e-12)
     with pytest.raises(ValueError):
         overlap_bce(o, y[:2])
+
+
+def _random_pair(rng, a, b, num_gt):
+    ref = F.normalize(torch.from_numpy(rng.normal(size=(a, 16))), dim=1)
+    src = F.normalize(torch.from_numpy(rng.normal(size=(b, 16))), dim=1)
+    flat = rng.choice(a * b, size=num_gt, replace=False)
+    gt = torch.from_numpy(np.stack([flat // b, flat % b], 1)).long()
+    overlaps = torch.from_numpy(rng.uniform(0.0, 1.0, size=num_gt))
+    return ref, src, gt, overlaps
+
+
+@pytest.mark.parametrize("strict", [False, True])
+def test_circle_loss_of_pairs_equals_per_pair_losses(rng, strict):
+    """One padded pass over pairs of different sizes (one without any GT pair, one with GT pairs
+    below the positive overlap only) equals each pair's loss, in value and gradient (float64)."""
+    pairs = [_random_pair(rng, 7, 5, 9), _random_pair(rng, 4, 9, 0), _random_pair(rng, 10, 3, 6),
+             _random_pair(rng, 3, 4, 2)]
+    pairs[3] = (*pairs[3][:3], torch.full((2,), 0.05, dtype=torch.float64))
+    feats = [(r.clone().requires_grad_(True), s.clone().requires_grad_(True)) for r, s, _, _ in pairs]
+    got = losses.overlap_aware_circle_loss_pairs([f[0] for f in feats], [f[1] for f in feats],
+                                                 [p[2] for p in pairs], [p[3] for p in pairs], strict_mask=strict)
+    want = torch.stack([overlap_aware_circle_loss(r, s, p[2], p[3], strict_mask=strict)
+                        for (r, s), p in zip(feats, pairs)])
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    w = want.detach()
+    assert w[1].item() == 0.0 and w[3].item() == 0.0 and w[0].item() > 0
+    weights = torch.tensor([1.0, 2.0, -0.5, 3.0], dtype=torch.float64)
+    g_got = torch.autograd.grad((got * weights).sum(), [t for f in feats for t in f])
+    g_want = torch.autograd.grad((want * weights).sum(), [t for f in feats for t in f])
+    for a, b in zip(g_got, g_want):
+        assert torch.isfinite(a).all()
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_overlap_loss_of_pairs_equals_per_pair_losses(rng):
+    sizes = [(6, 4), (3, 8), (5, 5)]
+    args = []
+    for a, b in sizes:
+        ref_s = torch.from_numpy(rng.uniform(size=a)).requires_grad_(True)
+        src_s = torch.from_numpy(rng.uniform(size=b)).requires_grad_(True)
+        args.append((ref_s, src_s, torch.from_numpy(rng.random(a) < 0.5), torch.from_numpy(rng.random(b) < 0.5),
+                     torch.from_numpy(rng.random(a) < 0.7), torch.from_numpy(rng.random(b) < 0.7)))
+    args[2] = (*args[2][:4], torch.zeros(5, dtype=torch.bool), args[2][5])  # a cloud with no valid superpoint
+    got = losses.overlap_loss_pairs(*[[a[i] for a in args] for i in range(6)], pos_weight=2.0)
+    want = torch.stack([overlap_loss(*a, pos_weight=2.0) for a in args])
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    inputs = [t for a in args for t in a[:2]]
+    for x, y in zip(torch.autograd.grad(got.sum(), inputs), torch.autograd.grad(want.sum(), inputs)):
+        torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
