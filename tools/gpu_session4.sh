@@ -37,7 +37,8 @@ if [ -z "${SKIP_SWEEP:-}" ] && [ ! -f runs/objects2/last.pth ]; then
 else  # a follow-up chunk: the quick tests ran on this machine's first call
   bash tools/gpu_run.sh setup
 fi
-if [ -f runs/ranks.txt ]; then read -r ro rs < runs/ranks.txt  # this machine's earlier choice
+if [ -n "${RANKS:-}" ]; then ro=$RANKS; rs=$RANKS                 # given (e.g. a short call without a sweep)
+elif [ -f runs/ranks.txt ]; then read -r ro rs < runs/ranks.txt  # this machine's earlier choice
 else ro=$(pick objects); rs=$(pick scenes); mkdir -p runs; echo "$ro $rs" > runs/ranks.txt; fi
 echo "ranks: objects2 $ro, scenes2 $rs"
 OBJECTS_RUN=objects2 OBJECTS_RANKS=$ro SCENES_RUN=scenes2 SCENES_RANKS=$rs \
