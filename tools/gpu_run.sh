@@ -103,11 +103,9 @@ run_stage() {
     profile)  # where a training step's time goes, each preset alone on the GPU
       timeout 120 python3 tools/profile_train.py --config synthetic --batch-size 4 --workers 7 2>&1 | tee "$OUT/profile_objects.txt"
       timeout 120 python3 tools/profile_train.py --config synthetic-scenes --workers 7 2>&1 | tee "$OUT/profile_scenes.txt" ;;
-    sweep)  # pairs/s of each preset alone, one process vs 4 ranks on the one GPU (weights: .whl/state)
-      local ow=.whl/state/objects.pth; [ -f .whl/state/objects2.pth ] && ow=.whl/state/objects2.pth
-      local o="--init-weights $ow backbone.neighbor_limits=[13,23,33]"
-      local sw=.whl/state/scenes.pth; [ -f .whl/state/scenes2.pth ] && sw=.whl/state/scenes2.pth
-      local s="--init-weights $sw backbone.neighbor_limits=[33,30,32,33]"
+    sweep)  # pairs/s of each preset alone, one process vs 4 ranks on the one GPU
+      # from scratch: the throughput does not depend on the weights
+      local o="backbone.neighbor_limits=[13,23,33]" s="backbone.neighbor_limits=[33,30,32,33]"
       local t=${SWEEP_SECONDS:-35}
       # 16 (objects) / 4 (scenes) pairs per step: one process with the whole batch vs 4 ranks
       sweep_one objects_r1b16 synthetic 1 16 12 "$t" "$o"
