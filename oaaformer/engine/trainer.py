@@ -6,6 +6,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -17,6 +18,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from ..config import Config, config_to_dict
+from .diagnostics import coarse_feature_spread, collapse_message
 from .distributed import DistInfo, all_reduce_mean, barrier
 from .run_logger import RunLogger
 from .sampler import ResumableSampler, steps_per_epoch
@@ -106,6 +108,7 @@ class Trainer:
         self.time_limit = time_limit  # seconds of fit(); stops cleanly with a checkpoint (chunked runs)
         self.checkpoint_every = checkpoint_every
         self.log_every = log_every
+        self._warned_collapse = False
         self.progress = progress and dist_info.is_main
         self.compute_loss = compute_loss
         self.data_root = data_root
@@ -287,19 +290,25 @@ class Trainer:
         enabled = self.cfg.train.amp and self.device.type == "cuda"
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
-    def train_step(self, batch) -> Dict[str, float]:
+    def train_step(self, batch, diagnostics: bool = False) -> Dict[str, float]:
+        """One optimiser step; the loss terms, plus ``coarse_spread`` (engine/diagnostics.py)
+        with ``diagnostics``."""
         self.ddp_model.train()
         batch = move_to_device(batch, self.device)
         with self._autocast():
             out = self.ddp_model(batch)
         losses = self.compute_loss(out, batch, self.cfg)
+        spread = coarse_feature_spread(out) if diagnostics else None
         self.optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         if self.cfg.train.grad_clip:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
-        return {k: float(losses[k].detach()) for k in LOSS_KEYS if k in losses}
+        values = {k: float(losses[k].detach()) for k in LOSS_KEYS if k in losses}
+        if spread is not None:
+            values["coarse_spread"] = float(spread)
+        return values
 
     def fit(self, epochs: Optional[int] = None) -> TrainState:
         """Train until ``epochs`` (default cfg.train.epochs) or ``max_steps`` global steps."""
@@ -323,7 +332,8 @@ class Trainer:
                 t0 = time.perf_counter()
                 for batch in loader:
                     waited = time.perf_counter() - t0  # input-bound when this is a large part of the step
-                    values = self.train_step(batch)
+                    logging = (self.state.global_step + 1) % self.log_every == 0 or self.state.global_step == 0
+                    values = self.train_step(batch, diagnostics=logging)
                     self.state.global_step += 1
                     self.state.step_in_epoch += 1
                     step_s = max(1e-9, time.perf_counter() - t0)
@@ -338,6 +348,12 @@ class Trainer:
                                             self.state.global_step, {"epoch": self.state.epoch})
                         self.logger.info(f"step {self.state.global_step} epoch {self.state.epoch} "
                                          + " ".join(f"{k}={v:.4f}" for k, v in values.items()) + f" lr={lr:.2e}")
+                        warning = collapse_message(values["coarse_spread"], lr) if "coarse_spread" in values else None
+                        if warning and not self._warned_collapse:  # once per process
+                            self._warned_collapse = True
+                            self.logger.info(f"WARNING step {self.state.global_step}: {warning}")
+                            print(f"oaaformer.train: WARNING at step {self.state.global_step}: {warning}",
+                                  file=sys.stderr, flush=True)
                     if self.state.global_step % self.checkpoint_every == 0:
                         self.save("last")
                     if self.state.global_step >= total_steps or self.state.step_in_epoch >= self.steps_per_epoch:

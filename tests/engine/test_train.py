@@ -133,9 +133,9 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
               "--epochs", "1", "--workers", "0", "--no-progress", TINY_LIMITS,
               "train.iterations_per_epoch=4", "train.val_max_pairs=2"]
     _run_ok([sys.executable, *common, "--max-steps", "2", "--batch-size", "2", "--log-every", "1"])
-    logged = [json.loads(line)["step"] for line in (run / "history.jsonl").read_text().splitlines()
-              if '"train"' in line]
-    assert logged == [1, 2]  # --log-every 1 (the default logs step 1 and every 10th)
+    rows = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if '"train"' in line]
+    assert [r["step"] for r in rows] == [1, 2]  # --log-every 1 (the default logs step 1 and every 10th)
+    assert all(0.001 < r["coarse_spread"] < 1.0 for r in rows)  # the collapse check, logged with the losses
     _run_ok(_torchrun(2, 29534, *common, "--max-steps", "3", "--resume"))
     digests = json.loads((run / "rank_digests.json").read_text())
     assert digests["world_size"] == 2 and digests["global_step"] == 3
