@@ -107,9 +107,9 @@ run_stage() {
       # from scratch: the throughput does not depend on the weights
       local o="backbone.neighbor_limits=[13,23,33]" s="backbone.neighbor_limits=[33,30,32,33]"
       local t=${SWEEP_SECONDS:-35}
-      # 16 (objects) / 4 (scenes) pairs per step: one process with the whole batch vs 4 ranks
-      sweep_one objects_r1b16 synthetic 1 16 12 "$t" "$o"
-      sweep_one objects_r4b4 synthetic 4 4 3 "$t" "$o"
+      # 4 pairs per step (objects4, scenes-lr1e4): one process with the whole batch vs 4 ranks
+      sweep_one objects_r1b4 synthetic 1 4 12 "$t" "$o"
+      sweep_one objects_r4b1 synthetic 4 1 3 "$t" "$o"
       sweep_one scenes_r1b4 synthetic-scenes 1 4 12 "$t" "$s"
       sweep_one scenes_r4b1 synthetic-scenes 4 1 3 "$t" "$s" ;;
     objects|scenes) train "$1" "$WORKERS" "${TRAIN_ARGS:-}" "${RANKS:-1}" ;;

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The GPU plan (one device call; docs/STATUS.md): the runs objects-lr1e4 (`synthetic`, 16 pairs per
-# step) and scenes-lr1e4 (`synthetic-scenes`, 4 pairs per step), trained from scratch at SPEC's
-# Adam lr 1e-4 (session 5 found that the session-3 runs' lr 3e-4 / 2e-4 had collapsed every coarse
-# feature to one vector), continued after their first chunk (runs/ on a warm machine,
-# .whl/state/<run>.pth on a fresh one, whichever is further on). First call on a machine: the CUDA
-# quick tests and a throughput sweep of one process with the whole batch vs 4 ranks sharing the
-# GPU (SKIP_SWEEP=1 skips it; RANKS=N forces the rank count); each run takes the faster (the stored
-# pairs per step are split over the ranks either way).
+# The GPU plan (one device call; docs/STATUS.md): continue objects4 (`synthetic`, 4 pairs per step,
+# SPEC's lr 1e-4; trained on the CPU in session 5 and carried as .whl/state/objects4.pth) and start
+# scenes-lr1e4 (`synthetic-scenes`, 4 pairs per step, lr 1e-4) from scratch (session 5 found the
+# session-3 runs, at lr 3e-4 / 2e-4, with every coarse feature collapsed to one vector). Runs
+# continue from runs/ on a warm machine, from .whl/state/<run>.pth on a fresh one (whichever is
+# further on). First call on a machine: the CUDA quick tests and a throughput sweep of one
+# process with the whole batch vs 4 ranks sharing the GPU (SKIP_SWEEP=1 skips it; RANKS=N
+# forces the rank count); each run takes the faster (the stored pairs per step are split over
+# the ranks either way).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/out}
@@ -32,7 +33,7 @@ if not any(rate.values()):  # no sweep ran: 4 ranks; it ran but no case of this 
 print(4 if rate.get(4, 0.0) >= rate.get(1, 0.0) else 1, end="")
 PY
 }
-if [ -z "${SKIP_SWEEP:-}" ] && [ ! -f runs/objects-lr1e4/last.pth ]; then
+if [ -z "${SKIP_SWEEP:-}" ] && [ ! -f runs/objects4/last.pth ]; then
   SWEEP_SECONDS=${SWEEP_SECONDS:-25} bash tools/gpu_run.sh setup quicktests sweep
 else  # a follow-up chunk: the quick tests ran on this machine's first call
   bash tools/gpu_run.sh setup
@@ -40,8 +41,8 @@ fi
 if [ -n "${RANKS:-}" ]; then ro=$RANKS; rs=$RANKS                 # given (e.g. a short call without a sweep)
 elif [ -f runs/ranks.txt ]; then read -r ro rs < runs/ranks.txt  # this machine's earlier choice
 else ro=$(pick objects); rs=$(pick scenes); mkdir -p runs; echo "$ro $rs" > runs/ranks.txt; fi
-echo "ranks: objects-lr1e4 $ro, scenes-lr1e4 $rs"
-OBJECTS_RUN=objects-lr1e4 OBJECTS_RANKS=$ro SCENES_RUN=scenes-lr1e4 SCENES_RANKS=$rs \
-OBJECTS_ARGS="--batch-size $((16 / ro)) train.grad_clip=10 train.iterations_per_epoch=1000 train.val_max_pairs=48 backbone.neighbor_limits=[13,23,33]" \
+echo "ranks: objects4 $ro, scenes-lr1e4 $rs"
+OBJECTS_RUN=objects4 OBJECTS_RANKS=$ro SCENES_RUN=scenes-lr1e4 SCENES_RANKS=$rs \
+OBJECTS_ARGS="--batch-size $((4 / ro)) train.grad_clip=10 train.iterations_per_epoch=1000 train.val_max_pairs=48 backbone.neighbor_limits=[13,23,33]" \
 SCENES_ARGS="--batch-size $((4 / rs)) train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24 backbone.neighbor_limits=[33,30,32,33]" \
   bash tools/gpu_run.sh both pack
