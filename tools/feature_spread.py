@@ -18,20 +18,17 @@ import torch
 
 
 def load(spec: str):
-    from oaaformer.config import apply_overrides, config_from_dict, load_config
-    from oaaformer.io.checkpoint import load_checkpoint
+    """``init:<config>`` (seed 0) or a checkpoint (its stored config and neighbour limits) ->
+    ``(cfg, model)``."""
+    import oaaformer
+    from oaaformer.config import load_config
     from oaaformer.models import build_model
     if spec.startswith("init:"):
         cfg = load_config(spec.split(":", 1)[1])
         torch.manual_seed(0)
         return cfg, build_model(cfg)
-    ckpt = load_checkpoint(spec)
-    cfg = config_from_dict(ckpt["config"])
-    if cfg.backbone.neighbor_limits is None and ckpt.get("neighbor_limits"):
-        cfg = apply_overrides(cfg, [f"backbone.neighbor_limits={list(map(int, ckpt['neighbor_limits']))}"])
-    model = build_model(cfg)
-    model.load_state_dict(ckpt["model"])
-    return cfg, model
+    model = oaaformer.load_model(spec, device="cpu")
+    return model.cfg, model
 
 
 def main() -> None:

@@ -332,8 +332,8 @@ class Trainer:
                 t0 = time.perf_counter()
                 for batch in loader:
                     waited = time.perf_counter() - t0  # input-bound when this is a large part of the step
-                    logging = (self.state.global_step + 1) % self.log_every == 0 or self.state.global_step == 0
-                    values = self.train_step(batch, diagnostics=logging)
+                    logged = (self.state.global_step + 1) % self.log_every == 0 or self.state.global_step == 0
+                    values = self.train_step(batch, diagnostics=logged)
                     self.state.global_step += 1
                     self.state.step_in_epoch += 1
                     step_s = max(1e-9, time.perf_counter() - t0)

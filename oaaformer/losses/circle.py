@@ -6,11 +6,13 @@ from typing import List
 import torch
 import torch.nn.functional as F
 
+from ..modules.padding import sequence_mask
+
 
 def feature_distances(ref_feats: torch.Tensor, src_feats: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """``d_rs = sqrt(max(eps, 2 - 2 h_r . h_s))`` for L2-normalised ``(a, d)``, ``(b, d)`` -> ``(a, b)``.
-    The tiny floor keeps the sqrt differentiable at identical features."""
-    return torch.sqrt(torch.clamp(2.0 - 2.0 * (ref_feats @ src_feats.t()), min=eps))
+    """``d_rs = sqrt(max(eps, 2 - 2 h_r . h_s))`` for L2-normalised ``(..., a, d)``, ``(..., b, d)`` ->
+    ``(..., a, b)``. The tiny floor keeps the sqrt differentiable at identical features."""
+    return torch.sqrt(torch.clamp(2.0 - 2.0 * (ref_feats @ src_feats.transpose(-1, -2)), min=eps))
 
 
 def overlap_aware_circle_loss(ref_feats: torch.Tensor, src_feats: torch.Tensor, gt_indices: torch.Tensor,
@@ -34,31 +36,9 @@ def overlap_aware_circle_loss(ref_feats: torch.Tensor, src_feats: torch.Tensor, 
     Returns:
         0-d tensor (0, still attached to the graph, when no row or column qualifies).
     """
-    d = feature_distances(ref_feats, src_feats)
-    o = d.new_zeros(d.shape)
-    o[gt_indices[:, 0], gt_indices[:, 1]] = gt_overlaps.to(d.dtype)
-    pos = o > positive_overlap
-    neg = o == 0
-    with torch.no_grad():
-        w_pos = torch.sqrt(o) * torch.clamp(d - positive_optimal, min=0.0) * pos
-        w_neg = torch.clamp(negative_optimal - d, min=0.0) * neg
-    lp = log_scale * w_pos * (d - positive_margin)
-    ln = log_scale * w_neg * (negative_margin - d)
-    if strict_mask:
-        lp = lp.masked_fill(~pos, float("-inf"))
-        ln = ln.masked_fill(~neg, float("-inf"))
-    rows = pos.any(1) & neg.any(1)
-    cols = pos.any(0) & neg.any(0)
-    terms = []
-    if bool(rows.any()):
-        loss_row = F.softplus(torch.logsumexp(lp, 1) + torch.logsumexp(ln, 1)) / log_scale
-        terms.append(loss_row[rows].mean())
-    if bool(cols.any()):
-        loss_col = F.softplus(torch.logsumexp(lp, 0) + torch.logsumexp(ln, 0)) / log_scale
-        terms.append(loss_col[cols].mean())
-    if not terms:
-        return d.sum() * 0.0
-    return sum(terms) / 2.0 if len(terms) == 2 else terms[0] / 2.0
+    return overlap_aware_circle_loss_pairs([ref_feats], [src_feats], [gt_indices], [gt_overlaps], positive_margin,
+                                           negative_margin, positive_optimal, negative_optimal, log_scale,
+                                           positive_overlap, strict_mask)[0]
 
 
 def overlap_aware_circle_loss_pairs(ref_feats: List[torch.Tensor], src_feats: List[torch.Tensor],
@@ -68,17 +48,15 @@ def overlap_aware_circle_loss_pairs(ref_feats: List[torch.Tensor], src_feats: Li
                                     log_scale: float = 24.0, positive_overlap: float = 0.1,
                                     strict_mask: bool = False) -> torch.Tensor:
     """:func:`overlap_aware_circle_loss` of B pairs at once (lists of the per-pair arguments) ->
-    ``(B,)``, each entry equal to the per-pair loss. The pairs' distance matrices are zero-padded
+    ``(B,)``, each entry the pair's loss (the single-pair function is this with B = 1). The pairs' distance matrices are zero-padded
     to one ``(B, a_max, b_max)`` batch whose pads are left out of every log-sum-exp and mean, so a
     batch costs a fixed number of kernels and no host synchronisation (GPU steps are host-bound)."""
-    B = len(ref_feats)
-    a = torch.tensor([f.shape[0] for f in ref_feats], device=ref_feats[0].device)
-    b = torch.tensor([f.shape[0] for f in src_feats], device=ref_feats[0].device)
+    device = ref_feats[0].device
     R = torch.nn.utils.rnn.pad_sequence(list(ref_feats), batch_first=True)       # (B, a_max, d)
     S = torch.nn.utils.rnn.pad_sequence(list(src_feats), batch_first=True)       # (B, b_max, d)
-    d = torch.sqrt(torch.clamp(2.0 - 2.0 * torch.bmm(R, S.transpose(1, 2)), min=1e-12))
-    rows_ok = torch.arange(R.shape[1], device=d.device) < a.unsqueeze(1)          # (B, a_max)
-    cols_ok = torch.arange(S.shape[1], device=d.device) < b.unsqueeze(1)          # (B, b_max)
+    d = feature_distances(R, S)                                                   # (B, a_max, b_max)
+    rows_ok = sequence_mask([f.shape[0] for f in ref_feats], device)              # (B, a_max)
+    cols_ok = sequence_mask([f.shape[0] for f in src_feats], device)              # (B, b_max)
     valid = rows_ok.unsqueeze(2) & cols_ok.unsqueeze(1)
     o = d.new_zeros(d.shape)
     pair = torch.cat([torch.full((g.shape[0],), i, dtype=torch.long, device=d.device)

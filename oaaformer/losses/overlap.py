@@ -6,6 +6,14 @@ from typing import List, Optional
 import torch
 
 
+def _bce_terms(scores: torch.Tensor, labels: torch.Tensor, pos_weight: Optional[float], eps: float) -> torch.Tensor:
+    """Per-entry ``-(w y log O + (1 - y) log(1 - O))`` with ``O`` clamped to ``[eps, 1-eps]``."""
+    o = torch.clamp(scores, eps, 1.0 - eps)
+    y = labels.to(o.dtype)
+    w = 1.0 if pos_weight is None else float(pos_weight)
+    return -(w * y * torch.log(o) + (1.0 - y) * torch.log(1.0 - o))
+
+
 def overlap_bce(scores: torch.Tensor, labels: torch.Tensor, mask: Optional[torch.Tensor] = None,
                 pos_weight: Optional[float] = None, eps: float = 1e-7) -> torch.Tensor:
     """``-mean[w y log O + (1 - y) log(1 - O)]`` over ``mask`` with ``O`` clamped to ``[eps, 1-eps]``.
@@ -24,10 +32,7 @@ def overlap_bce(scores: torch.Tensor, labels: torch.Tensor, mask: Optional[torch
         scores, labels = scores[mask], labels[mask]
     if scores.numel() == 0:
         return scores.sum() * 0.0
-    o = torch.clamp(scores, eps, 1.0 - eps)
-    y = labels.to(o.dtype)
-    w = 1.0 if pos_weight is None else float(pos_weight)
-    return -(w * y * torch.log(o) + (1.0 - y) * torch.log(1.0 - o)).mean()
+    return _bce_terms(scores, labels, pos_weight, eps).mean()
 
 
 def overlap_loss(ref_scores: torch.Tensor, src_scores: torch.Tensor, ref_labels: torch.Tensor,
@@ -48,13 +53,11 @@ def overlap_loss_pairs(ref_scores: List[torch.Tensor], src_scores: List[torch.Te
     B = len(ref_scores)
     clouds = list(src_scores) + list(ref_scores)
     scores = torch.cat(clouds)
-    labels = torch.cat(list(src_labels) + list(ref_labels)).to(scores.dtype)
+    labels = torch.cat(list(src_labels) + list(ref_labels))
     mask = torch.cat(list(src_masks) + list(ref_masks)).to(scores.dtype)
     cloud = torch.repeat_interleave(torch.arange(2 * B, device=scores.device),
                                     torch.tensor([c.shape[0] for c in clouds], device=scores.device))
-    o = torch.clamp(scores, eps, 1.0 - eps)
-    w = 1.0 if pos_weight is None else float(pos_weight)
-    term = -(w * labels * torch.log(o) + (1.0 - labels) * torch.log(1.0 - o)) * mask
+    term = _bce_terms(scores, labels, pos_weight, eps) * mask
     total = scores.new_zeros(2 * B).index_add(0, cloud, term)
     count = scores.new_zeros(2 * B).index_add(0, cloud, mask)
     bce = total / count.clamp(min=1.0)                                   # 0 for a cloud with no superpoint

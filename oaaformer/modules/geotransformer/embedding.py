@@ -125,13 +125,10 @@ class GeometricStructureEmbedding(nn.Module):
         columns hold finite values that a caller masks (keys) or drops (queries)."""
         if any(p.shape[0] <= self.angle_k for p in clouds):
             return None
-        n_max = max(p.shape[0] for p in clouds)
-        points = clouds[0].new_zeros((len(clouds), n_max, 3))
-        for s, p in enumerate(clouds):
-            points[s, :p.shape[0]] = p.detach()
+        points = torch.nn.utils.rnn.pad_sequence([p.detach() for p in clouds], batch_first=True)  # (S, n_max, 3)
         lengths = torch.tensor([p.shape[0] for p in clouds], device=points.device)
         knn = angle_knn(points, self.angle_k, lengths)
-        rho, alpha = embedding_indices(points, knn, 0, n_max, self.sigma_d, self.sigma_a)
+        rho, alpha = embedding_indices(points, knn, 0, points.shape[1], self.sigma_d, self.sigma_a)
         return self.embed(rho, alpha)
 
 
@@ -213,8 +210,9 @@ class _EmbeddingProjection(torch.autograd.Function):
         k = alpha.shape[1]
         if k:
             g_wa, g_ba = grad.new_zeros(grad.shape[1], d_in), grad.new_zeros(grad.shape[1])
+            shared = grad / k  # mean: every neighbour gets the same share
             for m in range(k):
-                g_m = grad.masked_fill(winner != m, 0) if ctx.reduction == "max" else grad / k
+                g_m = grad.masked_fill(winner != m, 0) if ctx.reduction == "max" else shared
                 g_wa += _sinusoid_weight_grad(alpha[:, m], g_m, d_in)
                 g_ba += g_m.sum(0)
         grads = [g if g is None else g.to(t) for g, t in zip((g_wd, g_bd, g_wa, g_ba), ctx.weight_dtypes)]

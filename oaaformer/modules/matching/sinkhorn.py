@@ -14,8 +14,8 @@ Computed in float32 (float64 for float64 scores) with autocast disabled: 100 log
 in bf16 would not converge. Degenerate pairs (no valid row and/or column) stay finite.
 
 The iterations run as one autograd node (:class:`_SinkhornIterations`) instead of 200
-log-sum-exp nodes: it keeps only the per-round log-sum-exps ``(T, M, K+1)`` and ``(T, M, L+1)``
-and recomputes each round's softmax in the backward pass. Unrolled autograd would keep two full
+log-sum-exp nodes: it keeps only the per-round log-sum-exps and potentials (``(T, M, K+1)`` and
+``(T, M, L+1)`` each) and recomputes each round's softmax in the backward pass. Unrolled autograd would keep two full
 ``(M, K+1, L+1)`` inputs per round (6.8 GB for a batch of four ModelNet-preset pairs); the
 gradient is the same (tested against the unrolled graph in float64). On the CPU the rounds work
 in place in one buffer, which also saves the allocation of a full matrix per operation.
