@@ -168,6 +168,26 @@ def test_trained_weights_are_loaded_and_keyed(tmp_path):
     assert res["untrained"] is False and res["weights"] == str(ckpt) and len(res["weights_sha256"]) == 64
 
 
+def test_protocol_sections_come_from_the_evaluation_config(tmp_path):
+    """A checkpoint saved with other pose / eval settings is scored with the evaluation's (the
+    preset's, plus --set), while its network sections stay the checkpoint's."""
+    from oaaformer.config import apply_overrides, load_config
+    from oaaformer.evaluation.model import choose_weights
+    from oaaformer.io.checkpoint import save_checkpoint
+    from oaaformer.models import build_model
+
+    trained = apply_overrides(load_config("tiny"), ["pose.acceptance_radius=0.1", "eval.rre_threshold=15.0",
+                                                    "point_matching.num_iterations=7"])
+    ckpt = save_checkpoint(tmp_path / "tiny.pth", build_model(trained), trained)
+    for overrides, radius in (((), load_config("tiny").pose.acceptance_radius), (("pose.acceptance_radius=0.02",), 0.02)):
+        eval_cfg = load_config("tiny", *overrides)
+        choice = choose_weights(str(ckpt), eval_cfg, "synthetic", allow_untrained=False, config_explicit=True,
+                                overrides=overrides)
+        assert choice.model_cfg.pose.acceptance_radius == radius != 0.1
+        assert choice.model_cfg.eval.rre_threshold == eval_cfg.eval.rre_threshold == 5.0
+        assert choice.model_cfg.point_matching.num_iterations == 7  # the network's, from the checkpoint
+
+
 def test_fpfh_baseline_and_its_cache(tmp_path):
     out = tmp_path / "fpfh.json"
     rc = _run(BASE + ["--method", "fpfh", "--estimator", "fsr", "--out", str(out)])

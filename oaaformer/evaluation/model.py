@@ -3,10 +3,15 @@
 Order: ``--weights PATH``; else the bundled ``oaaformer/weights/<config>.pth``; else, for the
 synthetic benchmarks only, a freshly initialised model (seeded, so its cached outputs stay valid),
 labelled UNTRAINED (smoke mode).
+
+The network sections of the model's Config come from the checkpoint (what the weights were
+trained with); the protocol sections, ``pose`` and ``eval`` (estimator radii, RR thresholds),
+come from the evaluation's config (the preset or ``--config``, plus ``--set``), so that every
+checkpoint of a preset is scored the same way however old it is.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -93,6 +98,7 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
             model_cfg = apply_overrides(config_from_dict(ck_cfg), overrides)
         except ValueError as exc:
             raise EvalError(f"weights {str(path)!r} hold a config this version cannot read: {exc}") from None
+        model_cfg = replace(model_cfg, pose=cfg.pose, eval=cfg.eval)  # the evaluation's protocol
     limits = ckpt.get("neighbor_limits")
     if model_cfg.backbone.neighbor_limits is None and limits:
         model_cfg = apply_overrides(model_cfg, [f"backbone.neighbor_limits={list(map(int, limits))}"])
