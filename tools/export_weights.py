@@ -5,6 +5,11 @@ split into parts small enough to travel back from the GPU machine, and join such
     python tools/export_weights.py runs/objects/last.pth oaaformer/weights/objects.pth
     python tools/export_weights.py runs/objects/last.pth $OUT/objects --split-mb 15   # -> objects.pth.part*
     python tools/export_weights.py --join out/objects oaaformer/weights/objects.pth
+    python tools/export_weights.py runs/objects4/last.pth oaaformer/weights/objects.pth --protocol synthetic
+
+``--protocol PRESET`` stores that preset's current ``pose`` and ``eval`` sections (estimator radii,
+RR thresholds) instead of the run's, e.g. after a radius was re-chosen on the validation split
+(tools/tune_pose.py); the network sections always stay the run's.
 """
 from __future__ import annotations
 
@@ -15,14 +20,18 @@ import sys
 from pathlib import Path
 
 
-def export(src: Path, dest: Path, split_mb: float | None) -> None:
+def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None = None) -> None:
+    from dataclasses import replace
 
-    from oaaformer.config import config_from_dict
+    from oaaformer.config import config_from_dict, load_config
     from oaaformer.io.checkpoint import load_checkpoint, save_checkpoint
     from oaaformer.models import build_model
 
     ckpt = load_checkpoint(src, map_location="cpu")
     cfg = config_from_dict(ckpt["config"])
+    if protocol:
+        preset = load_config(protocol)
+        cfg = replace(cfg, pose=preset.pose, eval=preset.eval)
     model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
     model.half()  # inference weights: fp16 halves the size; load_state_dict casts back to fp32
@@ -67,11 +76,13 @@ def main() -> None:
     p.add_argument("dest")
     p.add_argument("--split-mb", type=float, default=None)
     p.add_argument("--join", action="store_true", help="join <source>.pth.part* into dest")
+    p.add_argument("--protocol", default=None, metavar="PRESET",
+                   help="store this preset's pose and eval sections instead of the run's")
     a = p.parse_args()
     if a.join:
         join(Path(a.source), Path(a.dest))
     else:
-        export(Path(a.source), Path(a.dest), a.split_mb)
+        export(Path(a.source), Path(a.dest), a.split_mb, a.protocol)
 
 
 if __name__ == "__main__":

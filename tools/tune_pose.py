@@ -87,7 +87,7 @@ def main() -> None:
             if method == "oracle":
                 Ts = [oracle_transform(r, radius) for r in records]
             else:
-                pose = dataclasses.replace(cfg.pose, acceptance_radius=radius)
+                pose = dataclasses.replace(cfg.pose, acceptance_radius=radius, lgr_acceptance_radius=radius)
                 Ts = [estimate(method, select_top(r, 5000), pose) for r in records]
             cells.append(recall(Ts))
             table["rows"].append({"estimator": method, "radius": radius, "rr": cells[-1]})

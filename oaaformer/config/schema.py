@@ -124,7 +124,8 @@ class FSRConfig:
 @dataclass
 class PoseConfig:
     method: str = "lgr"               # lgr | fsr | svd | ransac
-    acceptance_radius: float = 0.1    # tau_lgr / tau_a (D15)
+    acceptance_radius: float = 0.1    # tau_a (D15): FSR, SVD inliers; also tau_lgr unless set below
+    lgr_acceptance_radius: Optional[float] = None  # tau_lgr (SPEC 6.2); None means acceptance_radius
     lgr_refine_steps: int = 5
     lgr_min_local_correspondences: int = 3
     svd_top_n: int = 250

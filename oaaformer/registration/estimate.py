@@ -36,7 +36,7 @@ def estimate_transform(method: str, src_corr, ref_corr, scores=None, src_feats=N
     Returns:
         :class:`RegistrationResult`; ``.transform`` is ``(4, 4) float64`` (also available as
         ``.transformation``). Inlier masks use ``cfg_pose.acceptance_radius`` except for
-        RANSAC (``ransac_distance``).
+        RANSAC (``ransac_distance``) and LGR (``cfg_pose.lgr_acceptance_radius`` when set).
     """
     from oaaformer.config.schema import PoseConfig
     cfg = PoseConfig() if cfg_pose is None else cfg_pose
@@ -93,12 +93,13 @@ def _lgr(src_corr, ref_corr, scores, corr_patch, cfg) -> RegistrationResult:
     w = (torch.ones(n, dtype=dtype, device=device) if scores is None
          else tensor(scores, dtype).to(device))
     patch = tensor(corr_patch, torch.int64).to(device)
-    T = lgr(ref, src, w, patch, acceptance_radius=float(cfg.acceptance_radius),
+    tau = float(cfg.acceptance_radius if cfg.lgr_acceptance_radius is None else cfg.lgr_acceptance_radius)
+    T = lgr(ref, src, w, patch, acceptance_radius=tau,
             refine_steps=int(cfg.lgr_refine_steps),
             min_local_correspondences=int(cfg.lgr_min_local_correspondences))
     T = T.double().cpu().numpy()
     s, r = src.double().cpu().numpy(), ref.double().cpu().numpy()
-    mask = _inliers(T, s, r, float(cfg.acceptance_radius))
+    mask = _inliers(T, s, r, tau)
     failed = n < 3 or np.array_equal(T, np.eye(4))
     n_hyp = int((torch.unique(patch, return_counts=True)[1]
                  >= int(cfg.lgr_min_local_correspondences)).sum()) if n else 0

@@ -54,3 +54,20 @@ def test_unknown_method_and_missing_patch(rng):
         estimate_transform("icp", src, ref, z)
     with pytest.raises(ValueError, match="needs corr_patch"):
         estimate_transform("lgr", src, ref, z)
+
+
+def test_lgr_radius_overrides_the_shared_one(rng):
+    """``lgr_acceptance_radius`` (tau_lgr) replaces ``acceptance_radius`` for LGR only: LGR with
+    (shared 0.3, lgr 0.02) equals LGR with shared 0.02, and FSR is untouched by it."""
+    src, ref, z, fs, fr, T, _ = synthetic(rng, 400, 0.4, noise=0.01)
+    patch = np.arange(400) // 8
+    split = PoseConfig(acceptance_radius=0.3, lgr_acceptance_radius=0.02)
+    lgr_split = estimate_transform("lgr", src, ref, z, fs, fr, patch, split)
+    lgr_tight = estimate_transform("lgr", src, ref, z, fs, fr, patch, PoseConfig(acceptance_radius=0.02))
+    lgr_loose = estimate_transform("lgr", src, ref, z, fs, fr, patch, PoseConfig(acceptance_radius=0.3))
+    np.testing.assert_array_equal(lgr_split.transform, lgr_tight.transform)
+    np.testing.assert_array_equal(lgr_split.inlier_mask, lgr_tight.inlier_mask)
+    assert lgr_loose.inlier_mask.sum() > lgr_tight.inlier_mask.sum()  # the radius really differs
+    fsr_split = estimate_transform("fsr", src, ref, z, fs, fr, patch, split)
+    fsr_shared = estimate_transform("fsr", src, ref, z, fs, fr, patch, PoseConfig(acceptance_radius=0.3))
+    np.testing.assert_array_equal(fsr_split.transform, fsr_shared.transform)
