@@ -21,17 +21,14 @@ from pathlib import Path
 
 
 def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None = None) -> None:
-    from dataclasses import replace
-
-    from oaaformer.config import config_from_dict, load_config
+    from oaaformer.config import config_from_dict, load_config, with_protocol_of
     from oaaformer.io.checkpoint import load_checkpoint, save_checkpoint
     from oaaformer.models import build_model
 
     ckpt = load_checkpoint(src, map_location="cpu")
     cfg = config_from_dict(ckpt["config"])
     if protocol:
-        preset = load_config(protocol)
-        cfg = replace(cfg, pose=preset.pose, eval=preset.eval)
+        cfg = with_protocol_of(cfg, load_config(protocol))
     model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
     model.half()  # inference weights: fp16 halves the size; load_state_dict casts back to fp32

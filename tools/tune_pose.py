@@ -75,9 +75,11 @@ def main() -> None:
           f"RR: RRE < {cfg.eval.rre_threshold} and RTE < {cfg.eval.rte_threshold}")
 
     def recall(transforms) -> float:
-        ok = [(lambda e: e[0] < cfg.eval.rre_threshold and e[1] < cfg.eval.rte_threshold)(transform_errors(T, r["transform_gt"]))
-              for T, r in zip(transforms, records)]
-        return 100.0 * float(np.mean(ok))
+        hits = 0
+        for T, rec in zip(transforms, records):
+            rre, rte = transform_errors(T, rec["transform_gt"])
+            hits += rre < cfg.eval.rre_threshold and rte < cfg.eval.rte_threshold
+        return 100.0 * hits / len(records)
 
     table = {"weights": args.weights, "config": cfg.name, "overlap": overlap, "pairs": len(records), "rows": []}
     print(f"{'estimator':>9} " + " ".join(f"{r:>7g}" for r in args.radii))

@@ -175,6 +175,15 @@ def load_config(name: Union[str, Path] = "3dmatch", *overrides: str, **kwargs: A
     return _build(Config, data, "")
 
 
+PROTOCOL_SECTIONS = ("pose", "eval")  # how outputs are scored, not what the network computes
+
+
+def with_protocol_of(cfg: Config, source: Config) -> Config:
+    """``cfg`` with the evaluation-protocol sections (:data:`PROTOCOL_SECTIONS`: estimator radii,
+    RR thresholds) of ``source``; the network sections stay ``cfg``'s."""
+    return dataclasses.replace(cfg, **{k: getattr(source, k) for k in PROTOCOL_SECTIONS})
+
+
 def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     data = config_to_dict(cfg)
     for text in overrides:

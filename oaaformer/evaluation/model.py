@@ -11,7 +11,7 @@ checkpoint of a preset is scored the same way however old it is.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -70,7 +70,7 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
         EvalError: missing/corrupt file, weights trained for another config, or no weights for a
             benchmark that needs them.
     """
-    from oaaformer.config import apply_overrides, config_from_dict
+    from oaaformer.config import apply_overrides, config_from_dict, with_protocol_of
     from .cache import file_sha256
 
     if weights is not None:
@@ -98,7 +98,7 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
             model_cfg = apply_overrides(config_from_dict(ck_cfg), overrides)
         except ValueError as exc:
             raise EvalError(f"weights {str(path)!r} hold a config this version cannot read: {exc}") from None
-        model_cfg = replace(model_cfg, pose=cfg.pose, eval=cfg.eval)  # the evaluation's protocol
+        model_cfg = with_protocol_of(model_cfg, cfg)  # scored with the evaluation's protocol
     limits = ckpt.get("neighbor_limits")
     if model_cfg.backbone.neighbor_limits is None and limits:
         model_cfg = apply_overrides(model_cfg, [f"backbone.neighbor_limits={list(map(int, limits))}"])

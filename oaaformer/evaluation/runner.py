@@ -10,6 +10,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from oaaformer.config import PROTOCOL_SECTIONS
 from oaaformer.metrics import overlap_information_matrix
 
 from .benchmarks import BENCHMARKS, BenchmarkSpec, build_dataset, get_benchmark
@@ -25,7 +26,7 @@ METHODS = ("oaaformer", "fpfh")
 PROG_NAME = "python -m oaaformer.eval"
 ESTIMATOR_LABELS = {"ransac": "RANSAC-50k", "svd": "weighted SVD", "lgr": "LGR", "fsr": "FSR"}
 # Config sections that cannot change the network's outputs (left out of the cache key).
-_NON_MODEL_SECTIONS = ("pose", "eval", "train", "loss")
+_NON_MODEL_SECTIONS = (*PROTOCOL_SECTIONS, "train", "loss")
 
 
 @dataclass
