@@ -13,6 +13,7 @@ Extra ``key=value`` arguments override the config (``train.lr=5e-5 soft_matching
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 from pathlib import Path
@@ -87,6 +88,7 @@ def main(argv=None) -> int:
     info = init_distributed(device)
     if device.startswith("cuda") and info.enabled:
         device = f"cuda:{info.gpu}"
+    trainer = None
     try:
         trainer = Trainer(cfg, out, device=device, data_root=args.data_root, resume=args.resume, dist_info=info,
                           max_steps=args.max_steps, time_limit=args.time_limit, checkpoint_every=args.checkpoint_every,
@@ -101,6 +103,11 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     finally:
+        # DDP's reducer holds the process group and may hold gloo work with tensors: release it
+        # (while the interpreter is fully alive) before the group goes, so that nothing of gloo is
+        # torn down during interpreter finalisation (a rare SIGABRT at exit otherwise)
+        del trainer
+        gc.collect()
         cleanup(info)
     return 0
 

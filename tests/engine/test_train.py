@@ -41,7 +41,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 def _run_ok(cmd, timeout=600, **kw):
     """Run a subprocess (one op thread) and insist on exit code 0."""
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=SINGLE_THREAD_ENV, **kw)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout[-1500:]}\nstderr:\n{proc.stderr[-3000:]}"
     return proc
 
 
