@@ -79,8 +79,8 @@ class SyntheticPairs(Dataset):
         ``kind``, ``setting`` (the overlap name), ``split``, ``seed``, ``index``, ``scene`` (an id
         string), ``ref_frame`` = 0, ``src_frame`` = 1;
         objects only: ``raw_points (2048, 3) float32``, the clean raw cloud in the ref frame (for
-        the Chamfer distance metric). Objects have N = M = 717; scene fragments 5k-38k points
-        (median ~17k).
+        the Chamfer distance metric). Objects have N = M = 717; scene fragments 5k-45k points
+        (median ~20k).
     """
 
     def __init__(self, kind: str = "objects", overlap: str = "normal", num_pairs: int = 1000, seed: int = 0,

@@ -5,13 +5,17 @@ Rays are generated with a unit z component in the camera frame, so the ray param
 its depth.
 
 Scene primitives: the room (inside of an axis-aligned box; walls and floor, ceiling optional),
-yaw-rotated boxes, vertical cylinders (with caps) and spheres. All arrays are float64.
+yaw-rotated boxes, vertical cylinders (with caps), spheres and arbitrarily oriented ellipsoids
+(cushions, bags, plants, lamp shades: the curved, non-axis-aligned clutter of real rooms). All
+arrays are float64.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .synthetic_geometry import quat_to_matrix
 
 _EPS = 1e-9
 
@@ -20,12 +24,14 @@ _EPS = 1e-9
 class Room:
     """``size (3,)``: the room spans ``[0, size]``; ``ceiling``: whether its top face exists.
     ``boxes (B, 7)``: centre xyz, half extents xyz, yaw; ``cylinders (C, 5)``: centre xy, z0, z1,
-    radius; ``spheres (S, 4)``: centre xyz, radius."""
+    radius; ``spheres (S, 4)``: centre xyz, radius; ``ellipsoids (E, 10)``: centre xyz, semi-axes
+    xyz, unit quaternion wxyz of the body -> world rotation."""
     size: np.ndarray
     ceiling: bool
     boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     cylinders: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
     spheres: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    ellipsoids: np.ndarray = field(default_factory=lambda: np.zeros((0, 10)))
 
 
 @dataclass
@@ -140,6 +146,34 @@ def _spheres_hit(origin: np.ndarray, dirs: np.ndarray, sph: np.ndarray) -> np.nd
     return np.where((disc >= 0) & (t > _EPS), t, np.inf).min(axis=0)
 
 
+def ellipsoid_rotations(ell: np.ndarray) -> np.ndarray:
+    """Body -> world rotations ``(E, 3, 3)`` of ``ellipsoids (E, 10)`` (quaternion in columns 6-9,
+    normalised here)."""
+    return np.array([quat_to_matrix(q / np.linalg.norm(q)) for q in ell[:, 6:10]]).reshape(-1, 3, 3)
+
+
+def _ellipsoids_hit(origin: np.ndarray, dirs: np.ndarray, ell: np.ndarray) -> np.ndarray:
+    """Nearest entry distance over ellipsoids: in each body frame scaled to the unit sphere the ray
+    is ``o' + t d'`` with ``o'_k = r_k . (o - c) / a_k``, ``d'_k = r_k . d / a_k`` (``r_k`` the k-th
+    body axis), and ``|o' + t d'| = 1`` is a quadratic in ``t``; inf on miss."""
+    if len(ell) == 0:
+        return np.full(len(dirs), np.inf)
+    rot = ellipsoid_rotations(ell)                                   # (E, 3, 3), columns = body axes
+    qa = qb = 0.0
+    qc = -1.0
+    for k in range(3):
+        axis = rot[:, :, k] / ell[:, 3 + k:4 + k]                    # (E, 3)
+        o_k = (axis @ origin - (axis * ell[:, :3]).sum(1))[:, None]  # (E, 1)
+        d_k = axis @ dirs.T                                          # (E, R)
+        qa = qa + d_k * d_k
+        qb = qb + 2 * o_k * d_k
+        qc = qc + o_k * o_k
+    disc = qb * qb - 4 * qa * qc
+    with np.errstate(invalid="ignore"):
+        t = (-qb - np.sqrt(disc)) / (2 * qa)
+    return np.where((disc >= 0) & (t > _EPS), t, np.inf).min(axis=0)
+
+
 def _frustum_keep(centres: np.ndarray, radii: np.ndarray, pose: np.ndarray, camera: "Camera") -> np.ndarray:
     """Bounding spheres ``(P, 3), (P,)`` that may be seen: in front of the camera, within the
     maximum depth (a hit deeper than that is invalid whatever lies behind it) and not fully
@@ -174,7 +208,11 @@ def cast(room: Room, pose: np.ndarray, camera: "Camera", dirs_cam: np.ndarray | 
     sph = room.spheres
     if len(sph):
         sph = sph[_frustum_keep(sph[:, :3], sph[:, 3], pose, camera)]
-    return np.minimum(t, _spheres_hit(origin, dirs, sph))
+    t = np.minimum(t, _spheres_hit(origin, dirs, sph))
+    ell = room.ellipsoids
+    if len(ell):
+        ell = ell[_frustum_keep(ell[:, :3], ell[:, 3:6].max(1), pose, camera)]
+    return np.minimum(t, _ellipsoids_hit(origin, dirs, ell))
 
 
 def scan(room: Room, pose: np.ndarray, camera: Camera, rng: np.random.Generator | None = None,
@@ -194,7 +232,8 @@ def scan(room: Room, pose: np.ndarray, camera: Camera, rng: np.random.Generator 
 
 def obstacle_mask(room: Room, points: np.ndarray, margin: float) -> np.ndarray:
     """For world points ``(n, 3)``: whether each is within ``margin`` of (or inside) a box,
-    cylinder or sphere, or closer than ``margin`` to a wall, the floor or the ceiling. ``(n,) bool``."""
+    cylinder, sphere or ellipsoid (its bounding sphere), or closer than ``margin`` to a wall, the
+    floor or the ceiling. ``(n,) bool``."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     bad = np.any(p < margin, axis=1) | np.any(p > room.size - margin, axis=1)
     if len(room.boxes):
@@ -214,6 +253,9 @@ def obstacle_mask(room: Room, points: np.ndarray, margin: float) -> np.ndarray:
     if len(room.spheres):
         d = np.linalg.norm(p[:, None, :] - room.spheres[None, :, :3], axis=2)
         bad |= (d < room.spheres[:, 3] + margin).any(axis=1)
+    if len(room.ellipsoids):
+        d = np.linalg.norm(p[:, None, :] - room.ellipsoids[None, :, :3], axis=2)
+        bad |= (d < room.ellipsoids[:, 3:6].max(1) + margin).any(axis=1)
     return bad
 
 

@@ -2,10 +2,11 @@
 3DMatch-like fragments (SPEC §9.1 scale: metres, 2.5 cm voxels) with a controlled overlap.
 
 One pair, given a generator ``rng``:
-1. ``random_room``: a 3-8 m room (floor, walls, ceiling with p = 0.6) furnished with boxes,
-   tables, chairs, wall shelves, cylinders, spheres and small clutter on top of furniture.
-2. Fragment A: an anchor camera pose in free space (height 1-1.8 m, looking 5-40 degrees down)
-   and ``views`` depth frames along a short walk around it (a few cm and degrees apart), each
+1. ``random_room`` (``synthetic_rooms``): a 3-8 m room (floor, walls, ceiling with p = 0.6) with
+   furniture, bookshelves, plants, clutter on every surface and in heaps, and wall details.
+2. Fragment A: an anchor camera pose in free space (height 1-1.8 m, looking 5-40 degrees down,
+   mostly towards a furnishing item) and ``views`` depth frames along a short walk around it (a
+   few cm and up to 10 degrees apart, so a fragment sweeps up to 40 degrees), each
    ray cast (``synthetic_raycast``), given depth-proportional Gaussian noise, fused into the
    anchor camera's frame and voxelised at 2.5 cm (grid barycentres).
 3. Fragment B: the same from an anchor moved by ``s`` times a random (yaw, translation, pitch)
@@ -30,6 +31,7 @@ from scipy.spatial import cKDTree
 from .synthetic_geometry import (apply_transform, axis_angle_to_matrix, invert_transform,
                                  make_transform, overlap_ratio, voxel_barycentres)
 from .synthetic_raycast import Camera, Room, inside_obstacle, look_pose, obstacle_mask, scan
+from .synthetic_rooms import random_room
 
 VOXEL_SIZE = 0.025            # 3DMatch fragments (Predator preprocessing)
 OVERLAP_RADIUS = 0.0375       # 1.5 voxels, the 3DMatch overlap convention
@@ -37,6 +39,7 @@ NOISE_REL = 0.0025            # depth noise std = 2.5 mm per metre of depth
 VIEWS_PER_FRAGMENT = 5
 MIN_FRAGMENT_POINTS = 5000      # smaller fragments (a camera close to a wall) are redrawn
 PROXY_LOW, PROXY_HIGH = 0.25, 0.25  # skip poses whose middle-view overlap is < 0.25 lo or > hi + 0.25
+LOOK_AT_ITEM = 0.8             # anchors aimed at a furnishing item (else a random direction)
 MIN_VALID_RAYS = 0.3          # of the middle view's rays (else the camera faces a wall or the void)
 
 
@@ -53,144 +56,6 @@ class ScenePair:
     ref_pose: np.ndarray
     src_pose: np.ndarray
     attempts: int
-
-
-# ----------------------------------------------------------------------------------------------
-# rooms
-
-
-def _box(c, half, yaw):
-    return [c[0], c[1], c[2], half[0], half[1], half[2], yaw]
-
-
-def _furniture_yaw(rng: np.random.Generator) -> float:
-    """Mostly aligned with the walls (as real furniture is), sometimes arbitrary."""
-    if rng.random() < 0.6:
-        return float(rng.integers(4)) * np.pi / 2 + rng.normal(0, np.deg2rad(2))
-    return float(rng.uniform(0, 2 * np.pi))
-
-
-def random_room(rng: np.random.Generator) -> Room:
-    """A furnished room (see the module docstring)."""
-    size = np.array([rng.uniform(3.0, 8.0), rng.uniform(3.0, 8.0), rng.uniform(2.4, 3.2)])
-    boxes, cyls, sphs = [], [], []
-    footprints: list = []  # (x, y, radius) of placed floor items
-    area = size[0] * size[1]
-    n_items = int(np.clip(round(area * rng.uniform(0.2, 0.4)), 4, 16))
-
-    def place(radius: float, against_wall: bool):
-        for _ in range(20):
-            if against_wall:  # walls 0: x = 0, 1: y = 0, 2: x = max, 3: y = max
-                wall = int(rng.integers(4))
-                length = size[1] if wall in (0, 2) else size[0]
-                if length <= 2 * radius + 0.1:
-                    continue
-                along, off = rng.uniform(radius, length - radius), radius + 0.02
-                xy = {0: (off, along), 1: (along, off), 2: (size[0] - off, along), 3: (along, size[1] - off)}[wall]
-            else:
-                if min(size[:2]) <= 2 * radius + 0.2:
-                    return None
-                xy = (rng.uniform(radius + 0.1, size[0] - radius - 0.1), rng.uniform(radius + 0.1, size[1] - radius - 0.1))
-            if all(np.hypot(xy[0] - x, xy[1] - y) > radius + r for x, y, r in footprints):
-                footprints.append((xy[0], xy[1], radius))
-                return np.array(xy)
-        return None
-
-    def clutter(top_c, top_half, yaw):
-        """0-3 small boxes / cylinders standing on a horizontal top surface."""
-        for _ in range(int(rng.integers(0, 4))):
-            u = rng.uniform(-0.7, 0.7, 2) * top_half[:2]
-            c, s = np.cos(yaw), np.sin(yaw)
-            x, y = top_c[0] + c * u[0] - s * u[1], top_c[1] + s * u[0] + c * u[1]
-            z0 = top_c[2] + top_half[2]
-            if rng.random() < 0.6:
-                h = rng.uniform(0.03, 0.2, 3)
-                boxes.append(_box((x, y, z0 + h[2]), h, rng.uniform(0, 2 * np.pi)))
-            else:
-                cyls.append([x, y, z0, z0 + rng.uniform(0.05, 0.4), rng.uniform(0.03, 0.12)])
-
-    for _ in range(n_items):
-        kind = rng.choice(["box", "table", "chair", "cylinder", "shelf", "sphere"],
-                          p=[0.3, 0.2, 0.15, 0.15, 0.12, 0.08])
-        yaw = _furniture_yaw(rng)
-        if kind == "box":  # cabinets, beds, sofas, boxes
-            half = np.array([rng.uniform(0.15, 0.9), rng.uniform(0.15, 0.6), rng.uniform(0.15, 1.0)])
-            xy = place(float(np.hypot(*half[:2])), against_wall=rng.random() < 0.5)
-            if xy is None:
-                continue
-            if rng.random() < 0.5:  # wall-aligned when against a wall looks more natural
-                yaw = float(np.round(yaw / (np.pi / 2)) * np.pi / 2)
-            boxes.append(_box((xy[0], xy[1], half[2]), half, yaw))
-            clutter(np.array([xy[0], xy[1], half[2]]), half, yaw)
-        elif kind == "table":
-            half = np.array([rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.6), rng.uniform(0.015, 0.03)])
-            height = rng.uniform(0.45, 0.8)
-            xy = place(float(np.hypot(*half[:2])), against_wall=False)
-            if xy is None:
-                continue
-            top = np.array([xy[0], xy[1], height - half[2]])
-            boxes.append(_box(top, half, yaw))
-            leg = rng.uniform(0.02, 0.04)
-            c, s = np.cos(yaw), np.sin(yaw)
-            for sx in (-1, 1):
-                for sy in (-1, 1):
-                    u = np.array([sx * (half[0] - leg), sy * (half[1] - leg)])
-                    boxes.append(_box((xy[0] + c * u[0] - s * u[1], xy[1] + s * u[0] + c * u[1],
-                                       (height - 2 * half[2]) / 2), (leg, leg, (height - 2 * half[2]) / 2), yaw))
-            clutter(top, half, yaw)
-        elif kind == "chair":
-            w = rng.uniform(0.2, 0.3)
-            seat_h = rng.uniform(0.4, 0.5)
-            xy = place(w * 1.5, against_wall=False)
-            if xy is None:
-                continue
-            c, s = np.cos(yaw), np.sin(yaw)
-            boxes.append(_box((xy[0], xy[1], seat_h - 0.03), (w, w, 0.03), yaw))
-            back = np.array([-(w - 0.02), 0.0])
-            back_h = rng.uniform(0.25, 0.45)
-            boxes.append(_box((xy[0] + c * back[0] - s * back[1], xy[1] + s * back[0] + c * back[1],
-                               seat_h + back_h / 2), (0.02, w, back_h / 2), yaw))
-            if rng.random() < 0.5:  # four legs, else a pedestal
-                for sx in (-1, 1):
-                    for sy in (-1, 1):
-                        u = np.array([sx * (w - 0.02), sy * (w - 0.02)])
-                        boxes.append(_box((xy[0] + c * u[0] - s * u[1], xy[1] + s * u[0] + c * u[1],
-                                           (seat_h - 0.06) / 2), (0.02, 0.02, (seat_h - 0.06) / 2), yaw))
-            else:
-                cyls.append([xy[0], xy[1], 0.0, seat_h - 0.06, rng.uniform(0.03, 0.06)])
-        elif kind == "cylinder":  # bins, pillars, lamps, plants
-            r = rng.uniform(0.08, 0.4)
-            xy = place(r, against_wall=rng.random() < 0.3)
-            if xy is None:
-                continue
-            top = size[2] if rng.random() < 0.15 else rng.uniform(0.3, 1.6)
-            cyls.append([xy[0], xy[1], 0.0, top, r])
-        elif kind == "shelf":  # wall-mounted box
-            wall = int(rng.integers(4))
-            depth, width, thick = rng.uniform(0.12, 0.4), rng.uniform(0.3, 1.2), rng.uniform(0.1, 0.6)
-            length = size[1] if wall % 2 == 0 else size[0]
-            if length <= 2 * width + 0.1:
-                continue
-            along, z = rng.uniform(width + 0.05, length - width - 0.05), rng.uniform(0.9, size[2] - 0.3)
-            if wall == 0:
-                c, half = (depth, along, z), (depth, width, thick / 2)
-            elif wall == 2:
-                c, half = (size[0] - depth, along, z), (depth, width, thick / 2)
-            elif wall == 1:
-                c, half = (along, depth, z), (width, depth, thick / 2)
-            else:
-                c, half = (along, size[1] - depth, z), (width, depth, thick / 2)
-            boxes.append(_box(c, half, 0.0))
-        else:  # sphere: balls, lamp shades
-            r = rng.uniform(0.1, 0.35)
-            xy = place(r, against_wall=False)
-            if xy is None:
-                continue
-            sphs.append([xy[0], xy[1], r, r])
-    return Room(size=size, ceiling=bool(rng.random() < 0.6),
-                boxes=np.asarray(boxes, dtype=np.float64).reshape(-1, 7),
-                cylinders=np.asarray(cyls, dtype=np.float64).reshape(-1, 5),
-                spheres=np.asarray(sphs, dtype=np.float64).reshape(-1, 4))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -223,15 +88,32 @@ class Anchor:
 def _random_walk(rng: np.random.Generator) -> tuple:
     a = rng.uniform(0, 2 * np.pi)
     return (np.array([np.cos(a), np.sin(a), rng.normal(0, 0.1)]), rng.uniform(0.03, 0.08),
-            np.deg2rad(rng.uniform(-4, 4)), np.deg2rad(rng.uniform(-2, 2)))
+            np.deg2rad(rng.uniform(-10, 10)), np.deg2rad(rng.uniform(-3, 3)))
 
 
-def random_anchor(room: Room, rng: np.random.Generator, max_tries: int = 50) -> Anchor | None:
-    """A camera in free space (0.3 m from every obstacle), or None if none was found."""
+def _room_items(room: Room) -> np.ndarray:
+    """Centres ``(K, 3)`` of the room's furnishing (boxes, cylinders, spheres, ellipsoids)."""
+    cyl = room.cylinders
+    return np.concatenate([room.boxes[:, :3], np.column_stack([cyl[:, :2], 0.5 * (cyl[:, 2] + cyl[:, 3])]),
+                           room.spheres[:, :3], room.ellipsoids[:, :3]])
+
+
+def random_anchor(room: Room, rng: np.random.Generator, max_tries: int = 50,
+                  p_look_at_item: float = LOOK_AT_ITEM) -> Anchor | None:
+    """A camera in free space (0.3 m from every obstacle), or None if none was found. With
+    probability ``p_look_at_item`` it looks towards a random furnishing item at least 1 m away (as
+    people scanning a room point the camera at things, not at bare walls), else in a random
+    direction; pitch 5-40 degrees down either way."""
+    items = _room_items(room)
     for _ in range(max_tries):
         p = np.array([rng.uniform(0.4, room.size[0] - 0.4), rng.uniform(0.4, room.size[1] - 0.4),
                       rng.uniform(1.0, min(1.8, room.size[2] - 0.4))])
         yaw, pitch, roll = rng.uniform(0, 2 * np.pi), np.deg2rad(rng.uniform(-40, -5)), np.deg2rad(rng.normal(0, 3))
+        far = items[np.hypot(items[:, 0] - p[0], items[:, 1] - p[1]) > 1.0] if len(items) else items
+        if len(far) and rng.random() < p_look_at_item:
+            d = far[rng.integers(len(far))] - p
+            yaw = float(np.arctan2(d[1], d[0]) + rng.normal(0, np.deg2rad(10)))
+            pitch = float(np.clip(np.arctan2(d[2], np.hypot(d[0], d[1])), np.deg2rad(-40), np.deg2rad(-5)))
         walk = _random_walk(rng)
         if not inside_obstacle(room, p, 0.3):
             return Anchor(p, yaw, pitch, roll, *walk)

@@ -26,6 +26,10 @@ def _room(**kw) -> rc.Room:
 # (1, -a, -b); rays stay inside the field of view (|a| < 0.55, |b| < 0.41), as real rays do.
 S2 = np.sqrt(2.0)
 BOX = np.array([[3.0, 2.5, 1.5, 0.2, 0.2, 0.2, 0.0]])
+# semi-axes (0.25, 0.5, 0.3); quaternion wxyz: identity, then 90 degrees about z
+ELL = np.array([[3.0, 2.5, 1.5, 0.25, 0.5, 0.3, 1.0, 0.0, 0.0, 0.0]])
+ELL_A = 16 + (0.2 / 0.3) ** 2
+ELL_YAW90 = np.array([[3.0, 2.5, 1.5, 0.25, 0.5, 0.3, np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]])
 
 
 @pytest.mark.parametrize("room,cam,pitch,ray,depth", [
@@ -42,6 +46,11 @@ BOX = np.array([[3.0, 2.5, 1.5, 0.2, 0.2, 0.2, 0.0]])
     (_room(cylinders=np.array([[3.0, 2.5, 0.0, 1.0, 0.3]])), (2.0, 1.5), 0, (0, 0, 1), 2.0),     # below
     (_room(spheres=np.array([[3.0, 2.5, 1.5, 0.25]])), (2.0, 1.5), 0, (0, 0, 1), 0.75),
     (_room(spheres=np.array([[3.0, 2.5, 1.5, 0.25]])), (2.0, 1.5), 0, (0, 0.35, 1), 2.0),        # misses
+    (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0, 1), 0.75),                 # x semi-axis 0.25
+    (_room(ellipsoids=ELL_YAW90), (2.0, 1.5), 0, (0, 0, 1), 0.5),            # turned: y semi-axis 0.5 faces it
+    # world direction (1, 0, -0.2): 16 (t - 1)^2 + (0.2 t / 0.3)^2 = 1, i.e. A t^2 - 32 t + 15 = 0
+    (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0.2, 1), (32 - np.sqrt(32 ** 2 - 60 * ELL_A)) / (2 * ELL_A)),
+    (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0.35, 1), 2.0),                # passes above it
 ])
 def test_cast_hand_computed(room, cam, pitch, ray, depth):
     pose = rc.look_pose(np.array([cam[0], 2.5, cam[1]]), yaw=0.0, pitch=np.deg2rad(pitch))
@@ -96,7 +105,23 @@ def _scalar_cast(room: rc.Room, o: np.ndarray, d: np.ndarray) -> float:
             t = (-b - np.sqrt(b * b - 4 * a * cc)) / (2 * a)
             if t > 0:
                 best = min(best, t)
+    for c, m in _ellipsoid_quadrics(room):  # (p - c)^T M (p - c) = 1
+        oc = o - c
+        a, b, cc = d @ m @ d, 2 * oc @ m @ d, oc @ m @ oc - 1
+        if b * b - 4 * a * cc >= 0:
+            t = (-b - np.sqrt(b * b - 4 * a * cc)) / (2 * a)
+            if t > 0:
+                best = min(best, t)
     return best
+
+
+def _ellipsoid_quadrics(room: rc.Room):
+    """``(centre, M)`` per ellipsoid, ``M = R diag(1 / a^2) R^T`` with ``R`` from scipy's quaternion
+    (an independent conversion: scipy orders quaternions xyzw)."""
+    from scipy.spatial.transform import Rotation
+    for e in room.ellipsoids:
+        r = Rotation.from_quat([e[7], e[8], e[9], e[6]]).as_matrix()
+        yield e[:3], r @ np.diag(1.0 / e[3:6] ** 2) @ r.T
 
 
 def test_cast_matches_scalar_brute_force_on_random_rooms():
@@ -184,6 +209,10 @@ def _surface_distance(room: rc.Room, p: np.ndarray) -> np.ndarray:
         best = np.minimum(best, np.abs(sdf))
     for cx, cy, cz, r in room.spheres:
         best = np.minimum(best, np.abs(np.linalg.norm(p - [cx, cy, cz], axis=1) - r))
+    for c, m in _ellipsoid_quadrics(room):  # first-order distance |g| / |grad g| of g = q^T M q - 1
+        q = p - c
+        g = np.einsum("ni,ij,nj->n", q, m, q) - 1
+        best = np.minimum(best, np.abs(g) / np.linalg.norm(2 * q @ m, axis=1))
     return best
 
 
@@ -247,3 +276,27 @@ def test_all_overlap_setting_and_objects_only_normal_lo():
     assert 0.1 <= it["overlap"] <= 0.7
     with pytest.raises(ValueError, match="overlap"):
         SyntheticPairs("objects", "all")
+
+
+def test_rooms_hold_valid_furnishing_inside_the_room():
+    """Every primitive of a generated room has positive extents and its centre inside the room;
+    clutter may poke into a wall (rays never see behind one) by at most its own size; and the
+    generator uses every kind of primitive."""
+    kinds = np.zeros(4)
+    for r in range(12):
+        room = random_room(np.random.default_rng([11, r]))
+        b, c, s, e = room.boxes, room.cylinders, room.spheres, room.ellipsoids
+        kinds += [len(b), len(c), len(s), len(e)]
+        assert np.all(b[:, 3:6] > 0) and np.all(c[:, 4] > 0) and np.all(c[:, 3] > c[:, 2])
+        assert np.all(s[:, 3] > 0) and np.all(e[:, 3:6] > 0)
+        cos, sin = np.abs(np.cos(b[:, 6])), np.abs(np.sin(b[:, 6]))
+        reach = np.stack([cos * b[:, 3] + sin * b[:, 4], sin * b[:, 3] + cos * b[:, 4]], 1)  # xy half extent
+        cyl_c = np.column_stack([c[:, :2], 0.5 * (c[:, 2] + c[:, 3])])
+        for centres, half in ((b[:, :3], np.column_stack([reach, b[:, 5]])),
+                              (cyl_c, np.column_stack([c[:, [4, 4]], 0.5 * (c[:, 3] - c[:, 2])])),
+                              (s[:, :3], s[:, [3, 3, 3]]), (e[:, :3], e[:, 3:6].max(1, keepdims=True).repeat(3, 1))):
+            assert np.all(centres > 0) and np.all(centres < room.size)
+            big = half.max(1, keepdims=True)  # a small item pokes out by less than its size
+            poke = np.maximum(half - centres, centres + half - room.size)
+            assert np.all((poke < 0.02) | ((poke < big) & (big < 0.35))), poke.max()
+    assert np.all(kinds > 0), kinds
