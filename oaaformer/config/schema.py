@@ -24,6 +24,10 @@ class DataConfig:
     data_dir: Optional[str] = None    # fragments elsewhere than <root>/data (e.g. Predator layout)
     metadata_dir: Optional[str] = None  # metadata elsewhere than <root>/metadata
     seed: int = 0                     # base seed of the data augmentation / rotated benchmark
+    # synthetic-scenes training only: a folder of real fragments (or a 3dmatch/pairs-style tree)
+    # whose overlapping crops replace this fraction of the generated pairs (data.fragment_crops)
+    fragment_crops: Optional[str] = None
+    fragment_crops_fraction: float = 0.25
 
 
 @dataclass

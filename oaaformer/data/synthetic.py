@@ -46,7 +46,7 @@ BENCHMARKS = {
 }
 
 # Stream ids mixed into the seed tuple, one per independent random stream of an item.
-_STREAM_SHAPE, _STREAM_PROTOCOL, _STREAM_AUGMENT, _STREAM_LIMIT = 0, 1, 2, 3
+_STREAM_SHAPE, _STREAM_PROTOCOL, _STREAM_AUGMENT, _STREAM_LIMIT, _STREAM_SOURCE = 0, 1, 2, 3, 4
 
 
 def _check_choice(name: str, value, choices) -> None:
@@ -69,6 +69,9 @@ class SyntheticPairs(Dataset):
             ``(U - 0.5) * augment_noise`` is added to both clouds (SPEC §9.1); seeded by the index.
         augment_noise: the noise amplitude; None: 0.005 for scenes (metres), 0 for objects (the
             protocol's Gaussian jitter is their noise).
+        crops, crops_fraction: scenes only - a ``FragmentCrops`` (crops of real fragments) whose
+            item ``i`` replaces the generated pair ``i`` with probability ``crops_fraction``
+            (seeded by the index); limit and augmentation apply to both alike.
 
     Item ``i`` (a dict):
         ``src_points (N, 3) float32``, ``ref_points (M, 3) float32``;
@@ -85,7 +88,7 @@ class SyntheticPairs(Dataset):
 
     def __init__(self, kind: str = "objects", overlap: str = "normal", num_pairs: int = 1000, seed: int = 0,
                  split: str = "train", augment: bool = False, augment_noise: float | None = None,
-                 point_limit: int | None = None):
+                 point_limit: int | None = None, crops=None, crops_fraction: float = 0.0):
         _check_choice("kind", kind, KINDS)
         _check_choice("overlap", overlap, OVERLAPS if kind == "scenes" else tuple(P_KEEP))
         _check_choice("split", split, SPLITS)
@@ -106,6 +109,12 @@ class SyntheticPairs(Dataset):
                                         or point_limit < 3):
             raise ValueError(f"SyntheticPairs: point_limit expected None or an int >= 3, got {point_limit!r}")
         self.point_limit = None if point_limit is None else int(point_limit)
+        if crops is not None and kind != "scenes":
+            raise ValueError(f"SyntheticPairs: crops (real fragment crops) mix into scenes only, got kind {kind!r}")
+        if not 0.0 <= crops_fraction <= 1.0 or (crops is None and crops_fraction > 0):
+            raise ValueError(f"SyntheticPairs: crops_fraction expected in [0, 1] (and crops given when > 0), "
+                             f"got {crops_fraction!r}")
+        self.crops, self.crops_fraction = crops, float(crops_fraction)
         self.epoch = 0
 
     @classmethod
@@ -135,10 +144,19 @@ class SyntheticPairs(Dataset):
         if isinstance(world_size, bool) or not isinstance(world_size, (int, np.integer)) or world_size < 1:
             raise ValueError(f"SyntheticPairs.from_config: world_size expected an int >= 1, got {world_size!r}")
         per_epoch = cfg.train.iterations_per_epoch or 1000
-        return cls(kind, "normal" if kind == "objects" else "all",
-                   num_pairs=per_epoch * cfg.train.batch_size * int(world_size),
+        num_pairs = per_epoch * cfg.train.batch_size * int(world_size)
+        crops = None
+        if cfg.data.fragment_crops:
+            if kind != "scenes":
+                raise ValueError("SyntheticPairs.from_config: data.fragment_crops mixes real fragment crops into "
+                                 f"synthetic-scenes training only, got dataset {name!r}")
+            from .fragment_crops import FragmentCrops, fragments_in
+            crops = FragmentCrops(fragments_in(cfg.data.fragment_crops), num_pairs=num_pairs, seed=cfg.data.seed,
+                                  voxel_size=cfg.backbone.init_voxel_size)
+        return cls(kind, "normal" if kind == "objects" else "all", num_pairs=num_pairs,
                    seed=cfg.data.seed, split="train", augment=cfg.data.augment_rotation == "full",
-                   augment_noise=cfg.data.augment_noise, point_limit=cfg.data.point_limit)
+                   augment_noise=cfg.data.augment_noise, point_limit=cfg.data.point_limit,
+                   crops=crops, crops_fraction=cfg.data.fragment_crops_fraction if crops is not None else 0.0)
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch's pairs: item ``i`` of epoch ``e`` depends on ``(seed, e, i, ...)``, so
@@ -147,6 +165,8 @@ class SyntheticPairs(Dataset):
         if isinstance(epoch, bool) or not isinstance(epoch, (int, np.integer)) or epoch < 0:
             raise ValueError(f"SyntheticPairs.set_epoch: epoch expected a non-negative int, got {epoch!r}")
         self.epoch = int(epoch)
+        if self.crops is not None:
+            self.crops.set_epoch(epoch)
 
     def __len__(self) -> int:
         return self.num_pairs
@@ -170,7 +190,11 @@ class SyntheticPairs(Dataset):
             i += self.num_pairs
         if not 0 <= i < self.num_pairs:
             raise IndexError(f"SyntheticPairs: index {index} out of range for {self.num_pairs} pairs")
-        item = self._objects(i) if self.kind == "objects" else self._scenes(i)
+        from_crops = self.crops is not None and self._rng(i, _STREAM_SOURCE).random() < self.crops_fraction
+        if from_crops:
+            item = {k: self.crops[i][k] for k in ("src_points", "ref_points", "transform", "overlap", "scene")}
+        else:
+            item = self._objects(i) if self.kind == "objects" else self._scenes(i)
         if self.point_limit is not None:
             self._limit(item, i)
         if self.augment:
@@ -180,8 +204,9 @@ class SyntheticPairs(Dataset):
         if "raw_points" in item:
             item["raw_points"] = np.ascontiguousarray(item["raw_points"], dtype=np.float32)
         epoch = f"-e{self.epoch}" if self.epoch else ""
+        scene = item.pop("scene") if from_crops else f"synthetic-{self.kind}-{self.split}-s{self.seed}{epoch}-{i:06d}"
         item.update(kind=self.kind, setting=self.overlap, split=self.split, seed=self.seed, index=i,
-                    scene=f"synthetic-{self.kind}-{self.split}-s{self.seed}{epoch}-{i:06d}", ref_frame=0, src_frame=1)
+                    scene=scene, ref_frame=0, src_frame=1)
         return item
 
     def _objects(self, i: int) -> dict:
