@@ -34,9 +34,10 @@ def load(spec: str):
     return model.cfg, model
 
 
-def real_batch(cfg):
-    """The real 3DMatch pairs of the sample data (``tools/_common.data_root``), voxelised at the
-    config's first voxel size like the benchmark fragments, collated into one batch."""
+def real_batch(cfg, names=None):
+    """The real 3DMatch pairs of the sample data (``tools/_common.data_root``; only the folders
+    ``names`` if given), voxelised at the config's first voxel size like the benchmark fragments,
+    collated into one batch."""
     import sys
     from pathlib import Path
 
@@ -48,7 +49,7 @@ def real_batch(cfg):
     from oaaformer.data.synthetic_geometry import voxel_barycentres
     items = []
     for d in sorted((data_root() / "3dmatch" / "pairs").iterdir()):
-        if (d / "gt.json").is_file():
+        if (d / "gt.json").is_file() and (not names or d.name in names):
             pair = read_real_pair(d)
             v = cfg.backbone.init_voxel_size
             items.append({"src_points": voxel_barycentres(pair["src_points"], v).astype(np.float32),
@@ -72,6 +73,8 @@ def main() -> None:
     ap.add_argument("models", nargs="+", help="checkpoints / exported weights, or init:<config>")
     ap.add_argument("--pairs", choices=("train", "real"), default="train",
                     help="two training pairs of the model's config, or the real 3DMatch sample pairs")
+    ap.add_argument("--real-pairs", nargs="+", metavar="FOLDER",
+                    help="with --pairs real: only these pair folders (e.g. those no training crop came from)")
     args = ap.parse_args()
     from oaaformer.config import apply_overrides
     from oaaformer.engine.diagnostics import coarse_feature_spread
@@ -80,7 +83,7 @@ def main() -> None:
     for spec in args.models:
         cfg, model = load(spec)
         cfg = apply_overrides(cfg, ["train.num_workers=0", "train.batch_size=2", "train.deterministic=false"])
-        batch = train_batch(cfg) if args.pairs == "train" else real_batch(cfg)
+        batch = train_batch(cfg) if args.pairs == "train" else real_batch(cfg, args.real_pairs)
         model.eval()
         with torch.no_grad():
             out = model(batch, estimate=False, compute_gt=True)

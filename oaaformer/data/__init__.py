@@ -5,7 +5,8 @@
 - ``build_pyramid(points, lengths, ...)``: the multi-level input preparation (SPEC §2.6).
 - ``calibrate_neighbor_limits(dataset, cfg, ...)``: neighbour limits per level (SPEC §2.6).
 - Datasets (torch ``Dataset``, one pair per item): ``ThreeDMatch``, ``KittiOdometry``,
-  ``ModelNet``, ``SyntheticPairs``; ``build_dataset(cfg, split, root=None)``.
+  ``ModelNet``, ``SyntheticPairs``, ``FragmentCrops`` (training pairs cut from real fragments);
+  ``build_dataset(cfg, split, root=None)``.
 
 Dataset names are imported lazily, so importing :mod:`oaaformer.data` stays cheap and works before
 every submodule exists (e.g. ``SyntheticPairs`` raises ImportError until synthetic.py lands).
@@ -23,6 +24,7 @@ _LAZY = {
     "calibrate_neighbor_limits": "calibration", "ensure_neighbor_limits": "calibration",
     "ThreeDMatch": "threedmatch", "KittiOdometry": "kitti", "ModelNet": "modelnet",
     "SyntheticPairs": "synthetic", "synthetic_eval_set": "synthetic", "build_dataset": "factory",
+    "FragmentCrops": "fragment_crops", "fragments_in": "fragment_crops",
 }
 
 __all__ = sorted(_LAZY) + ["collate", "Collate", "build_dataloader", "worker_init_fn",
