@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The GPU plan (one device call; docs/STATUS.md): continue objects4 (`synthetic`, 4 pairs per step,
-# SPEC's lr 1e-4; trained on the CPU in session 5 and carried as .whl/state/objects4.pth) and start
-# scenes-lr1e4 (`synthetic-scenes`, 4 pairs per step, lr 1e-4) from scratch (session 5 found the
-# session-3 runs, at lr 3e-4 / 2e-4, with every coarse feature collapsed to one vector). Runs
+# SPEC's lr 1e-4; carried as .whl/state/objects4.pth) and start scenes7 (`synthetic-scenes`, the
+# session-7 rooms plus 25 % crops of the real fragments in .whl/data/crops - redkitchen 21 and 34,
+# so that pairs 0-5 and 0-4 stay unseen -, 4 pairs per step, lr 1e-4) from scratch (scenes-lr1e4,
+# on the session-6 rooms, collapsed by step 60). Runs
 # continue from runs/ on a warm machine, from .whl/state/<run>.pth on a fresh one (whichever is
 # further on). First call on a machine: the CUDA quick tests and a throughput sweep of one
 # process with the whole batch vs 4 ranks sharing the GPU (SKIP_SWEEP=1 skips it; RANKS=N
@@ -41,8 +42,9 @@ fi
 if [ -n "${RANKS:-}" ]; then ro=$RANKS; rs=$RANKS                 # given (e.g. a short call without a sweep)
 elif [ -f runs/ranks.txt ]; then read -r ro rs < runs/ranks.txt  # this machine's earlier choice
 else ro=$(pick objects); rs=$(pick scenes); mkdir -p runs; echo "$ro $rs" > runs/ranks.txt; fi
-echo "ranks: objects4 $ro, scenes-lr1e4 $rs"
-OBJECTS_RUN=objects4 OBJECTS_RANKS=$ro SCENES_RUN=scenes-lr1e4 SCENES_RANKS=$rs \
+SCENES_RUN=${SCENES_RUN:-scenes7}
+echo "ranks: objects4 $ro, $SCENES_RUN $rs"
+OBJECTS_RUN=objects4 OBJECTS_RANKS=$ro SCENES_RUN=$SCENES_RUN SCENES_RANKS=$rs \
 OBJECTS_ARGS="--batch-size $((4 / ro)) train.grad_clip=10 train.iterations_per_epoch=1000 train.val_max_pairs=48 backbone.neighbor_limits=[13,23,33]" \
-SCENES_ARGS="--batch-size $((4 / rs)) train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24 backbone.neighbor_limits=[33,30,32,33]" \
+SCENES_ARGS="--batch-size $((4 / rs)) train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24 backbone.neighbor_limits=[34,31,32,33] data.fragment_crops=$PWD/.whl/data/crops" \
   bash tools/gpu_run.sh both pack
