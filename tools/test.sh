@@ -10,6 +10,10 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
   "$PY" -m pip install torch==2.13.0   # the CPU wheel; a bare 'torch' pulls a multi-GB CUDA build
 fi
 "$PY" -m pip install -e ".[dev]" -Cbuild-dir=build/py
+# the C++ tests configure outside pip's isolated build env: they need Eigen (cmeel-eigen) here too
+if ! "$PY" -c "import cmeel" 2>/dev/null; then
+  "$PY" -m pip install "cmeel-eigen>=3.4"
+fi
 
 echo "== ctest (Release) =="
 cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release >/dev/null
