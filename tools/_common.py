@@ -30,6 +30,18 @@ def read_real_pair(folder: Path) -> dict:
             "transform": np.asarray(gt["T_source_to_target"], np.float64), "gt": gt, "name": folder.name}
 
 
+def real_pairs(root: Path | None = None, names=None):
+    """Yield :func:`read_real_pair` of every pair folder (one holding ``gt.json``) under
+    ``<root>/3dmatch/pairs`` (``root`` defaults to :func:`data_root`), sorted by name; only the
+    folders in ``names`` if given. Nothing when the folder is absent."""
+    pairs = Path(root if root is not None else data_root()) / "3dmatch" / "pairs"
+    if not pairs.is_dir():
+        return
+    for d in sorted(pairs.iterdir()):
+        if (d / "gt.json").is_file() and (not names or d.name in names):
+            yield read_real_pair(d)
+
+
 def cpu_name() -> str:
     """The CPU model from /proc/cpuinfo (else ``platform.processor()``)."""
     try:

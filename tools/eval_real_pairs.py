@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 
 from oaaformer.metrics import info_rmse_squared, transform_errors  # noqa: E402
 
-from _common import data_root, read_real_pair  # noqa: E402
+from _common import data_root, real_pairs  # noqa: E402
 
 RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
 FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
@@ -33,10 +33,7 @@ RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), SPEC §6.5
 
 def pairs(root: Path):
     """Yield ``(name, src (N,3), ref (M,3), T_gt (4,4), info (6,6), overlap, benchmark)``, float64."""
-    for d in sorted((root / "3dmatch" / "pairs").iterdir()):
-        if not (d / "gt.json").is_file():
-            continue
-        pair = read_real_pair(d)
+    for pair in real_pairs(root):
         gt = pair["gt"]
         yield (pair["name"], pair["src_points"], pair["ref_points"], pair["transform"],
                np.asarray(gt["info_matrix_6x6_gt_info"], np.float64), gt["overlap"]["gt_overlap_log"],

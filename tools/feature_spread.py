@@ -44,17 +44,13 @@ def real_batch(cfg, names=None):
     import numpy as np
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _common import data_root, read_real_pair
+    from _common import data_root, real_pairs
     from oaaformer.data.collate import collate
     from oaaformer.data.synthetic_geometry import voxel_barycentres
-    items = []
-    for d in sorted((data_root() / "3dmatch" / "pairs").iterdir()):
-        if (d / "gt.json").is_file() and (not names or d.name in names):
-            pair = read_real_pair(d)
-            v = cfg.backbone.init_voxel_size
-            items.append({"src_points": voxel_barycentres(pair["src_points"], v).astype(np.float32),
-                          "ref_points": voxel_barycentres(pair["ref_points"], v).astype(np.float32),
-                          "transform": pair["transform"]})
+    v = cfg.backbone.init_voxel_size
+    items = [{"src_points": voxel_barycentres(pair["src_points"], v).astype(np.float32),
+              "ref_points": voxel_barycentres(pair["ref_points"], v).astype(np.float32),
+              "transform": pair["transform"]} for pair in real_pairs(names=names)]
     if not items:
         raise SystemExit(f"feature_spread: no real pairs under {data_root()}")
     return collate(items, cfg)

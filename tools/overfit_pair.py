@@ -15,19 +15,6 @@ import argparse
 import tempfile
 import time
 
-import torch
-
-
-class _Fixed(torch.utils.data.Dataset):
-    def __init__(self, items):
-        self.items = items
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.items[i]
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -46,7 +33,7 @@ def main() -> None:
     from oaaformer.engine.trainer import Trainer
     pair = SyntheticPairs(args.kind, "all" if args.kind == "scenes" else "normal", num_pairs=1, seed=args.seed,
                           split="train")[0]
-    data = _Fixed([pair])
+    data = [pair]  # a list is a map-style dataset
     cfg = load_config(args.config, "train.num_workers=0", f"train.lr={args.lr}", *args.overrides)
     with tempfile.TemporaryDirectory() as run:
         trainer = Trainer(cfg, run, device="cpu", train_dataset=data, val_dataset=data, progress=False,

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from _common import data_root, read_real_pair  # noqa: E402
+from _common import real_pairs  # noqa: E402
 
 VOXEL = 0.025
 PLANE_RADIUS = 0.10
@@ -68,15 +68,9 @@ def synthetic_pairs(name: str, n: int):
                item["transform"], float(item["overlap"]))
 
 
-def real_pairs():
-    root = data_root() / "3dmatch" / "pairs"
-    if not root.is_dir():
-        return
-    for d in sorted(root.iterdir()):
-        if (d / "gt.json").is_file():
-            p = read_real_pair(d)
-            yield (p["name"], p["src_points"], p["ref_points"], p["transform"],
-                   float(p["gt"]["overlap"]["gt_overlap_log"]))
+def real_rows():
+    for p in real_pairs():
+        yield (p["name"], p["src_points"], p["ref_points"], p["transform"], float(p["gt"]["overlap"]["gt_overlap_log"]))
 
 
 def measure(rows) -> dict:
@@ -101,7 +95,7 @@ def main(argv=None) -> int:
         ap.error(f"--pairs expected a positive int, got {args.pairs}")
     sources = {"normal": lambda: synthetic_pairs("synthetic-scenes", args.pairs),
                "lo": lambda: synthetic_pairs("synthetic-scenes-lo", args.pairs),
-               "real": real_pairs}
+               "real": real_rows}
     chosen = list(sources) if args.source == "all" else [args.source]
     results = {}
     print("| source | pairs | mean overlap | mean points | planar (10 cm) | FPFH IR (10 cm) |")

@@ -25,9 +25,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
-from torch.utils.data import Dataset
 
+from ._base import PairDataset
 from .synthetic_geometry import (apply_transform, axis_angle_to_matrix, invert_transform, make_transform,
                                  overlap_ratio, voxel_barycentres)
 
@@ -35,13 +34,15 @@ MIN_CROP_POINTS = 2000
 FRAGMENT_EXTENSIONS = (".pth", ".pt", ".ply", ".pcd", ".npy", ".npz")  # point files; not .txt (3DMatch .info.txt)
 
 
-def _crop_overlap(dist_a: np.ndarray, dist_b: np.ndarray, r_a: float, r_b: float) -> float:
-    in_a, in_b = dist_a < r_a, dist_b < r_b
+def _crop_overlap(dist_a: np.ndarray, dist_b: np.ndarray, radius: float) -> float:
+    """Shared fraction ``|A ∩ B| / min(|A|, |B|)`` of the balls of ``radius`` whose point
+    distances to the centres are ``dist_a``, ``dist_b`` ``(N,)``."""
+    in_a, in_b = dist_a < radius, dist_b < radius
     small = min(in_a.sum(), in_b.sum())
     return float((in_a & in_b).sum() / small) if small else 0.0
 
 
-class FragmentCrops(Dataset):
+class FragmentCrops(PairDataset):
     """Overlapping crops of real fragments as registration pairs (see the module docstring).
 
     Args:
@@ -98,13 +99,10 @@ class FragmentCrops(Dataset):
 
     @staticmethod
     def _read(f, k: int) -> np.ndarray:
-        if isinstance(f, (str, Path)):
+        if isinstance(f, (str, Path)):  # read_points validates (and names a missing file)
             from oaaformer.io import read_points
-            if not Path(f).is_file():
-                raise FileNotFoundError(f"FragmentCrops: fragment file {f} does not exist")
-            pts = np.asarray(read_points(f), np.float64)
-        else:
-            pts = np.asarray(f, np.float64)
+            return read_points(f)
+        pts = np.asarray(f, np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
             raise ValueError(f"FragmentCrops: fragment {k} expected finite (N, 3) points, got shape {pts.shape}")
         return pts
@@ -112,20 +110,16 @@ class FragmentCrops(Dataset):
     def set_epoch(self, epoch: int) -> None:
         if isinstance(epoch, bool) or not isinstance(epoch, (int, np.integer)) or epoch < 0:
             raise ValueError(f"FragmentCrops.set_epoch: epoch expected a non-negative int, got {epoch!r}")
-        self.epoch = int(epoch)
+        super().set_epoch(epoch)
 
     def __len__(self) -> int:
         return self.num_pairs
 
     def __getitem__(self, index) -> dict:
         try:
-            i = operator.index(index)
+            i = self._check_index(operator.index(index), "FragmentCrops", "pairs")
         except TypeError:
             raise TypeError(f"FragmentCrops: index expected an int, got {type(index).__name__}") from None
-        if i < 0:
-            i += self.num_pairs
-        if not 0 <= i < self.num_pairs:
-            raise IndexError(f"FragmentCrops: index {index} out of range for {self.num_pairs} pairs")
         rng = np.random.default_rng([self.seed, self.epoch, i, 7])
         k = int(rng.integers(len(self.fragments)))
         pts = self.fragments[k]
@@ -160,7 +154,7 @@ class FragmentCrops(Dataset):
             r_lo, r_hi = r_min, r_max
             for _ in range(14):
                 r = 0.5 * (r_lo + r_hi)
-                ov = _crop_overlap(dist_a, dist_b, r, r)
+                ov = _crop_overlap(dist_a, dist_b, r)
                 if ov < target:
                     r_lo = r
                 else:

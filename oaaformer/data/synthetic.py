@@ -192,7 +192,8 @@ class SyntheticPairs(Dataset):
             raise IndexError(f"SyntheticPairs: index {index} out of range for {self.num_pairs} pairs")
         from_crops = self.crops is not None and self._rng(i, _STREAM_SOURCE).random() < self.crops_fraction
         if from_crops:
-            item = {k: self.crops[i][k] for k in ("src_points", "ref_points", "transform", "overlap", "scene")}
+            crop = self.crops[i]
+            item = {k: crop[k] for k in ("src_points", "ref_points", "transform", "overlap", "scene")}
         else:
             item = self._objects(i) if self.kind == "objects" else self._scenes(i)
         if self.point_limit is not None:

@@ -44,10 +44,15 @@ class _RoomBuilder:
     def box(self, c, half, yaw: float) -> None:
         self.boxes.append([c[0], c[1], c[2], half[0], half[1], half[2], yaw])
 
+    @staticmethod
+    def local_xy(origin, yaw: float, u) -> tuple:
+        """World ``(x, y)`` of the point ``u = (along x, along y)`` of the frame ``origin`` + ``yaw``."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        return origin[0] + c * u[0] - s * u[1], origin[1] + s * u[0] + c * u[1]
+
     def local_box(self, origin, yaw: float, u, half) -> None:
         """A box whose centre is ``u = (along x, along y, z)`` in the frame ``origin`` + ``yaw``."""
-        c, s = np.cos(yaw), np.sin(yaw)
-        self.box((origin[0] + c * u[0] - s * u[1], origin[1] + s * u[0] + c * u[1], u[2]), half, yaw)
+        self.box((*self.local_xy(origin, yaw, u), u[2]), half, yaw)
 
     def cylinder(self, x, y, z0, z1, r) -> None:
         self.cyls.append([x, y, z0, z1, r])
@@ -109,10 +114,9 @@ class _RoomBuilder:
 
     def clutter_on(self, top_c, top_half, yaw: float, lo: int = 1, hi: int = 7) -> None:
         """``lo..hi-1`` small items on a horizontal top surface (centre ``top_c``, half extents)."""
-        c, s = np.cos(yaw), np.sin(yaw)
         for _ in range(int(self.rng.integers(lo, hi))):
             u = self.rng.uniform(-0.75, 0.75, 2) * top_half[:2]
-            self.small_item(top_c[0] + c * u[0] - s * u[1], top_c[1] + s * u[0] + c * u[1], top_c[2] + top_half[2])
+            self.small_item(*self.local_xy(top_c, yaw, u), top_c[2] + top_half[2])
 
     def floor_heap(self) -> None:
         """2-6 items (up to 1.5 times the tabletop size) piled within 0.25 m of a free floor spot."""
