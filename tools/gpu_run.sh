@@ -60,9 +60,12 @@ train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects
   if [ -f "runs/$1/last.pth" ]; then start=--resume
   elif [ -f ".whl/state/$1.pth" ]; then start="--resume-weights .whl/state/$1.pth"; fi
   $(launcher "${4:-1}") --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
-    --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 $start 2>&1 | tail -5
+    --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 --log-every "${LOG_EVERY:-10}" $start 2>&1 | tail -5
   cp "runs/$1/train.log" "$OUT/$1_train.log"; cp "runs/$1/history.jsonl" "$OUT/$1_history.jsonl"
-  python3 tools/export_weights.py "runs/$1/last.pth" "$OUT/$1" --split-mb 15
+  # NO_EXPORT="name ...": keep those runs' weights on the machine (the device returns at most 8 files)
+  if [[ " ${NO_EXPORT:-} " != *" $1 "* ]]; then
+    python3 tools/export_weights.py "runs/$1/last.pth" "$OUT/$1" --split-mb 15
+  fi
 }
 
 sweep_one() {  # name config ranks batch workers-per-rank seconds "extra args": training throughput

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Session 8's GPU plan (one H100; docs/STATUS.md): settle why scene runs collapse on the GPU while
+# the objects run continues.
+#   objects4      continues from .whl/state/objects4.pth (the bundled objects weights, step 1,209)
+#   scenes8-bf16  synthetic-scenes from scratch as session 6's collapsed run (bf16 autocast, lr 1e-4,
+#                 4 pairs per step), on the v2 rooms plus 25 % crops of the real fragments in
+#                 .whl/data/crops (redkitchen 21 and 34 only: real pairs 0-5 and 0-4 stay unseen)
+#   scenes8-fp32  the same in float32 (train.amp=false)
+#   scenes8-warm  the same in bf16 with a linear warm-up from 1e-5 over 500 steps (cosine after)
+# All side by side on the one GPU; `coarse_spread` is logged every LOG_EVERY steps. A call on a warm
+# machine continues every run from runs/ (ARMS= picks the scene runs to go on with). Only objects4
+# exports its weights unless EXPORT_SCENES=1 (the device returns at most 8 files).
+#   first call:   bash tools/gpu_session8.sh
+#   later calls:  ARMS="scenes8-fp32" EXPORT_SCENES=1 TRAIN_SECONDS=500 bash tools/gpu_session8.sh
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+export TRAIN_SECONDS=${TRAIN_SECONDS:-400} LOG_EVERY=${LOG_EVERY:-5}
+set --                     # source the stage functions only (no stage arguments)
+source tools/gpu_run.sh
+[ "${DEVICE:-cuda}" = cpu ] || setup   # DEVICE=cpu: a dry run here with the installed package
+ARMS=${ARMS:-"scenes8-bf16 scenes8-fp32 scenes8-warm"}
+common="--batch-size 4 train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24
+  backbone.neighbor_limits=[34,31,32,33] data.fragment_crops=$PWD/.whl/data/crops"
+arm_args() {
+  case "$1" in
+    *-fp32) echo "$common train.amp=false" ;;
+    *-warm) echo "$common train.scheduler=cosine_warmup train.warmup_steps=500" ;;
+    *) echo "$common" ;;
+  esac
+}
+[ -n "${EXPORT_SCENES:-}" ] || export NO_EXPORT="$ARMS"
+runs=$(( 1 + $(wc -w <<< "$ARMS") ))
+w=$(( ${WORKERS:-13} / runs )); [ "$w" -lt 2 ] && w=2
+log "objects4 + $ARMS, $w workers each, $TRAIN_SECONDS s"
+train objects4 "$w" "" 1 > "$OUT/objects4_stdout.txt" 2>&1 &
+for arm in $ARMS; do
+  train "$arm" "$w" "$(arm_args "$arm")" 1 > "$OUT/${arm}_stdout.txt" 2>&1 &
+done
+wait
+for run in objects4 $ARMS; do  # step, losses and spread at a few points of each run
+  python3 - "runs/$run/history.jsonl" "$run" <<'PY'
+import json, sys
+path, name = sys.argv[1:]
+rows = [r for r in map(json.loads, open(path)) if "coarse_spread" in r]
+if not rows:
+    print(name, "no rows"); sys.exit()
+pick = rows[:: max(1, len(rows) // 8)] + rows[-1:]
+print(name, " | ".join(f"{r.get('step', r.get('global_step'))}: c {r.get('coarse', 0):.3f} f {r.get('fine', 0):.2f} "
+                      f"o {r.get('overlap', 0):.3f} s {r['coarse_spread']:.4f}" for r in pick))
+PY
+done
+run_stage pack
+log done
