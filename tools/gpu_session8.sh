@@ -6,7 +6,7 @@
 #                 4 pairs per step), on the v2 rooms plus 25 % crops of the real fragments in
 #                 .whl/data/crops (redkitchen 21 and 34 only: real pairs 0-5 and 0-4 stay unseen)
 #   scenes8-fp32  the same in float32 (train.amp=false)
-#   scenes8-warm  the same in bf16 with a linear warm-up from 1e-5 over 500 steps (cosine after)
+#   scenes8-warm  the same in bf16 with a linear warm-up from 1e-5 over 200 steps (cosine after)
 # All side by side on the one GPU; `coarse_spread` is logged every LOG_EVERY steps. A call on a warm
 # machine continues every run from runs/ (ARMS= picks the scene runs to go on with). Only objects4
 # exports its weights unless EXPORT_SCENES=1 (the device returns at most 8 files).
@@ -25,7 +25,7 @@ common="--batch-size 4 train.grad_clip=10 train.iterations_per_epoch=500 train.v
 arm_args() {
   case "$1" in
     *-fp32) echo "$common train.amp=false" ;;
-    *-warm) echo "$common train.scheduler=cosine_warmup train.warmup_steps=500" ;;
+    *-warm) echo "$common train.scheduler=cosine_warmup train.warmup_steps=200" ;;
     *) echo "$common" ;;
   esac
 }
