@@ -7,6 +7,9 @@
 #                 .whl/data/crops (redkitchen 21 and 34 only: real pairs 0-5 and 0-4 stay unseen)
 #   scenes8-fp32  the same in float32 (train.amp=false)
 #   scenes8-warm  the same in bf16 with a linear warm-up from 1e-5 over 200 steps (cosine after)
+#   scenes8-warmfp32  the warm-up in float32
+# (on the CPU, a warm-up keeps the objects preset alive at a peak lr of 4e-4 that collapses it
+# within 10 steps without one; docs/benchmarks.md, session 8)
 # All side by side on the one GPU; `coarse_spread` is logged every LOG_EVERY steps. A call on a warm
 # machine continues every run from runs/ (ARMS= picks the scene runs to go on with). Only objects4
 # exports its weights unless EXPORT_SCENES=1 (the device returns at most 8 files).
@@ -19,13 +22,14 @@ export TRAIN_SECONDS=${TRAIN_SECONDS:-400} LOG_EVERY=${LOG_EVERY:-5}
 set --                     # source the stage functions only (no stage arguments)
 source tools/gpu_run.sh
 [ "${DEVICE:-cuda}" = cpu ] || setup   # DEVICE=cpu: a dry run here with the installed package
-ARMS=${ARMS:-"scenes8-bf16 scenes8-fp32 scenes8-warm"}
+ARMS=${ARMS:-"scenes8-warm scenes8-warmfp32"}
 common="--batch-size 4 train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24
   backbone.neighbor_limits=[34,31,32,33] data.fragment_crops=$PWD/.whl/data/crops"
 arm_args() {
   case "$1" in
     *-fp32) echo "$common train.amp=false" ;;
     *-warm) echo "$common train.scheduler=cosine_warmup train.warmup_steps=200" ;;
+    *-warmfp32) echo "$common train.scheduler=cosine_warmup train.warmup_steps=200 train.amp=false" ;;
     *) echo "$common" ;;
   esac
 }
