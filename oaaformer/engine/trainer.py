@@ -55,19 +55,30 @@ def state_digest(model: torch.nn.Module) -> str:
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg: Config, steps_per_epoch: int):
     """SPEC §9.4 schedules as a per-iteration LambdaLR (so resuming restores it exactly).
 
-    ``step``: lr * decay ** (epoch // lr_decay_steps). ``cosine_warmup``: linear warm-up from
-    warmup_factor over warmup_steps, then cosine decay to min_lr_factor at the last iteration.
+    ``step``: lr * decay ** (epoch // lr_decay_steps), times a linear warm-up from warmup_factor
+    over the first warmup_steps iterations when warmup_steps > 0 (SPEC's 3DMatch/KITTI schedules
+    have none; the synthetic presets use one, see their YAML). ``cosine_warmup``: linear warm-up
+    from warmup_factor over warmup_steps, then cosine decay to min_lr_factor at the last iteration.
     """
     t = cfg.train
     total = t.max_iterations or t.epochs * steps_per_epoch
+    if t.warmup_steps < 0 or not 0.0 < t.warmup_factor <= 1.0:
+        raise ValueError(f"train.warmup_steps must be >= 0 and train.warmup_factor in (0, 1], got "
+                         f"{t.warmup_steps} and {t.warmup_factor}")
+
+    def warmup(it: int) -> float:
+        if it >= t.warmup_steps:
+            return 1.0
+        return t.warmup_factor + (1.0 - t.warmup_factor) * it / t.warmup_steps
+
     if t.scheduler == "step":
         def factor(it: int) -> float:
             epoch = it // max(1, steps_per_epoch)
-            return t.lr_decay ** (epoch // max(1, t.lr_decay_steps))
+            return warmup(it) * t.lr_decay ** (epoch // max(1, t.lr_decay_steps))
     elif t.scheduler == "cosine_warmup":
         def factor(it: int) -> float:
             if it < t.warmup_steps:
-                return t.warmup_factor + (1.0 - t.warmup_factor) * it / max(1, t.warmup_steps)
+                return warmup(it)
             progress = min(1.0, (it - t.warmup_steps) / max(1, total - t.warmup_steps))
             return t.min_lr_factor + (1 - t.min_lr_factor) * 0.5 * (1 + math.cos(math.pi * progress))
     else:
