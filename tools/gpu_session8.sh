@@ -6,7 +6,7 @@
 #                 4 pairs per step), on the v2 rooms plus 25 % crops of the real fragments in
 #                 .whl/data/crops (redkitchen 21 and 34 only: real pairs 0-5 and 0-4 stay unseen)
 #   scenes8-fp32  the same in float32 (train.amp=false)
-#   scenes8-warm  the same in bf16 with a linear warm-up from 1e-5 over 200 steps (cosine after)
+#   scenes8-warm  the same in bf16 with the preset's linear warm-up from 1e-5 over 200 steps
 #   scenes8-warmfp32  the warm-up in float32
 # (on the CPU, a warm-up keeps the objects preset alive at a peak lr of 4e-4 that collapses it
 # within 10 steps without one; docs/benchmarks.md, session 8)
@@ -25,11 +25,11 @@ source tools/gpu_run.sh
 ARMS=${ARMS:-"scenes8-warm scenes8-warmfp32"}
 common="--batch-size 4 train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24
   backbone.neighbor_limits=[34,31,32,33] data.fragment_crops=$PWD/.whl/data/crops"
-arm_args() {
+arm_args() {  # the preset's schedule has the warm-up; the -bf16 / -fp32 arms switch it off
   case "$1" in
-    *-fp32) echo "$common train.amp=false" ;;
-    *-warm) echo "$common train.scheduler=cosine_warmup train.warmup_steps=200" ;;
-    *-warmfp32) echo "$common train.scheduler=cosine_warmup train.warmup_steps=200 train.amp=false" ;;
+    *-fp32) echo "$common train.amp=false train.warmup_steps=0" ;;
+    *-bf16) echo "$common train.warmup_steps=0" ;;
+    *-warmfp32) echo "$common train.amp=false" ;;
     *) echo "$common" ;;
   esac
 }
