@@ -6,7 +6,7 @@
 #                 4 pairs per step), on the v2 rooms plus 25 % crops of the real fragments in
 #                 .whl/data/crops (redkitchen 21 and 34 only: real pairs 0-5 and 0-4 stay unseen)
 #   scenes8-fp32  the same in float32 (train.amp=false)
-#   scenes8-warm  the same in bf16 with the preset's linear warm-up from 1e-5 over 200 steps
+#   scenes8-warm  the same in bf16 with the preset's linear warm-up from 1e-5 over 100 steps
 #   scenes8-warmfp32  the warm-up in float32
 # (on the CPU, a warm-up keeps the objects preset alive at a peak lr of 4e-4 that collapses it
 # within 10 steps without one; docs/benchmarks.md, session 8)
