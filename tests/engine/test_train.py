@@ -199,7 +199,8 @@ def test_init_weights_fine_tunes_from_exported_weights(tmp_path):
         if value.is_floating_point():
             torch.testing.assert_close(own[key], value.half().float(), rtol=0, atol=0)
     assert tuned.state.global_step == 0 and not tuned.optimizer.state
-    assert tuned.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    warm = tuned.cfg.train  # a fresh schedule: it starts at its warm-up's first value
+    assert warm.warmup_steps > 0 and tuned.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * warm.warmup_factor)
     tuned.fit(epochs=1)
     provenance = load_checkpoint(tmp_path / "ft" / "last.pth")["extra"]["init_weights"]
     assert provenance["path"] == str(weights) and provenance["step"] == 2 and len(provenance["sha256"]) == 64
