@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Superseded by tools/gpu_session8.sh (kept: docs/benchmarks.md records the session-6 runs made with it).
 # The GPU plan (one device call; docs/STATUS.md): continue objects4 (`synthetic`, 4 pairs per step,
 # SPEC's lr 1e-4; carried as .whl/state/objects4.pth) and start scenes7 (`synthetic-scenes`, the
 # session-7 rooms plus 25 % crops of the real fragments in .whl/data/crops - redkitchen 21 and 34,

@@ -23,7 +23,10 @@ set --                     # source the stage functions only (no stage arguments
 source tools/gpu_run.sh
 [ "${DEVICE:-cuda}" = cpu ] || setup   # DEVICE=cpu: a dry run here with the installed package
 ARMS=${ARMS:-"scenes8-warm scenes8-warmfp32"}
-common="--batch-size 4 train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24
+# RANKS=N: every run as N torchrun ranks sharing the GPU (session 6: 4 ranks beat one process for
+# these host-bound steps); the 4 pairs per step are split over them
+RANKS=${RANKS:-1}
+common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_epoch=500 train.val_max_pairs=24
   backbone.neighbor_limits=[34,31,32,33] data.fragment_crops=$PWD/.whl/data/crops"
 arm_args() {  # the preset's schedule has the warm-up; the -bf16 / -fp32 arms switch it off
   case "$1" in
@@ -34,12 +37,12 @@ arm_args() {  # the preset's schedule has the warm-up; the -bf16 / -fp32 arms sw
   esac
 }
 [ -n "${EXPORT_SCENES:-}" ] || export NO_EXPORT="$ARMS"
-runs=$(( 1 + $(wc -w <<< "$ARMS") ))
+runs=$(( RANKS * (1 + $(wc -w <<< "$ARMS")) ))
 w=$(( ${WORKERS:-13} / runs )); [ "$w" -lt 2 ] && w=2
 log "objects4 + $ARMS, $w workers each, $TRAIN_SECONDS s"
-train objects4 "$w" "" 1 > "$OUT/objects4_stdout.txt" 2>&1 &
+train objects4 "$w" "" "$RANKS" > "$OUT/objects4_stdout.txt" 2>&1 &
 for arm in $ARMS; do
-  train "$arm" "$w" "$(arm_args "$arm")" 1 > "$OUT/${arm}_stdout.txt" 2>&1 &
+  train "$arm" "$w" "$(arm_args "$arm")" "$RANKS" > "$OUT/${arm}_stdout.txt" 2>&1 &
 done
 wait
 for run in objects4 $ARMS; do  # step, losses and spread at a few points of each run
