@@ -14,7 +14,9 @@ def test_spread_of_identical_features_is_zero_and_warns():
     spread = coarse_feature_spread(_pair(same, same[:4]))
     assert float(spread) == 0.0
     message = collapse_message(float(spread), 4e-4)
-    assert "collapsed" in message and "train.lr" in message and "4.0e-04" in message
+    assert "collapsed" in message and "train.warmup_steps=100" in message and "4.0e-04" in message
+    warmed = collapse_message(float(spread), 4e-4, warmup_steps=100)
+    assert "longer warm-up" in warmed and "now 100" in warmed and "lower train.lr" in warmed
 
 
 def test_spread_is_the_mean_per_dimension_std_over_clouds():
