@@ -6,6 +6,10 @@ the same budget): total loss per step and validation RR/IR per epoch of each run
 
     python tools/plot_training.py runs/objects-tiny-cpu docs/figures/objects-tiny-cpu.png
     python tools/plot_training.py runs/abl-full runs/abl-geotr docs/figures/ablation.png --labels OAAFormer GeoTr
+    python tools/plot_training.py runs/c4e4 runs/w4e4 docs/figures/warmup-collapse.png --key coarse_spread --log-y
+
+``--key`` overlays one logged quantity of each run (e.g. ``coarse_spread``) with the learning rate
+beside it instead of the validation panel.
 """
 from __future__ import annotations
 
@@ -55,6 +59,8 @@ def main() -> None:
     p.add_argument("paths", nargs="+", metavar="RUN... OUT.png", help="run folder(s), then the PNG to write")
     p.add_argument("--labels", nargs="+", help="one label per run (default: folder names)")
     p.add_argument("--window", type=int, default=20, help="moving-average window over logged steps")
+    p.add_argument("--key", default=None, help="overlay this logged quantity of each run, with the lr beside it")
+    p.add_argument("--log-y", action="store_true", help="logarithmic y axis on the left panel")
     a = p.parse_args()
     if len(a.paths) < 2:
         p.error("give at least one run folder and the output PNG")
@@ -63,7 +69,13 @@ def main() -> None:
     if len(labels) != len(runs):
         p.error(f"--labels: expected {len(runs)} labels, got {len(labels)}")
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    if len(runs) == 1:
+    if a.key:
+        for run, label in zip(runs, labels):
+            train, _ = load(run)
+            plot_losses(axes[0], train, (a.key,), a.window, label_prefix=f"{label} ")
+            axes[1].plot([r["step"] for r in train if "lr" in r], [r["lr"] for r in train if "lr" in r], label=label)
+        title = f"{a.key} per run"
+    elif len(runs) == 1:
         train, val = load(runs[0])
         plot_losses(axes[0], train, ("loss", "coarse", "fine", "overlap"), a.window)
         plot_validation(axes[1], val, ("RR", "IR", "FMR"))
@@ -76,9 +88,11 @@ def main() -> None:
             plot_validation(axes[1], val, ("IR",), label_prefix=f"{label} ", linestyle="--")
         title = "training curves: " + " vs ".join(labels)
     axes[0].set_xlabel("step")
-    axes[0].set_ylabel(f"training loss (moving average of {a.window} logged steps)")
-    axes[1].set_xlabel("epoch")
-    axes[1].set_ylabel("validation (%)")
+    axes[0].set_ylabel(f"{a.key or 'training loss'} (moving average of {a.window} logged steps)")
+    if a.log_y:
+        axes[0].set_yscale("log")
+    axes[1].set_xlabel("step" if a.key else "epoch")
+    axes[1].set_ylabel("learning rate" if a.key else "validation (%)")
     for ax in axes:
         ax.legend()
         ax.grid(alpha=0.3)
