@@ -37,15 +37,16 @@ arm_args() {  # the preset's schedule has the warm-up; the -bf16 / -fp32 arms sw
   esac
 }
 [ -n "${EXPORT_SCENES:-}" ] || export NO_EXPORT="$ARMS"
-runs=$(( RANKS * (1 + $(wc -w <<< "$ARMS")) ))
+runs=$(( RANKS * ($([ "${OBJECTS:-1}" = 0 ] && echo 0 || echo 1) + $(wc -w <<< "$ARMS")) ))
 w=$(( ${WORKERS:-13} / runs )); [ "$w" -lt 2 ] && w=2
-log "objects4 + $ARMS, $w workers each, $TRAIN_SECONDS s"
-train objects4 "$w" "" "$RANKS" > "$OUT/objects4_stdout.txt" 2>&1 &
+log "runs: $([ "${OBJECTS:-1}" = 0 ] || echo "objects4 + ")$ARMS, $w workers each, $TRAIN_SECONDS s"
+# OBJECTS=0: the scene arms alone (e.g. while the objects run goes on elsewhere)
+[ "${OBJECTS:-1}" = 0 ] || train objects4 "$w" "" "$RANKS" > "$OUT/objects4_stdout.txt" 2>&1 &
 for arm in $ARMS; do
   train "$arm" "$w" "$(arm_args "$arm")" "$RANKS" > "$OUT/${arm}_stdout.txt" 2>&1 &
 done
 wait
-for run in objects4 $ARMS; do  # step, losses and spread at a few points of each run
+for run in $([ "${OBJECTS:-1}" = 0 ] || echo objects4) $ARMS; do  # step, losses and spread at a few points of each run
   python3 - "runs/$run/history.jsonl" "$run" <<'PY'
 import json, sys
 path, name = sys.argv[1:]
