@@ -14,7 +14,7 @@
 # machine continues every run from runs/ (ARMS= picks the scene runs to go on with). Only objects4
 # exports its weights unless EXPORT_SCENES=1 (the device returns at most 8 files).
 #   first call:   bash tools/gpu_session8.sh
-#   later calls:  ARMS="scenes8-fp32" EXPORT_SCENES=1 TRAIN_SECONDS=500 bash tools/gpu_session8.sh
+#   later calls:  ARMS="scenes8-warm" EXPORT_SCENES=1 TRAIN_SECONDS=500 bash tools/gpu_session8.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -37,16 +37,17 @@ arm_args() {  # the preset's schedule has the warm-up; the -bf16 / -fp32 arms sw
   esac
 }
 [ -n "${EXPORT_SCENES:-}" ] || export NO_EXPORT="$ARMS"
-runs=$(( RANKS * ($([ "${OBJECTS:-1}" = 0 ] && echo 0 || echo 1) + $(wc -w <<< "$ARMS")) ))
-w=$(( ${WORKERS:-13} / runs )); [ "$w" -lt 2 ] && w=2
-log "runs: $([ "${OBJECTS:-1}" = 0 ] || echo "objects4 + ")$ARMS, $w workers each, $TRAIN_SECONDS s"
 # OBJECTS=0: the scene arms alone (e.g. while the objects run goes on elsewhere)
-[ "${OBJECTS:-1}" = 0 ] || train objects4 "$w" "" "$RANKS" > "$OUT/objects4_stdout.txt" 2>&1 &
+objects_run=$([ "${OBJECTS:-1}" = 0 ] || echo objects4)
+runs=$(( RANKS * $(wc -w <<< "$objects_run $ARMS") ))
+w=$(( ${WORKERS:-13} / runs )); [ "$w" -lt 2 ] && w=2
+log "runs: $objects_run $ARMS, $w workers each, $TRAIN_SECONDS s"
+[ -z "$objects_run" ] || train objects4 "$w" "" "$RANKS" > "$OUT/objects4_stdout.txt" 2>&1 &
 for arm in $ARMS; do
   train "$arm" "$w" "$(arm_args "$arm")" "$RANKS" > "$OUT/${arm}_stdout.txt" 2>&1 &
 done
 wait
-for run in $([ "${OBJECTS:-1}" = 0 ] || echo objects4) $ARMS; do  # step, losses and spread at a few points of each run
+for run in $objects_run $ARMS; do  # step, losses and spread at a few points of each run
   python3 - "runs/$run/history.jsonl" "$run" <<'PY'
 import json, sys
 path, name = sys.argv[1:]
@@ -54,7 +55,7 @@ rows = [r for r in map(json.loads, open(path)) if "coarse_spread" in r]
 if not rows:
     print(name, "no rows"); sys.exit()
 pick = rows[:: max(1, len(rows) // 8)] + rows[-1:]
-print(name, " | ".join(f"{r.get('step', r.get('global_step'))}: c {r.get('coarse', 0):.3f} f {r.get('fine', 0):.2f} "
+print(name, " | ".join(f"{r['step']}: c {r.get('coarse', 0):.3f} f {r.get('fine', 0):.2f} "
                       f"o {r.get('overlap', 0):.3f} s {r['coarse_spread']:.4f}" for r in pick))
 PY
 done

@@ -359,7 +359,8 @@ class Trainer:
                                             self.state.global_step, {"epoch": self.state.epoch})
                         self.logger.info(f"step {self.state.global_step} epoch {self.state.epoch} "
                                          + " ".join(f"{k}={v:.4f}" for k, v in values.items()) + f" lr={lr:.2e}")
-                        warning = collapse_message(values["coarse_spread"], lr, self.cfg.train.warmup_steps) if "coarse_spread" in values else None
+                        warning = (collapse_message(values["coarse_spread"], lr, self.cfg.train.warmup_steps)
+                                   if "coarse_spread" in values else None)
                         if warning and not self._warned_collapse:  # once per process
                             self._warned_collapse = True
                             self.logger.info(f"WARNING step {self.state.global_step}: {warning}")
