@@ -24,6 +24,8 @@ from .run_logger import RunLogger
 from .sampler import ResumableSampler, steps_per_epoch
 
 LOSS_KEYS = ("loss", "coarse", "fine", "overlap")
+# 2: the step schedule applies train.warmup_steps (checkpoints record it in extra.lr_schedule)
+LR_SCHEDULE_VERSION = 2
 
 
 def seed_everything(seed: int) -> None:
@@ -201,6 +203,7 @@ class Trainer:
         stored = config_from_dict(ckpt["config"])
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
+        stored = self._legacy_schedule(ckpt, stored)
         world = self.dist.world_size
         if "world_size" not in ckpt.get("extra", {}):
             # written before checkpoints recorded their rank count: keep the per-rank batch
@@ -213,6 +216,20 @@ class Trainer:
                              f"evenly; resume with a number of ranks that divides {per_step}")
         return apply_overrides(stored, [f"train.batch_size={per_step // world}",
                                         f"train.num_workers={cfg.train.num_workers}"])
+
+    def _legacy_schedule(self, ckpt, stored: Config) -> Config:
+        """Checkpoints written before the ``step`` schedule honoured ``train.warmup_steps`` (no
+        ``extra.lr_schedule``) trained without a warm-up whatever their config says (the ``synthetic``
+        preset inherited ``warmup_steps=10000`` from ``modelnet``'s cosine schedule): resuming them
+        with one would cut the lr of a run past its early phase (to 0.26x at step 2,135)."""
+        from ..config import apply_overrides
+        version = int((ckpt.get("extra") or {}).get("lr_schedule", 1))
+        if version >= LR_SCHEDULE_VERSION or stored.train.scheduler != "step" or stored.train.warmup_steps == 0:
+            return stored
+        if self.logger:
+            self.logger.info(f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
+                             f"continues so (train.warmup_steps {stored.train.warmup_steps} -> 0)")
+        return apply_overrides(stored, ["train.warmup_steps=0"])
 
     @staticmethod
     def _read_weights(weights: str, caller: str):
@@ -284,7 +301,8 @@ class Trainer:
         save_checkpoint(path, self.model, self.cfg, step=self.state.global_step, optimizer=self.optimizer,
                         scheduler=self.scheduler,
                         extra={"train_state": self.state.__dict__.copy(), "rng": rng,
-                               "init_weights": self.init_weights, "world_size": self.dist.world_size})
+                               "init_weights": self.init_weights, "world_size": self.dist.world_size,
+                               "lr_schedule": LR_SCHEDULE_VERSION})
         return path
 
     # ------------------------------------------------------------------ loops

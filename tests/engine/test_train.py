@@ -269,3 +269,29 @@ def test_resume_weights_without_a_training_position_are_refused(tmp_path):
     with pytest.raises(ValueError, match="no training position"):
         Trainer(_cfg(), tmp_path / "b", train_dataset=data, val_dataset=data, progress=False,
                 resume_weights=str(weights))
+
+
+@pytest.mark.parametrize("legacy", [True, False])
+def test_resuming_keeps_the_schedule_the_checkpoint_trained_with(tmp_path, legacy):
+    """Before the step schedule applied train.warmup_steps, runs stored warmup_steps they never used
+    (the synthetic preset inherited modelnet's 10000): resuming such a checkpoint must not start a
+    warm-up at its step. A checkpoint of the current schedule keeps its warm-up."""
+    data = _Fixed(2)
+    schedule = ("train.scheduler=step", "train.warmup_steps=50", "train.warmup_factor=0.1")
+    Trainer(_cfg(*schedule), tmp_path / "a", train_dataset=data, val_dataset=data, progress=False,
+            max_steps=2, checkpoint_every=10 ** 6).fit(epochs=1)
+    path = tmp_path / "a" / "last.pth"
+    if legacy:
+        ckpt = torch.load(path, weights_only=False)
+        del ckpt["extra"]["lr_schedule"]
+        torch.save(ckpt, path)
+    resumed = Trainer(_cfg(*schedule), tmp_path / "a", train_dataset=data, val_dataset=data, progress=False,
+                      resume=True)
+    # the lr of the next step, 3 (two pairs at batch 1: epoch 1, decay 0.95)
+    lr = resumed.scheduler.base_lrs[0] * resumed.scheduler.lr_lambdas[0](3)
+    if legacy:  # no warm-up factor
+        assert resumed.cfg.train.warmup_steps == 0
+        assert lr == pytest.approx(1e-3 * 0.95, rel=1e-12)
+    else:  # warm-up at step 3 of 50: 0.1 + 0.9 * 3 / 50
+        assert resumed.cfg.train.warmup_steps == 50
+        assert lr == pytest.approx(1e-3 * 0.95 * (0.1 + 0.9 * 3 / 50), rel=1e-12)
