@@ -38,6 +38,8 @@ def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None =
     extra = {"exported_from": str(src), "train_state": stored.get("train_state"), "rng": stored.get("rng"),
              "init_weights": stored.get("init_weights"), "world_size": stored.get("world_size", 1),
              "dtype": "float16"}
+    if "lr_schedule" in stored:  # absent: an older run whose schedule resumes the old way (trainer.py)
+        extra["lr_schedule"] = stored["lr_schedule"]
     target = dest if dest.suffix == ".pth" else dest.with_name(dest.name + ".pth")
     target.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(target, model, cfg, step=ckpt.get("step"), extra=extra)

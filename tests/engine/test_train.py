@@ -295,3 +295,8 @@ def test_resuming_keeps_the_schedule_the_checkpoint_trained_with(tmp_path, legac
     else:  # warm-up at step 3 of 50: 0.1 + 0.9 * 3 / 50
         assert resumed.cfg.train.warmup_steps == 50
         assert lr == pytest.approx(1e-3 * 0.95 * (0.1 + 0.9 * 3 / 50), rel=1e-12)
+    # the compact export that travels between machines keeps what the checkpoint says
+    _export_weights(path, tmp_path / "w.pth")
+    moved = Trainer(_cfg(*schedule), tmp_path / "b", train_dataset=data, val_dataset=data, progress=False,
+                    resume_weights=str(tmp_path / "w.pth"))
+    assert moved.cfg.train.warmup_steps == (0 if legacy else 50)
