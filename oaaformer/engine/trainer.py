@@ -54,6 +54,19 @@ def state_digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
+def schedule_as_trained(ckpt, stored: Config):
+    """``(config, legacy_warmup_steps)``: a checkpoint written before the ``step`` schedule honoured
+    ``train.warmup_steps`` (no ``extra.lr_schedule``) trained without a warm-up whatever its config
+    says (the ``synthetic`` preset inherited ``warmup_steps=10000`` from ``modelnet``'s cosine
+    schedule); resuming it with one would cut the lr of a run past its early phase (to 0.29x at step
+    2,135). Such a config comes back with ``warmup_steps=0`` and the old value; others unchanged, 0."""
+    from ..config import apply_overrides
+    version = int((ckpt.get("extra") or {}).get("lr_schedule", 1))
+    if version >= LR_SCHEDULE_VERSION or stored.train.scheduler != "step" or stored.train.warmup_steps == 0:
+        return stored, 0
+    return apply_overrides(stored, ["train.warmup_steps=0"]), stored.train.warmup_steps
+
+
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg: Config, steps_per_epoch: int):
     """SPEC §9.4 schedules as a per-iteration LambdaLR (so resuming restores it exactly).
 
@@ -203,7 +216,10 @@ class Trainer:
         stored = config_from_dict(ckpt["config"])
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
-        stored = self._legacy_schedule(ckpt, stored)
+        stored, legacy = schedule_as_trained(ckpt, stored)
+        if legacy and getattr(self, "logger", None):
+            self.logger.info(f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
+                             f"continues so (train.warmup_steps {legacy} -> 0)")
         world = self.dist.world_size
         if "world_size" not in ckpt.get("extra", {}):
             # written before checkpoints recorded their rank count: keep the per-rank batch
@@ -216,20 +232,6 @@ class Trainer:
                              f"evenly; resume with a number of ranks that divides {per_step}")
         return apply_overrides(stored, [f"train.batch_size={per_step // world}",
                                         f"train.num_workers={cfg.train.num_workers}"])
-
-    def _legacy_schedule(self, ckpt, stored: Config) -> Config:
-        """Checkpoints written before the ``step`` schedule honoured ``train.warmup_steps`` (no
-        ``extra.lr_schedule``) trained without a warm-up whatever their config says (the ``synthetic``
-        preset inherited ``warmup_steps=10000`` from ``modelnet``'s cosine schedule): resuming them
-        with one would cut the lr of a run past its early phase (to 0.26x at step 2,135)."""
-        from ..config import apply_overrides
-        version = int((ckpt.get("extra") or {}).get("lr_schedule", 1))
-        if version >= LR_SCHEDULE_VERSION or stored.train.scheduler != "step" or stored.train.warmup_steps == 0:
-            return stored
-        if self.logger:
-            self.logger.info(f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
-                             f"continues so (train.warmup_steps {stored.train.warmup_steps} -> 0)")
-        return apply_overrides(stored, ["train.warmup_steps=0"])
 
     @staticmethod
     def _read_weights(weights: str, caller: str):
