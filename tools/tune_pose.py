@@ -58,7 +58,8 @@ def main() -> None:
     ap.add_argument("--overlap", default=None, help="validation setting (default: the config's data.overlap)")
     ap.add_argument("--pairs", type=int, default=200, help="validation pairs (default 200)")
     ap.add_argument("--radii", type=float, nargs="+", default=[0.1, 0.07, 0.05, 0.03])
-    ap.add_argument("--estimators", nargs="+", default=["fsr", "lgr"])
+    ap.add_argument("--estimators", nargs="+", default=["fsr", "lgr"],
+                    help="estimators to score (the oracle row is always added)")
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     args = ap.parse_args()
 
@@ -83,7 +84,7 @@ def main() -> None:
 
     table = {"weights": args.weights, "config": cfg.name, "overlap": overlap, "pairs": len(records), "rows": []}
     print(f"{'estimator':>9} " + " ".join(f"{r:>7g}" for r in args.radii))
-    for method in args.estimators + ["oracle"]:
+    for method in dict.fromkeys(args.estimators + ["oracle"]):  # once each, oracle last
         cells = []
         for radius in args.radii:
             if method == "oracle":
