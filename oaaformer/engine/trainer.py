@@ -217,7 +217,7 @@ class Trainer:
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
         stored, legacy = schedule_as_trained(ckpt, stored)
-        if legacy and self.logger:  # set before any checkpoint is read
+        if legacy and getattr(self, "logger", None):
             self.logger.info(f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
                              f"continues so (train.warmup_steps {legacy} -> 0)")
         world = self.dist.world_size
