@@ -52,6 +52,47 @@ def oracle_transform(rec, radius: float) -> np.ndarray:
     return np.asarray(weighted_svd(src[keep], ref[keep]), np.float64)
 
 
+def _parse_sweep(item: str):
+    """``"k=20,40"`` -> ``("k", [20, 40])`` with each value typed like the FSRConfig field."""
+    from oaaformer.config.schema import FSRConfig
+    key, sep, values = item.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(FSRConfig)}
+    if not sep or key not in fields or not values:
+        raise SystemExit(f"--fsr: expected KEY=V1,V2 with KEY one of {sorted(fields)}, got {item!r}")
+    default = getattr(FSRConfig(), key)
+    kind = type(default) if default is not None else float
+    if kind is bool:
+        return key, [v.lower() in ("1", "true", "yes") for v in values.split(",")]
+    return key, [kind(v) for v in values.split(",")]
+
+
+def _cache_key(weights: str, overlap: str, num_pairs: int, overrides) -> dict:
+    import hashlib
+    with open(weights, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()
+    return {"weights_sha256": digest, "overlap": overlap, "pairs": num_pairs, "overrides": sorted(overrides)}
+
+
+def load_records(path, weights: str, overlap: str, num_pairs: int, overrides):
+    """The cached records of ``path`` when they were made from the same weights, setting and
+    pair count; None otherwise (no cache, or a stale one: it is recomputed and replaced)."""
+    import os
+    if not path or not os.path.exists(path):
+        return None
+    blob = torch.load(path, weights_only=False)
+    if blob.get("key") != _cache_key(weights, overlap, num_pairs, overrides):
+        print(f"--records {path}: made from other weights/setting/pairs; recomputing")
+        return None
+    return blob["records"]
+
+
+def save_records(path, weights: str, overlap: str, records, overrides) -> None:
+    if path:
+        from oaaformer.io.atomic import atomic_write
+        with atomic_write(path) as fh:
+            torch.save({"key": _cache_key(weights, overlap, len(records), overrides), "records": records}, fh)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", required=True, help="checkpoint or exported weights")
@@ -60,18 +101,32 @@ def main() -> None:
     ap.add_argument("--radii", type=float, nargs="+", default=[0.1, 0.07, 0.05, 0.03])
     ap.add_argument("--estimators", nargs="+", default=["fsr", "lgr"],
                     help="estimators to score (the oracle row is always added)")
+    ap.add_argument("--fsr", nargs="*", default=[], metavar="KEY=V1,V2",
+                    help="also sweep these FSR options (pose.fsr keys) at every radius, one at a time, "
+                         "e.g. k=20,40 seed_ratio=0.3,1.0")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="inference-time config overrides before the forwards, e.g. point_matching.topk=5 "
+                         "coarse_matching.k_s=5 (the weights stay the same)")
+    ap.add_argument("--records", default=None,
+                    help="cache of the network outputs (a .pth file): read when it exists and matches "
+                         "--weights/--overlap/--pairs, else written after the forwards")
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     args = ap.parse_args()
+    fsr_sweeps = [_parse_sweep(item) for item in args.fsr]
 
     import oaaformer
     from oaaformer.evaluation.pose import estimate, select_top
     from oaaformer.metrics import transform_errors
 
+    from oaaformer.config.loader import apply_overrides
     model = oaaformer.load_model(args.weights, device="cpu")
-    cfg = model.cfg
+    model.cfg = cfg = apply_overrides(model.cfg, args.overrides)
     overlap = args.overlap or cfg.data.overlap
     t0 = time.perf_counter()
-    records = validation_records(model, cfg, overlap, args.pairs)
+    records = load_records(args.records, args.weights, overlap, args.pairs, args.overrides)
+    if records is None:
+        records = validation_records(model, cfg, overlap, args.pairs)
+        save_records(args.records, args.weights, overlap, records, args.overrides)
     print(f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}) in {time.perf_counter() - t0:.0f} s; "
           f"RR: RRE < {cfg.eval.rre_threshold} and RTE < {cfg.eval.rte_threshold}")
 
@@ -95,6 +150,16 @@ def main() -> None:
             cells.append(recall(Ts))
             table["rows"].append({"estimator": method, "radius": radius, "rr": cells[-1]})
         print(f"{method:>9} " + " ".join(f"{c:7.1f}" for c in cells))
+    for key, values in fsr_sweeps:  # FSR with one option changed at a time
+        for value in values:
+            cells = []
+            for radius in args.radii:
+                fsr_cfg = dataclasses.replace(cfg.pose.fsr, **{key: value})
+                pose = dataclasses.replace(cfg.pose, acceptance_radius=radius, lgr_acceptance_radius=radius, fsr=fsr_cfg)
+                cells.append(recall([estimate("fsr", select_top(r, 5000), pose) for r in records]))
+                table["rows"].append({"estimator": "fsr", key: value, "radius": radius, "rr": cells[-1]})
+            label = f"fsr {key}={value}"
+            print(f"{label:>9} " + " ".join(f"{c:7.1f}" for c in cells))
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(table, fh, indent=1)
