@@ -52,6 +52,32 @@ def oracle_transform(rec, radius: float) -> np.ndarray:
     return np.asarray(weighted_svd(src[keep], ref[keep]), np.float64)
 
 
+def print_failures(records, pose, radius: float, eval_cfg) -> None:
+    """One line per FSR failure: inlier count and score sum under the true and the estimated pose."""
+    from oaaformer.evaluation.pose import estimate, select_top
+    from oaaformer.metrics import transform_errors
+
+    def support(rec, T):
+        src, ref = rec["src_corr_points"].astype(np.float64), rec["ref_corr_points"].astype(np.float64)
+        keep = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < radius
+        return int(keep.sum()), float(rec["corr_scores"][keep].astype(np.float64).sum())
+
+    outvoted = fails = 0
+    for i, rec in enumerate(records):
+        top = select_top(rec, 5000)
+        T = estimate("fsr", top, pose)
+        rre, rte = transform_errors(T, rec["transform_gt"])
+        if rre < eval_cfg.rre_threshold and rte < eval_cfg.rte_threshold:
+            continue
+        fails += 1
+        (n_gt, s_gt), (n_est, s_est) = support(top, rec["transform_gt"]), support(top, T)
+        outvoted += n_est > n_gt
+        print(f"pair {i:4d}: {len(top['src_corr_points']):5d} corr; inliers true pose {n_gt:4d} (scores {s_gt:6.2f}), "
+              f"FSR pose {n_est:4d} ({s_est:6.2f}); RRE {rre:6.1f} RTE {rte:.3f}")
+    print(f"{fails} FSR failures; in {outvoted} the wrong pose has more inliers than the true one "
+          f"(no consensus count can pick the truth), {fails - outvoted} are search failures")
+
+
 def _parse_sweep(item: str):
     """``"k=20,40"`` -> ``("k", [20, 40])`` with each value typed like the FSRConfig field."""
     from oaaformer.config.schema import FSRConfig
@@ -110,6 +136,9 @@ def main() -> None:
     ap.add_argument("--records", default=None,
                     help="cache of the network outputs (a .pth file): read when it exists and matches "
                          "--weights/--overlap/--pairs, else written after the forwards")
+    ap.add_argument("--failures", action="store_true",
+                    help="per FSR failure at the first radius: inliers (and their score sum) under the true "
+                         "pose vs under FSR's pose, to tell search failures from a wrong cluster that outvotes the truth")
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     args = ap.parse_args()
     fsr_sweeps = [_parse_sweep(item) for item in args.fsr]
@@ -160,6 +189,9 @@ def main() -> None:
                 table["rows"].append({"estimator": "fsr", key: value, "radius": radius, "rr": cells[-1]})
             label = f"fsr {key}={value}"
             print(f"{label:>9} " + " ".join(f"{c:7.1f}" for c in cells))
+    if args.failures:
+        pose = dataclasses.replace(cfg.pose, acceptance_radius=args.radii[0], lgr_acceptance_radius=args.radii[0])
+        print_failures(records, pose, args.radii[0], cfg.eval)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(table, fh, indent=1)
