@@ -39,15 +39,19 @@ def test_records_cache_is_reused_only_for_the_same_inputs(tune_pose, tmp_path):
     weights.write_bytes(b"weights one")
     cache = tmp_path / "records.pth"
     records = [{"corr_scores": np.arange(3, dtype=np.float32)}]
-    tune_pose.save_records(str(cache), str(weights), "lo", records, ["point_matching.topk=5"])
-    got = tune_pose.load_records(str(cache), str(weights), "lo", 1, ["point_matching.topk=5"])
-    np.testing.assert_array_equal(got[0]["corr_scores"], records[0]["corr_scores"])
-    assert tune_pose.load_records(str(cache), str(weights), "normal", 1, ["point_matching.topk=5"]) is None
-    assert tune_pose.load_records(str(cache), str(weights), "lo", 2, ["point_matching.topk=5"]) is None
-    assert tune_pose.load_records(str(cache), str(weights), "lo", 1, []) is None
+    key = tune_pose.cache_key(str(weights), "lo", 1, ["point_matching.topk=5"])
+    tune_pose.save_records(str(cache), key, records)
+
+    def load(overlap="lo", pairs=1, overrides=("point_matching.topk=5",), path=cache):
+        return tune_pose.load_records(str(path), tune_pose.cache_key(str(weights), overlap, pairs, list(overrides)))
+
+    np.testing.assert_array_equal(load()[0]["corr_scores"], records[0]["corr_scores"])
+    assert load(overlap="normal") is None
+    assert load(pairs=2) is None
+    assert load(overrides=()) is None
     weights.write_bytes(b"weights two")  # same path, other contents
-    assert tune_pose.load_records(str(cache), str(weights), "lo", 1, ["point_matching.topk=5"]) is None
-    assert tune_pose.load_records(str(tmp_path / "missing.pth"), str(weights), "lo", 1, []) is None
+    assert load() is None
+    assert load(path=tmp_path / "missing.pth", overrides=()) is None
 
 
 def test_failures_tell_an_outvoting_cluster_from_the_truth(tune_pose, capsys):

@@ -41,36 +41,54 @@ def validation_records(model, cfg, overlap: str, num_pairs: int):
     return records
 
 
+def inlier_mask(rec, T: np.ndarray, radius: float) -> np.ndarray:
+    """``(N,) bool``: correspondences with residual ``|T src - ref| < radius`` (float64)."""
+    src, ref = rec["src_corr_points"].astype(np.float64), rec["ref_corr_points"].astype(np.float64)
+    return np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < radius
+
+
+def registered(T: np.ndarray, rec, eval_cfg) -> bool:
+    """The RR criterion of the config: RRE and RTE of ``T`` against the pair's GT under their thresholds."""
+    from oaaformer.metrics import transform_errors
+    rre, rte = transform_errors(T, rec["transform_gt"])
+    return bool(rre < eval_cfg.rre_threshold and rte < eval_cfg.rte_threshold)
+
+
+def pose_at(pose, radius: float, **fsr_changes):
+    """``cfg.pose`` with τ_a = τ_lgr = ``radius`` (and FSR options changed)."""
+    fsr_cfg = dataclasses.replace(pose.fsr, **fsr_changes)
+    return dataclasses.replace(pose, acceptance_radius=radius, lgr_acceptance_radius=radius, fsr=fsr_cfg)
+
+
 def oracle_transform(rec, radius: float) -> np.ndarray:
     """SVD on the correspondences that are inliers under the GT pose (the outlier-rejection
     ceiling); the identity with fewer than 3."""
     from oaaformer.registration import weighted_svd
-    src, ref, T = rec["src_corr_points"].astype(np.float64), rec["ref_corr_points"].astype(np.float64), rec["transform_gt"]
-    keep = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < radius
+    keep = inlier_mask(rec, rec["transform_gt"], radius)
     if keep.sum() < 3:
         return np.eye(4)
+    src, ref = rec["src_corr_points"].astype(np.float64), rec["ref_corr_points"].astype(np.float64)
     return np.asarray(weighted_svd(src[keep], ref[keep]), np.float64)
 
 
 def print_failures(records, pose, radius: float, eval_cfg) -> None:
-    """One line per FSR failure: inlier count and score sum under the true and the estimated pose."""
-    from oaaformer.evaluation.pose import estimate, select_top
+    """One line per FSR failure: inlier count and score sum under the true and the estimated pose
+    (``records``: :func:`oaaformer.evaluation.pose.select_top` selections with ``transform_gt``)."""
+    from oaaformer.evaluation.pose import estimate
     from oaaformer.metrics import transform_errors
 
     def support(rec, T):
-        src, ref = rec["src_corr_points"].astype(np.float64), rec["ref_corr_points"].astype(np.float64)
-        keep = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < radius
+        keep = inlier_mask(rec, T, radius)
         return int(keep.sum()), float(rec["corr_scores"][keep].astype(np.float64).sum())
 
     outvoted = fails = 0
-    for i, rec in enumerate(records):
-        top = select_top(rec, 5000)
+    for i, top in enumerate(records):
         T = estimate("fsr", top, pose)
-        rre, rte = transform_errors(T, rec["transform_gt"])
-        if rre < eval_cfg.rre_threshold and rte < eval_cfg.rte_threshold:
+        if registered(T, top, eval_cfg):
             continue
+        rre, rte = transform_errors(T, top["transform_gt"])
         fails += 1
-        (n_gt, s_gt), (n_est, s_est) = support(top, rec["transform_gt"]), support(top, T)
+        (n_gt, s_gt), (n_est, s_est) = support(top, top["transform_gt"]), support(top, T)
         outvoted += n_est > n_gt
         print(f"pair {i:4d}: {len(top['src_corr_points']):5d} corr; inliers true pose {n_gt:4d} (scores {s_gt:6.2f}), "
               f"FSR pose {n_est:4d} ({s_est:6.2f}); RRE {rre:6.1f} RTE {rte:.3f}")
@@ -92,31 +110,31 @@ def _parse_sweep(item: str):
     return key, [kind(v) for v in values.split(",")]
 
 
-def _cache_key(weights: str, overlap: str, num_pairs: int, overrides) -> dict:
-    import hashlib
-    with open(weights, "rb") as fh:
-        digest = hashlib.sha256(fh.read()).hexdigest()
-    return {"weights_sha256": digest, "overlap": overlap, "pairs": num_pairs, "overrides": sorted(overrides)}
+def cache_key(weights: str, overlap: str, num_pairs: int, overrides) -> dict:
+    """What the records depend on: the weights' contents, the setting, the pair count, the overrides."""
+    from oaaformer.evaluation.cache import file_sha256
+    return {"weights_sha256": file_sha256(weights), "overlap": overlap, "pairs": num_pairs,
+            "overrides": sorted(overrides)}
 
 
-def load_records(path, weights: str, overlap: str, num_pairs: int, overrides):
-    """The cached records of ``path`` when they were made from the same weights, setting and
-    pair count; None otherwise (no cache, or a stale one: it is recomputed and replaced)."""
+def load_records(path, key: dict):
+    """The cached records of ``path`` when they were made under ``key`` (:func:`cache_key`);
+    None otherwise (no cache, or a stale one: it is recomputed and replaced)."""
     import os
     if not path or not os.path.exists(path):
         return None
     blob = torch.load(path, weights_only=False)
-    if blob.get("key") != _cache_key(weights, overlap, num_pairs, overrides):
+    if blob.get("key") != key:
         print(f"--records {path}: made from other weights/setting/pairs; recomputing")
         return None
     return blob["records"]
 
 
-def save_records(path, weights: str, overlap: str, records, overrides) -> None:
+def save_records(path, key: dict, records) -> None:
     if path:
         from oaaformer.io.atomic import atomic_write
         with atomic_write(path) as fh:
-            torch.save({"key": _cache_key(weights, overlap, len(records), overrides), "records": records}, fh)
+            torch.save({"key": key, "records": records}, fh)
 
 
 def main() -> None:
@@ -144,27 +162,26 @@ def main() -> None:
     fsr_sweeps = [_parse_sweep(item) for item in args.fsr]
 
     import oaaformer
-    from oaaformer.evaluation.pose import estimate, select_top
-    from oaaformer.metrics import transform_errors
-
     from oaaformer.config.loader import apply_overrides
+    from oaaformer.evaluation.pose import estimate, select_top
+
     model = oaaformer.load_model(args.weights, device="cpu")
     model.cfg = cfg = apply_overrides(model.cfg, args.overrides)
     overlap = args.overlap or cfg.data.overlap
     t0 = time.perf_counter()
-    records = load_records(args.records, args.weights, overlap, args.pairs, args.overrides)
+    key = cache_key(args.weights, overlap, args.pairs, args.overrides) if args.records else None
+    records = load_records(args.records, key)
     if records is None:
         records = validation_records(model, cfg, overlap, args.pairs)
-        save_records(args.records, args.weights, overlap, records, args.overrides)
+        save_records(args.records, key, records)
     print(f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}) in {time.perf_counter() - t0:.0f} s; "
           f"RR: RRE < {cfg.eval.rre_threshold} and RTE < {cfg.eval.rte_threshold}")
 
     def recall(transforms) -> float:
-        hits = 0
-        for T, rec in zip(transforms, records):
-            rre, rte = transform_errors(T, rec["transform_gt"])
-            hits += rre < cfg.eval.rre_threshold and rte < cfg.eval.rte_threshold
-        return 100.0 * hits / len(records)
+        return 100.0 * sum(registered(T, rec, cfg.eval) for T, rec in zip(transforms, records)) / len(records)
+
+    # the estimators' input, selected once (the oracle keeps every correspondence)
+    tops = [dict(select_top(r, 5000), transform_gt=r["transform_gt"]) for r in records]
 
     table = {"weights": args.weights, "config": cfg.name, "overlap": overlap, "pairs": len(records), "rows": []}
     print(f"{'estimator':>9} " + " ".join(f"{r:>7g}" for r in args.radii))
@@ -174,24 +191,21 @@ def main() -> None:
             if method == "oracle":
                 Ts = [oracle_transform(r, radius) for r in records]
             else:
-                pose = dataclasses.replace(cfg.pose, acceptance_radius=radius, lgr_acceptance_radius=radius)
-                Ts = [estimate(method, select_top(r, 5000), pose) for r in records]
+                Ts = [estimate(method, top, pose_at(cfg.pose, radius)) for top in tops]
             cells.append(recall(Ts))
             table["rows"].append({"estimator": method, "radius": radius, "rr": cells[-1]})
         print(f"{method:>9} " + " ".join(f"{c:7.1f}" for c in cells))
-    for key, values in fsr_sweeps:  # FSR with one option changed at a time
+    for option, values in fsr_sweeps:  # FSR with one option changed at a time
         for value in values:
             cells = []
             for radius in args.radii:
-                fsr_cfg = dataclasses.replace(cfg.pose.fsr, **{key: value})
-                pose = dataclasses.replace(cfg.pose, acceptance_radius=radius, lgr_acceptance_radius=radius, fsr=fsr_cfg)
-                cells.append(recall([estimate("fsr", select_top(r, 5000), pose) for r in records]))
-                table["rows"].append({"estimator": "fsr", key: value, "radius": radius, "rr": cells[-1]})
-            label = f"fsr {key}={value}"
+                pose = pose_at(cfg.pose, radius, **{option: value})
+                cells.append(recall([estimate("fsr", top, pose) for top in tops]))
+                table["rows"].append({"estimator": "fsr", option: value, "radius": radius, "rr": cells[-1]})
+            label = f"fsr {option}={value}"
             print(f"{label:>9} " + " ".join(f"{c:7.1f}" for c in cells))
     if args.failures:
-        pose = dataclasses.replace(cfg.pose, acceptance_radius=args.radii[0], lgr_acceptance_radius=args.radii[0])
-        print_failures(records, pose, args.radii[0], cfg.eval)
+        print_failures(tops, pose_at(cfg.pose, args.radii[0]), args.radii[0], cfg.eval)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(table, fh, indent=1)
