@@ -202,8 +202,14 @@ def test_fpfh_baseline_and_its_cache(tmp_path):
     assert rc == 0
     res2 = json.loads(out2.read_text())
     assert res2["cache"]["hits"] == 4 and res2["cache"]["model_runs"] == 0
-    assert res2["method_label"] == "FPFH + RANSAC-50k"
+    assert res2["method_label"] == "FPFH + RANSAC-2k"   # the label names the cap it ran with
     assert [r["ir"] for r in res2["pairs"]] == [r["ir"] for r in res["pairs"]]
+    out3 = tmp_path / "fpfh_ransac_checkers.json"
+    rc = _run(BASE + ["--method", "fpfh", "--estimator", "ransac", "--set", "pose.ransac_checkers=true",
+                      "--out", str(out3)])
+    assert rc == 0
+    res3 = json.loads(out3.read_text())
+    assert res3["method_label"] == "FPFH + RANSAC-50k + checkers"
 
 
 def _bad_cases(tmp_path):

@@ -4,7 +4,9 @@ side by side in the same run, with FPFH + RANSAC-50k; print a markdown table.
 
 No ground truth goes into any registration call; it is only used afterwards for the errors.
 Success follows the 3DMatch protocol (information-matrix RMSE < 0.2 m with the pair's gt.info
-entry) and, for reference, RRE < 15 deg and RTE < 0.3 m.
+entry) and, for reference, RRE < 15 deg and RTE < 0.3 m. Each row also gives the inlier ratio
+of the method's correspondences under the ground truth (10 cm) and the inlier counts under the
+true and the estimated pose, which tell a matching failure from an estimator failure.
 
     python tools/eval_real_pairs.py --weights oaaformer/weights/scenes-tiny.pth --estimators fsr lgr
     python tools/eval_real_pairs.py --weights scenes --no-fpfh          # bundled name, model rows only
@@ -21,6 +23,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tools"))   # _common, also when imported (tests)
 
 from oaaformer.metrics import info_rmse_squared, transform_errors  # noqa: E402
 
@@ -29,6 +32,7 @@ from _common import data_root, real_pairs  # noqa: E402
 RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
 FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
 RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), SPEC §6.5
+INLIER_RADIUS = 0.1           # IR radius (m), SPEC's 3DMatch inlier threshold
 
 
 def pairs(root: Path):
@@ -47,6 +51,21 @@ def score(T_est, T_gt, info):
             "rr_rre_rte": bool(rre < 15.0 and rte < 0.3)}
 
 
+def correspondence_stats(src_corr, ref_corr, T_gt, T_est):
+    """IR of the correspondences under the ground truth, and how many of them are inliers
+    (< INLIER_RADIUS) under the true and under the estimated pose: a wrong pose with more
+    inliers than the truth is a matching failure, not an estimator failure."""
+    src_corr, ref_corr = np.asarray(src_corr, np.float64), np.asarray(ref_corr, np.float64)
+
+    def inliers(T):
+        return int((np.linalg.norm(src_corr @ T[:3, :3].T + T[:3, 3] - ref_corr, axis=1)
+                    < INLIER_RADIUS).sum())
+    n = len(src_corr)
+    gt = inliers(T_gt) if n else 0
+    return {"num_corr": n, "ir": gt / n if n else 0.0, "inliers_gt": gt,
+            "inliers_est": inliers(T_est) if n else 0}
+
+
 def run_model(src, ref, weights, estimator, device):
     import oaaformer
     t0 = time.perf_counter()
@@ -59,7 +78,7 @@ def run_fpfh_ransac(src, ref, seed):
     t0 = time.perf_counter()
     s, r, _, _ = fpfh_correspondences(src, ref, FPFH_VOXEL)
     T = ransac(s, r, RANSAC_DIST, 50000, 0.999, seed=seed).transform
-    return np.asarray(T, np.float64), time.perf_counter() - t0
+    return np.asarray(T, np.float64), time.perf_counter() - t0, (s, r)
 
 
 def main() -> None:
@@ -81,17 +100,20 @@ def main() -> None:
         for est in a.estimators:
             T, dt, res = run_model(src, ref, a.weights, est, a.device)
             rows.append({"pair": name, "benchmark": member, "overlap": overlap, "method": f"{a.weights} + {est.upper()}",
-                         "time_s": dt, "success_signal": bool(res.success), **score(T, T_gt, info)})
+                         "time_s": dt, "success_signal": bool(res.success), **score(T, T_gt, info),
+                         **correspondence_stats(res.src_corr_points, res.ref_corr_points, T_gt, T)})
         if not a.no_fpfh:
             for seed in range(a.seeds):
-                T, dt = run_fpfh_ransac(src, ref, seed)
+                T, dt, (s, r) = run_fpfh_ransac(src, ref, seed)
                 rows.append({"pair": name, "benchmark": member, "overlap": overlap,
-                             "method": f"FPFH + RANSAC-50k (seed {seed})", "time_s": dt, **score(T, T_gt, info)})
-    print("| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | time (s) |")
-    print("|---|---|---:|---|---:|---:|---:|---|---:|")
+                             "method": f"FPFH + RANSAC-50k (seed {seed})", "time_s": dt, **score(T, T_gt, info),
+                             **correspondence_stats(s, r, T_gt, T)})
+    print("| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | IR (%) | inliers true / est. pose | time (s) |")
+    print("|---|---|---:|---|---:|---:|---:|---|---:|---:|---:|")
     for r in rows:
         print(f"| {r['pair']} | {r['benchmark']} | {r['overlap']:.2f} | {r['method']} | {r['rre']:.2f} | "
-              f"{r['rte']:.3f} | {r['rmse']:.3f} | {'yes' if r['rr'] else 'no'} | {r['time_s']:.1f} |")
+              f"{r['rte']:.3f} | {r['rmse']:.3f} | {'yes' if r['rr'] else 'no'} | {100 * r['ir']:.1f} | "
+              f"{r['inliers_gt']} / {r['inliers_est']} | {r['time_s']:.1f} |")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 

@@ -137,6 +137,9 @@ class PoseConfig:
     ransac_n: int = 3
     ransac_iterations: int = 50000
     ransac_confidence: float = 1.0
+    # Open3D's edge-length (0.9) and distance checkers: they drop inconsistent samples before
+    # scoring (far faster on scene pairs; not the paper's protocol, so off by default)
+    ransac_checkers: bool = False
     fsr: FSRConfig = field(default_factory=FSRConfig)
 
 

@@ -25,6 +25,16 @@ __all__ = ["EvalOptions", "run_evaluation", "METHODS", "default_out_path", "reso
 METHODS = ("oaaformer", "fpfh")
 PROG_NAME = "python -m oaaformer.eval"
 ESTIMATOR_LABELS = {"ransac": "RANSAC-50k", "svd": "weighted SVD", "lgr": "LGR", "fsr": "FSR"}
+
+
+def estimator_label(estimator: str, pose_cfg) -> str:
+    """Table label of ``estimator``; RANSAC names its iteration cap and any checkers, so a
+    non-protocol run is never shown as the paper's RANSAC-50k."""
+    if estimator != "ransac":
+        return ESTIMATOR_LABELS[estimator]
+    n = int(pose_cfg.ransac_iterations)
+    label = f"RANSAC-{n // 1000}k" if n % 1000 == 0 else f"RANSAC-{n}"
+    return label + (" + checkers" if pose_cfg.ransac_checkers else "")
 # Config sections that cannot change the network's outputs (left out of the cache key).
 _NON_MODEL_SECTIONS = (*PROTOCOL_SECTIONS, "train", "loss")
 
@@ -305,12 +315,12 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
         return float(np.mean(v)) if v else None
 
     if opts.method == "fpfh":
-        label = f"FPFH + {ESTIMATOR_LABELS[estimator]}"
+        label = f"FPFH + {estimator_label(estimator, model_cfg.pose)}"
     else:
         sw = model_cfg.model
         family = ("GeoTransformer" if not (sw.soft_matching or sw.overlap_detection or sw.linear_transformer)
                   else "OAAFormer")  # all three modules off is the GeoTr baseline (SPEC §4.6, §5.6)
-        label = f"{family} ({model_cfg.name}), {ESTIMATOR_LABELS[estimator]}"
+        label = f"{family} ({model_cfg.name}), {estimator_label(estimator, model_cfg.pose)}"
         if untrained:
             label += " [UNTRAINED (smoke mode)]"
     result: Dict[str, Any] = {

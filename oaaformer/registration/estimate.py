@@ -54,7 +54,8 @@ def estimate_transform(method: str, src_corr, ref_corr, scores=None, src_feats=N
     if method == "ransac":
         from .ransac import ransac
         return ransac(src_corr, ref_corr, cfg.ransac_distance, cfg.ransac_iterations,
-                      cfg.ransac_confidence, ransac_n=cfg.ransac_n)
+                      cfg.ransac_confidence, ransac_n=cfg.ransac_n,
+                      checkers=bool(cfg.ransac_checkers))
     # svd: the paper's "weighted SVD" row (top-N by score, weighted by the scores)
     t0 = time.perf_counter()
     func = "estimate_transform"

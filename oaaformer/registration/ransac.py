@@ -8,6 +8,7 @@ from typing import Optional
 import numpy as np
 
 from ._inputs import as_int, as_real, f64
+from ._interruptible import call_interruptibly
 from .result import STATUS_FAILED, STATUS_OK, RegistrationResult
 
 __all__ = ["ransac"]
@@ -68,8 +69,10 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
     corr = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
     check = ([reg.CorrespondenceCheckerBasedOnEdgeLength(el),
               reg.CorrespondenceCheckerBasedOnDistance(thr)] if checkers else [])
-    res = reg.registration_ransac_based_on_correspondence(
-        ps, pr, corr, thr, reg.TransformationEstimationPointToPoint(False), rn, check,
+    # in a worker thread, so that Ctrl-C stops a minutes-long RANSAC-50k at once
+    res = call_interruptibly(
+        reg.registration_ransac_based_on_correspondence, ps, pr, corr, thr,
+        reg.TransformationEstimationPointToPoint(False), rn, check,
         reg.RANSACConvergenceCriteria(iters, conf))
     if len(res.correspondence_set) < rn:
         return failed("no hypothesis reached ransac_n inliers")

@@ -71,3 +71,23 @@ def test_lgr_radius_overrides_the_shared_one(rng):
     fsr_split = estimate_transform("fsr", src, ref, z, fs, fr, patch, split)
     fsr_shared = estimate_transform("fsr", src, ref, z, fs, fr, patch, PoseConfig(acceptance_radius=0.3))
     np.testing.assert_array_equal(fsr_split.transform, fsr_shared.transform)
+
+
+def test_ransac_settings_reach_open3d_wrapper(monkeypatch):
+    import sys
+    ransac_module = sys.modules["oaaformer.registration.ransac"]  # the package re-exports the function
+    seen = {}
+
+    def spy(src, ref, thr, iters, conf, seed=None, **kw):
+        seen.update(thr=thr, iters=iters, conf=conf, **kw)
+        return RegistrationResult(np.eye(4), 0, np.zeros(len(src), bool), iters, len(src), False, 2, 0.0,
+                                  "ransac")
+
+    monkeypatch.setattr(ransac_module, "ransac", spy)
+    p = np.zeros((5, 3))
+    cfg = PoseConfig(ransac_distance=0.07, ransac_iterations=1234, ransac_confidence=0.9, ransac_n=4,
+                     ransac_checkers=True)
+    estimate_transform("ransac", p, p, cfg_pose=cfg)
+    assert seen == {"thr": 0.07, "iters": 1234, "conf": 0.9, "ransac_n": 4, "checkers": True}
+    estimate_transform("ransac", p, p, cfg_pose=PoseConfig())
+    assert seen["checkers"] is False and seen["iters"] == 50000   # the paper's protocol by default

@@ -38,3 +38,38 @@ def test_bad_input():
     bad[1, 2] = np.inf
     with pytest.raises(ValueError, match="ransac: src_corr must have finite"):
         ransac(bad, p, 0.05)
+
+
+_LONG_RANSAC = """
+import sys, numpy as np
+from oaaformer.registration import ransac
+rng = np.random.default_rng(0)
+a, b = rng.normal(size=(4000, 3)), rng.normal(size=(4000, 3))
+print("started", flush=True)
+try:
+    ransac(a, b, 0.05, max_iterations=10**8, confidence=1.0)   # hours without an interrupt
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+print("finished", flush=True)
+"""
+
+
+def test_ctrl_c_stops_a_long_ransac_at_once():
+    # Open3D's RANSAC loop never checks for signals; the wrapper must still honour SIGINT.
+    import signal
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", _LONG_RANSAC], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        time.sleep(2.0)                     # well inside the RANSAC call
+        assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert out.strip() == "interrupted"
