@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Plot training curves from ``<run>/history.jsonl`` into a PNG.
 
-One run: loss terms per step and validation RR/IR/FMR per epoch. Several runs (an ablation under
+One run: loss terms per step and validation RR/IR/FMR after each epoch. Several runs (an ablation under
 the same budget): total loss per step and validation RR/IR per epoch of each run, overlaid.
 
     python tools/plot_training.py runs/objects-tiny-cpu docs/figures/objects-tiny-cpu.png
@@ -48,10 +48,11 @@ def plot_losses(ax, train, keys, window, label_prefix=""):
 def plot_validation(ax, val, keys, label_prefix="", **style):
     if not val:
         return
-    epochs = [r["epoch"] for r in val]
+    # at the step it ran (older histories without one: the epoch), so it lines up with the losses
+    x = [r.get("step", r["epoch"]) for r in val]
     for key in keys:
         if key in val[0]:
-            ax.plot(epochs, [100 * r[key] for r in val], marker="o", label=label_prefix + key, **style)
+            ax.plot(x, [100 * r[key] for r in val], marker="o", label=label_prefix + key, **style)
 
 
 def main() -> None:
@@ -91,7 +92,7 @@ def main() -> None:
     axes[0].set_ylabel(f"{a.key or 'training loss'} (moving average of {a.window} logged steps)")
     if a.log_y:
         axes[0].set_yscale("log")
-    axes[1].set_xlabel("step" if a.key else "epoch")
+    axes[1].set_xlabel("step" if a.key else "step (validation after each epoch)")
     axes[1].set_ylabel("learning rate" if a.key else "validation (%)")
     for ax in axes:
         ax.legend()
