@@ -1,6 +1,7 @@
-"""Shared fixtures: the real-data root, seeds and device markers."""
+"""Shared fixtures: the real-data root, seeds, device markers and the tools/ script loader."""
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -37,6 +38,19 @@ def shared_data() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
+
+
+def _import_tool(name: str):
+    spec = importlib.util.spec_from_file_location(f"{name}_tool", _REPO / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def load_tool():
+    """``load_tool(name)`` imports ``tools/<name>.py`` (scripts, not a package) as a module."""
+    return _import_tool
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,19 +1,12 @@
 """tools/eval_real_pairs.py: the correspondence statistics of its table (no data needed)."""
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-TOOL = Path(__file__).resolve().parent.parent / "tools" / "eval_real_pairs.py"
-
 
 @pytest.fixture(scope="module")
-def tool():
-    spec = importlib.util.spec_from_file_location("eval_real_pairs_tool", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def tool(load_tool):
+    return load_tool("eval_real_pairs")
 
 
 def test_correspondence_stats_counts_inliers_under_each_pose(tool):

@@ -1,22 +1,15 @@
 """tools/tune_pose.py: option parsing, the forward cache and the failure analysis (no network)."""
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from oaaformer.config import load_config
 
-TOOL = Path(__file__).resolve().parent.parent / "tools" / "tune_pose.py"
-
 
 @pytest.fixture(scope="module")
-def tune_pose():
-    spec = importlib.util.spec_from_file_location("tune_pose_tool", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def tune_pose(load_tool):
+    return load_tool("tune_pose")
 
 
 def _rotation_z(deg):
