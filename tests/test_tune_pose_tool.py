@@ -67,3 +67,15 @@ def test_failures_tell_an_outvoting_cluster_from_the_truth(tune_pose, capsys):
     assert "pair    0:" in out and "pair    1:" not in out
     assert "inliers true pose   40" in out and "FSR pose   60" in out
     assert "1 FSR failures; in 1 the wrong pose has more inliers" in out
+
+
+def test_coarse_match_summary_reports_median_and_fallbacks(tune_pose):
+    cfg = load_config("synthetic-scenes")
+    assert cfg.model.soft_matching
+    records = [{"coarse_matches": np.zeros((n, 2)), "coarse_fallback": fb}
+               for n, fb in ((3, False), (256, True), (400, False), (256, True), (600, False))]
+    text = tune_pose.coarse_match_summary(records, cfg)
+    assert "median 256 " in text and f"tau={cfg.coarse_matching.tau:g}" in text
+    assert "fallback on 2 of 5 pairs" in text
+    old = [{"coarse_matches": np.zeros((5, 2))}]   # records cached before the flag was stored
+    assert "fallback" not in tune_pose.coarse_match_summary(old, cfg)

@@ -66,10 +66,20 @@ def correspondence_stats(src_corr, ref_corr, T_gt, T_est):
             "inliers_est": inliers(T_est) if n else 0}
 
 
-def run_model(src, ref, weights, estimator, device):
+def load_model(weights, device, overrides):
+    """The model once, with inference-time config overrides (e.g. ``coarse_matching.tau=0.03``)."""
+    import oaaformer
+    from oaaformer.config.loader import apply_overrides
+    model = oaaformer.load_model(weights, device=device)
+    if overrides:
+        model.cfg = apply_overrides(model.cfg, overrides)
+    return model
+
+
+def run_model(src, ref, model, estimator):
     import oaaformer
     t0 = time.perf_counter()
-    res = oaaformer.register(src, ref, weights=weights, estimator=estimator, device=device)
+    res = oaaformer.register(src, ref, estimator=estimator, model=model)
     return res.transform, time.perf_counter() - t0, res
 
 
@@ -89,6 +99,8 @@ def main() -> None:
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH + RANSAC-50k rows")
     p.add_argument("--seeds", type=int, default=3, help="RANSAC seeds per pair (successes are counted over seeds)")
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="inference-time config overrides, e.g. coarse_matching.tau=0.03 (weights unchanged)")
     a = p.parse_args()
     root = data_root()
     if not (root / "3dmatch" / "pairs").is_dir():
@@ -96,10 +108,12 @@ def main() -> None:
     import warnings
     warnings.simplefilter("ignore")  # the API's units/interim-weights warnings are not results
     rows = []
+    model = load_model(a.weights, a.device, a.overrides)
+    label = a.weights + "".join(f" [{o}]" for o in a.overrides)
     for name, src, ref, T_gt, info, overlap, member in pairs(root):
         for est in a.estimators:
-            T, dt, res = run_model(src, ref, a.weights, est, a.device)
-            rows.append({"pair": name, "benchmark": member, "overlap": overlap, "method": f"{a.weights} + {est.upper()}",
+            T, dt, res = run_model(src, ref, model, est)
+            rows.append({"pair": name, "benchmark": member, "overlap": overlap, "method": f"{label} + {est.upper()}",
                          "time_s": dt, "success_signal": bool(res.success), **score(T, T_gt, info),
                          **correspondence_stats(res.src_corr_points, res.ref_corr_points, T_gt, T)})
         if not a.no_fpfh:

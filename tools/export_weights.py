@@ -9,7 +9,11 @@ split into parts small enough to travel back from the GPU machine, and join such
 
 ``--protocol PRESET`` stores that preset's current ``pose`` and ``eval`` sections (estimator radii,
 RR thresholds) instead of the run's, e.g. after a radius was re-chosen on the validation split
-(tools/tune_pose.py); the network sections always stay the run's.
+(tools/tune_pose.py); the network sections always stay the run's. ``--set KEY=VALUE`` stores
+inference settings chosen after training, e.g. the coarse matcher's temperature calibrated on the
+validation split (SPEC §4.4):
+
+    python tools/export_weights.py runs/scenes/last.pth oaaformer/weights/scenes.pth --set coarse_matching.tau=0.03
 """
 from __future__ import annotations
 
@@ -20,7 +24,24 @@ import sys
 from pathlib import Path
 
 
-def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None = None) -> None:
+# config sections that only steer inference (no parameters depend on them): safe to re-choose
+# after training, e.g. SPEC §4.4's tau calibrated on the validation split (tools/tune_pose.py --set)
+INFERENCE_SECTIONS = ("coarse_matching", "point_matching", "pose", "eval")
+
+
+def with_inference_overrides(cfg, overrides):
+    """``cfg`` with ``KEY=VALUE`` overrides applied, refusing keys outside INFERENCE_SECTIONS."""
+    from oaaformer.config.loader import apply_overrides
+    for item in overrides:
+        section = item.split("=", 1)[0].split(".", 1)[0]
+        if section not in INFERENCE_SECTIONS:
+            raise SystemExit(f"export_weights: --set {item!r}: only inference settings can change after "
+                             f"training (sections {', '.join(INFERENCE_SECTIONS)}), got section {section!r}")
+    return apply_overrides(cfg, list(overrides))
+
+
+def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None = None,
+           overrides=()) -> None:
     from oaaformer.config import config_from_dict, load_config, with_protocol_of
     from oaaformer.io.checkpoint import load_checkpoint, save_checkpoint
     from oaaformer.models import build_model
@@ -29,6 +50,8 @@ def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None =
     cfg = config_from_dict(ckpt["config"])
     if protocol:
         cfg = with_protocol_of(cfg, load_config(protocol))
+    if overrides:
+        cfg = with_inference_overrides(cfg, overrides)
     model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
     model.half()  # inference weights: fp16 halves the size; load_state_dict casts back to fp32
@@ -77,11 +100,14 @@ def main() -> None:
     p.add_argument("--join", action="store_true", help="join <source>.pth.part* into dest")
     p.add_argument("--protocol", default=None, metavar="PRESET",
                    help="store this preset's pose and eval sections instead of the run's")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="store these inference settings (coarse_matching, point_matching, pose, eval), "
+                        "e.g. coarse_matching.tau=0.03")
     a = p.parse_args()
     if a.join:
         join(Path(a.source), Path(a.dest))
     else:
-        export(Path(a.source), Path(a.dest), a.split_mb, a.protocol)
+        export(Path(a.source), Path(a.dest), a.split_mb, a.protocol, a.overrides)
 
 
 if __name__ == "__main__":

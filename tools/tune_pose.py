@@ -35,10 +35,25 @@ def validation_records(model, cfg, overlap: str, num_pairs: int):
     with torch.no_grad():
         for i in range(len(data)):
             item = data[i]
-            rec = model_record(model(collate([item], cfg), compute_gt=False, estimate=False))
+            out = model(collate([item], cfg), compute_gt=False, estimate=False)
+            rec = model_record(out)
             rec["transform_gt"] = np.asarray(item["transform"], np.float64)
+            # SPEC §4.4: the soft matcher found no coarse match and the top-k fallback ran
+            rec["coarse_fallback"] = bool(out.get("coarse_fallback", False))
             records.append(rec)
     return records
+
+
+def coarse_match_summary(records, cfg) -> str:
+    """Median coarse-match count and fallback rate: SPEC §4.4 calibrates ``coarse_matching.tau`` on
+    the validation split so that the median lies in 256-512 and the fallback rarely fires."""
+    counts = np.array([len(r["coarse_matches"]) for r in records])
+    flags = [r["coarse_fallback"] for r in records if "coarse_fallback" in r]
+    text = (f"coarse matches: median {np.median(counts):.0f} (SPEC §4.4 target 256-512) at "
+            f"coarse_matching.tau={cfg.coarse_matching.tau:g}")
+    if cfg.model.soft_matching and flags:
+        text += f"; soft-matching fallback on {sum(flags)} of {len(flags)} pairs"
+    return text
 
 
 def inlier_mask(rec, T: np.ndarray, radius: float) -> np.ndarray:
@@ -176,6 +191,7 @@ def main() -> None:
         save_records(args.records, key, records)
     print(f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}) in {time.perf_counter() - t0:.0f} s; "
           f"RR: RRE < {cfg.eval.rre_threshold} and RTE < {cfg.eval.rte_threshold}")
+    print(coarse_match_summary(records, cfg))
 
     def recall(transforms) -> float:
         return 100.0 * sum(registered(T, rec, cfg.eval) for T, rec in zip(transforms, records)) / len(records)
