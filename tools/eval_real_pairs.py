@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tools"))   # _common, also when imported (tests)
 
-from oaaformer.metrics import info_rmse_squared, transform_errors  # noqa: E402
+from oaaformer.metrics import info_rmse_squared, inlier_ratio, transform_errors  # noqa: E402
 
 from _common import data_root, real_pairs  # noqa: E402
 
@@ -55,15 +55,10 @@ def correspondence_stats(src_corr, ref_corr, T_gt, T_est):
     """IR of the correspondences under the ground truth, and how many of them are inliers
     (< INLIER_RADIUS) under the true and under the estimated pose: a wrong pose with more
     inliers than the truth is a matching failure, not an estimator failure."""
-    src_corr, ref_corr = np.asarray(src_corr, np.float64), np.asarray(ref_corr, np.float64)
-
-    def inliers(T):
-        return int((np.linalg.norm(src_corr @ T[:3, :3].T + T[:3, 3] - ref_corr, axis=1)
-                    < INLIER_RADIUS).sum())
     n = len(src_corr)
-    gt = inliers(T_gt) if n else 0
-    return {"num_corr": n, "ir": gt / n if n else 0.0, "inliers_gt": gt,
-            "inliers_est": inliers(T_est) if n else 0}
+    ir_gt = inlier_ratio(src_corr, ref_corr, T_gt, INLIER_RADIUS)
+    ir_est = inlier_ratio(src_corr, ref_corr, T_est, INLIER_RADIUS)
+    return {"num_corr": n, "ir": ir_gt, "inliers_gt": round(ir_gt * n), "inliers_est": round(ir_est * n)}
 
 
 def load_model(weights, device, overrides):

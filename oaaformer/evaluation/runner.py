@@ -24,7 +24,9 @@ __all__ = ["EvalOptions", "run_evaluation", "METHODS", "default_out_path", "reso
 
 METHODS = ("oaaformer", "fpfh")
 PROG_NAME = "python -m oaaformer.eval"
-ESTIMATOR_LABELS = {"ransac": "RANSAC-50k", "svd": "weighted SVD", "lgr": "LGR", "fsr": "FSR"}
+ESTIMATOR_LABELS = {"svd": "weighted SVD", "lgr": "LGR", "fsr": "FSR"}  # ransac: estimator_label
+# Config sections that cannot change the network's outputs (left out of the cache key).
+_NON_MODEL_SECTIONS = (*PROTOCOL_SECTIONS, "train", "loss")
 
 
 def estimator_label(estimator: str, pose_cfg) -> str:
@@ -35,8 +37,6 @@ def estimator_label(estimator: str, pose_cfg) -> str:
     n = int(pose_cfg.ransac_iterations)
     label = f"RANSAC-{n // 1000}k" if n % 1000 == 0 else f"RANSAC-{n}"
     return label + (" + checkers" if pose_cfg.ransac_checkers else "")
-# Config sections that cannot change the network's outputs (left out of the cache key).
-_NON_MODEL_SECTIONS = (*PROTOCOL_SECTIONS, "train", "loss")
 
 
 @dataclass
