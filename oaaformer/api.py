@@ -55,7 +55,8 @@ SPACING_SAMPLE = 4000   # points used to estimate the median spacing
 DEFAULT_MAX_POINTS = 30000
 # success heuristic (see RegisterResult.success)
 MIN_INLIERS = 20
-MIN_INLIER_RATIO = 0.05
+MIN_SUPPORT_MARGIN = 1.5   # inliers of the pose / of the best competing pose (registration.confidence)
+SUPPORT_EXCLUSION = 2.0    # the competing pose may not use correspondences within 2x the inlier radius
 MIN_EST_OVERLAP = 0.10
 
 
@@ -350,12 +351,17 @@ class RegisterResult:
         estimated_overlap: fraction of the source points that land within ``overlap_radius`` of the
             reference after ``transform``; ``estimated_overlap_ref`` the other way round.
         predicted_overlap_src / _ref: fraction of superpoints predicted overlapping (> theta_o).
-        success, confidence, status: the failure signal: success needs >= 20 inliers, an inlier
-            ratio >= 5 % and an estimated overlap >= 10 %; confidence in [0, 1] is the geometric
-            mean of the three, each relative to a comfortable value (50 inliers, 30 %, 30 %);
-            status says which check failed. A heuristic: calibrated on nothing but common sense.
-            An estimator that finds no pose (identity), or an untrained model, always gives
-            success False.
+        num_competing_inliers, support_margin: the inliers of the best competing pose, estimated
+            by FSR from the correspondences farther than 2x the inlier radius from ``transform``,
+            and ``num_inliers / max(1, num_competing_inliers)``
+            (:func:`oaaformer.registration.confidence.support_margin`).
+        success, confidence, status: the failure signal: success needs >= 20 inliers, a support
+            margin >= 1.5 and an estimated overlap >= 10 %; confidence in [0, 1] is the geometric
+            mean of the three, each relative to a comfortable value (50 inliers, margin 3, 30 %);
+            status says which check failed. A heuristic, calibrated on synthetic validation pairs
+            and the real 3DMatch samples (docs/benchmarks.md, "A success signal"): it flags most
+            failures, not all. An estimator that finds no pose (identity), or an untrained model,
+            always gives success False.
         estimator_status: the estimator's own status (``ok``, ``fallback``, ``failed``).
         timings: seconds per stage (``model``, ``preprocess``, ``collate``, ``network``, ``pose``,
             ``diagnostics``, ``total``).
@@ -372,6 +378,8 @@ class RegisterResult:
     ref_overlap: np.ndarray
     num_inliers: int
     inlier_ratio: float
+    num_competing_inliers: int
+    support_margin: float
     estimated_overlap: float
     estimated_overlap_ref: float
     predicted_overlap_src: float
@@ -421,7 +429,8 @@ class RegisterResult:
             f"status: {self.status} (confidence {self.confidence:.2f})"
             + ("" if self.trained else "  [UNTRAINED MODEL: random weights, the estimate is meaningless]"),
             f"correspondences: {self.num_correspondences}, inliers {self.num_inliers} "
-            f"({self.inlier_ratio:.1%}) within {self.inlier_radius:.4g}",
+            f"({self.inlier_ratio:.1%}) within {self.inlier_radius:.4g}; best competing pose "
+            f"{self.num_competing_inliers} (support margin {self.support_margin:.2f})",
             f"estimated overlap: {self.estimated_overlap:.1%} of source, {self.estimated_overlap_ref:.1%} "
             f"of reference within {self.overlap_radius:.4g}; predicted overlap (superpoints): "
             f"{self.predicted_overlap_src:.1%} source, {self.predicted_overlap_ref:.1%} reference",
@@ -440,7 +449,8 @@ class RegisterResult:
             "transform": self.transform.tolist(), "success": bool(self.success),
             "confidence": float(self.confidence), "status": self.status,
             "num_correspondences": self.num_correspondences, "num_inliers": int(self.num_inliers),
-            "inlier_ratio": float(self.inlier_ratio), "estimated_overlap": float(self.estimated_overlap),
+            "inlier_ratio": float(self.inlier_ratio), "num_competing_inliers": int(self.num_competing_inliers),
+            "support_margin": float(self.support_margin), "estimated_overlap": float(self.estimated_overlap),
             "estimated_overlap_ref": float(self.estimated_overlap_ref),
             "predicted_overlap_src": float(self.predicted_overlap_src),
             "predicted_overlap_ref": float(self.predicted_overlap_ref),
@@ -465,12 +475,14 @@ class RegisterResult:
                 f"  transform={rows})")
 
 
-def _success(num_inliers: int, ratio: float, overlap: float) -> Tuple[bool, float, str]:
+def _success(num_inliers: int, margin: float, overlap: float) -> Tuple[bool, float, str]:
     checks = [(num_inliers >= MIN_INLIERS, f"only {num_inliers} inliers (< {MIN_INLIERS})"),
-              (ratio >= MIN_INLIER_RATIO, f"inlier ratio {ratio:.1%} (< {MIN_INLIER_RATIO:.0%})"),
+              (margin >= MIN_SUPPORT_MARGIN, f"support margin {margin:.2f} (< {MIN_SUPPORT_MARGIN:g}): another "
+                                             f"pose is almost as well supported"),
               (overlap >= MIN_EST_OVERLAP, f"estimated overlap {overlap:.1%} (< {MIN_EST_OVERLAP:.0%})")]
     failed = [msg for ok, msg in checks if not ok]
-    terms = [min(1.0, num_inliers / 50.0), min(1.0, ratio / 0.3), min(1.0, overlap / 0.3)]
+    # margin 1 (a tie) gives 0, margin 3 or more gives 1
+    terms = [min(1.0, num_inliers / 50.0), float(np.clip((margin - 1.0) / 2.0, 0.0, 1.0)), min(1.0, overlap / 0.3)]
     confidence = float(np.prod(terms) ** (1.0 / 3.0))
     status = "ok" if not failed else "likely failure: " + "; ".join(failed)
     return not failed, confidence, status
@@ -546,6 +558,24 @@ def _np(t) -> np.ndarray:
     return t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
 
 
+_PER_CORRESPONDENCE = ("src_corr_points", "ref_corr_points", "corr_scores", "src_corr_feats", "ref_corr_feats",
+                       "corr_patch")
+
+
+def _support_margin(model, pair: Dict[str, Any], src_c: np.ndarray, ref_c: np.ndarray, T_m: np.ndarray,
+                    tau: float):
+    """The pose's support against the best competing FSR pose (model units)."""
+    from .registration.confidence import support_margin
+
+    def solve(keep: np.ndarray):
+        idx = torch.as_tensor(np.flatnonzero(keep), device=pair["src_corr_points"].device)
+        rest = {k: pair[k][idx] for k in _PER_CORRESPONDENCE if pair.get(k) is not None}
+        alt = model.estimate(rest, method="fsr")
+        return np.asarray(alt.transform) if alt.success else None
+
+    return support_margin(src_c, ref_c, T_m, solve, tau, SUPPORT_EXCLUSION)
+
+
 def _finish_pair(model, pair: Dict[str, Any], p: _Prepared, estimator: str, timings: Dict[str, float]) -> RegisterResult:
     from scipy.spatial import cKDTree
     cfg, info = model.cfg, model.oaaformer_info
@@ -578,7 +608,8 @@ def _finish_pair(model, pair: Dict[str, Any], p: _Prepared, estimator: str, timi
     ov_src, ov_ref = float(np.mean(d_src < r_ov)), float(np.mean(d_ref < r_ov))
     theta_o = float(cfg.overlap.theta_o)
     src_o, ref_o = _np(pair["src_overlap"]).astype(np.float64), _np(pair["ref_overlap"]).astype(np.float64)
-    success, confidence, status = _success(n_inl, ratio, ov_src)
+    sm = _support_margin(model, pair, src_c, ref_c, T_m, tau)
+    success, confidence, status = _success(n_inl, sm.margin, ov_src)
     if not est.success:
         success, confidence = False, 0.0
         status = f"failed: the {estimator} estimator found no pose ({est.message or est.status_name})"
@@ -592,7 +623,8 @@ def _finish_pair(model, pair: Dict[str, Any], p: _Prepared, estimator: str, timi
         transform=T, src_corr_points=_to_user(src_c, p), ref_corr_points=_to_user(ref_c, p), corr_scores=scores,
         corr_inliers=inl, src_overlap_points=_to_user(_np(pair["src_points_c"]), p), src_overlap=src_o,
         ref_overlap_points=_to_user(_np(pair["ref_points_c"]), p), ref_overlap=ref_o,
-        num_inliers=n_inl, inlier_ratio=ratio, estimated_overlap=ov_src, estimated_overlap_ref=ov_ref,
+        num_inliers=n_inl, inlier_ratio=ratio, num_competing_inliers=sm.num_competing,
+        support_margin=sm.margin, estimated_overlap=ov_src, estimated_overlap_ref=ov_ref,
         predicted_overlap_src=float(np.mean(src_o > theta_o)) if len(src_o) else 0.0,
         predicted_overlap_ref=float(np.mean(ref_o > theta_o)) if len(ref_o) else 0.0,
         success=success, confidence=confidence, status=status, estimator=estimator,

@@ -97,13 +97,19 @@ def test_diagnostics_recomputed_independently(result):
     assert r.estimated_overlap == pytest.approx(float((d < r.overlap_radius).mean()), abs=1e-9)
     theta = 0.5
     assert r.predicted_overlap_src == pytest.approx(float((r.src_overlap > theta).mean()))
-    ok, conf, status = api._success(r.num_inliers, r.inlier_ratio, r.estimated_overlap)
+    # the support margin: the competing pose may only use correspondences beyond 2x the radius
+    assert r.support_margin == pytest.approx(r.num_inliers / max(1, r.num_competing_inliers))
+    assert 0 <= r.num_competing_inliers <= int((resid >= api.SUPPORT_EXCLUSION * r.inlier_radius).sum())
+    ok, conf, status = api._success(r.num_inliers, r.support_margin, r.estimated_overlap)
     assert conf == r.confidence and status in r.status and r.success is False  # untrained
     # the heuristic itself, by hand
-    assert api._success(20, 0.05, 0.10)[0] and not api._success(19, 0.5, 0.5)[0]
-    assert not api._success(100, 0.049, 0.5)[0] and not api._success(100, 0.5, 0.099)[0]
-    assert api._success(50, 0.3, 0.3)[1] == pytest.approx(1.0)
-    assert api._success(25, 0.3, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
+    assert api._success(20, 1.5, 0.10)[0] and not api._success(19, 5.0, 0.5)[0]
+    assert not api._success(100, 1.49, 0.5)[0] and not api._success(100, 5.0, 0.099)[0]
+    assert "support margin 1.20" in api._success(100, 1.2, 0.5)[2]
+    assert api._success(50, 3.0, 0.3)[1] == pytest.approx(1.0)
+    assert api._success(25, 3.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
+    assert api._success(50, 2.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
+    assert api._success(50, 1.0, 0.3)[1] == 0.0  # a tie: no confidence at all
     np.testing.assert_allclose(r.apply(r.src_points), moved)
 
 

@@ -86,6 +86,13 @@ def run_fpfh_ransac(src, ref, seed):
     return np.asarray(T, np.float64), time.perf_counter() - t0, (s, r)
 
 
+def _signal(row) -> str:
+    """The API's success flag and support margin (model rows only)."""
+    if "success_signal" not in row:
+        return "-"
+    return f"{'yes' if row['success_signal'] else 'no'} ({row['support_margin']:.2f})"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", required=True, help="bundled name or checkpoint path")
@@ -109,7 +116,8 @@ def main() -> None:
         for est in a.estimators:
             T, dt, res = run_model(src, ref, model, est)
             rows.append({"pair": name, "benchmark": member, "overlap": overlap, "method": f"{label} + {est.upper()}",
-                         "time_s": dt, "success_signal": bool(res.success), **score(T, T_gt, info),
+                         "time_s": dt, "success_signal": bool(res.success),
+                         "support_margin": float(res.support_margin), **score(T, T_gt, info),
                          **correspondence_stats(res.src_corr_points, res.ref_corr_points, T_gt, T)})
         if not a.no_fpfh:
             for seed in range(a.seeds):
@@ -117,12 +125,13 @@ def main() -> None:
                 rows.append({"pair": name, "benchmark": member, "overlap": overlap,
                              "method": f"FPFH + RANSAC-50k (seed {seed})", "time_s": dt, **score(T, T_gt, info),
                              **correspondence_stats(s, r, T_gt, T)})
-    print("| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | IR (%) | inliers true / est. pose | time (s) |")
-    print("|---|---|---:|---|---:|---:|---:|---|---:|---:|---:|")
+    print("| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | IR (%) "
+          "| inliers true / est. pose | API success (margin) | time (s) |")
+    print("|---|---|---:|---|---:|---:|---:|---|---:|---:|---|---:|")
     for r in rows:
         print(f"| {r['pair']} | {r['benchmark']} | {r['overlap']:.2f} | {r['method']} | {r['rre']:.2f} | "
               f"{r['rte']:.3f} | {r['rmse']:.3f} | {'yes' if r['rr'] else 'no'} | {100 * r['ir']:.1f} | "
-              f"{r['inliers_gt']} / {r['inliers_est']} | {r['time_s']:.1f} |")
+              f"{r['inliers_gt']} / {r['inliers_est']} | {_signal(r)} | {r['time_s']:.1f} |")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 
