@@ -55,7 +55,7 @@ SPACING_SAMPLE = 4000   # points used to estimate the median spacing
 DEFAULT_MAX_POINTS = 30000
 # success heuristic (see RegisterResult.success)
 MIN_INLIERS = 20
-MIN_SUPPORT_MARGIN = 1.5   # inliers of the pose / of the best competing pose (registration.confidence)
+MIN_SUPPORT_MARGIN = 2.0   # inliers of the pose / of the best competing pose (registration.confidence)
 SUPPORT_EXCLUSION = 2.0    # the competing pose may not use correspondences within 2x the inlier radius
 MIN_EST_OVERLAP = 0.10
 
@@ -356,7 +356,7 @@ class RegisterResult:
             and ``num_inliers / max(1, num_competing_inliers)``
             (:func:`oaaformer.registration.confidence.support_margin`).
         success, confidence, status: the failure signal: success needs >= 20 inliers, a support
-            margin >= 1.5 and an estimated overlap >= 10 %; confidence in [0, 1] is the geometric
+            margin >= 2 and an estimated overlap >= 10 %; confidence in [0, 1] is the geometric
             mean of the three, each relative to a comfortable value (50 inliers, margin 3, 30 %);
             status says which check failed. A heuristic, calibrated on synthetic validation pairs
             and the real 3DMatch samples (docs/benchmarks.md, "A success signal"): it flags most

@@ -103,8 +103,8 @@ def test_diagnostics_recomputed_independently(result):
     ok, conf, status = api._success(r.num_inliers, r.support_margin, r.estimated_overlap)
     assert conf == r.confidence and status in r.status and r.success is False  # untrained
     # the heuristic itself, by hand
-    assert api._success(20, 1.5, 0.10)[0] and not api._success(19, 5.0, 0.5)[0]
-    assert not api._success(100, 1.49, 0.5)[0] and not api._success(100, 5.0, 0.099)[0]
+    assert api._success(20, 2.0, 0.10)[0] and not api._success(19, 5.0, 0.5)[0]
+    assert not api._success(100, 1.99, 0.5)[0] and not api._success(100, 5.0, 0.099)[0]
     assert "support margin 1.20" in api._success(100, 1.2, 0.5)[2]
     assert api._success(50, 3.0, 0.3)[1] == pytest.approx(1.0)
     assert api._success(25, 3.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
@@ -246,10 +246,9 @@ def test_load_model_from_checkpoint(tmp_path, tiny):
         api.load_model(path, config="synthetic", device="cpu")
 
 
-def test_bundled_weights_missing_message():
-    name = "scenes"
-    if name in api.bundled_weights():
-        pytest.skip("bundled 'scenes' weights exist; the message for missing ones cannot be shown")
+def test_bundled_weights_missing_message(tmp_path, monkeypatch):
+    monkeypatch.setattr(api, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
+    assert api.bundled_weights() == {}
     with pytest.raises(api.WeightsNotAvailableError, match="bundled weights 'scenes' are not available.*weights="):
         api.load_model(None)
 

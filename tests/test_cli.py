@@ -151,10 +151,9 @@ def test_corrupt_and_missing_weights(capfd, clouds, tmp_path, tiny_weights):
     assert_one_line_error(code, err, "none.pth", "does not exist")
 
 
-def test_bundled_weights_not_yet_available(capfd, clouds):
-    from oaaformer.api import DEFAULT_WEIGHTS, bundled_weights
-    if DEFAULT_WEIGHTS in bundled_weights():
-        pytest.skip(f"bundled {DEFAULT_WEIGHTS!r} weights exist: the default runs (covered by test_api)")
+def test_bundled_weights_not_available(capfd, clouds, tmp_path, monkeypatch):
+    from oaaformer import api
+    monkeypatch.setattr(api, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
     src, ref = clouds
     code, _, err = run_cli(capfd, "register", src, ref)
     assert_one_line_error(code, err, "bundled weights 'scenes' are not available", "--weights")

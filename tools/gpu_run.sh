@@ -47,18 +47,28 @@ state_step() {  # checkpoint or fp16 export -> its global step
 print(c['extra']['train_state']['global_step'])" "$1"
 }
 
+carried_state() {  # run-name -> the fp16 state a fresh machine continues from (empty: none)
+  # .whl/state/<run>.pth, else the bundled weights for the run they were exported from: the carry
+  # (64 MiB with the tracked files) has no room for a second copy of the 30 MB scenes state
+  if [ -f ".whl/state/$1.pth" ]; then echo ".whl/state/$1.pth"
+  elif [ "$1" = "${BUNDLED_SCENES_RUN:-scenes8-warm}" ] && [ -f oaaformer/weights/scenes.pth ]; then
+    echo oaaformer/weights/scenes.pth
+  fi
+}
+
 train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects* / scenes* runs
   local cfg=synthetic; case "$1" in scenes*) cfg=synthetic-scenes ;; esac
   # resume a warm machine's run; on a fresh machine, continue from the fp16 weights of an earlier
   # session carried in .whl/state/ (the full checkpoint is too large to travel); a resume splits the
   # run's pairs per step over the ranks; the extra args (init weights, overrides) only start a run
-  local start="$3"
-  if [ -f "runs/$1/last.pth" ] && [ -f ".whl/state/$1.pth" ] && \
-     [ "$(state_step ".whl/state/$1.pth")" -gt "$(state_step "runs/$1/last.pth")" ]; then
+  local start="$3" state
+  state=$(carried_state "$1")
+  if [ -f "runs/$1/last.pth" ] && [ -n "$state" ] && \
+     [ "$(state_step "$state")" -gt "$(state_step "runs/$1/last.pth")" ]; then
     mv "runs/$1" "runs/$1.superseded.$(date +%s)"  # the carried state (e.g. a CPU chunk) is further on
   fi
   if [ -f "runs/$1/last.pth" ]; then start=--resume
-  elif [ -f ".whl/state/$1.pth" ]; then start="--resume-weights .whl/state/$1.pth"; fi
+  elif [ -n "$state" ]; then start="--resume-weights $state"; fi
   $(launcher "${4:-1}") --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
     --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 --log-every "${LOG_EVERY:-10}" $start 2>&1 | tail -5
   cp "runs/$1/train.log" "$OUT/$1_train.log"; cp "runs/$1/history.jsonl" "$OUT/$1_history.jsonl"
