@@ -229,8 +229,8 @@ def test_register_json_and_npy(capfd, clouds, tmp_path, tiny_weights):
     doc = json.loads(out)
     T = np.load(tmp_path / "T.npy")
     np.testing.assert_allclose(np.array(doc["transform"]), T)
-    for key in ("num_inliers", "inlier_ratio", "estimated_overlap", "confidence", "success", "timings",
-                "predicted_overlap_src", "preprocessing"):
+    for key in ("num_inliers", "inlier_ratio", "num_competing_inliers", "support_margin", "estimated_overlap",
+                "confidence", "success", "timings", "predicted_overlap_src", "preprocessing"):
         assert key in doc
     assert doc["inputs"] == {"src": str(src), "ref": str(ref)} and doc["trained"] is False
     assert set(doc["timings"]) >= {"load", "preprocess", "network", "pose", "total"}
