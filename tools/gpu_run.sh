@@ -49,10 +49,14 @@ print(c['extra']['train_state']['global_step'])" "$1"
 
 carried_state() {  # run-name -> the fp16 state a fresh machine continues from (empty: none)
   # .whl/state/<run>.pth, else the bundled weights for the run they were exported from: the carry
-  # (64 MiB with the tracked files) has no room for a second copy of the 30 MB scenes state
+  # (64 MiB with the tracked files) has no room for second copies of the bundled states
+  local bundled=""
+  case "$1" in
+    "${BUNDLED_SCENES_RUN:-scenes8-warm}") bundled=oaaformer/weights/scenes.pth ;;
+    "${BUNDLED_OBJECTS_RUN:-objects4}") bundled=oaaformer/weights/objects.pth ;;
+  esac
   if [ -f ".whl/state/$1.pth" ]; then echo ".whl/state/$1.pth"
-  elif [ "$1" = "${BUNDLED_SCENES_RUN:-scenes8-warm}" ] && [ -f oaaformer/weights/scenes.pth ]; then
-    echo oaaformer/weights/scenes.pth
+  elif [ -n "$bundled" ] && [ -f "$bundled" ]; then echo "$bundled"
   fi
 }
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Session 8's GPU plan (one H100; docs/STATUS.md): settle why scene runs collapse on the GPU while
 # the objects run continues.
-#   objects4      continues from .whl/state/objects4.pth (the bundled objects weights: step 2,135 since session 8)
+#   objects4      continues from .whl/state/objects4.pth, else the bundled oaaformer/weights/objects.pth
 #   scenes8-bf16  synthetic-scenes from scratch as session 6's collapsed run (bf16 autocast, lr 1e-4,
 #                 4 pairs per step), on the v2 rooms plus 25 % crops of the real fragments in
 #                 .whl/data/crops (redkitchen 21 and 34 only: real pairs 0-5 and 0-4 stay unseen)
