@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tune_pose, also when imported by the tests
-from tune_pose import cache_key, inlier_mask, load_records, registered, save_records, validation_records
+from tune_pose import cache_key, load_records, registered, save_records, validation_records
 
 THRESHOLDS = (1.5, 1.75, 2.0, 2.25, 2.5, 3.0)
 
@@ -41,8 +41,7 @@ def pair_signals(rec, estimator: str, pose_cfg, eval_cfg, exclusion: float):
         return estimate("fsr", select_top(rest, 5000), pose_cfg)
 
     sm = support_margin(rec["src_corr_points"], rec["ref_corr_points"], T, solve, radius, exclusion)
-    inl = inlier_mask(rec, T, radius)
-    return registered(T, rec, eval_cfg), sm.margin, bool(inl.sum() >= 20 and inl.mean() >= 0.05)
+    return registered(T, rec, eval_cfg), sm.margin, bool(sm.num_inliers >= 20 and sm.num_inliers >= 0.05 * n)
 
 
 def flag_table(ok: np.ndarray, flagged_by: dict) -> str:
@@ -72,7 +71,7 @@ def main() -> None:
     model = oaaformer.load_model(args.weights, device="cpu")
     model.cfg = cfg = apply_overrides(model.cfg, args.overrides)
     overlap = args.overlap or cfg.data.overlap
-    weights_file = str(api.bundled_weights().get(args.weights, args.weights))
+    weights_file = str(api.weights_path(args.weights, "calibrate_success"))
     key = cache_key(weights_file, overlap, args.pairs, args.overrides) if args.records else None
     records = load_records(args.records, key)
     if records is None:
