@@ -10,7 +10,7 @@
 # `both` trains objects and scenes side by side on the one GPU (small object clouds leave it mostly
 # idle); `pack` bundles every log into $OUT/logs.tar.gz (the device returns at most 8 files).
 # Between sessions: join the returned parts into .whl/state/<name>.pth; the next fresh machine
-# continues from them (`train --resume-weights`).
+# continues from them (`train --resume-weights`). MAX_STEPS caps every run's global step (equal budgets).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -74,7 +74,8 @@ train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects
   if [ -f "runs/$1/last.pth" ]; then start=--resume
   elif [ -n "$state" ]; then start="--resume-weights $state"; fi
   $(launcher "${4:-1}") --config "$cfg" --out "runs/$1" --device "${DEVICE:-cuda}" --workers "$2" \
-    --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 --log-every "${LOG_EVERY:-10}" $start 2>&1 | tail -5
+    --time-limit "$TRAIN_SECONDS" --no-progress --checkpoint-every 500 --log-every "${LOG_EVERY:-10}" \
+    ${MAX_STEPS:+--max-steps $MAX_STEPS} $start 2>&1 | tail -5
   cp "runs/$1/train.log" "$OUT/$1_train.log"; cp "runs/$1/history.jsonl" "$OUT/$1_history.jsonl"
   # NO_EXPORT="name ...": keep those runs' weights on the machine (the device returns at most 8 files)
   if [[ " ${NO_EXPORT:-} " != *" $1 "* ]]; then

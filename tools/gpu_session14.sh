@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Session 14's GPU plan (docs/STATUS.md): issue 7's equal-budget comparison at the paper's width.
+# The full `synthetic` preset (OAAFormer) and its all-modules-off GeoTransformer configuration,
+# both from scratch, side by side on the one GPU, with the same data stream, seed, schedule and
+# pairs per step (4, split over RANKS ranks); only the three switches differ. MAX_STEPS gives both
+# the same number of optimiser steps: the faster GeoTr arm stops there and waits for the other.
+#   first call:   bash tools/gpu_session14.sh
+#   later calls:  MAX_STEPS=N TRAIN_SECONDS=480 bash tools/gpu_session14.sh   (continue from runs/)
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+export TRAIN_SECONDS=${TRAIN_SECONDS:-400} LOG_EVERY=${LOG_EVERY:-10}
+set --                     # source the stage functions only (no stage arguments)
+source tools/gpu_run.sh
+[ "${DEVICE:-cuda}" = cpu ] || setup   # DEVICE=cpu: a dry run here with the installed package
+RANKS=${RANKS:-4}
+common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_epoch=250 train.val_max_pairs=32
+  backbone.neighbor_limits=[13,23,33]"
+geotr_off="model.soft_matching=false model.overlap_detection=false model.linear_transformer=false"
+w=$(( ${WORKERS:-14} / (2 * RANKS) )); [ "$w" -lt 1 ] && w=1
+log "arms ablw-full ablw-geotr, $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
+train ablw-full "$w" "$common" "$RANKS" > "$OUT/ablw-full_stdout.txt" 2>&1 &
+train ablw-geotr "$w" "$common $geotr_off" "$RANKS" > "$OUT/ablw-geotr_stdout.txt" 2>&1 &
+wait
+for run in ablw-full ablw-geotr; do  # last step and the validation rows of each arm
+  python3 - "runs/$run/history.jsonl" "$run" <<'PY'
+import json, sys
+path, name = sys.argv[1:]
+rows = [json.loads(l) for l in open(path)]
+train = [r for r in rows if r.get("tag", r.get("kind")) == "train" or "pairs_per_s" in r]
+val = [r for r in rows if "RR" in r or "rr" in r]
+last = train[-1] if train else {}
+print(name, "last step", last.get("step"), "pairs/s", round(last.get("pairs_per_s", 0), 2))
+for r in val:
+    print(name, "val", {k: r[k] for k in r if k in ("step", "epoch", "RR", "rr", "IR", "FMR")})
+PY
+done
+run_stage pack
+log done
