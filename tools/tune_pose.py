@@ -22,15 +22,25 @@ import numpy as np
 import torch
 
 
+def validation_set(cfg, overlap: str, num_pairs: int):
+    """The first ``num_pairs`` validation pairs of the weights' built-in synthetic data."""
+    from oaaformer.data.synthetic import SyntheticPairs
+
+    kind = "scenes" if cfg.data.dataset == "synthetic-scenes" else "objects"
+    return SyntheticPairs(kind, overlap, num_pairs=num_pairs, seed=cfg.data.seed, split="val")
+
+
 def validation_records(model, cfg, overlap: str, num_pairs: int):
     """Network outputs of the first ``num_pairs`` validation pairs -> list of record dicts
     (``oaaformer.evaluation.records.model_record`` arrays plus ``transform_gt``)."""
+    return dataset_records(model, cfg, validation_set(cfg, overlap, num_pairs))
+
+
+def dataset_records(model, cfg, data):
+    """Network outputs of every pair of ``data`` (a ``SyntheticPairs``) -> list of record dicts."""
     from oaaformer.data import collate
-    from oaaformer.data.synthetic import SyntheticPairs
     from oaaformer.evaluation.records import model_record
 
-    kind = "scenes" if cfg.data.dataset == "synthetic-scenes" else "objects"
-    data = SyntheticPairs(kind, overlap, num_pairs=num_pairs, seed=cfg.data.seed, split="val")
     records = []
     with torch.no_grad():
         for i in range(len(data)):

@@ -1,0 +1,59 @@
+"""tools/fit_ceiling.py: the cloud fit against brute force, and the ambiguity count (no network)."""
+import numpy as np
+import pytest
+
+from oaaformer.config import load_config
+
+
+@pytest.fixture(scope="module")
+def tool(load_tool):
+    return load_tool("fit_ceiling")
+
+
+def _pose(deg, shift):
+    a = np.deg2rad(deg)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = shift
+    return T
+
+
+def test_cloud_fit_matches_brute_force(tool):
+    rng = np.random.default_rng(3)
+    src, ref = rng.uniform(-1, 1, (300, 3)), rng.uniform(-1, 1, (250, 3))
+    T = _pose(30, [0.1, -0.2, 0.05])
+    moved = src @ T[:3, :3].T + T[:3, 3]
+    nearest = np.sqrt(((moved[:, None, :] - ref[None, :, :]) ** 2).sum(-1)).min(1)
+    for radius in (0.05, 0.1, 0.3):
+        assert tool.cloud_fit(src, ref, T, radius) == pytest.approx(np.mean(nearest < radius), abs=1e-12)
+    assert tool.cloud_fit(src, src @ T[:3, :3].T + T[:3, 3], T, 1e-9) == 1.0
+
+
+def test_pair_rows_registered_pair_fits_under_the_truth(tool):
+    cfg = load_config("synthetic")
+    rng = np.random.default_rng(0)
+    T_gt = _pose(20, [0.3, 0.0, 0.0])
+    n, n_true = 400, 250
+    src = rng.uniform(-1, 1, (n, 3))
+    ref = rng.uniform(-1, 1, (n, 3))
+    ref[:n_true] = src[:n_true] @ T_gt[:3, :3].T + T_gt[:3, 3]
+    record = {"src_corr_points": src.astype(np.float32), "ref_corr_points": ref.astype(np.float32),
+              "corr_scores": np.ones(n, np.float32), "corr_feat_sqdist": np.zeros(n, np.float32),
+              "corr_patch": np.zeros(n, np.int64), "transform_gt": T_gt}
+    cloud = rng.uniform(-1, 1, (500, 3))
+    item = {"src_points": cloud, "ref_points": cloud @ T_gt[:3, :3].T + T_gt[:3, 3], "overlap": 1.0}
+    (row,) = tool.pair_rows([record], [item], cfg.pose, cfg.eval, [0.05])
+    assert row["registered"] and row["overlap"] == 1.0
+    assert row["fit_gt"] == [1.0] and row["fit_est"][0] > 0.99
+
+
+def test_summarize_counts_failures_that_fit_at_least_as_well(tool):
+    rows = [{"registered": True, "overlap": 0.6, "fit_gt": [0.5], "fit_est": [0.5]},
+            {"registered": False, "overlap": 0.05, "fit_gt": [0.1], "fit_est": [0.3]},   # ambiguous
+            {"registered": False, "overlap": 0.15, "fit_gt": [0.2], "fit_est": [0.2]},   # a tie counts
+            {"registered": False, "overlap": 0.25, "fit_gt": [0.3], "fit_est": [0.1]}]   # a plain miss
+    text = tool.summarize(rows, [0.05])
+    assert "4 pairs, FSR RR 25.0 % (3 failures)" in text
+    assert "2 of the 3 failures" in text and "RR <= 50.0 %" in text
+    assert "GT overlap [0.0, 0.1):    1 pairs, RR   0.0 %" in text
+    assert "GT overlap [0.5, 1.0):    1 pairs, RR 100.0 %" in text

@@ -1,0 +1,116 @@
+#!/usr/bin/env python
+"""How many of a synthetic benchmark's failures are geometrically ambiguous.
+
+For every pair: the FSR pose of the weights, then the *cloud fit* of that pose and of the
+ground-truth pose: the fraction of source points within ``r`` of a reference point once moved
+(scipy's KD-tree, float64). A failure whose wrong pose fits the two clouds at least as well as
+the truth is ambiguous: the geometry itself prefers the wrong pose, so an estimator that picks a
+pose by how well it aligns the clouds cannot recover it. Their count bounds the registration
+recall of any such estimator from above: ``RR <= 1 - ambiguous / pairs`` (other wrong poses may
+fit better still, so the true ceiling is lower). Also prints RR per band of GT overlap. Not a
+test; results go to docs/benchmarks.md.
+
+    python tools/fit_ceiling.py --weights oaaformer/weights/objects.pth --split test --overlap lo --pairs 200
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from tune_pose import (cache_key, dataset_records, load_records, registered, save_records,  # noqa: E402
+                       validation_set)
+
+OVERLAP_BANDS = (0.0, 0.1, 0.2, 0.3, 0.5, 1.01)
+
+
+def cloud_fit(src: np.ndarray, ref: np.ndarray, T: np.ndarray, radius: float) -> float:
+    """Fraction of ``src (N, 3)`` points within ``radius`` of ``ref (M, 3)`` after ``T (4, 4)``."""
+    moved = np.asarray(src, np.float64) @ T[:3, :3].T + T[:3, 3]
+    dist, _ = cKDTree(np.asarray(ref, np.float64)).query(moved)
+    return float(np.mean(dist < radius))
+
+
+def pair_rows(records, data, pose_cfg, eval_cfg, radii):
+    """One dict per pair: registered, GT overlap, and the cloud fit of the GT and FSR poses per radius."""
+    from oaaformer.evaluation.pose import estimate, select_top
+
+    rows = []
+    for i, rec in enumerate(records):
+        item = data[i]
+        top = dict(select_top(rec, 5000), transform_gt=rec["transform_gt"])
+        T = estimate("fsr", top, pose_cfg)
+        src, ref = item["src_points"], item["ref_points"]
+        rows.append({"pair": i, "registered": registered(T, top, eval_cfg), "overlap": float(item["overlap"]),
+                     "fit_gt": [cloud_fit(src, ref, rec["transform_gt"], r) for r in radii],
+                     "fit_est": [cloud_fit(src, ref, T, r) for r in radii]})
+    return rows
+
+
+def summarize(rows, radii) -> str:
+    n = len(rows)
+    fails = [r for r in rows if not r["registered"]]
+    lines = [f"{n} pairs, FSR RR {100.0 * (n - len(fails)) / n:.1f} % ({len(fails)} failures)"]
+    for k, radius in enumerate(radii):
+        ambiguous = sum(r["fit_est"][k] >= r["fit_gt"][k] for r in fails)
+        lines.append(f"fit radius {radius:g}: {ambiguous} of the {len(fails)} failures fit the clouds at least as "
+                     f"well as the truth; fit-based ceiling RR <= {100.0 * (n - ambiguous) / n:.1f} %")
+    for lo, hi in zip(OVERLAP_BANDS[:-1], OVERLAP_BANDS[1:]):
+        band = [r for r in rows if lo <= r["overlap"] < hi]
+        if band:
+            ok = sum(r["registered"] for r in band)
+            lines.append(f"GT overlap [{lo:.1f}, {min(hi, 1.0):.1f}): {len(band):4d} pairs, RR {100.0 * ok / len(band):5.1f} %")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--weights", required=True, help="checkpoint or exported weights of a synthetic preset")
+    ap.add_argument("--split", choices=("val", "test"), default="val",
+                    help="validation pairs, or the first --pairs of the fixed benchmark (synthetic[-lo] / synthetic-scenes[-lo])")
+    ap.add_argument("--overlap", choices=("normal", "lo"), default="lo")
+    ap.add_argument("--pairs", type=int, default=200)
+    ap.add_argument("--radii", type=float, nargs="+", default=None,
+                    help="cloud-fit radii (default: the config's data.matching_radius and 0.6x it)")
+    ap.add_argument("--records", default=None, help="cache of the network outputs (a .pth file), as tune_pose.py")
+    ap.add_argument("--per-pair", action="store_true", help="also print one line per failure")
+    args = ap.parse_args()
+    if args.pairs < 1:
+        raise SystemExit(f"--pairs expected a positive int, got {args.pairs}")
+
+    import oaaformer
+    from oaaformer.data.synthetic import synthetic_eval_set
+
+    model = oaaformer.load_model(args.weights, device="cpu")
+    cfg = model.cfg
+    if cfg.data.dataset not in ("synthetic", "synthetic-scenes"):
+        raise SystemExit(f"--weights: expected weights of a synthetic preset, got config {cfg.name!r}")
+    if args.split == "val":
+        data = validation_set(cfg, args.overlap, args.pairs)
+    else:
+        full = synthetic_eval_set("scenes" if cfg.data.dataset == "synthetic-scenes" else "objects", args.overlap)
+        data = torch.utils.data.Subset(full, range(min(args.pairs, len(full))))
+    key = cache_key(args.weights, f"{args.split}-{args.overlap}", len(data), []) if args.records else None
+    records = load_records(args.records, key)
+    if records is None:
+        records = dataset_records(model, cfg, data)
+        save_records(args.records, key, records)
+    radius = float(cfg.data.matching_radius)
+    radii = args.radii or [radius, round(0.6 * radius, 6)]
+    rows = pair_rows(records, data, cfg.pose, cfg.eval, radii)
+    print(f"{cfg.name} weights {args.weights}, {args.split} split, overlap {args.overlap}")
+    print(summarize(rows, radii))
+    if args.per_pair:
+        for r in rows:
+            if not r["registered"]:
+                fits = " ".join(f"r={rad:g}: gt {g:.2f} est {e:.2f}" for rad, g, e in zip(radii, r["fit_gt"], r["fit_est"]))
+                print(f"pair {r['pair']:4d} overlap {r['overlap']:.2f} {fits}")
+
+
+if __name__ == "__main__":
+    main()
