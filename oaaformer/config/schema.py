@@ -21,6 +21,9 @@ class DataConfig:
     benchmark: str = "3DMatch"        # 3DMatch | 3DLoMatch (test split of 3dmatch)
     rotated: bool = False             # rotated 3DMatch/3DLoMatch (SPEC §9.1, D18)
     overlap: str = "normal"           # ModelNet / synthetic: normal | lo (ModelLoNet)
+    # synthetic training pairs: normal | lo | all (both ranges); None: objects normal (SPEC D19:
+    # p_keep 0.7), scenes all
+    train_overlap: Optional[str] = None
     data_dir: Optional[str] = None    # fragments elsewhere than <root>/data (e.g. Predator layout)
     metadata_dir: Optional[str] = None  # metadata elsewhere than <root>/metadata
     seed: int = 0                     # base seed of the data augmentation / rotated benchmark

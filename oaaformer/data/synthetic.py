@@ -29,9 +29,10 @@ from .synthetic_objects import generate_object, modelnet_protocol
 from .synthetic_scenes import generate_scene_pair
 
 KINDS = ("objects", "scenes")
-OVERLAPS = ("normal", "lo", "all")                         # "all": scenes only (training)
+OVERLAPS = ("normal", "lo", "all")                         # "all": both ranges (training)
 SPLITS = ("train", "val", "test")
 P_KEEP = {"normal": 0.7, "lo": 0.5}                       # objects: SPEC §9.3
+P_KEEP_ALL = (0.5, 0.7)                                    # objects "all": p_keep ~ U[0.5, 0.7]
 SCENE_OVERLAP_RANGE = {"normal": (0.3, 0.7), "lo": (0.1, 0.3), "all": (0.1, 0.7)}
 AUGMENT_NOISE = {"objects": 0.0, "scenes": 0.005}          # default uniform noise amplitude (SPEC §9.1)
 VAL_PAIRS = {"objects": 200, "scenes": 100}                # from_config's validation set sizes
@@ -59,8 +60,9 @@ class SyntheticPairs(Dataset):
 
     Args:
         kind: ``"objects"`` (ModelNet scale, unit sphere) or ``"scenes"`` (3DMatch scale, metres).
-        overlap: ``"normal"`` or ``"lo"``; scenes also ``"all"`` (overlap in [0.1, 0.7], for
-            training on both ranges as 3DMatch training does).
+        overlap: ``"normal"`` or ``"lo"``; for training also ``"all"``: both ranges, as 3DMatch
+            training does (scenes: overlap in [0.1, 0.7]; objects: p_keep drawn per pair from
+            U[0.5, 0.7], i.e. between ModelLoNet's and ModelNet's crops).
         num_pairs: dataset length (any positive number; items are generated on demand).
         seed: non-negative int; with ``split`` (and the epoch, see ``set_epoch``) it selects the pairs.
         split: ``"train"``, ``"val"`` or ``"test"`` (disjoint random streams).
@@ -90,7 +92,7 @@ class SyntheticPairs(Dataset):
                  split: str = "train", augment: bool = False, augment_noise: float | None = None,
                  point_limit: int | None = None, crops=None, crops_fraction: float = 0.0):
         _check_choice("kind", kind, KINDS)
-        _check_choice("overlap", overlap, OVERLAPS if kind == "scenes" else tuple(P_KEEP))
+        _check_choice("overlap", overlap, OVERLAPS)
         _check_choice("split", split, SPLITS)
         if isinstance(num_pairs, bool) or not isinstance(num_pairs, (int, np.integer)) or num_pairs <= 0:
             raise ValueError(f"SyntheticPairs: num_pairs expected a positive int, got {num_pairs!r}")
@@ -124,8 +126,8 @@ class SyntheticPairs(Dataset):
 
         train: ``cfg.train.iterations_per_epoch * batch_size * world_size`` pairs (iterations 1000
         if unset; ``batch_size`` is per rank, so an epoch is that many optimiser steps), seed
-        ``cfg.data.seed``; objects with p_keep 0.7 (one model serves both settings, D19), scenes
-        with overlap in [0.1, 0.7], at most ``cfg.data.point_limit`` points per cloud (a random
+        ``cfg.data.seed``; the overlap setting ``cfg.data.train_overlap``, by default objects with
+        p_keep 0.7 (one model serves both settings, D19) and scenes with overlap in [0.1, 0.7]; at most ``cfg.data.point_limit`` points per cloud (a random
         subset, SPEC §9.1); augmentation when ``cfg.data.augment_rotation == "full"``
         (the 3DMatch-based scene preset), noise ``cfg.data.augment_noise``. Call ``set_epoch``
         each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
@@ -153,7 +155,9 @@ class SyntheticPairs(Dataset):
             from .fragment_crops import FragmentCrops, fragments_in
             crops = FragmentCrops(fragments_in(cfg.data.fragment_crops), num_pairs=num_pairs, seed=cfg.data.seed,
                                   voxel_size=cfg.backbone.init_voxel_size)
-        return cls(kind, "normal" if kind == "objects" else "all", num_pairs=num_pairs,
+        overlap = cfg.data.train_overlap or ("normal" if kind == "objects" else "all")
+        _check_choice("data.train_overlap", overlap, OVERLAPS)
+        return cls(kind, overlap, num_pairs=num_pairs,
                    seed=cfg.data.seed, split="train", augment=cfg.data.augment_rotation == "full",
                    augment_noise=cfg.data.augment_noise, point_limit=cfg.data.point_limit,
                    crops=crops, crops_fraction=cfg.data.fragment_crops_fraction if crops is not None else 0.0)
@@ -212,7 +216,11 @@ class SyntheticPairs(Dataset):
 
     def _objects(self, i: int) -> dict:
         raw, _ = generate_object(self._rng(i, _STREAM_SHAPE))
-        pair = modelnet_protocol(raw, P_KEEP[self.overlap], self._rng(i, _STREAM_PROTOCOL))
+        if self.overlap == "all":  # its own stream: the "normal" and "lo" pairs stay as they were
+            p_keep = float(self._rng(i, _STREAM_PROTOCOL, OVERLAPS.index("all")).uniform(*P_KEEP_ALL))
+        else:
+            p_keep = P_KEEP[self.overlap]
+        pair = modelnet_protocol(raw, p_keep, self._rng(i, _STREAM_PROTOCOL))
         return {"src_points": pair["src_points"], "ref_points": pair["ref_points"],
                 "transform": pair["transform"], "overlap": pair["overlap"], "raw_points": raw}
 

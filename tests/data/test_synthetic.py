@@ -119,6 +119,37 @@ def test_eval_sets_differ_from_training_and_between_settings():
     assert test_obj["overlap"] > lo_obj["overlap"]                              # ... tighter crops
 
 
+def test_objects_all_overlap_draws_p_keep_between_the_two_protocols(monkeypatch):
+    """"all" keeps the shape of each index and draws p_keep ~ U[0.5, 0.7] per pair from its own
+    stream, so the "normal" and "lo" pairs are unchanged."""
+    import oaaformer.data.synthetic as synthetic
+
+    normal = SyntheticPairs("objects", "normal", num_pairs=6, seed=5)
+    before = [_digest(normal[i]) for i in range(6)]
+    seen = []
+    real = synthetic.modelnet_protocol
+    monkeypatch.setattr(synthetic, "modelnet_protocol", lambda raw, p, rng: seen.append(p) or real(raw, p, rng))
+    mixed = SyntheticPairs("objects", "all", num_pairs=6, seed=5)
+    items = [mixed[i] for i in range(6)]
+    assert all(0.5 <= p <= 0.7 for p in seen) and len(set(seen)) == 6
+    assert all(np.array_equal(a["raw_points"], normal[i]["raw_points"]) for i, a in enumerate(items))
+    assert all(_digest(a) != before[i] for i, a in enumerate(items))  # other crops of the same shape
+    monkeypatch.setattr(synthetic, "modelnet_protocol", real)
+    assert [_digest(normal[i]) for i in range(6)] == before
+
+
+def test_from_config_train_overlap():
+    from oaaformer.config import load_config
+    from oaaformer.config.loader import apply_overrides
+
+    cfg = apply_overrides(load_config("synthetic"), ["data.train_overlap=all"])
+    assert SyntheticPairs.from_config(cfg, "train").overlap == "all"
+    assert SyntheticPairs.from_config(cfg, "val").overlap == "normal"  # validation keeps data.overlap
+    bad = apply_overrides(load_config("synthetic"), ["data.train_overlap=most"])
+    with pytest.raises(ValueError, match="data.train_overlap expected one of"):
+        SyntheticPairs.from_config(bad, "train")
+
+
 def test_from_config_for_the_presets():
     from oaaformer.config import load_config
 

@@ -271,11 +271,11 @@ def test_scene_items_overlap_shapes_and_transform(overlap):
         assert np.median(bad) > 2 * np.median(gt)
 
 
-def test_all_overlap_setting_and_objects_only_normal_lo():
+def test_all_overlap_setting():
     it = SyntheticPairs("scenes", "all", num_pairs=2, seed=1)[1]
     assert 0.1 <= it["overlap"] <= 0.7
-    with pytest.raises(ValueError, match="overlap"):
-        SyntheticPairs("objects", "all")
+    with pytest.raises(ValueError, match="overlap expected one of"):
+        SyntheticPairs("objects", "some")
 
 
 def test_rooms_hold_valid_furnishing_inside_the_room():
