@@ -4,6 +4,9 @@
 # both from scratch, side by side on the one GPU, with the same data stream, seed, schedule and
 # pairs per step (4, split over RANKS ranks); only the three switches differ. MAX_STEPS gives both
 # the same number of optimiser steps: the faster GeoTr arm stops there and waits for the other.
+# OBJECTS_ALL=1 also fine-tunes the bundled objects weights on both crop settings
+# (data.train_overlap=all: p_keep ~ U[0.5, 0.7]; SPEC D19 trains on 0.7 only) as run objects14-all,
+# for the synthetic-lo target (validated on lo pairs); MAX_STEPS does not apply to it.
 #   first call:   bash tools/gpu_session14.sh
 #   later calls:  MAX_STEPS=N TRAIN_SECONDS=480 bash tools/gpu_session14.sh   (continue from runs/)
 set -uo pipefail
@@ -17,12 +20,17 @@ RANKS=${RANKS:-4}
 common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_epoch=250 train.val_max_pairs=32
   backbone.neighbor_limits=[13,23,33]"
 geotr_off="model.soft_matching=false model.overlap_detection=false model.linear_transformer=false"
-w=$(( ${WORKERS:-14} / (2 * RANKS) )); [ "$w" -lt 1 ] && w=1
+arms=2; [ "${OBJECTS_ALL:-0}" = 1 ] && arms=3
+w=$(( ${WORKERS:-14} / (arms * RANKS) )); [ "$w" -lt 1 ] && w=1
 log "arms ablw-full ablw-geotr, $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
 train ablw-full "$w" "$common" "$RANKS" > "$OUT/ablw-full_stdout.txt" 2>&1 &
 train ablw-geotr "$w" "$common $geotr_off" "$RANKS" > "$OUT/ablw-geotr_stdout.txt" 2>&1 &
+if [ "$arms" = 3 ]; then
+  MAX_STEPS= train objects14-all "$w" "--init-weights oaaformer/weights/objects.pth $common data.train_overlap=all data.overlap=lo" \
+    "$RANKS" > "$OUT/objects14-all_stdout.txt" 2>&1 &
+fi
 wait
-for run in ablw-full ablw-geotr; do  # last step and the validation rows of each arm
+for run in ablw-full ablw-geotr $([ "$arms" = 3 ] && echo objects14-all); do  # last step and the validation rows of each arm
   python3 - "runs/$run/history.jsonl" "$run" <<'PY'
 import json, sys
 path, name = sys.argv[1:]
