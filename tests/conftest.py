@@ -47,6 +47,20 @@ def _import_tool(name: str):
     return module
 
 
+def _z_pose(deg: float, shift) -> np.ndarray:
+    T = np.eye(4)
+    a = np.deg2rad(deg)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = shift
+    return T
+
+
+@pytest.fixture(scope="session")
+def z_pose():
+    """``z_pose(deg, shift)``: ``(4, 4) float64`` rotation by ``deg`` about z, then translation ``shift``."""
+    return _z_pose
+
+
 @pytest.fixture(scope="session")
 def load_tool():
     """``load_tool(name)`` imports ``tools/<name>.py`` (scripts, not a package) as a module."""

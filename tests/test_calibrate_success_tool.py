@@ -22,18 +22,10 @@ def _record(rng, T_gt, T_other, n_true, n_other, n_random):
             "corr_patch": np.zeros(n, np.int64), "transform_gt": T_gt}
 
 
-def _pose(deg, shift):
-    a = np.deg2rad(deg)
-    T = np.eye(4)
-    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
-    T[:3, 3] = shift
-    return T
-
-
-def test_pair_signals_against_hand_counts(tool):
+def test_pair_signals_against_hand_counts(tool, z_pose):
     cfg = load_config("synthetic-scenes")
     rng = np.random.default_rng(0)
-    T_gt, T_other = _pose(20, [0.3, 0, 0]), _pose(150, [-1.0, 0.5, 0.2])
+    T_gt, T_other = z_pose(20, [0.3, 0, 0]), z_pose(150, [-1.0, 0.5, 0.2])
     ok, margin, old = tool.pair_signals(_record(rng, T_gt, T_other, 300, 100, 200), "fsr", cfg.pose, cfg.eval, 2.0)
     assert ok and old  # the true pose wins; 300 of 600 inliers
     assert margin == pytest.approx(3.0, rel=0.05)  # 300 against the 100 of the competing pose

@@ -10,18 +10,10 @@ def tool(load_tool):
     return load_tool("fit_ceiling")
 
 
-def _pose(deg, shift):
-    a = np.deg2rad(deg)
-    T = np.eye(4)
-    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
-    T[:3, 3] = shift
-    return T
-
-
-def test_cloud_fit_matches_brute_force(tool):
+def test_cloud_fit_matches_brute_force(tool, z_pose):
     rng = np.random.default_rng(3)
     src, ref = rng.uniform(-1, 1, (300, 3)), rng.uniform(-1, 1, (250, 3))
-    T = _pose(30, [0.1, -0.2, 0.05])
+    T = z_pose(30, [0.1, -0.2, 0.05])
     moved = src @ T[:3, :3].T + T[:3, 3]
     nearest = np.sqrt(((moved[:, None, :] - ref[None, :, :]) ** 2).sum(-1)).min(1)
     for radius in (0.05, 0.1, 0.3):
@@ -29,10 +21,10 @@ def test_cloud_fit_matches_brute_force(tool):
     assert tool.cloud_fit(src, src @ T[:3, :3].T + T[:3, 3], T, 1e-9) == 1.0
 
 
-def test_pair_rows_registered_pair_fits_under_the_truth(tool):
+def test_pair_rows_registered_pair_fits_under_the_truth(tool, z_pose):
     cfg = load_config("synthetic")
     rng = np.random.default_rng(0)
-    T_gt = _pose(20, [0.3, 0.0, 0.0])
+    T_gt = z_pose(20, [0.3, 0.0, 0.0])
     n, n_true = 400, 250
     src = rng.uniform(-1, 1, (n, 3))
     ref = rng.uniform(-1, 1, (n, 3))
