@@ -20,17 +20,21 @@ RANKS=${RANKS:-4}
 common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_epoch=250 train.val_max_pairs=32
   backbone.neighbor_limits=[13,23,33]"
 geotr_off="model.soft_matching=false model.overlap_detection=false model.linear_transformer=false"
-arms=2; [ "${OBJECTS_ALL:-0}" = 1 ] && arms=3
+# ABLATION=0: the objects14-all fine-tune alone
+abl=$([ "${ABLATION:-1}" = 0 ] || echo "ablw-full ablw-geotr")
+arms=$(wc -w <<< "$abl"); [ "${OBJECTS_ALL:-0}" = 1 ] && arms=$(( arms + 1 ))
 w=$(( ${WORKERS:-14} / (arms * RANKS) )); [ "$w" -lt 1 ] && w=1
-log "arms ablw-full ablw-geotr, $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
-train ablw-full "$w" "$common" "$RANKS" > "$OUT/ablw-full_stdout.txt" 2>&1 &
-train ablw-geotr "$w" "$common $geotr_off" "$RANKS" > "$OUT/ablw-geotr_stdout.txt" 2>&1 &
-if [ "$arms" = 3 ]; then
+log "arms $abl $([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all), $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
+if [ -n "$abl" ]; then
+  train ablw-full "$w" "$common" "$RANKS" > "$OUT/ablw-full_stdout.txt" 2>&1 &
+  train ablw-geotr "$w" "$common $geotr_off" "$RANKS" > "$OUT/ablw-geotr_stdout.txt" 2>&1 &
+fi
+if [ "${OBJECTS_ALL:-0}" = 1 ]; then
   MAX_STEPS= train objects14-all "$w" "--init-weights oaaformer/weights/objects.pth $common data.train_overlap=all data.overlap=lo" \
     "$RANKS" > "$OUT/objects14-all_stdout.txt" 2>&1 &
 fi
 wait
-for run in ablw-full ablw-geotr $([ "$arms" = 3 ] && echo objects14-all); do  # last step and the validation rows of each arm
+for run in $abl $([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all); do  # last step and the validation rows of each arm
   python3 - "runs/$run/history.jsonl" "$run" <<'PY'
 import json, sys
 path, name = sys.argv[1:]
