@@ -29,11 +29,15 @@ from tune_pose import (cache_key, dataset_records, load_records, registered, sav
 OVERLAP_BANDS = (0.0, 0.1, 0.2, 0.3, 0.5, 1.01)
 
 
+def nearest_distances(src: np.ndarray, ref_tree: cKDTree, T: np.ndarray) -> np.ndarray:
+    """``(N,) float64``: distance of each ``src (N, 3)`` point, moved by ``T (4, 4)``, to the reference."""
+    dist, _ = ref_tree.query(np.asarray(src, np.float64) @ T[:3, :3].T + T[:3, 3])
+    return dist
+
+
 def cloud_fit(src: np.ndarray, ref: np.ndarray, T: np.ndarray, radius: float) -> float:
     """Fraction of ``src (N, 3)`` points within ``radius`` of ``ref (M, 3)`` after ``T (4, 4)``."""
-    moved = np.asarray(src, np.float64) @ T[:3, :3].T + T[:3, 3]
-    dist, _ = cKDTree(np.asarray(ref, np.float64)).query(moved)
-    return float(np.mean(dist < radius))
+    return float(np.mean(nearest_distances(src, cKDTree(np.asarray(ref, np.float64)), T) < radius))
 
 
 def pair_rows(records, data, pose_cfg, eval_cfg, radii):
@@ -45,10 +49,13 @@ def pair_rows(records, data, pose_cfg, eval_cfg, radii):
         item = data[i]
         top = dict(select_top(rec, 5000), transform_gt=rec["transform_gt"])
         T = estimate("fsr", top, pose_cfg)
-        src, ref = item["src_points"], item["ref_points"]
+        # one tree and one query per pose; every radius thresholds the same distances
+        tree = cKDTree(np.asarray(item["ref_points"], np.float64))
+        d_gt = nearest_distances(item["src_points"], tree, rec["transform_gt"])
+        d_est = nearest_distances(item["src_points"], tree, T)
         rows.append({"pair": i, "registered": registered(T, top, eval_cfg), "overlap": float(item["overlap"]),
-                     "fit_gt": [cloud_fit(src, ref, rec["transform_gt"], r) for r in radii],
-                     "fit_est": [cloud_fit(src, ref, T, r) for r in radii]})
+                     "fit_gt": [float(np.mean(d_gt < r)) for r in radii],
+                     "fit_est": [float(np.mean(d_est < r)) for r in radii]})
     return rows
 
 
@@ -84,7 +91,8 @@ def main() -> None:
         raise SystemExit(f"--pairs expected a positive int, got {args.pairs}")
 
     import oaaformer
-    from oaaformer.data.synthetic import synthetic_eval_set
+    from oaaformer.config.loader import apply_overrides
+    from oaaformer.data.synthetic import SyntheticPairs
 
     model = oaaformer.load_model(args.weights, device="cpu")
     cfg = model.cfg
@@ -93,7 +101,7 @@ def main() -> None:
     if args.split == "val":
         data = validation_set(cfg, args.overlap, args.pairs)
     else:
-        full = synthetic_eval_set("scenes" if cfg.data.dataset == "synthetic-scenes" else "objects", args.overlap)
+        full = SyntheticPairs.from_config(apply_overrides(cfg, [f"data.overlap={args.overlap}"]), "test")
         data = torch.utils.data.Subset(full, range(min(args.pairs, len(full))))
     key = cache_key(args.weights, f"{args.split}-{args.overlap}", len(data), []) if args.records else None
     records = load_records(args.records, key)

@@ -11,7 +11,6 @@
 #   later calls:  MAX_STEPS=N TRAIN_SECONDS=480 bash tools/gpu_session14.sh   (continue from runs/)
 set -uo pipefail
 cd "$(dirname "$0")/.."
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export TRAIN_SECONDS=${TRAIN_SECONDS:-400} LOG_EVERY=${LOG_EVERY:-10}
 set --                     # source the stage functions only (no stage arguments)
 source tools/gpu_run.sh
@@ -22,29 +21,30 @@ common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_ep
 geotr_off="model.soft_matching=false model.overlap_detection=false model.linear_transformer=false"
 # ABLATION=0: the objects14-all fine-tune alone
 abl=$([ "${ABLATION:-1}" = 0 ] || echo "ablw-full ablw-geotr")
-arms=$(wc -w <<< "$abl"); [ "${OBJECTS_ALL:-0}" = 1 ] && arms=$(( arms + 1 ))
+objects_all=$([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all)
+arms=$(wc -w <<< "$abl $objects_all")
 w=$(( ${WORKERS:-14} / (arms * RANKS) )); [ "$w" -lt 1 ] && w=1
-log "arms $abl $([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all), $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
+log "arms $abl $objects_all, $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
 if [ -n "$abl" ]; then
   train ablw-full "$w" "$common" "$RANKS" > "$OUT/ablw-full_stdout.txt" 2>&1 &
   train ablw-geotr "$w" "$common $geotr_off" "$RANKS" > "$OUT/ablw-geotr_stdout.txt" 2>&1 &
 fi
-if [ "${OBJECTS_ALL:-0}" = 1 ]; then
+if [ -n "$objects_all" ]; then
   MAX_STEPS= train objects14-all "$w" "--init-weights oaaformer/weights/objects.pth $common data.train_overlap=all data.overlap=lo" \
     "$RANKS" > "$OUT/objects14-all_stdout.txt" 2>&1 &
 fi
 wait
-for run in $abl $([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all); do  # last step and the validation rows of each arm
+for run in $abl $objects_all; do  # last step and the validation rows of each arm
   python3 - "runs/$run/history.jsonl" "$run" <<'PY'
 import json, sys
 path, name = sys.argv[1:]
 rows = [json.loads(l) for l in open(path)]
-train = [r for r in rows if r.get("tag", r.get("kind")) == "train" or "pairs_per_s" in r]
-val = [r for r in rows if "RR" in r or "rr" in r]
+train = [r for r in rows if r["tag"] == "train"]
+val = [r for r in rows if r["tag"] == "val"]
 last = train[-1] if train else {}
 print(name, "last step", last.get("step"), "pairs/s", round(last.get("pairs_per_s", 0), 2))
 for r in val:
-    print(name, "val", {k: r[k] for k in r if k in ("step", "epoch", "RR", "rr", "IR", "FMR")})
+    print(name, "val", {k: r[k] for k in ("step", "epoch", "RR", "IR", "FMR") if k in r})
 PY
 done
 run_stage pack
