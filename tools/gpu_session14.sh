@@ -9,6 +9,8 @@
 # for the synthetic-lo target (validated on lo pairs); MAX_STEPS does not apply to it.
 #   first call:   bash tools/gpu_session14.sh
 #   later calls:  MAX_STEPS=N TRAIN_SECONDS=480 bash tools/gpu_session14.sh   (continue from runs/)
+# ABL_PREFIX=ablc continues the CPU arms runs/ablc-{full,geotr} instead (session 15): their fp16
+# states travel as .whl/state/ablc-{full,geotr}.pth and resume with their stored configs.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export TRAIN_SECONDS=${TRAIN_SECONDS:-400} LOG_EVERY=${LOG_EVERY:-10}
@@ -20,14 +22,15 @@ common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_ep
   backbone.neighbor_limits=[13,23,33]"
 geotr_off="model.soft_matching=false model.overlap_detection=false model.linear_transformer=false"
 # ABLATION=0: the objects14-all fine-tune alone
-abl=$([ "${ABLATION:-1}" = 0 ] || echo "ablw-full ablw-geotr")
+prefix=${ABL_PREFIX:-ablw}
+abl=$([ "${ABLATION:-1}" = 0 ] || echo "$prefix-full $prefix-geotr")
 objects_all=$([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all)
 arms=$(wc -w <<< "$abl $objects_all")
 w=$(( ${WORKERS:-14} / (arms * RANKS) )); [ "$w" -lt 1 ] && w=1
 log "arms $abl $objects_all, $RANKS ranks x $w workers each, $TRAIN_SECONDS s, max steps ${MAX_STEPS:-none}"
 if [ -n "$abl" ]; then
-  train ablw-full "$w" "$common" "$RANKS" > "$OUT/ablw-full_stdout.txt" 2>&1 &
-  train ablw-geotr "$w" "$common $geotr_off" "$RANKS" > "$OUT/ablw-geotr_stdout.txt" 2>&1 &
+  train "$prefix-full" "$w" "$common" "$RANKS" > "$OUT/$prefix-full_stdout.txt" 2>&1 &
+  train "$prefix-geotr" "$w" "$common $geotr_off" "$RANKS" > "$OUT/$prefix-geotr_stdout.txt" 2>&1 &
 fi
 if [ -n "$objects_all" ]; then
   MAX_STEPS= train objects14-all "$w" "--init-weights oaaformer/weights/objects.pth $common data.train_overlap=all data.overlap=lo" \
