@@ -56,3 +56,13 @@ def test_refuses_different_pairs_and_foreign_files(tool, tmp_path, capsys):
     (tmp_path / "dup.csv").write_text("scene_id,rr\np,1\np,0\n")
     with pytest.raises(ValueError, match="twice"):
         tool.read_outcomes(tmp_path / "dup.csv")
+
+
+def test_first_n_compares_a_prefix(tool, tmp_path, capsys):
+    write_pairs(tmp_path / "short.csv", [True, False, True])
+    write_pairs(tmp_path / "long.csv", [True, True, False, False, False])
+    assert tool.main([str(tmp_path / "short.csv"), str(tmp_path / "long.csv"), "--first", "3"]) == 0
+    assert "only A 1, only B 1" in capsys.readouterr().out
+    assert tool.main([str(tmp_path / "short.csv"), str(tmp_path / "long.csv"), "--first", "4"]) == 2
+    assert "--first 4, but" in capsys.readouterr().err
+    assert tool.main([str(tmp_path / "short.csv"), str(tmp_path / "long.csv")]) == 2  # different pairs

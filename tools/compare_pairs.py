@@ -6,8 +6,9 @@ test), so that a gap between two models or two arms of an ablation is read with 
     python -m oaaformer.eval --benchmark synthetic-lo --weights B.pth --out runs/e/b.json ...
     python tools/compare_pairs.py runs/e/a_pairs.csv runs/e/b_pairs.csv --labels A B
 
-Pairs are matched by ``scene_id`` (one id per pair); both files must hold the same pairs. The RR
-interval is Clopper-Pearson at 95 %.
+Pairs are matched by ``scene_id`` (one id per pair); both files must hold the same pairs, or
+``--first N`` compares the first N rows of each (e.g. a 200-pair run against a 400-pair one). The
+RR interval is Clopper-Pearson at 95 %.
 """
 from __future__ import annotations
 
@@ -19,10 +20,15 @@ from pathlib import Path
 from scipy.stats import binomtest
 
 
-def read_outcomes(path: Path) -> dict[str, bool]:
-    """``<out>_pairs.csv`` of ``python -m oaaformer.eval`` -> {scene_id: registered}."""
+def read_outcomes(path: Path, first: int | None = None) -> dict[str, bool]:
+    """``<out>_pairs.csv`` of ``python -m oaaformer.eval`` -> {scene_id: registered} (its first
+    ``first`` rows only, if given)."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
+    if first is not None:
+        if len(rows) < first:
+            raise ValueError(f"compare_pairs: --first {first}, but {path} holds {len(rows)} pairs")
+        rows = rows[:first]
     if not rows or "scene_id" not in rows[0] or "rr" not in rows[0]:
         raise ValueError(f"compare_pairs: {path} is not a per-pair CSV of oaaformer.eval "
                          f"(expected columns scene_id and rr)")
@@ -60,9 +66,12 @@ def main(argv=None) -> int:
     p.add_argument("a", type=Path, help="first <out>_pairs.csv")
     p.add_argument("b", type=Path, help="second <out>_pairs.csv")
     p.add_argument("--labels", nargs=2, default=("A", "B"))
+    p.add_argument("--first", type=int, default=None, metavar="N", help="compare the first N pairs of each file")
     args = p.parse_args(argv)
+    if args.first is not None and args.first < 1:
+        p.error(f"--first must be a positive number of pairs, got {args.first}")
     try:
-        r = compare(read_outcomes(args.a), read_outcomes(args.b))
+        r = compare(read_outcomes(args.a, args.first), read_outcomes(args.b, args.first))
     except (OSError, ValueError) as e:
         print(e, file=sys.stderr)
         return 2
