@@ -35,6 +35,24 @@ def shared_data() -> Path:
     return root
 
 
+def _sigint_default() -> None:
+    # A shell without job control starts background jobs with SIGINT ignored, and a child inherits
+    # that, so Python would install no KeyboardInterrupt handler: give the child the default back.
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.fixture(scope="session")
+def interruptible_popen():
+    """``interruptible_popen(cmd, **kw)``: ``subprocess.Popen`` whose child handles SIGINT as a
+    terminal's Ctrl-C, however the test run itself was started (e.g. ``nohup ... &``)."""
+    import subprocess
+
+    def popen(cmd, **kwargs):
+        return subprocess.Popen(cmd, preexec_fn=_sigint_default, **kwargs)
+    return popen
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)

@@ -150,7 +150,7 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig):
+def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig, interruptible_popen):
     import signal
     import time
 
@@ -158,7 +158,7 @@ def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig):
     cmd = [sys.executable, "-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
            "--workers", "0", "--no-progress", "--checkpoint-every", "100000", TINY_LIMITS,
            "train.iterations_per_epoch=1000"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=SINGLE_THREAD_ENV)
+    proc = interruptible_popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=SINGLE_THREAD_ENV)
     log = run / "history.jsonl"
     deadline = time.time() + 240
     while not (log.is_file() and log.read_text().strip()) and time.time() < deadline and proc.poll() is None:

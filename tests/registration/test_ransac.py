@@ -55,14 +55,14 @@ print("finished", flush=True)
 """
 
 
-def test_ctrl_c_stops_a_long_ransac_at_once():
+def test_ctrl_c_stops_a_long_ransac_at_once(interruptible_popen):
     # Open3D's RANSAC loop never checks for signals; the wrapper must still honour SIGINT.
     import signal
     import subprocess
     import sys
     import time
-    proc = subprocess.Popen([sys.executable, "-c", _LONG_RANSAC], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = interruptible_popen([sys.executable, "-c", _LONG_RANSAC], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "started"
         time.sleep(2.0)                     # well inside the RANSAC call
