@@ -21,8 +21,8 @@ RANKS=${RANKS:-4}
 common="--batch-size $(( 4 / RANKS )) train.grad_clip=10 train.iterations_per_epoch=250 train.val_max_pairs=32
   backbone.neighbor_limits=[13,23,33]"
 geotr_off="model.soft_matching=false model.overlap_detection=false model.linear_transformer=false"
-# ABLATION=0: the objects14-all fine-tune alone
 prefix=${ABL_PREFIX:-ablw}
+# ABLATION=0: the objects14-all fine-tune alone
 abl=$([ "${ABLATION:-1}" = 0 ] || echo "$prefix-full $prefix-geotr")
 objects_all=$([ "${OBJECTS_ALL:-0}" = 1 ] && echo objects14-all)
 arms=$(wc -w <<< "$abl $objects_all")

@@ -128,9 +128,9 @@ class SyntheticPairs(Dataset):
         if unset; ``batch_size`` is per rank, so an epoch is that many optimiser steps), seed
         ``cfg.data.seed``; the overlap setting ``cfg.data.train_overlap``, by default objects with
         p_keep 0.7 (one model serves both settings, D19) and scenes with overlap in [0.1, 0.7]; at
-        most ``cfg.data.point_limit`` points per cloud (a random subset, SPEC §9.1); augmentation when ``cfg.data.augment_rotation == "full"``
-        (the 3DMatch-based scene preset), noise ``cfg.data.augment_noise``. Call ``set_epoch``
-        each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
+        most ``cfg.data.point_limit`` points per cloud (a random subset, SPEC §9.1); augmentation
+        when ``cfg.data.augment_rotation == "full"`` (the 3DMatch-based scene preset), noise
+        ``cfg.data.augment_noise``. Call ``set_epoch`` each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
         fixed evaluation set of that name (``benchmark_dataset``).
         """
         name = cfg.data.dataset
