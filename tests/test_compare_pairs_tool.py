@@ -66,3 +66,41 @@ def test_first_n_compares_a_prefix(tool, tmp_path, capsys):
     assert tool.main([str(tmp_path / "short.csv"), str(tmp_path / "long.csv"), "--first", "4"]) == 2
     assert "--first 4, but" in capsys.readouterr().err
     assert tool.main([str(tmp_path / "short.csv"), str(tmp_path / "long.csv")]) == 2  # different pairs
+
+
+def write_rows(path, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_paired_errors_signed_rank_against_a_hand_count(tool, tmp_path, capsys):
+    # 6 pairs both register, A's RRE lower on 5 with |differences| of ranks 2..6 and higher on the
+    # smallest one: W = 1. Exact two-sided p by hand = 2 * #{subsets of ranks 1..6 summing <= 1} / 2^6
+    # = 2 * 2 / 64. RTE lower on all six: p = 2 / 64. A seventh pair only B registers is left out.
+    rre_a = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 9.0]
+    rre_b = [0.9, 1.2, 1.3, 1.4, 1.5, 1.6, 0.5]
+    rows_a = [{"scene_id": f"p{i}", "rr": "1.0" if i < 6 else "0.0", "rre": rre_a[i], "rte": 0.01,
+               "overlap": 0.15 if i < 2 else 0.6} for i in range(7)]
+    rows_b = [{"scene_id": f"p{i}", "rr": "1.0", "rre": rre_b[i], "rte": 0.02 + 0.001 * i,
+               "overlap": 0.15 if i < 2 else 0.6} for i in range(7)]
+    write_rows(tmp_path / "a.csv", rows_a)
+    write_rows(tmp_path / "b.csv", rows_b)
+    a, b = tool.read_rows(tmp_path / "a.csv"), tool.read_rows(tmp_path / "b.csv")
+    e = tool.paired_errors(a, b)
+    assert e["rre"]["pairs"] == e["rte"]["pairs"] == 6
+    assert e["rre"]["p_wilcoxon"] == pytest.approx(4 / 64, rel=1e-9)
+    assert e["rte"]["p_wilcoxon"] == pytest.approx(2 / 64, rel=1e-9)
+    assert e["rre"]["a_lower"] == pytest.approx(5 / 6)
+    assert e["rre"]["median_a"] == 1.0 and e["rre"]["median_b"] == pytest.approx(1.35)
+    bands = tool.rr_by_overlap(a, b)
+    assert [(r["low"], r["pairs"], r["rr_a"], r["rr_b"]) for r in bands] == [(0.1, 2, 1.0, 1.0), (0.5, 5, 0.8, 1.0)]
+    assert tool.main([str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "rre on the 6 pairs both register" in out and "overlap [0.50, 1.00): 5 pairs, RR A 80.0 %, B 100.0 %" in out
+
+
+def test_files_without_error_columns_give_no_error_view(tool):
+    a = {"p0": {"scene_id": "p0", "rr": "1.0"}, "p1": {"scene_id": "p1", "rr": "0.0"}}
+    assert tool.paired_errors(a, dict(a)) == {} and tool.rr_by_overlap(a, dict(a)) == []
