@@ -49,3 +49,20 @@ def test_summarize_counts_failures_that_fit_at_least_as_well(tool):
     assert "2 of the 3 failures" in text and "RR <= 50.0 %" in text
     assert "GT overlap [0.0, 0.1):    1 pairs, RR   0.0 %" in text
     assert "GT overlap [0.5, 1.0):    1 pairs, RR 100.0 %" in text
+
+
+def test_pooled_ceiling_counts_a_wrong_pose_of_any_estimator(tool):
+    def row(fit_gt, *cands):
+        cands = [{"estimator": e, "registered": ok, "fit_est": [f]} for e, ok, f in cands]
+        return {"overlap": 0.3, "fit_gt": [fit_gt], "registered": cands[0]["registered"],
+                "fit_est": cands[0]["fit_est"], "candidates": cands}
+
+    rows = [row(0.4, ("fsr", True, 0.4), ("lgr", False, 0.5)),    # FSR right, LGR's wrong pose fits better
+            row(0.4, ("fsr", True, 0.4), ("lgr", False, 0.3)),    # the wrong pose fits worse: decidable
+            row(0.2, ("fsr", False, 0.2), ("lgr", False, 0.1)),   # FSR's wrong pose ties the truth
+            row(0.5, ("fsr", True, 0.5), ("lgr", True, 0.5))]     # both right
+    assert [tool.ambiguous_by_pool(r, 0) for r in rows] == [True, False, True, False]
+    text = tool.summarize(rows, [0.05])
+    assert "4 pairs, FSR RR 75.0 % (1 failures)" in text
+    assert "1 of the 1 failures" in text and "RR <= 75.0 %" in text          # FSR alone
+    assert "fsr+lgr pooled: 2 pairs ambiguous; ceiling RR <= 50.0 %" in text

@@ -7,7 +7,8 @@ ground-truth pose: the fraction of source points within ``r`` of a reference poi
 the truth is ambiguous: the geometry itself prefers the wrong pose, so an estimator that picks a
 pose by how well it aligns the clouds cannot recover it. Their count bounds the registration
 recall of any such estimator from above: ``RR <= 1 - ambiguous / pairs`` (other wrong poses may
-fit better still, so the true ceiling is lower). Also prints RR per band of GT overlap. Not a
+fit better still, so the true ceiling is lower). ``--estimators fsr lgr ...`` pools the wrong
+poses of several estimators on the same correspondences, which tightens the bound. Also prints RR per band of GT overlap. Not a
 test; results go to docs/benchmarks.md.
 
     python tools/fit_ceiling.py --weights oaaformer/weights/objects.pth --split test --overlap lo --pairs 200
@@ -40,33 +41,52 @@ def cloud_fit(src: np.ndarray, ref: np.ndarray, T: np.ndarray, radius: float) ->
     return float(np.mean(nearest_distances(src, cKDTree(np.asarray(ref, np.float64)), T) < radius))
 
 
-def pair_rows(records, data, pose_cfg, eval_cfg, radii):
-    """One dict per pair: registered, GT overlap, and the cloud fit of the GT and FSR poses per radius."""
+def pair_rows(records, data, pose_cfg, eval_cfg, radii, estimators=("fsr",)):
+    """One dict per pair: GT overlap, the cloud fit of the GT pose per radius, and for every
+    estimator its pose's registered flag and fit (``candidates``). ``registered`` and ``fit_est``
+    repeat the first estimator's."""
     from oaaformer.evaluation.pose import estimate, select_top
 
     rows = []
     for i, rec in enumerate(records):
         item = data[i]
         top = dict(select_top(rec, 5000), transform_gt=rec["transform_gt"])
-        T = estimate("fsr", top, pose_cfg)
         # one tree and one query per pose; every radius thresholds the same distances
         tree = cKDTree(np.asarray(item["ref_points"], np.float64))
         d_gt = nearest_distances(item["src_points"], tree, rec["transform_gt"])
-        d_est = nearest_distances(item["src_points"], tree, T)
-        rows.append({"pair": i, "registered": registered(T, top, eval_cfg), "overlap": float(item["overlap"]),
-                     "fit_gt": [float(np.mean(d_gt < r)) for r in radii],
-                     "fit_est": [float(np.mean(d_est < r)) for r in radii]})
+        candidates = []
+        for method in estimators:
+            T = estimate(method, top, pose_cfg)
+            d_est = nearest_distances(item["src_points"], tree, T)
+            candidates.append({"estimator": method, "registered": registered(T, top, eval_cfg),
+                               "fit_est": [float(np.mean(d_est < r)) for r in radii]})
+        rows.append({"pair": i, "overlap": float(item["overlap"]), "registered": candidates[0]["registered"],
+                     "fit_gt": [float(np.mean(d_gt < r)) for r in radii], "fit_est": candidates[0]["fit_est"],
+                     "candidates": candidates})
     return rows
+
+
+def ambiguous_by_pool(row, k: int) -> bool:
+    """True when some estimator's wrong pose fits the clouds at radius index ``k`` at least as
+    well as the truth: a fit-picking estimator offered that pose would not choose the truth."""
+    cands = row.get("candidates") or [{"registered": row["registered"], "fit_est": row["fit_est"]}]
+    return any(not c["registered"] and c["fit_est"][k] >= row["fit_gt"][k] for c in cands)
 
 
 def summarize(rows, radii) -> str:
     n = len(rows)
     fails = [r for r in rows if not r["registered"]]
-    lines = [f"{n} pairs, FSR RR {100.0 * (n - len(fails)) / n:.1f} % ({len(fails)} failures)"]
+    names = [c["estimator"] for c in rows[0].get("candidates", [])]
+    first = names[0].upper() if names else "FSR"
+    lines = [f"{n} pairs, {first} RR {100.0 * (n - len(fails)) / n:.1f} % ({len(fails)} failures)"]
     for k, radius in enumerate(radii):
         ambiguous = sum(r["fit_est"][k] >= r["fit_gt"][k] for r in fails)
         lines.append(f"fit radius {radius:g}: {ambiguous} of the {len(fails)} failures fit the clouds at least as "
                      f"well as the truth; fit-based ceiling RR <= {100.0 * (n - ambiguous) / n:.1f} %")
+        if len(names) > 1:
+            pooled = sum(ambiguous_by_pool(r, k) for r in rows)
+            lines.append(f"fit radius {radius:g}, wrong poses of {'+'.join(names)} pooled: {pooled} pairs ambiguous; "
+                         f"ceiling RR <= {100.0 * (n - pooled) / n:.1f} %")
     for lo, hi in zip(OVERLAP_BANDS[:-1], OVERLAP_BANDS[1:]):
         band = [r for r in rows if lo <= r["overlap"] < hi]
         if band:
@@ -86,6 +106,8 @@ def main() -> None:
                     help="cloud-fit radii (default: the config's data.matching_radius and 0.6x it)")
     ap.add_argument("--records", default=None, help="cache of the network outputs (a .pth file), as tune_pose.py")
     ap.add_argument("--per-pair", action="store_true", help="also print one line per failure")
+    ap.add_argument("--estimators", nargs="+", default=["fsr"], choices=("fsr", "lgr", "ransac", "svd"),
+                    help="pose estimators whose wrong poses are pooled for the ceiling (the first gives RR)")
     args = ap.parse_args()
     if args.pairs < 1:
         raise SystemExit(f"--pairs expected a positive int, got {args.pairs}")
@@ -110,7 +132,7 @@ def main() -> None:
         save_records(args.records, key, records)
     radius = float(cfg.data.matching_radius)
     radii = args.radii or [radius, round(0.6 * radius, 6)]
-    rows = pair_rows(records, data, cfg.pose, cfg.eval, radii)
+    rows = pair_rows(records, data, cfg.pose, cfg.eval, radii, args.estimators)
     print(f"{cfg.name} weights {args.weights}, {args.split} split, overlap {args.overlap}")
     print(summarize(rows, radii))
     if args.per_pair:
