@@ -119,6 +119,12 @@ def test_summary_3dmatch_per_scene_and_pair_filter():
     assert s["ir"] == pytest.approx(((0.3 + 0.01 + 0.5) / 3 + 0.2) / 2)
     assert s["rr"] == pytest.approx((0.5 + 1.0) / 2) and s["num_rr_pairs"] == 3
     assert s["per_scene"]["a"]["rr"] == pytest.approx(0.5)
+    assert "rr_by_overlap" not in s  # these rows carry no GT overlap
+    for r, ov in zip(rows, (0.35, 0.15, 0.12, 0.6)):
+        r["overlap"] = ov
+    bands = summarize(rows, "3dmatch", cfg)["rr_by_overlap"]
+    # only the RR pairs: (5, 6) is consecutive, so its 0.12 is not counted in [0.1, 0.2)
+    assert [(b["low"], b["pairs"], b["rr"]) for b in bands] == [(0.1, 1, 0.0), (0.3, 1, 1.0), (0.5, 1, 1.0)]
 
 
 def test_summary_kitti_and_modelnet():
@@ -176,6 +182,10 @@ def test_report_layouts_per_protocol():
     m = _result({"num_pairs": 1, "rre_iso": 1.484, "rte_iso": 0.016, "cd": 0.00081}, "modelnet")
     text = format_table(m)
     assert "1.484" in text and "0.016" in text and "0.00081" in text
+    o = _result({"num_pairs": 3, "rr": 2 / 3, "rr_by_overlap": [{"low": 0.0, "high": 0.1, "pairs": 1, "rr": 0.0},
+                                                               {"low": 0.5, "high": 1.0, "pairs": 2, "rr": 1.0}]},
+                "synthetic-objects")
+    assert "RR by GT overlap:  [0.0, 0.1) 1 pairs 0.0 %  |  [0.5, 1.0] 2 pairs 100.0 %" in format_table(o)
     u = _result({"num_pairs": 1}, "synthetic-objects")
     u["untrained"] = True
     assert "UNTRAINED (smoke mode)" in format_table(u)

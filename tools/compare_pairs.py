@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest, wilcoxon
 
-OVERLAP_BANDS = (0.0, 0.1, 0.2, 0.3, 0.5, 1.01)
+from oaaformer.metrics import OVERLAP_BANDS, recall_by_overlap
 ERROR_COLUMNS = ("rre", "rte")
 
 
@@ -80,19 +80,17 @@ def paired_errors(a: dict[str, dict[str, str]], b: dict[str, dict[str, str]],
 
 def rr_by_overlap(a: dict[str, dict[str, str]], b: dict[str, dict[str, str]],
                   bands=OVERLAP_BANDS) -> list[dict]:
-    """RR of each side per ``[low, high)`` band of the ``overlap`` column (empty bands are left
-    out; no rows if the files lack the column)."""
+    """RR of each side per band of the ``overlap`` column (:func:`oaaformer.metrics.recall_by_overlap`;
+    empty bands are left out; no rows if the files lack the column)."""
     first = next(iter(a.values()))
     if "overlap" not in first:
         return []
-    rows = []
-    for low, high in zip(bands[:-1], bands[1:]):
-        ids = [k for k in a if low <= float(a[k]["overlap"]) < high]
-        if ids:
-            rows.append({"low": low, "high": high, "pairs": len(ids),
-                         "rr_a": sum(float(a[k]["rr"]) > 0.5 for k in ids) / len(ids),
-                         "rr_b": sum(float(b[k]["rr"]) > 0.5 for k in ids) / len(ids)})
-    return rows
+    ids = list(a)
+    overlaps = [float(a[k]["overlap"]) for k in ids]
+    side_a = recall_by_overlap(overlaps, [float(a[k]["rr"]) for k in ids], bands)
+    side_b = recall_by_overlap(overlaps, [float(b[k]["rr"]) for k in ids], bands)
+    return [{"low": x["low"], "high": x["high"], "pairs": x["pairs"], "rr_a": x["rr"], "rr_b": y["rr"]}
+            for x, y in zip(side_a, side_b)]
 
 
 def compare(a: dict[str, bool], b: dict[str, bool]) -> dict:
@@ -142,7 +140,7 @@ def main(argv=None) -> int:
               f"{lb} {e['median_b']:.4g}; {la} lower on {100 * e['a_lower']:.1f} %; "
               f"Wilcoxon signed-rank p = {e['p_wilcoxon']:.3g}")
     for band in rr_by_overlap(rows_a, rows_b):
-        print(f"overlap [{band['low']:.2f}, {min(band['high'], 1.0):.2f}): {band['pairs']} pairs, "
+        print(f"overlap [{band['low']:.2f}, {band['high']:.2f}): {band['pairs']} pairs, "
               f"RR {la} {100 * band['rr_a']:.1f} %, {lb} {100 * band['rr_b']:.1f} %")
     return 0
 

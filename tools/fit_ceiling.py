@@ -23,11 +23,12 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from oaaformer.metrics import recall_by_overlap
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tune_pose import (cache_key, dataset_records, load_records, registered, save_records,  # noqa: E402
                        validation_set)
 
-OVERLAP_BANDS = (0.0, 0.1, 0.2, 0.3, 0.5, 1.01)
 
 
 def nearest_distances(src: np.ndarray, ref_tree: cKDTree, T: np.ndarray) -> np.ndarray:
@@ -87,11 +88,9 @@ def summarize(rows, radii) -> str:
             pooled = sum(ambiguous_by_pool(r, k) for r in rows)
             lines.append(f"fit radius {radius:g}, wrong poses of {'+'.join(names)} pooled: {pooled} pairs ambiguous; "
                          f"ceiling RR <= {100.0 * (n - pooled) / n:.1f} %")
-    for lo, hi in zip(OVERLAP_BANDS[:-1], OVERLAP_BANDS[1:]):
-        band = [r for r in rows if lo <= r["overlap"] < hi]
-        if band:
-            ok = sum(r["registered"] for r in band)
-            lines.append(f"GT overlap [{lo:.1f}, {min(hi, 1.0):.1f}): {len(band):4d} pairs, RR {100.0 * ok / len(band):5.1f} %")
+    for band in recall_by_overlap([r["overlap"] for r in rows], [float(r["registered"]) for r in rows]):
+        lines.append(f"GT overlap [{band['low']:.1f}, {band['high']:.1f}): {band['pairs']:4d} pairs, "
+                     f"RR {100.0 * band['rr']:5.1f} %")
     return "\n".join(lines)
 
 

@@ -73,6 +73,11 @@ def format_table(result: Mapping[str, Any]) -> str:
     else:
         # KITTI / ModelNet layout: one row per method
         lines += _grid(["Method"] + [h for h, _ in cols], [[result["method_label"]] + [v for _, v in cols]])
+    bands = s.get("rr_by_overlap")
+    if bands:
+        lines.append("RR by GT overlap:  " + "  |  ".join(
+            f"[{b['low']:.1f}, {b['high']:.1f}{']' if k == len(bands) - 1 and b['high'] >= 1.0 else ')'} "
+            f"{b['pairs']} pairs {_pct(b['rr'])} %" for k, b in enumerate(bands)))
     if result.get("errors"):
         lines.append(f"!!! {len(result['errors'])} pair(s) failed with an error and count as failed registrations "
                      f"(see 'errors' in the JSON)")
@@ -136,7 +141,7 @@ def write_csv(json_path: os.PathLike, result: Mapping[str, Any]) -> Tuple[Path, 
     """Summary CSV (one row: run identity + every summary metric), per-pair CSV (every per-pair
     metric and the estimate) and per-scene CSV (the per-scene values the means are taken over)."""
     summary_path, pairs_path, scenes_path = csv_paths(json_path)
-    s = {k: v for k, v in result["summary"].items() if k != "per_scene"}
+    s = {k: v for k, v in result["summary"].items() if k not in ("per_scene", "rr_by_overlap")}
     ident = {k: result[k] for k in ("benchmark", "rotated", "method", "estimator", "samples", "config_name",
                                     "weights", "untrained", "version", "git_sha")}
     t = {f"time_{k}": v for k, v in result["timing"].items()}

@@ -108,8 +108,9 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
 
     3DMatch-type protocols average per scene, then over scenes (FMR / IR on every pair, RR only on
     pairs with ``id1 > id0 + 1`` by the info-matrix test); KITTI uses :func:`kitti_metrics`;
-    ModelNet averages RRE / RTE / CD over all pairs. Fractions are in [0, 1] here (the printed
-    table shows percentages).
+    ModelNet averages RRE / RTE / CD over all pairs. Where the pairs carry their GT ``overlap``,
+    ``rr_by_overlap`` gives RR per overlap band (pooled, not per scene). Fractions are in [0, 1]
+    here (the printed table shows percentages).
     """
     out: Dict[str, Any] = {"num_pairs": len(rows)}
     if not rows:
@@ -127,8 +128,9 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
             for s, v in agg["per_scene"].items():
                 per_scene[s][key] = v
     has_info = all("rmse" in r for r in rows)
+    rr_rows = rows  # the pairs RR is computed on
     if protocol in ("3dmatch", "synthetic-scenes") and has_info:
-        evaluated = [r for r in rows if M.is_evaluated_pair(r["key3"][1], r["key3"][2])]
+        evaluated = rr_rows = [r for r in rows if M.is_evaluated_pair(r["key3"][1], r["key3"][2])]
         hits: Dict[str, List[float]] = {}
         for r in evaluated:
             hits.setdefault(r["scene"], []).append(r["rr"])
@@ -158,6 +160,9 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
         out["rte_iso"] = _mean([r["rte_iso"] for r in rows])
     if any("cd" in r for r in rows):
         out["cd"] = _mean([r.get("cd", float("nan")) for r in rows])
+    overlaps = [float(r.get("overlap", float("nan"))) for r in rr_rows]
+    if any(math.isfinite(v) for v in overlaps):  # pooled over scenes, unlike the protocol's RR
+        out["rr_by_overlap"] = M.recall_by_overlap(overlaps, [r["rr"] for r in rr_rows])
     out["rre_mean_all"] = _mean([r["rre"] for r in rows])
     out["rte_mean_all"] = _mean([r["rte"] for r in rows])
     out["per_scene"] = per_scene

@@ -6,9 +6,10 @@
 * :func:`transform_errors` (RRE degrees, RTE), :func:`kitti_metrics` — KITTI RR / RRE / RTE(cm).
 * :func:`isotropic_errors`, :func:`modified_chamfer_distance` — ModelNet RRE / RTE / CD.
 * :func:`patch_inlier_ratio`, :func:`patch_overlap_precision` — PIR / POP (ablations).
-* :func:`per_scene_mean` — per-scene then mean-over-scenes reporting.
+* :func:`per_scene_mean` — per-scene then mean-over-scenes reporting; :func:`recall_by_overlap` —
+  RR per band of ground-truth overlap.
 """
-from .aggregate import per_scene_mean
+from .aggregate import OVERLAP_BANDS, per_scene_mean, recall_by_overlap
 from .correspondence import feature_match_success, feature_matching_recall, inlier_ratio
 from .kitti import kitti_metrics, kitti_success
 from .modelnet import modified_chamfer_distance
@@ -25,5 +26,5 @@ __all__ = [
     "isotropic_errors", "info_rmse_squared", "info_registration_success", "is_evaluated_pair",
     "registration_recall_3dmatch", "information_matrix", "overlap_information_matrix", "kitti_metrics", "kitti_success", "modified_chamfer_distance",
     "patch_inlier_ratio", "overlap_precision", "patch_overlap_precision",
-    "overlap_labels_from_corr", "per_scene_mean",
+    "overlap_labels_from_corr", "per_scene_mean", "recall_by_overlap", "OVERLAP_BANDS",
 ]

@@ -3,7 +3,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from oaaformer.metrics import (kitti_metrics, modified_chamfer_distance, overlap_labels_from_corr,
-                               patch_inlier_ratio, patch_overlap_precision, per_scene_mean)
+                               patch_inlier_ratio, patch_overlap_precision, per_scene_mean,
+                               recall_by_overlap)
 
 from ._helpers import make_T, rot_axis
 
@@ -62,3 +63,18 @@ def test_per_scene_mean():
     res = per_scene_mean([1.0, 0.0, 0.0, 1.0, 1.0], ["a", "a", "a", "b", "b"])
     assert res["per_scene"] == {"a": pytest.approx(1 / 3), "b": 1.0}
     assert res["mean"] == pytest.approx(2 / 3) and res["pooled"] == pytest.approx(0.6)
+
+
+def test_recall_by_overlap_bands():
+    # hand-counted: [0, 0.1): 0.05 (miss); [0.1, 0.2): 0.1 (hit), 0.19 (miss); [0.3, 0.5): 0.3, 0.45
+    # (hits); [0.5, 1.0]: 1.0 (hit, the last band is closed), 0.5 (miss); NaN is left out
+    ov = [0.05, 0.1, 0.19, 0.3, 0.45, 1.0, 0.5, float("nan")]
+    ok = [0, 1, 0, 1, 1, 1, 0, 1]
+    got = [(b["low"], b["high"], b["pairs"], b["rr"]) for b in recall_by_overlap(ov, ok)]
+    assert got == [(0.0, 0.1, 1, 0.0), (0.1, 0.2, 2, 0.5), (0.3, 0.5, 2, 1.0), (0.5, 1.0, 2, 0.5)]
+    # one closed band [0, 0.5]: 0.5 is inside, 1.0 is not
+    assert recall_by_overlap(ov, ok, edges=(0.0, 0.5)) == [{"low": 0.0, "high": 0.5, "pairs": 6, "rr": 0.5}]
+    with pytest.raises(ValueError, match="overlaps and successes"):
+        recall_by_overlap([0.1, 0.2], [1])
+    with pytest.raises(ValueError, match="edges expected"):
+        recall_by_overlap([0.1], [1], edges=(0.3, 0.2))
