@@ -87,7 +87,7 @@ def _lgr(src_corr, ref_corr, scores, corr_patch, cfg) -> RegistrationResult:
 
     src = tensor(src_corr)
     device = src.device
-    dtype = src.dtype if src.dtype in (torch.float32, torch.float64) else torch.float32
+    dtype = torch.float64  # SPEC §0 / §6.1: the SVDs in float64, whatever the model's precision
     src = src.to(dtype)
     ref = tensor(ref_corr, dtype).to(device)
     n = src.shape[0]

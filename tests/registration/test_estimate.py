@@ -91,3 +91,29 @@ def test_ransac_settings_reach_open3d_wrapper(monkeypatch):
     assert seen == {"thr": 0.07, "iters": 1234, "conf": 0.9, "ransac_n": 4, "checkers": True}
     estimate_transform("ransac", p, p, cfg_pose=PoseConfig())
     assert seen["checkers"] is False and seen["iters"] == 50000   # the paper's protocol by default
+
+
+def test_lgr_solves_in_float64_on_float32_model_outputs(rng):
+    """SPEC §0 / §6.1: the SVDs run in float64 even when the correspondences come as float32.
+    KITTI-scale coordinates (~100 m) where a float32 solve is off by ~1e-5; reference: float64
+    Kabsch of the same (float32-rounded) points, every correspondence an inlier."""
+    from scipy.spatial.transform import Rotation
+
+    n = 400
+    src = (rng.uniform(-30, 30, (n, 3)) + [100.0, -80.0, 5.0]).astype(np.float32)
+    R = Rotation.from_euler("zyx", [25, 4, -3], degrees=True).as_matrix()
+    ref = (src.astype(np.float64) @ R.T + [1.5, -0.7, 0.2] + rng.normal(0, 0.01, (n, 3))).astype(np.float32)
+    patch = np.arange(n) // 8
+    t32 = estimate_transform("lgr", torch.from_numpy(src), torch.from_numpy(ref), torch.ones(n), None, None,
+                             torch.from_numpy(patch), PoseConfig(acceptance_radius=0.1))
+    t64 = estimate_transform("lgr", src.astype(np.float64), ref.astype(np.float64), np.ones(n), None, None,
+                             patch, PoseConfig(acceptance_radius=0.1))
+    np.testing.assert_array_equal(t32.transform, t64.transform)
+    p, q = src.astype(np.float64), ref.astype(np.float64)
+    pc, qc = p - p.mean(0), q - q.mean(0)
+    U, _, Vt = np.linalg.svd(pc.T @ qc)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R_ref = Vt.T @ D @ U.T
+    assert t32.inlier_mask.all()
+    np.testing.assert_allclose(t32.transform[:3, :3], R_ref, atol=1e-9)
+    np.testing.assert_allclose(t32.transform[:3, 3], q.mean(0) - R_ref @ p.mean(0), atol=1e-7)
