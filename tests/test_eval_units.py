@@ -3,6 +3,7 @@ scoring (rotated benchmarks), summaries and report writers."""
 import csv
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -208,3 +209,29 @@ def test_fsr_on_surrogate_features_equals_fsr_on_full_features(rng):
     np.testing.assert_allclose(sur.transform, full.transform, atol=1e-6)
     assert np.array_equal(sur.inlier_mask, full.inlier_mask)
     assert M.transform_errors(full.transform, T_gt)[0] < 2.0
+
+
+def test_data_fingerprint_follows_benchmark_files_edited_in_place(tmp_path):
+    from oaaformer.evaluation.cache import data_fingerprint
+
+    meta = tmp_path / "metadata" / "3DLoMatch" / "home_md"
+    meta.mkdir(parents=True)
+    info = meta / "gt.info"
+    info.write_text("23 25 60\n0 0 0 0 0 0\n")
+    cloud = tmp_path / "data" / "cloud_bin_0.pth"
+    cloud.parent.mkdir()
+    cloud.write_bytes(b"x" * 64)
+    (tmp_path / ".eval_cache").mkdir()
+    base = data_fingerprint(tmp_path, metadata_bytes=1024)
+    assert data_fingerprint(tmp_path, metadata_bytes=1024) == base
+    (tmp_path / ".eval_cache" / "entry.npz").write_bytes(b"ignored")       # our own cache does not count,
+    (tmp_path / "run.json").write_text("{}")                               # nor an evaluation's outputs
+    (tmp_path / "run_pairs.csv").write_text("a\n")
+    assert data_fingerprint(tmp_path, metadata_bytes=1024) == base
+    st = info.stat()
+    info.write_text("23 25 60\n2 0 0 0 0 0\n")                              # same size, same mtime,
+    os.utime(info, ns=(st.st_atime_ns, st.st_mtime_ns))                     # other content
+    fixed = data_fingerprint(tmp_path, metadata_bytes=1024)
+    assert fixed != base
+    os.utime(cloud, ns=(0, 10 ** 18))                                        # a point cloud: by its mtime
+    assert data_fingerprint(tmp_path, metadata_bytes=1024) != fixed

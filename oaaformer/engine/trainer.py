@@ -342,11 +342,15 @@ class Trainer:
         return values
 
     def fit(self, epochs: Optional[int] = None) -> TrainState:
-        """Train until ``epochs`` (default cfg.train.epochs) or ``max_steps`` global steps."""
+        """Train until ``epochs`` (default cfg.train.epochs), ``cfg.train.max_iterations`` (SPEC
+        §9.4: ModelNet runs 400k iterations, where its cosine schedule ends) or ``max_steps``
+        global steps, whichever comes first."""
         from tqdm import tqdm
 
         epochs = epochs if epochs is not None else self.cfg.train.epochs
         total_steps = epochs * self.steps_per_epoch
+        if self.cfg.train.max_iterations:
+            total_steps = min(total_steps, int(self.cfg.train.max_iterations))
         if self.max_steps is not None:
             total_steps = min(total_steps, self.max_steps)
         started = time.perf_counter()

@@ -4,8 +4,9 @@ estimator or sample count never re-runs the network.
 Layout: ``<cache_dir>/<run key>/meta.json`` (what the key was made of, for humans) and
 ``<cache_dir>/<run key>/pairs/<index>.npz`` (one pair: arrays + a JSON ``meta`` string). The run
 key hashes the weights file content (or the untrained-model seed), the resolved model config, the
-benchmark, ``--rotated``, the data root, the method, the package version and a fingerprint of the
-code that computes the outputs (:func:`code_fingerprint`). Writes are atomic
+benchmark, ``--rotated``, the data root and the files under it (:func:`data_fingerprint`: the
+cached ground truth must follow a replaced ``gt.info``), the method, the package version and a
+fingerprint of the code that computes the outputs (:func:`code_fingerprint`). Writes are atomic
 (temporary file + rename), so an interrupted run leaves only complete entries.
 """
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 
 from oaaformer.io.atomic import atomic_write
 
-__all__ = ["file_sha256", "code_fingerprint", "run_key", "OutputCache"]
+__all__ = ["file_sha256", "code_fingerprint", "data_fingerprint", "run_key", "OutputCache"]
 
 
 def file_sha256(path: os.PathLike, chunk: int = 1 << 20) -> str:
@@ -33,6 +34,45 @@ def file_sha256(path: os.PathLike, chunk: int = 1 << 20) -> str:
                 break
             h.update(block)
     return h.hexdigest()
+
+
+# What the benchmark loaders read (3DMatch, KITTI, ModelNet). Metadata is hashed by content, point
+# clouds by size and mtime (cheap to stat, expensive to read). An evaluation's own JSON / CSV
+# written into the data root must not change the next run's fingerprint, so other files are skipped.
+METADATA_SUFFIXES = (".log", ".info", ".txt", ".pkl")
+CLOUD_SUFFIXES = (".h5", ".pth", ".ply", ".pcd", ".bin", ".npy", ".npz")
+
+
+def data_fingerprint(root: os.PathLike, metadata_bytes: int = 16 << 20, max_files: int = 500_000) -> str:
+    """SHA-256 over the dataset files below a root: the content of metadata files up to
+    ``metadata_bytes`` (gt.log, gt.info, pkl, poses) and the size and mtime of point clouds and
+    larger files. Cached model outputs and ground truth are reused only while this is unchanged,
+    so fixing a benchmark file in place (SPEC §9.1's gt.info) takes effect. Hidden entries
+    (``.eval_cache`` among them) are skipped; beyond ``max_files`` only the count enters."""
+    root = Path(root)
+    h = hashlib.sha256()
+    count = 0
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            suffix = os.path.splitext(name)[1].lower()
+            if name.startswith(".") or suffix not in METADATA_SUFFIXES + CLOUD_SUFFIXES:
+                continue
+            count += 1
+            if count > max_files:
+                continue
+            path = Path(dirpath) / name
+            try:
+                st = path.stat()
+            except OSError:  # a dangling link: its name still counts
+                h.update(f"{path.relative_to(root)}\0missing\n".encode())
+                continue
+            h.update(f"{path.relative_to(root)}\0{st.st_size}\0".encode())
+            by_content = suffix in METADATA_SUFFIXES and st.st_size <= metadata_bytes
+            h.update(file_sha256(path).encode() if by_content else str(st.st_mtime_ns).encode())
+            h.update(b"\n")
+    h.update(f"files {count}".encode())
+    return h.hexdigest()[:16]
 
 
 def code_fingerprint(parts=("models", "modules", "data", "ops", "config")) -> str:

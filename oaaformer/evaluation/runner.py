@@ -14,7 +14,7 @@ from oaaformer.config import PROTOCOL_SECTIONS
 from oaaformer.metrics import overlap_information_matrix
 
 from .benchmarks import BENCHMARKS, BenchmarkSpec, build_dataset, get_benchmark
-from .cache import OutputCache, code_fingerprint
+from .cache import OutputCache, code_fingerprint, data_fingerprint
 from .errors import EvalError
 from .pose import ESTIMATORS, SAMPLE_COUNTS, estimate, select_top
 from .records import fpfh_record, item_record, model_record
@@ -227,6 +227,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     material = {
         "method": opts.method, "benchmark": opts.benchmark, "rotated": opts.rotated,
         "data_root": str(Path(opts.data_root).resolve()) if (opts.data_root and spec.needs_data) else None,
+        "data_files": data_fingerprint(opts.data_root) if (opts.data_root and spec.needs_data and opts.use_cache) else None,
         "weights_sha256": None if choice is None else choice.sha256,
         "untrained_seed": model_cfg.train.seed if untrained else None,
         "config": model_dict if opts.method == "oaaformer" else {"voxel": cfg.backbone.init_voxel_size},

@@ -88,6 +88,18 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     assert step_loss("b", 3) == step_loss("a", 3) and len(step_loss("a", 3)) == 1
 
 
+def test_max_iterations_ends_the_run(tmp_path):
+    """SPEC §9.4: ModelNet trains 400k iterations, however many epochs that is; the run stops at
+    train.max_iterations mid-epoch, as its cosine schedule does."""
+    data = _Fixed(4)
+    t = Trainer(_cfg("train.max_iterations=3", "train.epochs=5"), tmp_path / "run", train_dataset=data,
+                val_dataset=data, progress=False, checkpoint_every=10 ** 6)
+    assert t.steps_per_epoch == 4
+    state = t.fit()
+    assert state.global_step == 3 and state.epoch == 0
+    assert load_config("modelnet").train.max_iterations == 400_000
+
+
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     from oaaformer.io.checkpoint import load_checkpoint, load_state_checked
     from oaaformer.models import build_model
