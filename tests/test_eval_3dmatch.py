@@ -18,7 +18,10 @@ SCENE = "7-scenes-redkitchen"
 @pytest.fixture(scope="module")
 def tree(shared_data, tmp_path_factory):
     """A 3DMatch test tree (GeoTr layout) holding the one real pair whose fragments are shared."""
-    root = tmp_path_factory.mktemp("3dm")
+    return _build_tree(tmp_path_factory.mktemp("3dm"), shared_data)
+
+
+def _build_tree(root, shared_data):
     frag = root / "data" / "test" / SCENE
     frag.mkdir(parents=True)
     for k in (0, 5):
@@ -68,3 +71,30 @@ def test_3dmatch_protocol_on_a_real_pair(tree, tmp_path, capsys, rotated):
     assert res["summary"]["rr"] == row["rr"] and res["summary"]["num_rr_pairs"] == 1
     assert res["summary"]["per_scene"][SCENE]["rr"] == row["rr"]
     assert res["summary"]["fmr"] == float(row["ir"] >= 0.05)
+
+
+def test_a_benchmark_file_fixed_in_place_is_read_again(shared_data, tmp_path):
+    """The cache holds each pair's ground truth; replacing gt.info in place (SPEC §9.1's remedy for
+    a bad entry), even with the same size and mtime, must not leave the old Σ in use."""
+    import os
+    import re
+
+    root, T_gt, info = _build_tree(tmp_path / "3dm", shared_data)
+    argv = ["--benchmark", "3dmatch", "--data-root", str(root), "--method", "fpfh", "--estimator", "fsr",
+            "--device", "cpu", "--no-progress", "--out", str(tmp_path / "r.json"),
+            "--set", "backbone.init_voxel_size=0.05"]
+    assert main(argv) == 0
+    first = json.loads((tmp_path / "r.json").read_text())["pairs"][0]
+    assert math.isfinite(first["rmse"])
+    gt_info = root / "metadata" / "benchmarks" / "3DMatch" / SCENE / "gt.info"
+    st = gt_info.stat()
+    lines = gt_info.read_text().splitlines()
+    zeroed = [lines[0]] + [re.sub(r"[1-9]", "0", ln) for ln in lines[1:]]  # same size
+    gt_info.write_text("\n".join(zeroed) + "\n")          # the all-zero entry of the Predator copy
+    os.utime(gt_info, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert gt_info.stat().st_size == st.st_size
+    with pytest.warns(UserWarning, match="Sigma_00 = 0"):
+        assert main(argv) == 0
+    second = json.loads((tmp_path / "r.json").read_text())["pairs"][0]
+    assert second["rmse"] is None and second["rr"] == 0.0   # Σ_00 = 0: a failure, not the cached Σ
+    assert len(list((tmp_path / ".eval_cache").glob("*/pairs/*.npz"))) == 2
