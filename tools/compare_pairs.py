@@ -26,6 +26,7 @@ import numpy as np
 from scipy.stats import binomtest, wilcoxon
 
 from oaaformer.metrics import OVERLAP_BANDS, recall_by_overlap
+
 ERROR_COLUMNS = ("rre", "rte")
 
 

@@ -8,8 +8,8 @@ the truth is ambiguous: the geometry itself prefers the wrong pose, so an estima
 pose by how well it aligns the clouds cannot recover it. Their count bounds the registration
 recall of any such estimator from above: ``RR <= 1 - ambiguous / pairs`` (other wrong poses may
 fit better still, so the true ceiling is lower). ``--estimators fsr lgr ...`` pools the wrong
-poses of several estimators on the same correspondences, which tightens the bound. Also prints RR per band of GT overlap. Not a
-test; results go to docs/benchmarks.md.
+poses of several estimators on the same correspondences, which tightens the bound. Also prints RR
+per band of GT overlap. Not a test; results go to docs/benchmarks.md.
 
     python tools/fit_ceiling.py --weights oaaformer/weights/objects.pth --split test --overlap lo --pairs 200
 """
@@ -28,7 +28,6 @@ from oaaformer.metrics import recall_by_overlap
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tune_pose import (cache_key, dataset_records, load_records, registered, save_records,  # noqa: E402
                        validation_set)
-
 
 
 def nearest_distances(src: np.ndarray, ref_tree: cKDTree, T: np.ndarray) -> np.ndarray:
@@ -70,8 +69,7 @@ def pair_rows(records, data, pose_cfg, eval_cfg, radii, estimators=("fsr",)):
 def ambiguous_by_pool(row, k: int) -> bool:
     """True when some estimator's wrong pose fits the clouds at radius index ``k`` at least as
     well as the truth: a fit-picking estimator offered that pose would not choose the truth."""
-    cands = row.get("candidates") or [{"registered": row["registered"], "fit_est": row["fit_est"]}]
-    return any(not c["registered"] and c["fit_est"][k] >= row["fit_gt"][k] for c in cands)
+    return any(not c["registered"] and c["fit_est"][k] >= row["fit_gt"][k] for c in row["candidates"])
 
 
 def summarize(rows, radii) -> str:

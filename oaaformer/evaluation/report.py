@@ -76,8 +76,8 @@ def format_table(result: Mapping[str, Any]) -> str:
     bands = s.get("rr_by_overlap")
     if bands:
         lines.append("RR by GT overlap:  " + "  |  ".join(
-            f"[{b['low']:.1f}, {b['high']:.1f}{']' if k == len(bands) - 1 and b['high'] >= 1.0 else ')'} "
-            f"{b['pairs']} pairs {_pct(b['rr'])} %" for k, b in enumerate(bands)))
+            f"[{b['low']:.1f}, {b['high']:.1f}{']' if b['high'] >= 1.0 else ')'} "  # the last band is closed
+            f"{b['pairs']} pairs {_pct(b['rr'])} %" for b in bands))
     if result.get("errors"):
         lines.append(f"!!! {len(result['errors'])} pair(s) failed with an error and count as failed registrations "
                      f"(see 'errors' in the JSON)")

@@ -13,6 +13,7 @@ from oaaformer.config.schema import FSRConfig, PoseConfig
 from oaaformer.registration import RegistrationResult, estimate_transform, fsr
 
 from ._cases import rmse, synthetic
+from ._reference import weighted_svd_ref
 
 
 def test_fsr_config_fields_are_fsr_keywords():
@@ -95,8 +96,8 @@ def test_ransac_settings_reach_open3d_wrapper(monkeypatch):
 
 def test_lgr_solves_in_float64_on_float32_model_outputs(rng):
     """SPEC §0 / §6.1: the SVDs run in float64 even when the correspondences come as float32.
-    KITTI-scale coordinates (~100 m) where a float32 solve is off by ~1e-5; reference: float64
-    Kabsch of the same (float32-rounded) points, every correspondence an inlier."""
+    KITTI-scale coordinates (~100 m) where a float32 solve is off by ~1e-5; reference: the float64
+    weighted SVD of the same (float32-rounded) points, every correspondence an inlier."""
     from scipy.spatial.transform import Rotation
 
     n = 400
@@ -109,11 +110,7 @@ def test_lgr_solves_in_float64_on_float32_model_outputs(rng):
     t64 = estimate_transform("lgr", src.astype(np.float64), ref.astype(np.float64), np.ones(n), None, None,
                              patch, PoseConfig(acceptance_radius=0.1))
     np.testing.assert_array_equal(t32.transform, t64.transform)
-    p, q = src.astype(np.float64), ref.astype(np.float64)
-    pc, qc = p - p.mean(0), q - q.mean(0)
-    U, _, Vt = np.linalg.svd(pc.T @ qc)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R_ref = Vt.T @ D @ U.T
-    assert t32.inlier_mask.all()
-    np.testing.assert_allclose(t32.transform[:3, :3], R_ref, atol=1e-9)
-    np.testing.assert_allclose(t32.transform[:3, 3], q.mean(0) - R_ref @ p.mean(0), atol=1e-7)
+    T_ref, ok = weighted_svd_ref(src, ref)
+    assert ok and t32.inlier_mask.all()
+    np.testing.assert_allclose(t32.transform[:3, :3], T_ref[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(t32.transform[:3, 3], T_ref[:3, 3], atol=1e-7)
