@@ -34,7 +34,10 @@ int hardware_threads() {
 
 int resolve_threads(int requested) {
   if (g_serial_child.load()) return 1;
-  const int threads = requested <= 0 ? hardware_threads() : requested;
+  // More threads than the hardware has never help and, in the tens of thousands, exhaust the
+  // process (each OpenMP thread reserves a stack): cap at the hardware count.
+  const int hardware = hardware_threads() < 1 ? 1 : hardware_threads();
+  const int threads = requested <= 0 || requested > hardware ? hardware : requested;
   if (threads > 1) g_parallel_used.store(true);
   return threads;
 }

@@ -32,13 +32,18 @@ static void check_fork_child_runs_serially() {
   int status = 0;
   OAA_CHECK(waitpid(pid, &status, 0) == pid);
   OAA_CHECK(WIFEXITED(status) && WEXITSTATUS(status) == 0);
-  OAA_CHECK(oaaformer::resolve_threads(3) == 3);  // the parent keeps its threads
+  OAA_CHECK(oaaformer::resolve_threads(2) == 2);  // the parent keeps its threads
 }
 
 int main() {
-  OAA_CHECK(oaaformer::hardware_threads() >= 1);
-  OAA_CHECK(oaaformer::resolve_threads(0) == oaaformer::hardware_threads());
-  OAA_CHECK(oaaformer::resolve_threads(3) == 3);
-  check_fork_child_runs_serially();
+  const int hw = oaaformer::hardware_threads();
+  OAA_CHECK(hw >= 1);
+  OAA_CHECK(oaaformer::resolve_threads(0) == hw);
+  OAA_CHECK(oaaformer::resolve_threads(1) == 1);
+  OAA_CHECK(oaaformer::resolve_threads(hw) == hw);
+  // far more than any machine has: capped at the hardware count (once a crash in OpenMP)
+  OAA_CHECK(oaaformer::resolve_threads(100000) == hw);
+  OAA_CHECK(oaaformer::resolve_threads(hw + 1) == hw);
+  if (hw >= 2) check_fork_child_runs_serially();  // needs a parallel region in the parent
   return oaaformer_test::finish("test_parallel");
 }

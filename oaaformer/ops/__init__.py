@@ -8,11 +8,13 @@ the kind of the first point argument. The GIL is released while the kernels run.
 - ``radius_neighbors(queries, supports, query_lengths, support_lengths, radius, max_neighbors)``
 - ``knn(queries, supports, k, query_lengths=None, support_lengths=None) -> (indices, sq_distances)``
 - ``set_num_threads(n)`` / ``get_num_threads()`` (default: env ``OAAFORMER_NUM_THREADS``, else
-  all cores); results are identical for every thread count.
+  all cores; a count above the hardware's is capped at it with a ``ThreadCountWarning``);
+  results are identical for every thread count.
 """
 from .grid_subsample import GridSubsampleResult, grid_subsample
 from .neighbors import KnnResult, knn, radius_neighbors
-from ._threads import get_num_threads, set_num_threads
+from ._threads import ThreadCountWarning, get_num_threads, set_num_threads
 
 __all__ = ["grid_subsample", "radius_neighbors", "knn", "set_num_threads", "get_num_threads",
+           "ThreadCountWarning",
            "GridSubsampleResult", "KnnResult"]

@@ -37,8 +37,10 @@ def to_host(x: Any) -> Any:
 
 
 def num_threads_arg(n: Optional[int], func: str) -> int:
-    """``None`` -> ``oaaformer.ops.get_num_threads()``; else an int >= 1."""
+    """``None`` -> ``oaaformer.ops.get_num_threads()``; else an int >= 1, capped at the
+    hardware thread count (with a warning)."""
     if n is None:
         from oaaformer.ops import get_num_threads
         return int(get_num_threads())
-    return as_int(n, func, "num_threads", minimum=1)
+    from oaaformer.ops._threads import cap_threads
+    return cap_threads(as_int(n, func, "num_threads", minimum=1), f"{func}: num_threads")

@@ -52,9 +52,10 @@ def test_set_and_env_thread_count(monkeypatch):
     assert ops.get_num_threads() == _ext.hardware_threads()
     monkeypatch.setenv("OAAFORMER_NUM_THREADS", "1")
     assert ops.get_num_threads() == 1
+    two = min(2, _ext.hardware_threads())
     try:
-        ops.set_num_threads(2)  # explicit setting wins over the environment
-        assert ops.get_num_threads() == 2
+        ops.set_num_threads(two)  # explicit setting wins over the environment
+        assert ops.get_num_threads() == two
     finally:
         ops.set_num_threads(None)
     assert ops.get_num_threads() == 1
@@ -65,3 +66,50 @@ def test_set_and_env_thread_count(monkeypatch):
         ops.set_num_threads(0)
     with pytest.raises(TypeError, match="^set_num_threads: n must be an int"):
         ops.set_num_threads(1.5)
+
+
+def _kernels_run():
+    """Every kernel that takes a thread count, on inputs large enough to open parallel regions."""
+    from oaaformer.registration import fsr
+    rng = np.random.default_rng(0)
+    pts = rng.random((5000, 3), dtype=np.float32)
+    lens = np.array([5000])
+    assert ops.knn(pts, pts, 2).indices.shape == (5000, 2)
+    assert ops.radius_neighbors(pts, pts, lens, lens, 0.05, 8).shape[0] == 5000
+    assert ops.grid_subsample(pts, lens, 0.1).lengths.sum() > 0
+    src = rng.random((300, 3))
+    return fsr(src, src + 0.2)
+
+
+def test_thread_counts_above_the_hardware_are_capped_with_a_warning(monkeypatch):
+    """100000 threads once crashed OpenMP (segfault); now capped at the hardware count."""
+    from oaaformer import _ext
+    hw = _ext.hardware_threads()
+    monkeypatch.setenv("OAAFORMER_NUM_THREADS", "100000")
+    with pytest.warns(ops.ThreadCountWarning, match=f"OAAFORMER_NUM_THREADS=100000 is more than the {hw} "):
+        assert ops.get_num_threads() == hw
+    _kernels_run()
+    monkeypatch.delenv("OAAFORMER_NUM_THREADS")
+    try:
+        with pytest.warns(ops.ThreadCountWarning, match=f"^set_num_threads: n=100000 .* using {hw}$"):
+            ops.set_num_threads(100000)
+        assert ops.get_num_threads() == hw
+        _kernels_run()
+    finally:
+        ops.set_num_threads(None)
+    from oaaformer.registration import fsr
+    src = np.random.default_rng(1).random((50, 3))
+    with pytest.warns(ops.ThreadCountWarning, match="^fsr: num_threads=100000"):
+        res = fsr(src, src + 0.2, num_threads=100000)
+    assert res.status == 0
+    np.testing.assert_allclose(res.transform[:3, 3], [0.2, 0.2, 0.2], atol=1e-6)
+
+
+def test_the_core_caps_a_thread_count_given_directly():
+    """Callers of the C++ module that bypass the Python checks are capped there too."""
+    from oaaformer import _ext
+    pts = np.random.default_rng(0).random((20000, 3), dtype=np.float32)
+    lens = np.array([20000])
+    idx, _ = _ext.knn(pts, pts, lens, lens, 2, 100000)
+    ref, _ = _ext.knn(pts, pts, lens, lens, 2, 1)
+    np.testing.assert_array_equal(idx, ref)

@@ -8,7 +8,8 @@ namespace oaaformer {
 // Number of hardware threads OpenMP would use by default (1 without OpenMP).
 int hardware_threads();
 
-// Clamp a requested thread count: <= 0 means "all hardware threads". Returns 1 in a process
+// Clamp a requested thread count: <= 0 means "all hardware threads", and a count above the
+// hardware's is capped at it (the Python layer warns about that). Returns 1 in a process
 // forked after this one ran a parallel region (libgomp would deadlock there); every kernel gets
 // its thread count here and opens an OpenMP region only when the count is > 1.
 int resolve_threads(int requested);
