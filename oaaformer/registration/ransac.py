@@ -10,6 +10,7 @@ import numpy as np
 from ._inputs import as_int, as_real, f64
 from ._interruptible import call_interruptibly
 from .result import STATUS_FAILED, STATUS_OK, RegistrationResult
+from .svd import weighted_svd
 
 __all__ = ["ransac"]
 
@@ -36,7 +37,10 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
     Returns:
         :class:`RegistrationResult` (``method="ransac"``); ``num_hypotheses`` is the cap
         (Open3D does not report the iterations it ran). Fewer than ``ransac_n`` correspondences
-        or no consensus: identity, ``success=False``, status 2.
+        or no consensus: identity, ``success=False``, status 2. So is degenerate geometry, as
+        in FSR: when all correspondences, or the inliers of the best hypothesis, are collinear
+        or coincident (the weighted SVD's test), the rotation about that line or point is
+        undetermined and any pose RANSAC picked would be arbitrary.
     """
     t0 = time.perf_counter()
     func = "ransac"
@@ -60,6 +64,9 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
 
     if n < rn:
         return failed(f"fewer than ransac_n={rn} correspondences (got {n})")
+    if not _well_posed(src, ref):
+        return failed("degenerate input: the correspondences are collinear or coincident (the "
+                      "rotation is undetermined)")
     import open3d as o3d
     reg = o3d.pipelines.registration
     if seed is not None:
@@ -78,5 +85,17 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
         return failed("no hypothesis reached ransac_n inliers")
     T = np.asarray(res.transformation, dtype=np.float64)
     mask = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < thr
+    if mask.sum() < rn or not _well_posed(src[mask], ref[mask]):
+        return failed(f"degenerate consensus: the {int(mask.sum())} inliers of the best hypothesis are "
+                      f"collinear or coincident (the rotation is undetermined)")
     return RegistrationResult(T, int(mask.sum()), mask, iters, n, True, STATUS_OK,
                               time.perf_counter() - t0, "ransac")
+
+
+def _well_posed(src: np.ndarray, ref: np.ndarray) -> bool:
+    """False when a rigid fit of these correspondences is degenerate (weighted_svd's test:
+    ``S_2 <= 1e-9 S_1`` of the cross-covariance, i.e. collinear or coincident points)."""
+    if len(src) < 3:
+        return False
+    _, ok = weighted_svd(src, ref, return_ok=True, num_threads=1)
+    return bool(ok)

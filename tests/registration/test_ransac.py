@@ -26,6 +26,36 @@ def test_too_few_correspondences_fail_cleanly():
     assert not res.success and res.status == 2 and np.array_equal(res.transform, np.eye(4))
 
 
+def _rot_z(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("case", ["collinear", "coincident"])
+def test_degenerate_inputs_fail_as_fsr_does(case):
+    """Collinear or coincident correspondences leave the rotation undetermined: RANSAC once
+    reported success with poses 65-74 deg off; now status 2, like FSR."""
+    from oaaformer.registration import fsr
+    if case == "collinear":
+        src = np.outer(np.linspace(0, 2, 60), [1.0, 0.5, -0.2])
+    else:
+        src = np.ones((60, 3))
+    ref = src @ _rot_z(70).T + 1.0
+    res = ransac(src, ref, 0.05, max_iterations=2000, seed=0)
+    assert not res.success and res.status == 2 and np.array_equal(res.transform, np.eye(4))
+    assert res.num_inliers == 0 and not res.inlier_mask.any() and "degenerate" in res.message
+    assert fsr(src, ref, acceptance_radius=0.05).status == 2  # the same verdict
+
+
+def test_collinear_consensus_among_outliers_fails(rng):
+    """A well-spread set whose best consensus is a line: the pose about it is arbitrary."""
+    line = np.outer(np.linspace(0, 2, 80), [1.0, 0.5, -0.2])
+    src = np.vstack([line, rng.uniform(-3, 3, (20, 3))])
+    ref = np.vstack([line @ _rot_z(70).T + 1.0, rng.uniform(-3, 3, (20, 3))])
+    res = ransac(src, ref, 0.05, max_iterations=500, seed=0)
+    assert not res.success and res.status == 2 and "degenerate consensus" in res.message
+
+
 def test_bad_input():
     p = np.zeros((10, 3))
     with pytest.raises(ValueError, match="ransac: ref_corr"):
