@@ -31,6 +31,17 @@ class DataConfig:
     # whose overlapping crops replace this fraction of the generated pairs (data.fragment_crops)
     fragment_crops: Optional[str] = None
     fragment_crops_fraction: float = 0.25
+    # 3dmatch train/val pairs from fragment poses (oaaformer.data.threedmatch_pairs) instead of the
+    # pkl: every pair i < j of these scenes whose overlap exceeds min_overlap. split_file /
+    # val_split_file: text files of scene names (one per line) in place of the lists.
+    train_scenes: Optional[List[str]] = None
+    val_scenes: Optional[List[str]] = None
+    split_file: Optional[str] = None
+    val_split_file: Optional[str] = None
+    min_overlap: float = 0.1          # 3DLoMatch's lower edge (gt_overlap.log definition)
+    pair_cache_dir: Optional[str] = None  # per-scene pair overlaps (default ~/.cache/oaaformer/3dmatch_pairs)
+    # 3dmatch training: this fraction of the training stream are generated synthetic-scenes pairs
+    synthetic_fraction: float = 0.0
 
 
 @dataclass
@@ -46,6 +57,9 @@ class BackboneConfig:
     group_norm: int = 32
     neighbor_limits: Optional[List[int]] = None  # None: calibrate once per dataset (SPEC §2.6)
     subsample_first_level: bool = False  # level 1 uses the input points as they are
+    # fixed: the D2 table x radius (not saved with the weights); stored: each KPConv's own kernel
+    # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
+    kernel_points: str = "fixed"
 
 
 @dataclass

@@ -8,14 +8,18 @@ Default layout (GeoTransformer's)::
 
 ``data_dir`` / ``metadata_dir`` point elsewhere (Predator: ``data_dir=<root>/indoor``,
 ``metadata_dir=<OverlapPredator>/configs/indoor``, whose benchmarks sit in ``configs/benchmarks``).
-Train/val pairs come from the pkl, test pairs from the official ``gt.log`` (with ``gt.info``
-information matrices and ``gt_overlap.log`` overlaps).
+Predator's layout (``<root>/{train,test}/<scene>/cloud_bin_<i>.{pth,info.txt}``, benchmarks in
+``<root>/benchmarks`` or ``metadata_dir``) is detected when ``<root>/data`` does not exist.
+Train/val pairs come from the pkl, or - with ``scenes`` - from the fragment poses of those scenes
+(:mod:`oaaformer.data.threedmatch_pairs`: every pair ``i < j`` whose overlap passes
+``min_overlap``); test pairs from the official ``gt.log`` (with ``gt.info`` information matrices
+and ``gt_overlap.log`` overlaps).
 """
 from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import List, Optional, Union
+from typing import List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -51,8 +55,16 @@ class ThreeDMatch(PairDataset):
         point_limit: random subset per cloud (None: all points); default 30000 for train, None else.
         augment: training augmentation of SPEC §9.1 (default: ``split == "train"``).
         augment_noise: noise amplitude; ``augment_rotation``: rotate one cloud (full range).
-        min_overlap: keep only train/val pairs with pkl overlap above this (None: all).
+        min_overlap: keep only train/val pairs with overlap above this (None: all); the pkl value,
+            or with ``scenes`` the pose-derived one (``threedmatch_pairs.pair_overlap``).
         seed: base seed of the training augmentation; ``rotation_seed`` that of rotated benchmarks.
+        scenes: train/val only - build the split from every fragment pair ``i < j`` (ref i, src j,
+            GT ``inv(P_i) @ P_j`` from the ``.info.txt`` poses) of these scenes, found in
+            ``<data_dir>/train/<scene>`` or ``<data_dir>/test/<scene>``, instead of the pkl.
+        pair_cache_dir: where the per-scene pair overlaps are cached (default
+            ``threedmatch_pairs.default_cache_dir()``).
+        benchmarks_dir: folder holding ``{3DMatch,3DLoMatch}/<scene>/gt.log`` (test split; default:
+            searched under ``metadata_dir`` and next to it).
 
     Items: ``ref_points (M,3) float32``, ``src_points (N,3) float32``, ``transform (4,4) float64``
     (src -> ref; ``gt.log`` verbatim on the test split), ``scene``, ``ref_frame``, ``src_frame``,
@@ -65,34 +77,86 @@ class ThreeDMatch(PairDataset):
                  rotated: bool = False, data_dir: Optional[Union[str, Path]] = None,
                  metadata_dir: Optional[Union[str, Path]] = None, point_limit: Optional[int] = -1,
                  augment: Optional[bool] = None, augment_noise: float = 0.005, augment_rotation: bool = True,
-                 min_overlap: Optional[float] = None, seed: int = 0, rotation_seed: int = 0):
+                 min_overlap: Optional[float] = None, seed: int = 0, rotation_seed: int = 0,
+                 scenes: Optional[Sequence[str]] = None, pair_cache_dir: Optional[Union[str, Path]] = None,
+                 benchmarks_dir: Optional[Union[str, Path]] = None):
         func = "ThreeDMatch"
         if split not in _SPLITS:
             raise ValueError(f"{func}: split expected one of {_SPLITS}, got {split!r}")
         if benchmark not in _BENCHMARKS:
             raise ValueError(f"{func}: benchmark expected one of {_BENCHMARKS}, got {benchmark!r}")
-        if root is None and (data_dir is None or metadata_dir is None):
+        if scenes is not None and split == "test":
+            raise ValueError(f"{func}: scenes selects train/val pairs from fragment poses; the test split is "
+                             f"the benchmark's gt.log (pass scenes=None)")
+        if scenes is not None and (isinstance(scenes, str) or not all(isinstance(x, str) for x in scenes)
+                                   or not scenes):
+            raise ValueError(f"{func}: scenes expected a non-empty list of scene names, got {scenes!r}")
+        need_metadata = scenes is None
+        if root is None and (data_dir is None or (need_metadata and metadata_dir is None and benchmarks_dir is None)):
             raise ValueError(f"{func}: root expected a directory (or both data_dir and metadata_dir), got None")
         if root is not None and not Path(root).is_dir():
             raise FileNotFoundError(f"{func}: expected the dataset root {root} to be a directory holding "
-                                    f"data/ and metadata/, but it does not exist")
+                                    f"data/ and metadata/ (GeoTransformer) or test/ (Predator), but it does not exist")
         self.root = Path(root) if root is not None else None
-        self.data_dir = Path(data_dir) if data_dir is not None else self.root / "data"
-        self.metadata_dir = Path(metadata_dir) if metadata_dir is not None else self.root / "metadata"
-        for name, d in (("data_dir", self.data_dir), ("metadata_dir", self.metadata_dir)):
+        self.data_dir = Path(data_dir) if data_dir is not None else self._default_data_dir()
+        if metadata_dir is not None:
+            self.metadata_dir = Path(metadata_dir)
+        elif self.root is None:
+            self.metadata_dir = None
+        elif self.data_dir == self.root and not (self.root / "metadata").is_dir():
+            self.metadata_dir = self.root  # Predator layout without metadata/: benchmarks/ sits in the root
+        else:
+            self.metadata_dir = self.root / "metadata"
+        self.benchmarks_dir = Path(benchmarks_dir) if benchmarks_dir is not None else None
+        checks = [("data_dir", self.data_dir)]
+        if need_metadata and not (split == "test" and self.benchmarks_dir is not None):
+            checks.append(("metadata_dir", self.metadata_dir))
+        if self.benchmarks_dir is not None:
+            checks.append(("benchmarks_dir", self.benchmarks_dir))
+        for name, d in checks:
             if not d.is_dir():
                 raise FileNotFoundError(f"{func}: expected {name} {d} to be a directory, but it does not exist")
         self.split, self.benchmark, self.rotated = split, benchmark, bool(rotated)
+        self.scenes = list(scenes) if scenes is not None else None
+        self.pair_cache_dir = pair_cache_dir
         self.point_limit = (30000 if split == "train" else None) if point_limit == -1 else point_limit
         self.augment = (split == "train") if augment is None else bool(augment)
         self.augment_noise, self.augment_rotation = float(augment_noise), bool(augment_rotation)
         self.seed, self.rotation_seed = int(seed), int(rotation_seed)
         if split == "test":
             self.pairs = self._read_benchmark()
+        elif self.scenes is not None:
+            self.pairs = self._read_pose_pairs(min_overlap)
         else:
             self.pairs = self._read_pkl(min_overlap)
 
+    def _default_data_dir(self) -> Path:
+        """``<root>/data`` (GeoTransformer) if it exists, else ``<root>`` when it holds ``test/`` or
+        ``train/`` (Predator), else ``<root>/data`` (reported missing)."""
+        if (self.root / "data").is_dir():
+            return self.root / "data"
+        if (self.root / "test").is_dir() or (self.root / "train").is_dir():
+            return self.root
+        return self.root / "data"
+
     # ------------------------------------------------------------------ metadata
+    def _read_pose_pairs(self, min_overlap) -> List[dict]:
+        from .threedmatch_pairs import find_scene_dir, scene_pairs
+        records = []
+        self.scene_dirs = {}
+        for scene in self.scenes:
+            scene_dir = find_scene_dir(self.data_dir, scene)
+            pairs = scene_pairs(scene_dir, cache_dir=self.pair_cache_dir)
+            if not pairs:
+                raise FileNotFoundError(f"ThreeDMatch: expected fragments cloud_bin_N.pth with cloud_bin_N.info.txt "
+                                        f"in {scene_dir} (scene {scene!r}), found fewer than two")
+            self.scene_dirs[scene] = scene_dir
+            for r in pairs:
+                if min_overlap is None or r["overlap"] > min_overlap:
+                    records.append(dict(r, scene=scene))
+        self.metadata_file = None
+        return records
+
     def _read_pkl(self, min_overlap) -> List[dict]:
         candidates = [self.metadata_dir / f"{self.split}.pkl", self.metadata_dir / f"{self.split}_info.pkl"]
         path = next((p for p in candidates if p.is_file()), None)
@@ -110,8 +174,18 @@ class ThreeDMatch(PairDataset):
         return records
 
     def _benchmark_dir(self) -> Path:
+        if self.benchmarks_dir is not None:
+            candidates = [self.benchmarks_dir / self.benchmark, self.benchmarks_dir]
+            for c in candidates:
+                if c.is_dir() and any((d / "gt.log").is_file() for d in c.iterdir() if d.is_dir()):
+                    return c
+            raise FileNotFoundError(f"ThreeDMatch: expected the {self.benchmark} benchmark folder "
+                                    f"(<scene>/gt.log, gt.info, gt_overlap.log) at {candidates[0]}, but it does "
+                                    f"not exist; point benchmarks_dir at the folder holding 3DMatch/ and 3DLoMatch/")
         candidates = [self.metadata_dir / "benchmarks" / self.benchmark, self.metadata_dir / self.benchmark,
                       self.metadata_dir.parent / "benchmarks" / self.benchmark]
+        if self.root is not None:
+            candidates.append(self.root / "benchmarks" / self.benchmark)
         for c in candidates:
             if c.is_dir():
                 return c
@@ -159,7 +233,8 @@ class ThreeDMatch(PairDataset):
 
     @property
     def calibration_key(self) -> str:
-        return f"ThreeDMatch(split={self.split},benchmark={self.benchmark},root={self.data_dir})"
+        scenes = f",scenes={','.join(self.scenes)}" if self.scenes is not None else ""
+        return f"ThreeDMatch(split={self.split},benchmark={self.benchmark},root={self.data_dir}{scenes})"
 
     def index_of(self, scene: str, ref_frame: int, src_frame: int) -> int:
         """Item index of the pair (scene, ref_frame, src_frame); ``KeyError`` when absent."""
