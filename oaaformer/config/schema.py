@@ -60,6 +60,9 @@ class BackboneConfig:
     # fixed: the D2 table x radius (not saved with the weights); stored: each KPConv's own kernel
     # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
     kernel_points: str = "fixed"
+    # fixed: the D2 table x radius (not saved with the weights); stored: each KPConv's own kernel
+    # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
+    kernel_points: str = "fixed"
 
 
 @dataclass

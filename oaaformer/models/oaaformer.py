@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from ..modules.coarse_matching import dual_topk_matching, soft_matching
 from ..modules.geotransformer import GeometricTransformer
 from ..modules.ground_truth import overlap_labels, sample_gt_matches, superpoint_overlaps
-from ..modules.kpconv import KPConvFPN
+from ..modules.kpconv import KPConv, KPConvFPN
 from ..modules.overlap import build_overlap_head
 from ..modules.partition import gather_rows, point_to_node_partition
 from ..modules.precision import float32_region  # geometry, GT, matching and poses stay float32
@@ -56,12 +56,20 @@ class OAAFormer(nn.Module):
             raise ValueError(f"OAAFormer: cfg.fine.region_source must be union|gt|pred, got {fi.region_source!r}")
         self.backbone = KPConvFPN(bb.num_stages, bb.input_dim, bb.init_dim, bb.output_dim, bb.kernel_size,
                                   bb.init_radius, bb.init_sigma, bb.group_norm, fi.fine_level)
+        if bb.kernel_points not in ("fixed", "stored"):
+            raise ValueError(f"OAAFormer: cfg.backbone.kernel_points must be 'fixed' or 'stored', got {bb.kernel_points!r}")
+        if bb.kernel_points == "stored":  # the weights carry their kernel points (imported GeoTransformer)
+            for m in self.backbone.modules():
+                if isinstance(m, KPConv):
+                    m.store_kernel_points()
         if self.backbone.coarse_dim != co.input_dim:
             raise ValueError(f"OAAFormer: cfg.coarse.input_dim must equal the backbone's coarse width "
                              f"init_dim * 2**num_stages = {self.backbone.coarse_dim}, got {co.input_dim}")
         self.transformer = GeometricTransformer(co.input_dim, co.output_dim, co.hidden_dim, co.num_heads, co.blocks,
                                                 co.sigma_d, co.sigma_a, co.angle_k, co.reduction_a,
-                                                cache_elements=co.embedding_cache_elements)
+                                                cache_elements=co.embedding_cache_elements,
+                                                embedding_table=co.embedding_table,
+                                                embedding_table_tol=co.embedding_table_tol)
         self.overlap_head = (build_overlap_head(sw.overlap_head, co.output_dim, co.num_heads, cfg.overlap.logit_scale)
                              if sw.overlap_detection else None)
         self.ltm = None

@@ -44,6 +44,11 @@ class KPConv(nn.Module):
         self.register_buffer("kernel_points", kernel_points(radius, kernel_size), persistent=False)
         self.reset_parameters()
 
+    def store_kernel_points(self) -> None:
+        """Make ``kernel_points`` part of the state dict, so that loading weights also loads their
+        kernel points (GeoTransformer's are randomly rotated per layer; ours are the D2 table)."""
+        self._non_persistent_buffers_set.discard("kernel_points")
+
     def reset_parameters(self) -> None:
         # torch's fan-in of a (K, C_in, C_out) tensor is C_in * C_out, so both bounds are
         # 1/sqrt(C_in * C_out) (SPEC §3.1).
