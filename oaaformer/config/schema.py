@@ -81,6 +81,11 @@ class CoarseConfig:
     # holds at most this many floats (2^28 = 1 GiB: n <= 1024 at d_h = 256), else recomputed per
     # block of rows in every self-attention layer (bounded memory, ~3x the GSE time)
     embedding_cache_elements: int = 1 << 28
+    # speed knob (not a paper value): the structure embedding interpolated in per-forward tables of
+    # W_D e(rho) and W_A e(alpha) (modules/geotransformer/embedding.py): inference (when no gradient
+    # is needed) | always | off; each term's interpolation error is at most embedding_table_tol
+    embedding_table: str = "inference"
+    embedding_table_tol: float = 1e-5
 
 
 @dataclass

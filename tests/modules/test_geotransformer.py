@@ -185,7 +185,8 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients(assert_pairs_match_
                                  angle_k=3).double()
     calls = []
     padded = model.embedding.padded
-    monkeypatch.setattr(model.embedding, "padded", lambda clouds: calls.append(padded(clouds)) or calls[-1])
+    monkeypatch.setattr(model.embedding, "padded",
+                        lambda clouds, *tables: calls.append(padded(clouds, *tables)) or calls[-1])
     ref_pts = [torch.randn(n, 3, dtype=torch.float64) for n in ref_sizes]
     src_pts = [torch.randn(n, 3, dtype=torch.float64) for n in src_sizes]
     ref_f = [torch.randn(n, 8, dtype=torch.float64) for n in ref_sizes]

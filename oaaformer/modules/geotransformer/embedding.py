@@ -7,6 +7,22 @@ sinusoidal code ``[sin(u w_0), cos(u w_0), sin(u w_1), ...]`` with ``w_i = 10000
 
 The full embedding is ``(n, n, d)``; :class:`GeometricEmbedding` can also produce it one block of
 rows at a time so that large superpoint sets never hold ``(n, n, k, d)`` (or even ``(n, n, d)``).
+
+Table path (speed; paper Sec. 3.1 / SPEC §4.1 give the formula, not this evaluation). Both terms are
+functions of one scalar: ``f_D(rho) = W_D e(rho) + b_D`` and ``f_A(alpha) = W_A e(alpha) + b_A`` are
+smooth curves in R^d. :class:`EmbeddingTables` evaluates them once per forward on a uniform grid
+(``rho`` in ``[0, rho_max]`` with rho_max the clouds' bounding-box diagonal / sigma_d, ``alpha`` in
+``[0, 180 / sigma_a]``) and every entry interpolates linearly between two grid rows (one
+``embedding_bag`` of two rows per term and neighbour) instead of a sin/cos code and a d x d product.
+The step ``h`` is chosen from the weights so that the interpolation error stays below ``tol``:
+for ``f(u) = sum_i a_i sin(w_i u) + b_i cos(w_i u)`` the error of linear interpolation is at most
+``h^2 / 8 max|f''|`` and ``|f_c''| <= M2_c = sum_i w_i^2 sqrt(a_ci^2 + b_ci^2)``, so
+``h = sqrt(8 tol / max_c M2_c)`` bounds each term by ``tol``; the max over neighbours is
+1-Lipschitz in the sup norm, so ``|r_table - r_exact| <= 2 tol`` per entry (plus rounding: ~1e-6 in
+float32, the exact float32 path's own error). Gradients reach W_D, b_D, W_A, b_A through the
+tables (the table rows are ordinary autograd outputs of the weights; :class:`_TableLookup` returns
+their gradient). ``cfg.coarse.embedding_table``: ``inference`` (default: the table when no gradient
+is needed, the exact path in training), ``always`` or ``off``.
 """
 from __future__ import annotations
 
@@ -15,6 +31,18 @@ from typing import Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
+
+TABLE_MODES = ("inference", "always", "off")
+
+
+class _Auto:
+    def __repr__(self) -> str:
+        return "AUTO"
+
+
+AUTO = _Auto()  # provider(tables=AUTO): build the tables of this cloud (or None) from the module's mode
+TABLE_CHUNK = 4096  # entries per lookup chunk: the chunk's (c, d) temporaries stay in cache
 
 
 def sinusoidal_embedding(u: torch.Tensor, dim: int) -> torch.Tensor:
@@ -84,12 +112,24 @@ class GeometricStructureEmbedding(nn.Module):
         sigma_a: angle temperature in degrees (15).
         angle_k: k_a (3).
         reduction_a: ``max`` (SPEC) or ``mean``.
+        table: ``inference`` (interpolated tables when no gradient is needed), ``always`` or ``off``
+            (see the module docstring).
+        table_tol: bound on each term's interpolation error (embedding units).
+        table_max_size: largest grid (rows) of a table; a cloud needing more uses the exact path.
     """
 
-    def __init__(self, hidden_dim: int, sigma_d: float, sigma_a: float, angle_k: int, reduction_a: str = "max"):
+    def __init__(self, hidden_dim: int, sigma_d: float, sigma_a: float, angle_k: int, reduction_a: str = "max",
+                 table: str = "inference", table_tol: float = 1e-5, table_max_size: int = 1 << 16):
         super().__init__()
         if reduction_a not in ("max", "mean"):
             raise ValueError(f"GeometricStructureEmbedding: reduction_a must be 'max' or 'mean', got {reduction_a!r}")
+        if table not in TABLE_MODES:
+            raise ValueError(f"GeometricStructureEmbedding: table must be one of {TABLE_MODES}, got {table!r}")
+        if not (isinstance(table_tol, (int, float)) and math.isfinite(table_tol) and table_tol > 0):
+            raise ValueError(f"GeometricStructureEmbedding: table_tol must be a positive number, got {table_tol!r}")
+        self.table = table
+        self.table_tol = float(table_tol)
+        self.table_max_size = int(table_max_size)
         self.hidden_dim = hidden_dim
         self.sigma_d = float(sigma_d)
         self.sigma_a = float(sigma_a)
@@ -98,11 +138,17 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(hidden_dim, hidden_dim)
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
 
-    def embed(self, rho: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-        """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`)."""
+    def embed(self, rho: torch.Tensor, alpha: torch.Tensor,
+              tables: Optional["EmbeddingTables"] = None) -> torch.Tensor:
+        """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`;
+        with ``tables``, interpolated: :class:`_TableLookup`)."""
         device_type = rho.device.type
         dtype = (torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type)
                  else self.proj_d.weight.dtype)
+        if tables is not None:
+            out = _TableLookup.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), tables.t_d, tables.t_a,
+                                     tables.inv_d, tables.inv_a, self.reduction_a, dtype)
+            return out.view(*rho.shape, -1)
         out = _EmbeddingProjection.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), self.proj_d.weight,
                                          self.proj_d.bias, self.proj_a.weight, self.proj_a.bias, self.reduction_a,
                                          dtype)
@@ -112,10 +158,29 @@ class GeometricStructureEmbedding(nn.Module):
         """``points (n, 3)`` -> full embedding ``(n, n, d_h)``."""
         return self.provider(points, cache=True).full()
 
-    def provider(self, points: torch.Tensor, cache: bool) -> "GeometricEmbedding":
-        return GeometricEmbedding(self, points, cache)
+    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO) -> "GeometricEmbedding":
+        """Row access to ``points``' embedding; ``tables``: from :meth:`tables_for` (shared by the
+        clouds of a pair), None for the exact path, default: :meth:`tables_for` of this cloud."""
+        return GeometricEmbedding(self, points, cache, tables)
 
-    def padded(self, clouds: Sequence[torch.Tensor]) -> Optional[torch.Tensor]:
+    def uses_tables(self) -> bool:
+        """Whether this call should interpolate (``table`` mode and whether a gradient is needed)."""
+        if self.table == "off":
+            return False
+        if self.table == "always":
+            return True
+        return not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
+
+    def tables_for(self, clouds: Sequence[torch.Tensor]) -> Optional["EmbeddingTables"]:
+        """Tables covering every distance within ``clouds`` (a list of ``(n, 3)``), or None where the
+        exact path is to be used (mode, or a grid above ``table_max_size``)."""
+        if not self.uses_tables() or not clouds:
+            return None
+        with torch.no_grad():
+            span = max(float((p.amax(0) - p.amin(0)).norm()) if p.shape[0] else 0.0 for p in clouds)
+        return EmbeddingTables.build(self, span / self.sigma_d, clouds[0].device)
+
+    def padded(self, clouds: Sequence[torch.Tensor], tables=AUTO) -> Optional[torch.Tensor]:
         """Full embeddings of S clouds as one zero-padded batch ``(S, n_max, n_max, d_h)``, in one
         pass (a handful of kernels instead of a pass per cloud); None when a cloud has no more
         than ``angle_k`` points (its angle code has fewer neighbours: use :meth:`provider`).
@@ -129,7 +194,7 @@ class GeometricStructureEmbedding(nn.Module):
         lengths = torch.tensor([p.shape[0] for p in clouds], device=points.device)
         knn = angle_knn(points, self.angle_k, lengths)
         rho, alpha = embedding_indices(points, knn, 0, points.shape[1], self.sigma_d, self.sigma_a)
-        return self.embed(rho, alpha)
+        return self.embed(rho, alpha, self.tables_for(list(clouds)) if tables is AUTO else tables)
 
 
 def _frequencies(d: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -219,6 +284,139 @@ class _EmbeddingProjection(torch.autograd.Function):
         return (None, None, *grads, None, None)
 
 
+def table_step(weight: torch.Tensor, tol: float) -> float:
+    """Grid step ``h`` for which linear interpolation of ``weight @ e(u)`` errs by at most ``tol``
+    in every channel: ``h = sqrt(8 tol / max_c sum_i w_i^2 sqrt(W[c,2i]^2 + W[c,2i+1]^2))``
+    (module docstring)."""
+    with torch.no_grad():
+        w = weight.detach().double()
+        freq = _frequencies(w.shape[1], w.device, torch.float64)
+        m2 = float((freq.square() * torch.hypot(w[:, 0::2], w[:, 1::2])).sum(1).max())
+    return math.sqrt(8.0 * tol / m2) if m2 > 0 else math.inf
+
+
+class EmbeddingTables:
+    """``f_D`` and ``f_A`` (module docstring) on uniform grids: ``t_d (G_d, d)`` over
+    ``[0, rho_max]`` and ``t_a (G_a, d)`` over ``[0, 180 / sigma_a]``; ``inv_d`` / ``inv_a`` are the
+    inverse steps (grid index = u * inv). The rows are autograd outputs of the projection weights
+    (float32, float64 for float64 weights), so the table path trains too."""
+
+    def __init__(self, t_d: torch.Tensor, t_a: torch.Tensor, inv_d: float, inv_a: float):
+        self.t_d, self.t_a, self.inv_d, self.inv_a = t_d, t_a, inv_d, inv_a
+
+    @staticmethod
+    def build(module: "GeometricStructureEmbedding", rho_max: float,
+              device: torch.device) -> Optional["EmbeddingTables"]:
+        """None when a grid would need more than ``module.table_max_size`` rows."""
+        dtype = torch.float64 if module.proj_d.weight.dtype == torch.float64 else torch.float32
+        parts = []
+        for proj, u_max in ((module.proj_d, rho_max), (module.proj_a, 180.0 / module.sigma_a)):
+            h = table_step(proj.weight, module.table_tol)
+            size = max(2, int(math.ceil(u_max / h)) + 1) if math.isfinite(h) else 2
+            if size > module.table_max_size:
+                return None
+            u_max = max(u_max, 1e-6)
+            grid = torch.arange(size, device=device, dtype=torch.float64) * (u_max / (size - 1))
+            # the codes in float64 (large phases), the projection in the table dtype (not autocast's)
+            with torch.autocast(device_type=device.type, enabled=False):
+                table = _sinusoid_linear(grid, proj.weight.to(dtype), proj.bias.to(dtype), dtype)
+            parts.append((table, (size - 1) / u_max))
+        (t_d, inv_d), (t_a, inv_a) = parts
+        return EmbeddingTables(t_d, t_a, inv_d, inv_a)
+
+    @property
+    def sizes(self) -> Tuple[int, int]:
+        return self.t_d.shape[0], self.t_a.shape[0]
+
+
+def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Interpolation rows and weights of ``u (c,)`` on a grid of ``size`` rows: ``(c, 2) int64``
+    (left, right) and ``(c, 2)`` (1 - f, f) in ``dtype``."""
+    x = (u.to(dtype) * inv).clamp_(0.0, size - 1)
+    left = x.floor().long().clamp_(max=size - 2)
+    f = x - left
+    return torch.stack([left, left + 1], 1), torch.stack([1.0 - f, f], 1)
+
+
+def _interp(table: torch.Tensor, u: torch.Tensor, inv: float) -> torch.Tensor:
+    """``(c, d)`` linear interpolation of ``table`` at ``u (c,)``: one two-row embedding bag."""
+    idx, wt = _bins(u, inv, table.shape[0], table.dtype)
+    return F.embedding_bag(idx, table, per_sample_weights=wt, mode="sum")
+
+
+def _interp_grad(grad: torch.Tensor, u: torch.Tensor, inv: float, out: torch.Tensor) -> None:
+    """``out (G, d) +=`` the table gradient of :func:`_interp` for the output gradient ``grad (c, d)``."""
+    idx, wt = _bins(u, inv, out.shape[0], out.dtype)
+    g = grad.to(out.dtype)
+    out.index_add_(0, idx[:, 0], g * wt[:, :1])
+    out.index_add_(0, idx[:, 1], g * wt[:, 1:])
+
+
+class _TableLookup(torch.autograd.Function):
+    """``r = f_D(rho) + red_m f_A(alpha_m)`` with ``f`` interpolated in the tables (module docstring):
+    ``rho (N,)``, ``alpha (N, k)``, ``t_d (G_d, d)``, ``t_a (G_a, d)`` -> ``(N, d)`` in ``dtype``.
+
+    Runs in chunks of :data:`TABLE_CHUNK` entries (the temporaries stay in cache; the output is
+    written once). Like :class:`_EmbeddingProjection` it keeps only the geometry and, for max, the
+    winning neighbour per channel (ties to the first), and returns the gradients of the two tables.
+    """
+
+    @staticmethod
+    def forward(ctx, rho, alpha, t_d, t_a, inv_d: float, inv_a: float, reduction: str, dtype: torch.dtype):
+        n, k = alpha.shape
+        out = torch.empty((n, t_d.shape[1]), dtype=dtype, device=t_d.device)
+        track = k > 0 and reduction == "max" and ctx.needs_input_grad[3]
+        winner = torch.zeros(out.shape, dtype=torch.uint8, device=out.device) if track else None
+        with torch.autocast(device_type=out.device.type, enabled=False):
+            _TableLookup._run(out, winner, rho, alpha, t_d, t_a, inv_d, inv_a, reduction)
+        ctx.save_for_backward(rho, alpha, winner)
+        ctx.reduction, ctx.inv = reduction, (inv_d, inv_a)
+        ctx.shapes = (t_d.shape, t_a.shape, t_d.dtype)
+        return out
+
+    @staticmethod
+    def _run(out, winner, rho, alpha, t_d, t_a, inv_d, inv_a, reduction):
+        n, k = alpha.shape
+        for s in range(0, n, TABLE_CHUNK):
+            e = min(s + TABLE_CHUNK, n)
+            r = _interp(t_d, rho[s:e], inv_d)
+            if k:
+                red = _interp(t_a, alpha[s:e, 0], inv_a)
+                for m in range(1, k):
+                    v = _interp(t_a, alpha[s:e, m], inv_a)
+                    if reduction == "max":
+                        if winner is not None:
+                            winner[s:e].masked_fill_(v > red, m)
+                        torch.maximum(red, v, out=red)
+                    else:
+                        red.add_(v)
+                if reduction != "max":
+                    red.div_(k)
+                r.add_(red)
+            out[s:e] = r
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        rho, alpha, winner = ctx.saved_tensors
+        (shape_d, shape_a, tdtype), (inv_d, inv_a) = ctx.shapes, ctx.inv
+        n, k = alpha.shape
+        g_d = grad.new_zeros(shape_d, dtype=tdtype) if ctx.needs_input_grad[2] else None
+        g_a = grad.new_zeros(shape_a, dtype=tdtype) if ctx.needs_input_grad[3] and k else None
+        for s in range(0, n, TABLE_CHUNK):
+            e = min(s + TABLE_CHUNK, n)
+            g = grad[s:e]
+            if g_d is not None:
+                _interp_grad(g, rho[s:e], inv_d, g_d)
+            if g_a is not None:
+                for m in range(k):
+                    g_m = g.masked_fill(winner[s:e] != m, 0) if ctx.reduction == "max" else g / k
+                    _interp_grad(g_m, alpha[s:e, m], inv_a, g_a)
+        if g_a is None and ctx.needs_input_grad[3]:
+            g_a = grad.new_zeros(shape_a, dtype=tdtype)
+        return None, None, g_d, g_a, None, None, None, None
+
+
 class GeometricEmbedding:
     """Row access to one cloud's embedding: cached in full, or recomputed per block of rows.
 
@@ -226,12 +424,15 @@ class GeometricEmbedding:
         module: the :class:`GeometricStructureEmbedding` (its weights).
         points: ``(n, 3)``.
         cache: compute ``(n, n, d_h)`` once (training; small n) instead of per block.
+        tables: :class:`EmbeddingTables` (interpolated path), None (exact) or ``AUTO``
+            (:meth:`GeometricStructureEmbedding.tables_for` of this cloud).
     """
 
-    def __init__(self, module: GeometricStructureEmbedding, points: torch.Tensor, cache: bool):
+    def __init__(self, module: GeometricStructureEmbedding, points: torch.Tensor, cache: bool, tables=None):
         self.module = module
         self.points = points.detach()
         self.n = points.shape[0]
+        self.tables = module.tables_for([self.points]) if tables is AUTO else tables
         self.knn = angle_knn(self.points, module.angle_k)
         self._full: Optional[torch.Tensor] = None
         if cache:
@@ -252,7 +453,7 @@ class GeometricEmbedding:
             return self._full[start:end]
         m = self.module
         rho, alpha = embedding_indices(self.points, self.knn, start, end, m.sigma_d, m.sigma_a)
-        return m.embed(rho, alpha)
+        return m.embed(rho, alpha, self.tables)
 
     def full(self) -> torch.Tensor:
         return self._full if self._full is not None else self.rows(0, self.n)

@@ -28,17 +28,21 @@ class GeometricTransformer(nn.Module):
         sigma_d, sigma_a, angle_k, reduction_a: GSE parameters (§4.1).
         cache_elements: the ``(n, n, d_h)`` embedding is cached when it holds at most this many
             floats (or gradients are needed); otherwise it is recomputed block by block.
+        embedding_table, embedding_table_tol: interpolated structure embedding (``inference``,
+            ``always`` or ``off``) and its error bound (see ``embedding.py``).
     """
 
     def __init__(self, input_dim: int, output_dim: int, hidden_dim: int, num_heads: int, blocks: Sequence[str],
                  sigma_d: float, sigma_a: float, angle_k: int, reduction_a: str = "max",
-                 cache_elements: int = 1 << 28):
+                 cache_elements: int = 1 << 28, embedding_table: str = "inference",
+                 embedding_table_tol: float = 1e-5):
         super().__init__()
         for b in blocks:
             if b not in ("self", "cross"):
                 raise ValueError(f"GeometricTransformer: blocks must be 'self' or 'cross', got {b!r}")
         self.blocks = list(blocks)
-        self.embedding = GeometricStructureEmbedding(hidden_dim, sigma_d, sigma_a, angle_k, reduction_a)
+        self.embedding = GeometricStructureEmbedding(hidden_dim, sigma_d, sigma_a, angle_k, reduction_a,
+                                                     table=embedding_table, table_tol=embedding_table_tol)
         self.in_proj = nn.Linear(input_dim, hidden_dim)
         self.layers = nn.ModuleList([TransformerLayer(hidden_dim, num_heads, position=(b == "self"))
                                      for b in self.blocks])
@@ -56,10 +60,11 @@ class GeometricTransformer(nn.Module):
         """
         d = self.embedding.hidden_dim
         need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.embedding.parameters())
+        tables = self.embedding.tables_for([ref_points, src_points])  # one pair of tables for both clouds
         ref_emb = self.embedding.provider(
-            ref_points, cache=need_grad or ref_points.shape[0] ** 2 * d <= self.cache_elements)
+            ref_points, cache=need_grad or ref_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables)
         src_emb = self.embedding.provider(
-            src_points, cache=need_grad or src_points.shape[0] ** 2 * d <= self.cache_elements)
+            src_points, cache=need_grad or src_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables)
         ref = self.in_proj(ref_feats)
         src = self.in_proj(src_feats)
         for kind, layer in zip(self.blocks, self.layers):
@@ -96,9 +101,10 @@ class GeometricTransformer(nn.Module):
         # one padded embedding pass for all clouds where ops are what costs (GPU), else per cloud;
         # stacked, not slice-assigned into one zero tensor (whose backward clones the whole
         # gradient once per cloud)
-        emb = self.embedding.padded(clouds) if fewest_ops(x.device) else None  # (2B, n_max, n_max, d)
+        tables = self.embedding.tables_for(clouds)
+        emb = self.embedding.padded(clouds, tables) if fewest_ops(x.device) else None  # (2B, n_max, n_max, d)
         if emb is None:  # CPU, or a cloud of <= k_a superpoints
-            emb = torch.stack([F.pad(self.embedding.provider(pts, cache=True).full(),
+            emb = torch.stack([F.pad(self.embedding.provider(pts, cache=True, tables=tables).full(),
                                      (0, 0, 0, n_max - n, 0, n_max - n)) for pts, n in zip(clouds, sizes)])
         h = pad_rows(x, mask)                                                   # (2B, n_max, d)
         for kind, layer in zip(self.blocks, self.layers):
