@@ -2,7 +2,11 @@ cmake_minimum_required(VERSION 3.18)
 if(DEFINED SKBUILD_PROJECT_NAME)
   project(${SKBUILD_PROJECT_NAME} VERSION ${SKBUILD_PROJECT_VERSION} LANGUAGES CXX)
 else()
-  project(oaaformer VERSION 0.1.0 LANGUAGES CXX)
+  # one version source: __version__ in oaaformer/__init__.py (numeric part only for CMake)
+  file(STRINGS "${CMAKE_CURRENT_SOURCE_DIR}/oaaformer/__init__.py" _oaaformer_version_line
+       REGEX "^__version__ = ")
+  string(REGEX MATCH "[0-9]+(\\.[0-9]+)*" _oaaformer_version "${_oaaformer_version_line}")
+  project(oaaformer VERSION ${_oaaformer_version} LANGUAGES CXX)
 endif()
 
 set(CMAKE_CXX_STANDARD 17)

@@ -1,9 +1,9 @@
-"""Data-pipeline throughput: pairs per second through the DataLoader (collate = the SPEC §2.6 input
+"""Data-pipeline throughput: pairs per second through the DataLoader (collate = the input
 preparation) for 3DMatch-size inputs, on the real sample fragments with the 3dmatch config.
 
 The real fragments (redkitchen 0/5 and 21/34 from ``../shared/data``) are symlinked into a
 temporary GeoTransformer-layout tree, read by :class:`oaaformer.data.ThreeDMatch` (test split: no
-augmentation, as in evaluation; ``--train`` adds the SPEC §9.1 training augmentation) and
+augmentation, as in evaluation; ``--train`` adds the training augmentation) and
 collated one pair per batch.
 
     python tools/bench_data.py [--workers 2] [--pairs 60] [--limits 38,36,36,38] [--train]
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--pairs", type=int, default=60)
     ap.add_argument("--limits", default="38,36,36,38", help="neighbour limits, or 'none' (histogram bound 180)")
-    ap.add_argument("--train", action="store_true", help="train split with the SPEC §9.1 augmentation")
+    ap.add_argument("--train", action="store_true", help="train split with the training augmentation")
     args = ap.parse_args(argv)
     limits = None if args.limits == "none" else [int(x) for x in args.limits.split(",")]
     over = [] if limits is None else [f"backbone.neighbor_limits=[{','.join(map(str, limits))}]"]

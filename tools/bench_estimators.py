@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark of the robust pose estimators (issue 3): FSR vs Open3D RANSAC-50k (plain and with
+"""Benchmark of the robust pose estimators: FSR vs Open3D RANSAC-50k (plain and with
 correspondence checkers) vs weighted SVD, side by side on the same correspondences.
 
 Synthetic-outlier part, on the real fragment pair 3dmatch/pairs/regtr_redkitchen_0_5
@@ -20,7 +20,7 @@ Real part: FPFH correspondences (oaaformer.registration.fpfh_correspondences, mu
 neighbours) on the three pairs in 3dmatch/pairs at 2.5 cm and 5 cm voxels; FSR (FPFH features,
 no scores; and no features) vs RANSAC-50k plain and with checkers (--real-seeds seeds each).
 
-Estimator settings: FSR with its defaults (tau_a = 0.1 m, SPEC §6.3); RANSAC: Open3D
+Estimator settings: FSR with its defaults (tau_a = 0.1 m); RANSAC: Open3D
 registration_ransac_based_on_correspondence, max correspondence distance 0.05 m, ransac_n 3,
 RANSACConvergenceCriteria(50000, 0.999); the checker variant adds
 CorrespondenceCheckerBasedOnEdgeLength(0.9) and CorrespondenceCheckerBasedOnDistance(0.05).

@@ -10,7 +10,7 @@ compute). Linear attention should grow ~2x per doubling, softmax ~4x.
     python tools/bench_fine.py --device cuda --base 8000
     python tools/bench_fine.py --train               # forward + backward
 
-Not a test; results go to docs/benchmarks.md ("## Fine level (issue 4)").
+Not a test; results go to docs/benchmarks.md ("Fine level: linear vs softmax attention").
 """
 from __future__ import annotations
 

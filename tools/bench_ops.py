@@ -1,4 +1,4 @@
-"""Benchmark of the C++ neighbourhood ops against Open3D and scipy (issue 2).
+"""Benchmark of the C++ neighbourhood ops against Open3D and scipy.
 
 One run, side by side on the same inputs; prints a markdown table of medians and the speed-up
 ratios against each baseline. Not a test: nothing asserts here.

@@ -1,4 +1,4 @@
-"""Benchmark of the built-in synthetic data (issue 5): generation speed, overlap and point counts.
+"""Benchmark of the built-in synthetic data: generation speed, overlap and point counts.
 
     OMP_NUM_THREADS=1 python tools/bench_synthetic.py --objects 1000 --scenes 200
     python tools/bench_synthetic.py --loader-workers 2 8 --loader-pairs 40

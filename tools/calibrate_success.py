@@ -6,7 +6,7 @@ pose of ``--estimator``, whether it meets the config's RR thresholds, and its su
 (`oaaformer.registration.confidence.support_margin`, the signal of `RegisterResult.success`, with
 the API's exclusion and FSR as the competing estimator). Then, per margin threshold, how many
 failures it flags, how many successes it flags by mistake, and the precision of ``success``;
-beside the inlier-ratio rule the API used before session 13 (>= 20 inliers and ratio >= 5 %).
+beside an inlier-ratio rule (>= 20 inliers and ratio >= 5 %).
 The estimated-overlap check of the API needs the dense clouds, which records do not keep, so it
 is left out here. Not a test; results go to docs/benchmarks.md ("A success signal").
 
@@ -82,7 +82,7 @@ def main() -> None:
     margin = np.array([s[1] for s in signals])
     old = np.array([s[2] for s in signals])
     print(f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}), {args.estimator}: {ok.sum()} registered")
-    flagged_by = {"inlier ratio >= 5 % and >= 20 inliers (before session 13)": ~old}
+    flagged_by = {"inlier ratio >= 5 % and >= 20 inliers": ~old}
     for th in THRESHOLDS:
         mark = " (the API's)" if th == api.MIN_SUPPORT_MARGIN else ""
         flagged_by[f"support margin >= {th:g}{mark}"] = margin < th

@@ -31,8 +31,8 @@ from _common import data_root, real_pairs  # noqa: E402
 
 RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
 FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
-RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), SPEC §6.5
-INLIER_RADIUS = 0.1           # IR radius (m), SPEC's 3DMatch inlier threshold
+RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), the paper's protocol
+INLIER_RADIUS = 0.1           # IR radius (m), 3DMatch's inlier threshold
 
 
 def pairs(root: Path):

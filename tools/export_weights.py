@@ -5,13 +5,13 @@ split into parts small enough to travel back from the GPU machine, and join such
     python tools/export_weights.py runs/objects/last.pth oaaformer/weights/objects.pth
     python tools/export_weights.py runs/objects/last.pth $OUT/objects --split-mb 15   # -> objects.pth.part*
     python tools/export_weights.py --join out/objects oaaformer/weights/objects.pth
-    python tools/export_weights.py runs/objects4/last.pth oaaformer/weights/objects.pth --protocol synthetic
+    python tools/export_weights.py runs/objects/last.pth oaaformer/weights/objects.pth --protocol synthetic
 
 ``--protocol PRESET`` stores that preset's current ``pose`` and ``eval`` sections (estimator radii,
 RR thresholds) instead of the run's, e.g. after a radius was re-chosen on the validation split
 (tools/tune_pose.py); the network sections always stay the run's. ``--set KEY=VALUE`` stores
 inference settings chosen after training, e.g. the coarse matcher's temperature calibrated on the
-validation split (SPEC §4.4):
+validation split:
 
     python tools/export_weights.py runs/scenes/last.pth oaaformer/weights/scenes.pth --set coarse_matching.tau=0.03
 """
@@ -25,7 +25,7 @@ from pathlib import Path
 
 
 # config sections that only steer inference (no parameters depend on them): safe to re-choose
-# after training, e.g. SPEC §4.4's tau calibrated on the validation split (tools/tune_pose.py --set)
+# after training, e.g. the coarse matcher's tau calibrated on the validation split (tools/tune_pose.py --set)
 INFERENCE_SECTIONS = ("coarse_matching", "point_matching", "pose", "eval")
 
 
@@ -44,6 +44,7 @@ def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None =
            overrides=()) -> None:
     from oaaformer.config import config_from_dict, load_config, with_protocol_of
     from oaaformer.io.checkpoint import load_checkpoint, save_checkpoint
+    from oaaformer.io.rng_state import plain_rng_state
     from oaaformer.models import build_model
 
     ckpt = load_checkpoint(src, map_location="cpu")
@@ -58,7 +59,8 @@ def export(src: Path, dest: Path, split_mb: float | None, protocol: str | None =
     # the run's position and RNG states travel too, so `train --resume-weights` can continue the run
     # on another machine (only the optimiser state, 2x the model's size, stays behind)
     stored = ckpt.get("extra", {})
-    extra = {"exported_from": str(src), "train_state": stored.get("train_state"), "rng": stored.get("rng"),
+    rng = plain_rng_state(stored["rng"]) if stored.get("rng") is not None else None  # older layouts too
+    extra = {"exported_from": str(src), "train_state": stored.get("train_state"), "rng": rng,
              "init_weights": stored.get("init_weights"), "world_size": stored.get("world_size", 1),
              "dtype": "float16"}
     if "lr_schedule" in stored:  # absent: an older run whose schedule resumes the old way (trainer.py)

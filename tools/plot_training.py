@@ -4,8 +4,8 @@
 One run: loss terms per step and validation RR/IR/FMR after each epoch. Several runs (an ablation under
 the same budget): total loss per step and validation RR/IR per epoch of each run, overlaid.
 
-    python tools/plot_training.py runs/objects-tiny-cpu docs/figures/objects-tiny-cpu.png
-    python tools/plot_training.py runs/abl-full runs/abl-geotr docs/figures/ablation.png --labels OAAFormer GeoTr
+    python tools/plot_training.py runs/objects-tiny docs/figures/objects-tiny-training.png
+    python tools/plot_training.py runs/full runs/geotr docs/figures/ablation-full-vs-geotr.png --labels OAAFormer GeoTr
     python tools/plot_training.py runs/c4e4 runs/w4e4 docs/figures/warmup-collapse.png --key coarse_spread --log-y
 
 ``--key`` overlays one logged quantity of each run (e.g. ``coarse_spread``) with the learning rate

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The project's one test command: installs what the tests need, builds the extension,
-# runs the C++ tests (plain and under AddressSanitizer/UBSan) and the Python tests.
+# The project's one test command: installs what the tests need, builds the extension, runs the
+# lint and the docs build, the C++ tests (plain and under AddressSanitizer/UBSan) and the Python tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -9,11 +9,21 @@ JOBS=${OAAFORMER_BUILD_JOBS:-2}
 if ! "$PY" -c "import torch" 2>/dev/null; then
   "$PY" -m pip install torch==2.13.0   # the CPU wheel; a bare 'torch' pulls a multi-GB CUDA build
 fi
-"$PY" -m pip install -e ".[dev]" -Cbuild-dir=build/py
+"$PY" -m pip install -e ".[dev,docs]" -Cbuild-dir=build/py
 # the C++ tests configure outside pip's isolated build env: they need Eigen (cmeel-eigen) here too
 if ! "$PY" -c "import cmeel" 2>/dev/null; then
   "$PY" -m pip install "cmeel-eigen>=3.4"
 fi
+
+echo "== lint =="
+# Strict: syntax errors and undefined names. The configured rule set ([tool.ruff] in pyproject)
+# and the formatters are reported, not enforced, until the tree passes them.
+"$PY" -m ruff check --no-cache --select E9,F63,F7,F82 .
+"$PY" -m ruff check --no-cache --exit-zero --statistics .
+"$PY" -m ruff format --no-cache --check . 2>/dev/null | tail -n 1 || true
+
+echo "== docs =="
+"$PY" -m mkdocs build --strict --quiet --site-dir build/site
 
 echo "== ctest (Release) =="
 cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release >/dev/null

@@ -4,12 +4,12 @@
 One network forward per validation pair of the weights' config (the built-in synthetic data;
 ``--overlap`` picks the setting), then every estimator x radius on the same correspondences,
 scored with the config's RR thresholds. The radius is ``pose.acceptance_radius``: FSR's
-compatibility width, NMS radius and inlier radius (SPEC §6.3, τ_a) and LGR's τ_lgr (§6.2). Also
+compatibility width, NMS radius and inlier radius (τ_a) and LGR's τ_lgr. Also
 prints the RR of an oracle that keeps exactly the GT inliers (residual < radius under the true
 pose) and solves one SVD: the ceiling that outlier rejection alone could reach. Not a test;
 results go to docs/benchmarks.md.
 
-    python tools/tune_pose.py --weights runs/objects4/last.pth --overlap lo --pairs 200
+    python tools/tune_pose.py --weights runs/objects/last.pth --overlap lo --pairs 200
 """
 from __future__ import annotations
 
@@ -48,18 +48,18 @@ def dataset_records(model, cfg, data):
             out = model(collate([item], cfg), compute_gt=False, estimate=False)
             rec = model_record(out)
             rec["transform_gt"] = np.asarray(item["transform"], np.float64)
-            # SPEC §4.4: the soft matcher found no coarse match and the top-k fallback ran
+            # the soft matcher found no coarse match and the top-k fallback ran
             rec["coarse_fallback"] = bool(out.get("coarse_fallback", False))
             records.append(rec)
     return records
 
 
 def coarse_match_summary(records, cfg) -> str:
-    """Median coarse-match count and fallback rate: SPEC §4.4 calibrates ``coarse_matching.tau`` on
+    """Median coarse-match count and fallback rate: one calibrates ``coarse_matching.tau`` on
     the validation split so that the median lies in 256-512 and the fallback rarely fires."""
     counts = np.array([len(r["coarse_matches"]) for r in records])
     flags = [r["coarse_fallback"] for r in records if "coarse_fallback" in r]
-    text = (f"coarse matches: median {np.median(counts):.0f} (SPEC §4.4 target 256-512) at "
+    text = (f"coarse matches: median {np.median(counts):.0f} (target 256-512) at "
             f"coarse_matching.tau={cfg.coarse_matching.tau:g}")
     if cfg.model.soft_matching and flags:
         text += f"; soft-matching fallback on {sum(flags)} of {len(flags)} pairs"
