@@ -43,7 +43,8 @@ def test_roundtrip_is_self_describing(tmp_path):
     path = save_checkpoint(tmp_path / "run" / "last.pth", model, cfg, step=17, optimizer=opt,
                            scheduler=sched, extra={"epoch": 3, "best_rr": 0.5})
     ck = load_checkpoint(path)
-    assert ck["format"] == "oaaformer-checkpoint" and ck["format_version"] == 1
+    assert ck["format"] == "oaaformer-checkpoint" and ck["format_version"] == 2
+    assert re.fullmatch(r"[0-9a-f]{64}", ck["content_sha256"])
     assert ck["step"] == 17 and ck["extra"] == {"epoch": 3, "best_rr": 0.5}
     assert ck["config_name"] == "tiny" and ck["voxel_size"] == cfg.backbone.init_voxel_size
     assert ck["units"] == "object" and ck["neighbor_limits"] == [20, 21, 22]
@@ -79,24 +80,28 @@ def test_ddp_prefix_and_bare_state_dicts(tmp_path):
     load_state_checked(Toy(cfg), bare)
 
 
-class _Bomb:
-    """Pickling it fails half-way through torch.save (after bytes were written)."""
+def _half_written_save(obj, fh):
+    """torch.save that fails half-way (after bytes were written), as a full disk does."""
+    fh.write(b"PK\x03\x04" + b"\x00" * 4096)
+    raise RuntimeError("disk full (simulated)")
 
-    def __reduce__(self):
-        raise RuntimeError("disk full (simulated)")
 
-
-def test_atomic_write_leaves_nothing_behind(tmp_path):
+def test_atomic_write_leaves_nothing_behind(tmp_path, monkeypatch):
     cfg = load_config("tiny")
     model = Toy(cfg)
     path = tmp_path / "ckpt.pth"
+    real_save = torch.save
+    monkeypatch.setattr(torch, "save", _half_written_save)
     with pytest.raises(RuntimeError, match="simulated"):
-        save_checkpoint(path, model, cfg, extra={"x": torch.zeros(1000), "bomb": _Bomb()})
+        save_checkpoint(path, model, cfg, extra={"x": torch.zeros(1000)})
     assert list(tmp_path.iterdir()) == []  # neither the target nor a temporary file
+    monkeypatch.setattr(torch, "save", real_save)
     save_checkpoint(path, model, cfg, step=1)
     before = path.read_bytes()
+    monkeypatch.setattr(torch, "save", _half_written_save)
     with pytest.raises(RuntimeError, match="simulated"):
-        save_checkpoint(path, model, cfg, step=2, extra={"bomb": _Bomb()})
+        save_checkpoint(path, model, cfg, step=2)
+    monkeypatch.setattr(torch, "save", real_save)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["ckpt.pth"]
     assert load_checkpoint(path)["step"] == 1
 

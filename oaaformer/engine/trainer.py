@@ -274,11 +274,8 @@ class Trainer:
         self.state = TrainState(**st)
         rng = extra.get("rng")
         if rng is not None:
-            random.setstate(rng["python"])
-            np.random.set_state(rng["numpy"])
-            torch.set_rng_state(rng["torch"])
-            if torch.cuda.is_available() and rng.get("cuda") is not None and self.device.type == "cuda":
-                torch.cuda.set_rng_state(rng["cuda"], self.device)
+            from ..io.rng_state import restore_rng_state
+            restore_rng_state(rng, self.device)
 
     def _load_init_weights(self, weights: str) -> Dict[str, Any]:
         """Fine-tuning: start from another run's model weights (checkpoint, exported fp16 weights or
@@ -297,8 +294,8 @@ class Trainer:
         if not self.dist.is_main:
             return None
         from ..io.checkpoint import save_checkpoint
-        rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-               "cuda": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None}
+        from ..io.rng_state import capture_rng_state
+        rng = capture_rng_state(self.device)
         path = self.run_dir / f"{name}.pth"
         save_checkpoint(path, self.model, self.cfg, step=self.state.global_step, optimizer=self.optimizer,
                         scheduler=self.scheduler,

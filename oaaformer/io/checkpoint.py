@@ -2,36 +2,49 @@
 
 A checkpoint is a ``torch.save``d dict::
 
-    format="oaaformer-checkpoint", format_version=1,
+    format="oaaformer-checkpoint", format_version=2,
     model:       state_dict (DDP ``module.`` prefixes stripped),
+    content_sha256: parameter_hash(model), checked at every load,
     config:      oaaformer.config.config_to_dict(cfg), config_name,
     voxel_size, units, neighbor_limits      (what inference needs to prepare inputs),
     step, optimizer, scheduler, extra       (training state; None when not given),
     package_version, torch_version, git_sha, created (UTC ISO time)
 
-Everything in it loads with ``torch.load(weights_only=True)`` as long as ``extra`` holds only
-tensors, numbers, strings, lists and dicts.
+It holds only tensors, numbers, strings, lists, tuples and dicts (:func:`save_checkpoint` turns
+numpy values into tensors and python numbers and refuses other objects), so it loads with
+``torch.load(weights_only=True)``. :func:`load_checkpoint` never unpickles anything else: a file
+that names another global is refused, whatever wrote it. The one exception allowed is numpy's
+numeric array pickle (through :mod:`.safe_pickle`), which format-1 checkpoints used for numpy's
+RNG state. Format-1 checkpoints have no content hash and load without that check.
 """
 from __future__ import annotations
 
 import datetime as _dt
 import functools
+import hashlib
 import os
 import subprocess
 from pathlib import Path
+from collections import OrderedDict
 from typing import Any, Dict, Mapping, Optional, Sequence, Union
 
 import torch
 
 from .atomic import atomic_write
+from .safe_pickle import UnsafeFileError, torch_load
 
 FORMAT = "oaaformer-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+HASH_KEY = "content_sha256"
 PathLike = Union[str, os.PathLike]
 
 
 class CheckpointError(ValueError):
     """A checkpoint file is missing pieces, corrupt or truncated."""
+
+
+class UnsafeCheckpointError(CheckpointError, UnsafeFileError):
+    """A checkpoint holds pickled objects other than plain data; it was refused, nothing ran."""
 
 
 class CheckpointMismatchError(CheckpointError):
@@ -71,6 +84,58 @@ def _strip_prefix(state: Mapping[str, Any], prefix: str = "module.") -> Dict[str
     return dict(state)
 
 
+def parameter_hash(state: Mapping[str, Any]) -> str:
+    """sha256 (hex) of a state dict's content: every entry in name order as its name, dtype, shape
+    and raw bytes (non-tensor entries as their ``repr``). Independent of the device and of how
+    ``torch.save`` lays the tensors out in the file."""
+    digest = hashlib.sha256()
+    for name in sorted(state, key=str):
+        value = state[name]
+        digest.update(str(name).encode("utf-8") + b"\0")
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            digest.update(f"{t.dtype}{tuple(t.shape)}".encode("ascii") + b"\0")
+            digest.update(t.reshape(-1).view(torch.uint8).numpy())
+        else:
+            digest.update(repr(value).encode("utf-8") + b"\0")
+    return digest.hexdigest()
+
+
+def non_finite_entries(state: Mapping[str, Any]) -> list:
+    """Names of the floating-point tensors in ``state`` holding NaN or Inf, in state order."""
+    return [name for name, v in state.items()
+            if isinstance(v, torch.Tensor) and (v.is_floating_point() or v.is_complex())
+            and not bool(torch.isfinite(v).all())]
+
+
+_PLAIN = (str, bytes, int, float, complex, bool, type(None), torch.Tensor, torch.dtype, torch.device, torch.Size)
+
+
+def _plain(obj, where: str):
+    """``obj`` with numpy arrays as tensors and numpy scalars as python numbers; anything that
+    ``torch.load(weights_only=True)`` could not read back raises TypeError naming ``where``."""
+    import numpy as np
+
+    if isinstance(obj, np.generic) and obj.dtype.kind in "biufc":
+        return obj.item()
+    if isinstance(obj, _PLAIN):
+        return obj
+    if isinstance(obj, np.ndarray) and obj.dtype.kind in "biufc" and not obj.dtype.hasobject:
+        return torch.from_numpy(np.array(obj, dtype=obj.dtype.newbyteorder("="), order="C"))
+    if type(obj) is list:
+        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    if type(obj) is tuple:
+        return tuple(_plain(v, f"{where}[{i}]") for i, v in enumerate(obj))
+    if type(obj) in (dict, OrderedDict):
+        out = type(obj)()
+        for k, v in obj.items():
+            out[_plain(k, f"{where} key {k!r}")] = _plain(v, f"{where}[{k!r}]")
+        return out
+    raise TypeError(f"save_checkpoint: {where} is a {type(obj).__module__}.{type(obj).__qualname__}; a "
+                    f"checkpoint stores only tensors, numbers, strings, lists, tuples and dicts "
+                    f"(and numeric numpy arrays, stored as tensors)")
+
+
 def save_checkpoint(path: PathLike, model, cfg, *, step: Optional[int] = None, optimizer=None,
                     scheduler=None, extra: Optional[Mapping[str, Any]] = None,
                     neighbor_limits: Optional[Sequence[int]] = None) -> Path:
@@ -82,12 +147,17 @@ def save_checkpoint(path: PathLike, model, cfg, *, step: Optional[int] = None, o
         cfg: the :class:`oaaformer.config.Config` the model was built from.
         step: global training step (optimiser updates so far).
         optimizer, scheduler: objects with ``state_dict()`` (or already state dicts), optional.
-        extra: anything else to store (epoch, best metric, RNG states, ...).
+        extra: anything else to store (epoch, best metric, RNG states from
+            :func:`oaaformer.io.rng_state.capture_rng_state`, ...): tensors, numbers, strings,
+            lists, tuples and dicts; numpy arrays are stored as tensors, numpy scalars as numbers.
         neighbor_limits: calibrated limits, when they are not already in ``cfg.backbone``.
 
     Returns:
         The path written. On any failure no file (partial or temporary) is left behind and an
         existing checkpoint at ``path`` is untouched.
+
+    Raises:
+        TypeError: bad ``model``/``cfg``, or state holding objects a checkpoint cannot store.
     """
     from oaaformer import __version__
     from oaaformer.config import Config, config_to_dict
@@ -119,25 +189,51 @@ def save_checkpoint(path: PathLike, model, cfg, *, step: Optional[int] = None, o
         "git_sha": git_sha(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    return write_checkpoint(path, ckpt)
+
+
+def write_checkpoint(path: PathLike, ckpt: Mapping[str, Any]) -> Path:
+    """Write a checkpoint dict (as :func:`load_checkpoint` returns it) in the current format,
+    atomically: ``format_version`` becomes the current one and the content hash is computed afresh.
+    Every other entry is stored as given, checked and converted as :func:`save_checkpoint` does
+    (numpy arrays become tensors; pass RNG states through
+    :func:`oaaformer.io.rng_state.plain_rng_state` first to keep their plain layout).
+
+    Returns:
+        The path written.
+    """
+    if not isinstance(ckpt, Mapping) or not isinstance(ckpt.get("model"), Mapping):
+        raise TypeError(f"write_checkpoint: ckpt must be a checkpoint dict with a 'model' state dict, "
+                        f"got {type(ckpt).__name__}")
+    out = {k: v for k, v in ckpt.items() if k != HASH_KEY}
+    out["format"], out["format_version"] = FORMAT, FORMAT_VERSION
+    out["extra"] = dict(out.get("extra") or {})
+    out = {k: _plain(v, k if k in ("model", "optimizer", "scheduler", "extra") else f"ckpt[{k!r}]")
+           for k, v in out.items()}
+    out[HASH_KEY] = parameter_hash(out["model"])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path, "wb", fsync=True) as fh:
-        torch.save(ckpt, fh)
+        torch.save(out, fh)
     return path
 
 
 def load_checkpoint(path: PathLike, map_location: Union[str, torch.device, None] = "cpu") -> Dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`.
+    """Read a checkpoint written by :func:`save_checkpoint`, without running code from the file.
 
     Also accepts a bare state dict or a ``{"model": state_dict}`` dict from other code; the
-    descriptive fields are then None (``config`` None means "unknown config").
+    descriptive fields are then None (``config`` None means "unknown config"). Only tensors,
+    numbers, strings, lists, tuples, dicts and numeric numpy arrays are unpickled; a file naming
+    any other global is refused (there is no fallback to an unrestricted load).
 
     Returns:
         The checkpoint dict, with at least ``model`` (state dict) and ``config`` (dict or None).
 
     Raises:
         FileNotFoundError: missing file.
-        CheckpointError: empty, truncated, corrupt, or not a checkpoint at all.
+        UnsafeCheckpointError: the file holds other pickled objects (nothing was run).
+        CheckpointError: empty, truncated, corrupt (content hash mismatch), NaN/Inf parameters,
+            or not a checkpoint at all.
     """
     path = Path(path)
     if not path.exists():
@@ -147,42 +243,45 @@ def load_checkpoint(path: PathLike, map_location: Union[str, torch.device, None]
     if path.stat().st_size == 0:
         raise CheckpointError(f"load_checkpoint: weights file {str(path)!r} is empty (0 bytes)")
     try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # corrupt zip, truncated pickle, a foreign file, ...
-        if _is_weights_only_refusal(exc):
-            # Written by other code with arbitrary pickled objects; a checkpoint, like any pickle,
-            # must come from a trusted source.
-            try:
-                obj = torch.load(path, map_location=map_location, weights_only=False)
-            except Exception as exc2:
-                raise _corrupt(path, exc2) from None
-        else:
-            raise _corrupt(path, exc) from None
+        obj = torch_load(path, caller="load_checkpoint", what="a checkpoint", map_location=map_location,
+                         plain=False)
+    except UnsafeFileError as exc:
+        raise UnsafeCheckpointError(str(exc)) from None
+    except ValueError as exc:  # corrupt zip, truncated pickle, a foreign file, ...
+        raise CheckpointError(str(exc)) from None
     if isinstance(obj, Mapping) and obj.get("format") == FORMAT:
         if "model" not in obj:
             raise CheckpointError(f"load_checkpoint: {str(path)!r} has no 'model' entry (incomplete checkpoint)")
-        return dict(obj)
-    if isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping):
+        out = dict(obj)
+        _check_hash(path, out)
+    elif isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping):
         out = dict(obj)
         out["model"] = _strip_prefix(obj["model"])
         out.setdefault("config", None)
-        return out
-    if isinstance(obj, Mapping) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
-        return {"model": _strip_prefix(obj), "config": None}
-    raise CheckpointError(
-        f"load_checkpoint: {str(path)!r} is not an oaaformer checkpoint (found a {type(obj).__name__}"
-        f"{' with keys ' + str(sorted(map(str, obj))[:6]) if isinstance(obj, Mapping) else ''})")
+    elif isinstance(obj, Mapping) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        out = {"model": _strip_prefix(obj), "config": None}
+    else:
+        raise CheckpointError(
+            f"load_checkpoint: {str(path)!r} is not an oaaformer checkpoint (found a {type(obj).__name__}"
+            f"{' with keys ' + str(sorted(map(str, obj))[:6]) if isinstance(obj, Mapping) else ''})")
+    bad = non_finite_entries(out["model"])
+    if bad:
+        shown = ", ".join(bad[:8]) + (f", ... ({len(bad) - 8} more)" if len(bad) > 8 else "")
+        raise CheckpointError(f"load_checkpoint: checkpoint {str(path)!r} has non-finite values in {shown}")
+    return out
 
 
-def _is_weights_only_refusal(exc: Exception) -> bool:
-    return "weights_only" in str(exc) and "Unsupported global" in str(exc)
-
-
-def _corrupt(path: Path, exc: Exception) -> CheckpointError:
-    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    return CheckpointError(
-        f"load_checkpoint: weights file {str(path)!r} is corrupt or truncated and cannot be read "
-        f"({type(exc).__name__}: {first[:160]})")
+def _check_hash(path: Path, ckpt: Mapping[str, Any]) -> None:
+    stored = ckpt.get(HASH_KEY)
+    if stored is None:
+        if int(ckpt.get("format_version") or 0) >= 2:
+            raise CheckpointError(f"load_checkpoint: checkpoint {str(path)!r} is corrupted: its content hash "
+                                  f"({HASH_KEY}) is missing")
+        return  # format 1 predates the hash
+    actual = parameter_hash(ckpt["model"])
+    if not isinstance(stored, str) or stored != actual:
+        raise CheckpointError(f"load_checkpoint: checkpoint {str(path)!r} is corrupted: content hash mismatch "
+                              f"(stored {str(stored)[:16]}..., parameters give {actual[:16]}...)")
 
 
 def describe_config(ckpt_or_cfg) -> str:
