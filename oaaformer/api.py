@@ -18,6 +18,14 @@ What happens to the inputs (all reported in ``res.preprocessing`` and as warning
    warning names the fix (rescale, or ``voxel_size=``) with a concrete value.
 3. Clouds denser than the training data (``s < 0.35 v``) are grid-subsampled at ``v``; clouds
    still above ``max_points`` are randomly capped (seeded) with a warning.
+4. Superpoint check: a cloud that would give more than ``max_superpoints`` (default 2048)
+   superpoints at the coarsest level (e.g. millimetres without ``voxel_size``, or a
+   ``voxel_size`` far too small) is refused at once with :class:`RegistrationInputError`: the
+   coarse attention is quadratic in that count (hours and gigabytes instead of seconds).
+
+Warnings are issued as each pair is prepared, before the network runs. A pair that fails the
+units check, or whose clouds are smaller than the inlier radius (every pose would then look
+consistent), always gets ``success=False``.
 
 The network always runs in eval mode under ``torch.inference_mode``; the estimate depends only on
 the inputs (no ground truth is read).
@@ -53,6 +61,10 @@ SPARSE_RATIO = 3.0      # spacing above 3 v: units warning
 MIN_EXTENT_VOXELS = 8.0  # a cloud spanning fewer voxels than this: units warning
 SPACING_SAMPLE = 4000   # points used to estimate the median spacing
 DEFAULT_MAX_POINTS = 30000
+# superpoints per cloud at the coarsest level: training clouds have a few hundred (3DMatch
+# fragments 300-450); the coarse attention and angle kNN grow with the square of the count
+DEFAULT_MAX_SUPERPOINTS = 2048
+MAX_MODEL_EXTENT_VOXELS = 1e12  # beyond this the scaled clouds overflow the voxel grid
 # success heuristic (see RegisterResult.success)
 MIN_INLIERS = 20
 MIN_SUPPORT_MARGIN = 2.0   # inliers of the pose / of the best competing pose (registration.confidence)
@@ -277,6 +289,7 @@ class CloudPrep:
     extent: float
     downsampled: bool = False
     capped: bool = False
+    superpoints: int = 0        # at the coarsest level of the backbone
 
 
 def _prepare_cloud(pts_m: np.ndarray, name: str, v: float, scale: float, max_points: int,
@@ -300,6 +313,36 @@ def _prepare_cloud(pts_m: np.ndarray, name: str, v: float, scale: float, max_poi
                      f"{prep.num_used} (grid at the model voxel, {v / scale:.4g} input units"
                      + (f", then a random subset of {max_points}" if prep.capped else "") + ")")
     return out.astype(np.float32), prep
+
+
+def count_superpoints(points_m: np.ndarray, cfg) -> int:
+    """Superpoints of one cloud (model units, as the network gets it) at the coarsest backbone
+    level: the grid subsampling of :func:`oaaformer.data.pyramid.build_pyramid`, level by level."""
+    from .ops import grid_subsample
+    bb = cfg.backbone
+    pts = np.ascontiguousarray(points_m, dtype=np.float32)
+    first = 0 if bb.subsample_first_level else 1
+    for level in range(first, int(bb.num_stages)):
+        if len(pts) <= 1:
+            break
+        pts = np.asarray(grid_subsample(pts, np.array([len(pts)], np.int64),
+                                        float(bb.init_voxel_size) * 2 ** level).points)
+    return int(len(pts))
+
+
+def _check_superpoints(name: str, prep: CloudPrep, cfg, voxel_size, limit: int) -> None:
+    """Refuse a cloud the coarse stage cannot handle, before any network work."""
+    if prep.superpoints <= limit:
+        return
+    v, units = float(cfg.backbone.init_voxel_size), cfg.data.units
+    suggest = f"{prep.extent / typical_extent_voxels(cfg):.3g}"
+    given = f"with voxel_size={voxel_size:g}" if voxel_size is not None else "without voxel_size"
+    raise RegistrationInputError(
+        f"register: {name} would give {prep.superpoints} superpoints {given} (the model handles up to "
+        f"max_superpoints={limit}; its training clouds have a few hundred): the cloud is far sparser or "
+        f"larger than the training data at the model voxel {v:g} {units} (median spacing {prep.spacing:.4g}, "
+        f"extent {prep.extent:.4g} input units), e.g. millimetres instead of metres. Pass voxel_size={suggest} "
+        f"(CLI: --voxel-size {suggest}), rescale or crop the clouds, or raise max_superpoints")
 
 
 def typical_extent_voxels(cfg) -> float:
@@ -500,6 +543,7 @@ class _Prepared:
     scale: float
     prep: Dict[str, Any]
     notes: List[str]
+    units_notes: List[str] = field(default_factory=list)  # failed units checks (success False)
 
 
 def _check_estimator(estimator: str) -> str:
@@ -529,17 +573,40 @@ def _check_voxel_size(voxel_size) -> None:
             raise RegistrationInputError(f"register: voxel_size must be a positive number, got {voxel_size!r}")
 
 
+def _check_count(value, name: str, minimum: int, default=None) -> Optional[int]:
+    """An int argument >= ``minimum`` (None gives ``default``); RegistrationInputError otherwise."""
+    if value is None:
+        return default
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise RegistrationInputError(f"register: {name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def _prepare_pair(src_in: np.ndarray, ref_in: np.ndarray, cfg, voxel_size, max_points, seed,
-                  index: str = "") -> _Prepared:
+                  index: str = "", max_superpoints: int = DEFAULT_MAX_SUPERPOINTS) -> _Prepared:
     v = float(cfg.backbone.init_voxel_size)
     scale = v / float(voxel_size) if voxel_size is not None else 1.0
     centre = ref_in.mean(axis=0)
+    for name, pts in (("src", src_in), ("ref", ref_in)):
+        span = float(np.ptp(pts, axis=0).max()) * scale / v
+        if not span < MAX_MODEL_EXTENT_VOXELS:  # the voxel grid would overflow (also catches inf)
+            given = f"voxel_size={voxel_size:g}" if voxel_size is not None else "the model voxel"
+            raise RegistrationInputError(
+                f"register: {name}{index} spans {span:.3g} voxels at {given}; far too many for any model "
+                f"(the training clouds span about {typical_extent_voxels(cfg):.0f}): pass a voxel_size "
+                f"near {float(np.ptp(pts, axis=0).max()) / typical_extent_voxels(cfg):.3g} (the size in your "
+                f"units that matches the model's {v:g} {cfg.data.units})")
     rng = np.random.default_rng(seed)
     notes: List[str] = []
     src_m, src_prep = _prepare_cloud((src_in - centre) * scale, f"src{index}", v, scale, max_points, rng, notes)
     ref_m, ref_prep = _prepare_cloud((ref_in - centre) * scale, f"ref{index}", v, scale, max_points, rng, notes)
+    units_notes: List[str] = []
     for name, p in (("src", src_prep), ("ref", ref_prep)):
-        notes.extend(_units_warnings(f"{name}{index}", p, cfg, scale, voxel_size))
+        units_notes.extend(_units_warnings(f"{name}{index}", p, cfg, scale, voxel_size))
+    notes.extend(units_notes)
+    for name, p, pts in (("src", src_prep, src_m), ("ref", ref_prep, ref_m)):
+        p.superpoints = count_superpoints(pts, cfg)
+        _check_superpoints(f"{name}{index}", p, cfg, voxel_size, max_superpoints)
     for name, pts in (("src", src_m), ("ref", ref_m)):
         if len(pts) < 3:
             raise RegistrationInputError(
@@ -547,7 +614,7 @@ def _prepare_pair(src_in: np.ndarray, ref_in: np.ndarray, cfg, voxel_size, max_p
                 f"is too small for this model (pass voxel_size= smaller, see the warning above)")
     prep = {"src": dataclasses.asdict(src_prep), "ref": dataclasses.asdict(ref_prep),
             "centre": centre.tolist(), "scale": scale}
-    return _Prepared(src_in, ref_in, src_m, ref_m, centre, scale, prep, notes)
+    return _Prepared(src_in, ref_in, src_m, ref_m, centre, scale, prep, notes, units_notes)
 
 
 def _to_user(pts_m, p: _Prepared) -> np.ndarray:
@@ -610,6 +677,15 @@ def _finish_pair(model, pair: Dict[str, Any], p: _Prepared, estimator: str, timi
     src_o, ref_o = _np(pair["src_overlap"]).astype(np.float64), _np(pair["ref_overlap"]).astype(np.float64)
     sm = _support_margin(model, pair, src_c, ref_c, T_m, tau)
     success, confidence, status = _success(n_inl, sm.margin, ov_src)
+    tiny = [f"{name} spans {extent * p.scale:.3g} model units" for name, extent in
+            (("src", p.prep["src"]["extent"]), ("ref", p.prep["ref"]["extent"])) if extent * p.scale <= tau]
+    if p.units_notes or tiny:
+        # wrong units make every check meaningless (e.g. a cloud within the inlier radius gives
+        # "inliers" for any pose): never call such a pair a success
+        why = (f"{' and '.join(tiny)}, within the inlier radius {tau:g}: any pose looks consistent"
+               if tiny else "the inputs fail the units check (see the warnings)")
+        rest = "" if success else "; " + status.split(": ", 1)[-1]
+        success, confidence, status = False, 0.0, f"likely failure: {why}{rest}"
     if not est.success:
         success, confidence = False, 0.0
         status = f"failed: the {estimator} estimator found no pose ({est.message or est.status_name})"
@@ -661,7 +737,7 @@ def _get_model(model, weights, device):
 
 def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: Optional[float] = None,
              device=None, *, model: Optional[torch.nn.Module] = None, max_points: Optional[int] = None,
-             seed: int = 0) -> RegisterResult:
+             seed: int = 0, max_superpoints: int = DEFAULT_MAX_SUPERPOINTS) -> RegisterResult:
     """Estimate the rigid transform that maps ``src`` onto ``ref``.
 
     Args:
@@ -674,25 +750,32 @@ def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: Optiona
             input units). Default: the inputs are already in the model's units.
         device: ``'cpu'``, ``'cuda'`` or None (CUDA if available).
         model: a model from :func:`load_model` (skips loading; ``weights``/``device`` ignored).
-        max_points: per-cloud cap after grid subsampling (default ``cfg.data.point_limit`` or 30000).
-        seed: seeds the random cap (results are reproducible).
+        max_points: per-cloud cap after grid subsampling, an int >= 3 (default
+            ``cfg.data.point_limit`` or 30000).
+        seed: an int >= 0 that seeds the random cap (results are reproducible).
+        max_superpoints: refuse (:class:`RegistrationInputError`, before the network runs) a
+            cloud with more superpoints than this at the coarsest level (default 2048; the
+            training clouds have a few hundred, and the coarse stage grows quadratically).
 
     Returns:
         :class:`RegisterResult`. Input problems the API fixed or suspects are also issued as
         :class:`OAAFormerWarning`.
 
     Raises:
-        RegistrationInputError: identical clouds, too few points, bad estimator/voxel_size/device.
+        RegistrationInputError: identical clouds, too few points, more superpoints than
+            ``max_superpoints``, bad estimator/voxel_size/device/max_points/seed.
         PointCloudError / PointCloudFileError / FileNotFoundError: unreadable or invalid input.
         WeightsNotAvailableError, CheckpointError: the weights cannot be used.
     """
     return register_many([(src, ref)], batch_size=1, weights=weights, estimator=estimator, voxel_size=voxel_size,
-                         device=device, model=model, max_points=max_points, seed=seed, _single=True)[0]
+                         device=device, model=model, max_points=max_points, seed=seed,
+                         max_superpoints=max_superpoints, _single=True)[0]
 
 
 def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator: str = "fsr",
                   voxel_size: Optional[float] = None, device=None, *, model: Optional[torch.nn.Module] = None,
-                  max_points: Optional[int] = None, seed: int = 0, _single: bool = False) -> List[RegisterResult]:
+                  max_points: Optional[int] = None, seed: int = 0,
+                  max_superpoints: int = DEFAULT_MAX_SUPERPOINTS, _single: bool = False) -> List[RegisterResult]:
     """Register many pairs, ``batch_size`` pairs per network call.
 
     Args:
@@ -711,6 +794,9 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise RegistrationInputError(f"register_many: batch_size must be an int >= 1, got {batch_size!r}")
     _check_voxel_size(voxel_size)
+    max_points = _check_count(max_points, "max_points", 3)
+    seed = _check_count(seed, "seed", 0, default=0)
+    max_superpoints = _check_count(max_superpoints, "max_superpoints", 1, default=DEFAULT_MAX_SUPERPOINTS)
     t_start = time.perf_counter()
     pairs = list(pairs)
     if not pairs:
@@ -732,12 +818,12 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
     model, t_model = _get_model(model, weights, device)
     cfg = model.cfg
     if max_points is None:
-        max_points = cfg.data.point_limit or DEFAULT_MAX_POINTS
-    max_points = max(int(max_points), 3)
+        max_points = max(int(cfg.data.point_limit or DEFAULT_MAX_POINTS), 3)
     prepared: List[_Prepared] = []
     for i, (s, r) in enumerate(clouds):
         t0 = time.perf_counter()
-        prepared.append(_prepare_pair(s, r, cfg, voxel_size, max_points, seed, "" if _single else f"[{i}]"))
+        prepared.append(_prepare_pair(s, r, cfg, voxel_size, max_points, seed, "" if _single else f"[{i}]",
+                                      max_superpoints))
         t_prep[i] += time.perf_counter() - t0
         _warn(prepared[-1].notes)
     _warn(_untrained_note(model))

@@ -1,7 +1,14 @@
 """The ``oaaformer`` console script: ``register``, ``demo`` and ``info``.
 
-Exit codes: 0 success, 2 bad input (one line on stderr, no traceback; set ``OAAFORMER_DEBUG=1``
-for the traceback), 1 an unexpected internal error (with its traceback: a bug to report).
+Exit codes:
+  0    success
+  1    an unexpected internal error (with its traceback: a bug to report)
+  2    bad input or arguments (one line on stderr, no traceback; set OAAFORMER_DEBUG=1 for
+       the traceback); nothing is written
+  130  interrupted (Ctrl-C or SIGINT); outputs are written only when complete, so none is partial
+
+Output locations (``--out``, ``--save-aligned``, ``--viz``) are checked before any work, and
+warnings are printed as they arise (before the network runs), not after.
 """
 from __future__ import annotations
 
@@ -17,6 +24,11 @@ from typing import List, Optional, Sequence
 
 ESTIMATORS = ("fsr", "lgr", "svd", "ransac")
 TRANSFORM_EXTENSIONS = (".txt", ".npy")
+EXIT_CODES = """exit codes:
+  0    success
+  1    internal error (a bug: the traceback is printed)
+  2    bad input or arguments (one line on stderr; nothing is written)
+  130  interrupted (Ctrl-C / SIGINT)"""
 
 
 class UsageError(Exception):
@@ -33,14 +45,16 @@ class _Parser(argparse.ArgumentParser):
 def _input_error_types() -> tuple:
     from oaaformer.api import RegistrationInputError, WeightsNotAvailableError
     from oaaformer.io import CheckpointError, PointCloudError
+    from oaaformer.io.outputs import OutputLocationError
     return (UsageError, PointCloudError, CheckpointError, RegistrationInputError,
             WeightsNotAvailableError, FileNotFoundError, FileExistsError, IsADirectoryError,
-            PermissionError)
+            PermissionError, OutputLocationError)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from oaaformer import __version__
-    p = _Parser(prog="oaaformer", description="OAAFormer point cloud registration: two scans in, a pose out.")
+    p = _Parser(prog="oaaformer", description="OAAFormer point cloud registration: two scans in, a pose out.",
+                epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"oaaformer {__version__}")
     sub = p.add_subparsers(dest="command", metavar="{register,demo,info}", parser_class=_Parser)
 
@@ -200,6 +214,8 @@ def _check_outputs(args, names: Sequence[str]) -> None:
             raise IsADirectoryError(f"oaaformer: {flags[name]} {value!r} is a directory")
         if not path.parent.exists():
             raise FileNotFoundError(f"oaaformer: {flags[name]} folder {str(path.parent)!r} does not exist")
+        from oaaformer.io.outputs import check_writable_dir
+        check_writable_dir(path.parent, f"oaaformer: {flags[name]} {value!r}")
         key = path.resolve()
         if key in seen:
             raise UsageError(f"oaaformer: {flags[seen[key]]} and {flags[name]} name the same file {value!r}")
@@ -235,9 +251,19 @@ def _print_result(res, header: Optional[str] = None) -> None:
     print("\n".join(lines))
 
 
-def _emit_warnings(caught) -> None:
-    for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
+class _LiveWarnings(warnings.catch_warnings):
+    """Print each warning on stderr as it is issued (a units warning must not wait for a long
+    registration to finish); every OAAFormerWarning is shown, repeats included."""
+
+    def __enter__(self):
+        super().__enter__()
+        from oaaformer import api
+        warnings.simplefilter("always", api.OAAFormerWarning)
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            print(f"warning: {message}", file=sys.stderr, flush=True)
+        warnings.showwarning = show
+        return self
 
 
 # ------------------------------------------------------------------------------------- register
@@ -254,12 +280,10 @@ def _cmd_register(args) -> int:
     src = read_points(args.src)
     ref = read_points(args.ref)
     t_load = time.perf_counter() - t0
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", api.OAAFormerWarning)
+    with _LiveWarnings():
         res = api.register(src, ref, weights=args.weights, estimator=args.estimator,
                            voxel_size=args.voxel_size, device=args.device)
     res.timings = {"load": t_load, **res.timings}
-    _emit_warnings(caught)
     if args.out:
         _write_transform(Path(args.out), res.transform)
     if args.save_aligned:
@@ -286,10 +310,8 @@ def _cmd_register(args) -> int:
 def _cmd_demo(args) -> int:
     from oaaformer import api
     _check_outputs(args, ("viz",))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", api.OAAFormerWarning)
+    with _LiveWarnings():
         demo = api.run_demo(seed=args.seed, estimator=args.estimator, device=args.device)
-    _emit_warnings(caught)
     res, m = demo["result"], demo["metrics"]
     label = "" if res.trained else "  [UNTRAINED MODEL: random weights, the estimate is meaningless]"
     if args.viz:
