@@ -182,6 +182,20 @@ def _fpfh_stage(item, cfg) -> Dict[str, np.ndarray]:
     return fpfh_record(src_corr, ref_corr, src_feats, ref_feats)
 
 
+def _check_output_locations(opts: EvalOptions, out_path: Path, cache_root: Path) -> None:
+    """Fail at once, not after the network ran, when the results or the cache cannot be written."""
+    from oaaformer.io.outputs import OutputLocationError, check_writable_dir
+    try:
+        if opts.write_files:
+            if out_path.is_dir():
+                raise OutputLocationError(f"--out {str(out_path)!r} is a folder, expected a .json file path")
+            check_writable_dir(out_path.parent, f"--out {str(out_path)!r}", may_create=True)
+        if opts.use_cache:
+            check_writable_dir(cache_root, f"--cache-dir {str(cache_root)!r}", may_create=True)
+    except OutputLocationError as exc:
+        raise EvalError(str(exc)) from None
+
+
 def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) -> Dict[str, Any]:
     """Evaluate one (benchmark, method, estimator, #samples) setting.
 
@@ -223,6 +237,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
 
     out_path = Path(opts.out) if opts.out else default_out_path(opts, estimator)
     cache_root = Path(opts.cache_dir) if opts.cache_dir else out_path.resolve().parent / ".eval_cache"
+    _check_output_locations(opts, out_path, cache_root)
     model_dict = {k: v for k, v in config_to_dict(model_cfg).items() if k not in _NON_MODEL_SECTIONS}
     material = {
         "method": opts.method, "benchmark": opts.benchmark, "rotated": opts.rotated,
