@@ -186,7 +186,7 @@ def _check_output_locations(opts: EvalOptions, out_path: Path, cache_root: Path)
     """Fail at once, not after the network ran, when the results or the cache cannot be written."""
     from oaaformer.io.outputs import OutputLocationError, check_writable_dir
     try:
-        if opts.write_files:
+        if getattr(opts, "write_files", True):
             if out_path.is_dir():
                 raise OutputLocationError(f"--out {str(out_path)!r} is a folder, expected a .json file path")
             check_writable_dir(out_path.parent, f"--out {str(out_path)!r}", may_create=True)
