@@ -2,6 +2,9 @@
 
 Examples::
 
+    python -m oaaformer.eval --benchmark 3dmatch --data-root data/3DMatch     # bundled indoor weights
+    python -m oaaformer.eval --benchmark 3dlomatch --data-root data/3DMatch --scenes 7-scenes-redkitchen
+    python -m oaaformer.eval --benchmark 3dmatch --data-root data/3DMatch --method fpfh   # FPFH + RANSAC-50k
     python -m oaaformer.eval --benchmark 3dmatch --data-root data/3DMatch --weights w.pth \\
         --estimator ransac --samples 5000
     python -m oaaformer.eval --benchmark 3dmatch --rotated --data-root data/3DMatch --weights w.pth \\
@@ -39,9 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
                                        "benchmark and print the paper's table.")
     p.add_argument("--benchmark", metavar="NAME", help="one of: " + ", ".join(BENCHMARKS))
     p.add_argument("--rotated", action="store_true", help="rotated 3DMatch / 3DLoMatch (SPEC D18)")
-    p.add_argument("--data-root", metavar="PATH", help="dataset folder (not needed for synthetic*)")
-    p.add_argument("--weights", metavar="PATH",
-                   help="checkpoint; default: bundled weights of the config, else (synthetic* only) an "
+    p.add_argument("--data-root", metavar="PATH",
+                   help="dataset folder (not needed for synthetic*); 3dmatch: GeoTransformer's layout "
+                        "(data/test/<scene>, metadata/benchmarks) or Predator's (test/<scene> + benchmarks/); "
+                        "pairs whose fragments are absent are skipped and counted per scene")
+    p.add_argument("--scenes", nargs="+", metavar="SCENE",
+                   help="3dmatch / 3dlomatch: evaluate only these scenes (space or comma separated)")
+    p.add_argument("--benchmarks-dir", metavar="PATH",
+                   help="3dmatch / 3dlomatch: the folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/ "
+                        "(default: found under the data root)")
+    p.add_argument("--weights", metavar="PATH|NAME",
+                   help="checkpoint file or bundled name (e.g. scenes); default: the bundled weights for "
+                        "the benchmark (3dmatch / 3dlomatch: the indoor default), else (synthetic* only) an "
                         "untrained model (smoke mode)")
     p.add_argument("--estimator", metavar="NAME", help="one of: " + ", ".join(ESTIMATORS)
                    + " (default: the config's pose.method; fpfh: ransac)")
@@ -70,7 +82,17 @@ def parse_options(argv: Optional[List[str]] = None) -> EvalOptions:
     return EvalOptions(benchmark=a.benchmark, estimator=a.estimator, samples=a.samples, rotated=a.rotated,
                        data_root=a.data_root, weights=a.weights, device=a.device, max_pairs=a.max_pairs,
                        out=a.out, cache_dir=a.cache_dir, use_cache=not a.no_cache, method=a.method,
-                       config=a.config, overrides=tuple(a.overrides), progress=not a.no_progress)
+                       config=a.config, overrides=tuple(a.overrides), progress=not a.no_progress,
+                       scenes=_split_scenes(a.scenes), benchmarks_dir=a.benchmarks_dir)
+
+
+def _split_scenes(values: Optional[List[str]]) -> Optional[List[str]]:
+    if not values:
+        return None
+    names = [n.strip() for v in values for n in v.split(",") if n.strip()]
+    if not names:
+        raise EvalError("--scenes expected at least one scene name (e.g. --scenes 7-scenes-redkitchen)")
+    return names
 
 
 def _combine(paths: List[str]) -> str:

@@ -98,3 +98,152 @@ def test_a_benchmark_file_fixed_in_place_is_read_again(shared_data, tmp_path):
     second = json.loads((tmp_path / "r.json").read_text())["pairs"][0]
     assert second["rmse"] is None and second["rr"] == 0.0   # Σ_00 = 0: a failure, not the cached Σ
     assert len(list((tmp_path / ".eval_cache").glob("*/pairs/*.npz"))) == 2
+
+
+# ------------------------------------------------------------------ partial roots, layouts, weights
+
+def _listed_among(shared_data, bm, scene, frames):
+    """Independent reference: the gt.log pairs of ``scene`` whose two fragments are in ``frames``."""
+    return [k for k in read_blocks(shared_data / "3dmatch/benchmarks" / bm / scene / "gt.log", 4)
+            if k[0] in frames and k[1] in frames]
+
+
+def _predator_root(root, shared_data, frames=(0, 5), benchmarks="benchmarks"):
+    """<root>/test/<scene>/cloud_bin_{0,5}.{pth,info.txt} (real fragments) + <root>/<benchmarks>/ (all
+    of the real benchmark files, as Predator ships them)."""
+    frag = root / "test" / SCENE
+    frag.mkdir(parents=True)
+    for k in frames:
+        for ext in (".pth", ".info.txt"):
+            (frag / f"cloud_bin_{k}{ext}").symlink_to(shared_data / "3dmatch/test" / SCENE / f"cloud_bin_{k}{ext}")
+    if benchmarks:
+        (root / benchmarks).symlink_to(shared_data / "3dmatch/benchmarks", target_is_directory=True)
+    return root
+
+
+def test_a_partial_root_keeps_exactly_the_listed_pairs_among_its_fragments(shared_data, tmp_path):
+    from oaaformer.evaluation.benchmarks import build_dataset, get_benchmark
+
+    root = _predator_root(tmp_path / "pred", shared_data, frames=(0, 2, 5, 7))
+    for name, bm in (("3dmatch", "3DMatch"), ("3dlomatch", "3DLoMatch")):
+        ds = build_dataset(get_benchmark(name), str(root))
+        expect = _listed_among(shared_data, bm, SCENE, {0, 2, 5, 7})
+        assert [(r["ref_frame"], r["src_frame"]) for r in ds.pairs] == expect and expect
+        listed = len(read_blocks(shared_data / "3dmatch/benchmarks" / bm / SCENE / "gt.log", 4))
+        assert ds.coverage[SCENE] == (len(expect), listed)
+        assert all(kept == 0 for sc, (kept, _) in ds.coverage.items() if sc != SCENE)
+        log = read_blocks(shared_data / "3dmatch/benchmarks" / bm / SCENE / "gt.log", 4)
+        for k, r in enumerate(ds.pairs):
+            np.testing.assert_array_equal(ds.pairs[k]["transform"], log[(r["ref_frame"], r["src_frame"])])
+
+
+def test_full_shared_root_counts(shared_data):
+    """The shared root itself (Predator layout, benchmarks/ beside test/): 1052 / 1136 pairs."""
+    from oaaformer.evaluation.benchmarks import build_dataset, get_benchmark
+
+    if len(list((shared_data / "3dmatch/test").iterdir())) != 5:
+        pytest.skip("expects the five shared test scenes")
+    a = build_dataset(get_benchmark("3dmatch"), str(shared_data / "3dmatch"))
+    b = build_dataset(get_benchmark("3dlomatch"), str(shared_data / "3dmatch"), scenes=[SCENE])
+    assert len(a) == 1052 and a.coverage[SCENE] == (437, 506)
+    assert len(b) == 458 and set(b.coverage) == {SCENE}
+
+
+def test_geotransformer_variant_gt_info_is_preferred_when_beside(shared_data):
+    import warnings
+    from oaaformer.data import ThreeDMatch
+
+    home = "sun3d-home_md-home_md_scan9_2012_sep_30"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no Sigma_00 = 0 warning: the fixed copy is read
+        ds = ThreeDMatch(shared_data / "3dmatch", split="test", benchmark="3DLoMatch", skip_missing=True, scenes=[home])
+    assert "benchmarks_geotransformer_variant" in str(ds.benchmark_files[home]["gt.info"])
+    fixed = read_blocks(shared_data / "3dmatch/benchmarks_geotransformer_variant/3DLoMatch" / home / "gt.info", 6)
+    k = ds.index_of(home, 23, 25)
+    np.testing.assert_array_equal(ds.pairs[k]["info"], fixed[(23, 25)])
+    assert ds.pairs[k]["info"][0, 0] > 0
+
+
+def _fpfh_argv(root, out, *extra):
+    return ["--benchmark", "3dmatch", "--data-root", str(root), "--method", "fpfh", "--estimator", "fsr",
+            "--device", "cpu", "--no-progress", "--out", str(out), "--set", "backbone.init_voxel_size=0.05", *extra]
+
+
+def test_eval_on_a_partial_predator_root_prints_the_per_scene_count(shared_data, tmp_path, capsys):
+    root = _predator_root(tmp_path / "pred", shared_data)
+    out = tmp_path / "r.json"
+    assert main(_fpfh_argv(root, out)) == 0
+    text = capsys.readouterr().out
+    assert f"{SCENE}: 1 of 506 pairs" in text and "total: 1 of 1623 pairs" in text
+    res = json.loads(out.read_text())
+    assert [r["key3"] for r in res["pairs"]] == [[SCENE, 0, 5]]
+    cov = {c["scene"]: c for c in res["coverage"]}
+    assert cov[SCENE] == {"scene": SCENE, "listed": 506, "available": 1, "evaluated": 1}
+    # --scenes and --benchmarks-dir (benchmark files elsewhere)
+    bare = _predator_root(tmp_path / "bare", shared_data, benchmarks=None)
+    assert main(_fpfh_argv(bare, tmp_path / "b.json", "--scenes", SCENE,
+                           "--benchmarks-dir", str(shared_data / "3dmatch/benchmarks"))) == 0
+    res = json.loads((tmp_path / "b.json").read_text())
+    assert [c["scene"] for c in res["coverage"]] == [SCENE] and res["summary"]["num_pairs"] == 1
+
+
+def test_data_dir_and_metadata_dir_overrides_take_effect(shared_data, tmp_path, capsys):
+    """--set data.data_dir / data.metadata_dir (GeoTransformer-style folders elsewhere than the root)."""
+    frags = tmp_path / "elsewhere/frags"
+    _predator_root(frags, shared_data, benchmarks=None)          # frags/test/<scene>/...
+    meta = tmp_path / "elsewhere/meta"
+    meta.mkdir()
+    (meta / "benchmarks").symlink_to(shared_data / "3dmatch/benchmarks", target_is_directory=True)
+    root = tmp_path / "root"
+    (root / "data").mkdir(parents=True)                           # an empty GeoTransformer root
+    argv = _fpfh_argv(root, tmp_path / "r.json", "--set", f"data.data_dir={frags}", "--set", f"data.metadata_dir={meta}")
+    assert main(argv) == 0
+    assert f"{SCENE}: 1 of 506 pairs" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--scenes", "no-such-scene"], "scenes ['no-such-scene'] are not scenes of 3DMatch"),
+    (["--benchmarks-dir", "/nonexistent/bench"], "--benchmarks-dir '/nonexistent/bench' does not exist"),
+])
+def test_eval_errors_name_the_fix(shared_data, tmp_path, capsys, argv, expected):
+    root = _predator_root(tmp_path / "pred", shared_data)
+    assert main(_fpfh_argv(root, tmp_path / "r.json", *argv)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and expected in err
+
+
+def test_a_root_without_any_benchmark_fragment_says_where_to_look(shared_data, tmp_path, capsys):
+    root = _predator_root(tmp_path / "pred", shared_data, frames=(0,))
+    assert main(_fpfh_argv(root, tmp_path / "r.json")) == 2
+    err = capsys.readouterr().err
+    assert "no 3DMatch pair has both fragments under" in err and "--data-root" in err
+
+
+def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
+    import oaaformer.api as api
+    from oaaformer.config import load_config
+    from oaaformer.evaluation import model as evm
+
+    cfg = load_config("3dmatch")
+    if not (api.WEIGHTS_DIR / "scenes.pth").is_file():
+        pytest.skip("bundled scenes weights not installed")
+    default = evm.choose_weights(None, cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    assert default.path == api.WEIGHTS_DIR / f"{evm.DEFAULT_BUNDLED['3dmatch']}.pth" and default.source == "bundled"
+    # the checkpoint's network config, the benchmark's protocol
+    assert default.model_cfg.name == "synthetic-scenes" and default.model_cfg.pose == cfg.pose
+    named = evm.choose_weights("scenes", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    by_path = evm.choose_weights(str(api.WEIGHTS_DIR / "scenes.pth"), cfg, "3dmatch", allow_untrained=False,
+                                 config_explicit=False)
+    assert named.path == by_path.path == default.path and named.sha256 == by_path.sha256
+    with pytest.raises(evm.EvalError, match=r"'indoor' is neither a file nor a bundled name.*bundled: .*scenes"):
+        evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    # once oaaformer/weights/indoor.pth exists, the name resolves
+    wdir = tmp_path / "weights"
+    wdir.mkdir()
+    (wdir / "indoor.pth").symlink_to(api.WEIGHTS_DIR / "scenes.pth")
+    monkeypatch.setattr(api, "WEIGHTS_DIR", wdir)
+    assert evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False).path == wdir / "indoor.pth"
+    monkeypatch.undo()  # the object-scale weights are refused at 2.5 cm
+    if (api.WEIGHTS_DIR / "objects.pth").is_file():
+        with pytest.raises(evm.EvalError, match=r"trained with config 'synthetic' \(voxel 0.05.*--config synthetic"):
+            evm.choose_weights("objects", cfg, "3dmatch", allow_untrained=False, config_explicit=False)

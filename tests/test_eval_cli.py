@@ -202,14 +202,15 @@ def test_fpfh_baseline_and_its_cache(tmp_path):
     assert rc == 0
     res2 = json.loads(out2.read_text())
     assert res2["cache"]["hits"] == 4 and res2["cache"]["model_runs"] == 0
-    assert res2["method_label"] == "FPFH + RANSAC-2k"   # the label names the cap it ran with
+    # the label names the cap it ran with; the FPFH baseline runs RANSAC with the checkers by default
+    assert res2["method_label"] == "FPFH + RANSAC-2k + checkers"
     assert [r["ir"] for r in res2["pairs"]] == [r["ir"] for r in res["pairs"]]
-    out3 = tmp_path / "fpfh_ransac_checkers.json"
-    rc = _run(BASE + ["--method", "fpfh", "--estimator", "ransac", "--set", "pose.ransac_checkers=true",
-                      "--out", str(out3)])
+    out3 = tmp_path / "fpfh_ransac_plain.json"
+    rc = _run(BASE + ["--method", "fpfh", "--estimator", "ransac", "--set", "pose.ransac_checkers=false",
+                      "--set", "pose.ransac_iterations=2000", "--out", str(out3)])
     assert rc == 0
     res3 = json.loads(out3.read_text())
-    assert res3["method_label"] == "FPFH + RANSAC-50k + checkers"
+    assert res3["method_label"] == "FPFH + RANSAC-2k" and res3["config"]["pose"]["ransac_checkers"] is False
 
 
 def _bad_cases(tmp_path):
@@ -227,7 +228,9 @@ def _bad_cases(tmp_path):
         (["--benchmark", "3dmatch"], "needs --data-root"),
         (["--benchmark", "3dmatch", "--data-root", str(tmp_path / "missing")], "does not exist"),
         (["--benchmark", "kitti", "--data-root", str(empty)], "no bundled weights"),
-        (["--benchmark", "synthetic", "--weights", str(wrong)], "trained with config 'tiny'"),
+        (["--benchmark", "synthetic-scenes", "--weights", str(wrong)], "trained with config 'tiny' (voxel 0.05"),
+        (["--benchmark", "synthetic", "--weights", "no-such-bundle"], "neither a file nor a bundled name"),
+        (["--benchmark", "synthetic", "--scenes", "x"], "--scenes applies to 3dmatch and 3dlomatch only"),
         (["--benchmark", "synthetic", "--weights", str(tmp_path / "nope.pth")], "does not exist"),
         (["--benchmark", "synthetic", "--samples", "123"], "--samples expected one of"),
         (["--benchmark", "synthetic", "--samples", "many"], "invalid int value"),

@@ -58,13 +58,17 @@ class ThreeDMatch(PairDataset):
         min_overlap: keep only train/val pairs with overlap above this (None: all); the pkl value,
             or with ``scenes`` the pose-derived one (``threedmatch_pairs.pair_overlap``).
         seed: base seed of the training augmentation; ``rotation_seed`` that of rotated benchmarks.
-        scenes: train/val only - build the split from every fragment pair ``i < j`` (ref i, src j,
+        scenes: train/val - build the split from every fragment pair ``i < j`` (ref i, src j,
             GT ``inv(P_i) @ P_j`` from the ``.info.txt`` poses) of these scenes, found in
             ``<data_dir>/train/<scene>`` or ``<data_dir>/test/<scene>``, instead of the pkl.
         pair_cache_dir: where the per-scene pair overlaps are cached (default
             ``threedmatch_pairs.default_cache_dir()``).
+            On the test split ``scenes`` selects benchmark scenes instead.
         benchmarks_dir: folder holding ``{3DMatch,3DLoMatch}/<scene>/gt.log`` (test split; default:
-            searched under ``metadata_dir`` and next to it).
+            searched under ``metadata_dir``, next to it and in ``<root>/benchmarks``).
+        skip_missing: test split - keep only the listed pairs whose two fragment files exist (a root
+            with some scenes or fragments); ``coverage`` then maps each scene to
+            ``(pairs kept, pairs listed)``. Default: every listed pair (a missing file raises on access).
 
     Items: ``ref_points (M,3) float32``, ``src_points (N,3) float32``, ``transform (4,4) float64``
     (src -> ref; ``gt.log`` verbatim on the test split), ``scene``, ``ref_frame``, ``src_frame``,
@@ -73,25 +77,24 @@ class ThreeDMatch(PairDataset):
     ``src_rotation (3,3) float64`` and ``transform_benchmark (4,4)`` (the GT before rotation).
     """
 
+    coverage: Optional[dict] = None  # test split / scenes: scene -> (pairs kept, pairs listed or None)
+
     def __init__(self, root: Optional[Union[str, Path]], split: str = "train", benchmark: str = "3DMatch",
                  rotated: bool = False, data_dir: Optional[Union[str, Path]] = None,
                  metadata_dir: Optional[Union[str, Path]] = None, point_limit: Optional[int] = -1,
                  augment: Optional[bool] = None, augment_noise: float = 0.005, augment_rotation: bool = True,
                  min_overlap: Optional[float] = None, seed: int = 0, rotation_seed: int = 0,
                  scenes: Optional[Sequence[str]] = None, pair_cache_dir: Optional[Union[str, Path]] = None,
-                 benchmarks_dir: Optional[Union[str, Path]] = None):
+                 benchmarks_dir: Optional[Union[str, Path]] = None, skip_missing: bool = False):
         func = "ThreeDMatch"
         if split not in _SPLITS:
             raise ValueError(f"{func}: split expected one of {_SPLITS}, got {split!r}")
         if benchmark not in _BENCHMARKS:
             raise ValueError(f"{func}: benchmark expected one of {_BENCHMARKS}, got {benchmark!r}")
-        if scenes is not None and split == "test":
-            raise ValueError(f"{func}: scenes selects train/val pairs from fragment poses; the test split is "
-                             f"the benchmark's gt.log (pass scenes=None)")
         if scenes is not None and (isinstance(scenes, str) or not all(isinstance(x, str) for x in scenes)
                                    or not scenes):
             raise ValueError(f"{func}: scenes expected a non-empty list of scene names, got {scenes!r}")
-        need_metadata = scenes is None
+        need_metadata = scenes is None or split == "test"
         if root is None and (data_dir is None or (need_metadata and metadata_dir is None and benchmarks_dir is None)):
             raise ValueError(f"{func}: root expected a directory (or both data_dir and metadata_dir), got None")
         if root is not None and not Path(root).is_dir():
@@ -119,6 +122,7 @@ class ThreeDMatch(PairDataset):
         self.split, self.benchmark, self.rotated = split, benchmark, bool(rotated)
         self.scenes = list(scenes) if scenes is not None else None
         self.pair_cache_dir = pair_cache_dir
+        self.skip_missing = bool(skip_missing)
         self.point_limit = (30000 if split == "train" else None) if point_limit == -1 else point_limit
         self.augment = (split == "train") if augment is None else bool(augment)
         self.augment_noise, self.augment_rotation = float(augment_noise), bool(augment_rotation)
@@ -127,6 +131,7 @@ class ThreeDMatch(PairDataset):
             self.pairs = self._read_benchmark()
         elif self.scenes is not None:
             self.pairs = self._read_pose_pairs(min_overlap)
+            self.coverage = {sc: (sum(r["scene"] == sc for r in self.pairs), None) for sc in self.scenes}
         else:
             self.pairs = self._read_pkl(min_overlap)
 
@@ -193,35 +198,59 @@ class ThreeDMatch(PairDataset):
                                 f"(<scene>/gt.log, gt.info, gt_overlap.log) at {candidates[0]}, but it does not "
                                 f"exist (also tried {', '.join(str(c) for c in candidates[1:])})")
 
+    def _benchmark_file(self, bdir: Path, scene: str, name: str) -> Path:
+        """``<bdir>/<scene>/<name>``, or GeoTransformer's copy of it when one sits beside the
+        benchmarks folder (``<bdir>/../../benchmarks_geotransformer_variant/<benchmark>/<scene>/<name>``:
+        it fixes the Predator/RegTR copy's all-zero gt.info entry)."""
+        variant = bdir.parent.parent / "benchmarks_geotransformer_variant" / bdir.name / scene / name
+        return variant if variant.is_file() else bdir / scene / name
+
     def _read_benchmark(self) -> List[dict]:
         bdir = self._benchmark_dir()
         self.metadata_file = bdir
-        scenes = sorted(p.name for p in bdir.iterdir() if p.is_dir())
+        scenes = sorted(p.name for p in bdir.iterdir() if p.is_dir() and (p / "gt.log").is_file())
         if not scenes:
             raise FileNotFoundError(f"ThreeDMatch: expected scene folders <scene>/gt.log in {bdir}, found none")
+        if self.scenes is not None:
+            unknown = [x for x in self.scenes if x not in scenes]
+            if unknown:
+                raise ValueError(f"ThreeDMatch: scenes {unknown} are not scenes of {self.benchmark} (in {bdir}); "
+                                 f"expected some of {scenes}")
+            scenes = [x for x in scenes if x in self.scenes]
         records = []
+        self.coverage = {}      # scene -> (pairs kept, pairs listed in gt.log)
+        self.benchmark_files = {}
         for scene in scenes:
-            log = read_gt_log(bdir / scene / "gt.log")
-            info = read_gt_info(bdir / scene / "gt.info")
-            ov_pairs, ov = read_gt_overlap(bdir / scene / "gt_overlap.log")
+            files = {n: self._benchmark_file(bdir, scene, n) for n in ("gt.log", "gt.info", "gt_overlap.log")}
+            self.benchmark_files[scene] = files
+            log = read_gt_log(files["gt.log"])
+            info = read_gt_info(files["gt.info"])
+            ov_pairs, ov = read_gt_overlap(files["gt_overlap.log"])
             info_at = info.lookup()
             ov_at = {(int(a), int(b)): float(v) for (a, b), v in zip(ov_pairs, ov)}
             zero = []
+            scene_dir = self.data_dir / "test" / scene
+            kept = 0
             for k, (i, j) in enumerate(log.pairs):
                 i, j = int(i), int(j)
                 if (i, j) not in info_at:
-                    raise ValueError(f"ThreeDMatch: {bdir / scene / 'gt.info'}: expected an entry for pair "
-                                     f"{i} {j} listed in {bdir / scene / 'gt.log'}, found none")
+                    raise ValueError(f"ThreeDMatch: {files['gt.info']}: expected an entry for pair "
+                                     f"{i} {j} listed in {files['gt.log']}, found none")
+                ref_path = scene_dir / f"cloud_bin_{i}.pth"
+                src_path = scene_dir / f"cloud_bin_{j}.pth"
+                if self.skip_missing and not (ref_path.is_file() and src_path.is_file()):
+                    continue
+                kept += 1
                 m = info.matrices[info_at[(i, j)]]
                 if m[0, 0] <= 0:
                     zero.append((i, j))
                 records.append(dict(scene=scene, ref_frame=i, src_frame=j, transform=log.matrices[k],
                                     overlap=ov_at.get((i, j), float("nan")), info=m,
                                     num_fragments=int(log.num_fragments[k]),
-                                    ref_path=self.data_dir / "test" / scene / f"cloud_bin_{i}.pth",
-                                    src_path=self.data_dir / "test" / scene / f"cloud_bin_{j}.pth"))
+                                    ref_path=ref_path, src_path=src_path))
+            self.coverage[scene] = (kept, len(log.pairs))
             if zero:
-                warnings.warn(f"ThreeDMatch: {bdir / scene / 'gt.info'} has information matrices with "
+                warnings.warn(f"ThreeDMatch: {files['gt.info']} has information matrices with "
                               f"Sigma_00 = 0 for pairs {zero} (the Predator/RegTR copy's known defect); use "
                               f"GeoTransformer's copy of the benchmark files, or score these pairs as failures",
                               stacklevel=3)

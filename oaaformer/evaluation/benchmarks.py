@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict, Optional, Sequence
 
 __all__ = ["BenchmarkSpec", "BENCHMARKS", "get_benchmark", "build_dataset"]
 
@@ -49,18 +49,27 @@ def get_benchmark(name: str) -> BenchmarkSpec:
     return BENCHMARKS[name]
 
 
-def build_dataset(spec: BenchmarkSpec, data_root: Optional[str], rotated: bool = False):
+def build_dataset(spec: BenchmarkSpec, data_root: Optional[str], rotated: bool = False, data_cfg=None,
+                  scenes: Optional[Sequence[str]] = None, benchmarks_dir: Optional[str] = None):
     """The benchmark's fixed test set (a map-style dataset of pair dicts, deterministic order).
 
-    Real benchmarks read ``data_root`` in the layouts of :mod:`oaaformer.data`; the synthetic ones
-    are the seeded built-in test sets and need no files.
+    Real benchmarks read ``data_root`` in the layouts of :mod:`oaaformer.data` (``data_cfg``:
+    the evaluation config's ``data`` section, whose ``data_dir`` / ``metadata_dir`` point
+    elsewhere); the synthetic ones are the seeded built-in test sets and need no files.
+    3DMatch / 3DLoMatch keep the listed pairs whose two fragments exist (``dataset.coverage``:
+    scene -> (pairs kept, pairs listed)), of ``scenes`` only when given, with the benchmark files
+    of ``benchmarks_dir`` when given.
     """
+    data_dir = getattr(data_cfg, "data_dir", None)
+    metadata_dir = getattr(data_cfg, "metadata_dir", None)
     if spec.protocol == "3dmatch":
         from oaaformer.data.threedmatch import ThreeDMatch
-        return ThreeDMatch(data_root, split="test", benchmark=spec.title, rotated=rotated)
+        return ThreeDMatch(data_root, split="test", benchmark=spec.title, rotated=rotated, data_dir=data_dir,
+                           metadata_dir=metadata_dir, benchmarks_dir=benchmarks_dir,
+                           scenes=list(scenes) if scenes else None, skip_missing=True)
     if spec.protocol == "kitti":
         from oaaformer.data.kitti import KittiOdometry
-        return KittiOdometry(data_root, split="test")
+        return KittiOdometry(data_root, split="test", metadata_dir=metadata_dir)
     if spec.protocol == "modelnet":
         from oaaformer.data.modelnet import ModelNet
         return ModelNet(data_root, split="test", overlap=spec.overlap)

@@ -1,13 +1,17 @@
 """Which weights an evaluation uses, and building the model from them.
 
-Order: ``--weights PATH``; else the bundled ``oaaformer/weights/<config>.pth``; else, for the
+Order: ``--weights PATH`` or ``--weights NAME`` (a bundled name: ``oaaformer/weights/NAME.pth``);
+else the bundled default of the evaluation's config (:data:`DEFAULT_BUNDLED`, e.g. the indoor
+weights for 3DMatch / 3DLoMatch), else the bundled weights trained with that preset; else, for the
 synthetic benchmarks only, a freshly initialised model (seeded, so its cached outputs stay valid),
 labelled UNTRAINED (smoke mode).
 
 The network sections of the model's Config come from the checkpoint (what the weights were
-trained with); the protocol sections, ``pose`` and ``eval`` (estimator radii, RR thresholds),
-come from the evaluation's config (the preset or ``--config``, plus ``--set``), so that every
-checkpoint of a preset is scored the same way however old it is.
+trained with, whatever preset that was); the protocol sections, ``pose`` and ``eval`` (estimator
+radii, RR thresholds), come from the evaluation's config (the benchmark's preset or ``--config``,
+plus ``--set``), so that every checkpoint is scored the same way however old it is. Weights
+trained at another scale (voxel size / units) than the benchmark's are refused unless ``--config``
+names the preset explicitly.
 """
 from __future__ import annotations
 
@@ -17,7 +21,13 @@ from typing import Any, Dict, Optional
 
 from .errors import EvalError
 
-__all__ = ["WeightsChoice", "bundled_weights_path", "choose_weights", "build_eval_model"]
+__all__ = ["WeightsChoice", "DEFAULT_BUNDLED", "bundled_weights_path", "resolve_weights_argument",
+           "choose_weights", "build_eval_model"]
+
+# Evaluation config -> the bundled weights it uses when --weights is not given. 3DMatch / 3DLoMatch
+# (config "3dmatch"): the best bundled indoor model; switch to "indoor" once oaaformer/weights/indoor.pth ships.
+DEFAULT_BUNDLED = {"3dmatch": "scenes"}
+_PATH_SUFFIXES = (".pth", ".pt", ".ckpt", ".tar", ".bin")
 
 
 @dataclass
@@ -38,10 +48,40 @@ def bundled_weights_path(config_name: str) -> Path:
     """The bundled weights trained with preset ``config_name`` (``oaaformer.api.BUNDLED`` names
     them: ``objects`` <- synthetic, ``scenes`` <- synthetic-scenes), else ``<config_name>.pth``."""
     from ..api import BUNDLED, WEIGHTS_DIR
+    if config_name in DEFAULT_BUNDLED:
+        return WEIGHTS_DIR / f"{DEFAULT_BUNDLED[config_name]}.pth"
     for name, preset in BUNDLED.items():
         if preset == config_name:
             return WEIGHTS_DIR / f"{name}.pth"
     return WEIGHTS_DIR / f"{config_name}.pth"
+
+
+def _bundled_names() -> list:
+    from ..api import WEIGHTS_DIR
+    return sorted(p.stem for p in WEIGHTS_DIR.glob("*.pth")) if WEIGHTS_DIR.is_dir() else []
+
+
+def resolve_weights_argument(weights: str) -> tuple:
+    """``--weights`` value -> ``(path, source)``: an existing file (``"argument"``), else a bundled
+    name such as ``scenes`` / ``indoor`` (``"bundled"``: ``oaaformer/weights/<name>.pth``)."""
+    from ..api import WEIGHTS_DIR
+    path = Path(weights)
+    if path.is_file():
+        return path, "argument"
+    looks_like_name = ("/" not in weights and "\\" not in weights and not weights.lower().endswith(_PATH_SUFFIXES))
+    if looks_like_name:
+        bundled = WEIGHTS_DIR / f"{weights}.pth"
+        if bundled.is_file():
+            return bundled, "bundled"
+        have = ", ".join(_bundled_names()) or "none"
+        raise EvalError(f"--weights {weights!r} is neither a file nor a bundled name ({bundled} does not exist; "
+                        f"bundled: {have}); pass --weights PATH to a checkpoint or one of the bundled names")
+    raise EvalError(f"weights file {str(path)!r} does not exist; pass --weights PATH to a checkpoint "
+                    f"or a bundled name ({', '.join(_bundled_names()) or 'none'})")
+
+
+def _scale(cfg_dict: Dict[str, Any]) -> tuple:
+    return (float(cfg_dict["backbone"]["init_voxel_size"]), str(cfg_dict["data"].get("units", "m")))
 
 
 def _load_checkpoint(path: Path) -> Dict[str, Any]:
@@ -74,9 +114,7 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
     from .cache import file_sha256
 
     if weights is not None:
-        path, source = Path(weights), "argument"
-        if not path.is_file():
-            raise EvalError(f"weights file {str(path)!r} does not exist")
+        path, source = resolve_weights_argument(weights)
     else:
         path, source = bundled_weights_path(cfg.name), "bundled"
         if not path.is_file():
@@ -88,10 +126,16 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
     ckpt = _load_checkpoint(path)
     ck_cfg = ckpt.get("config") if isinstance(ckpt.get("config"), dict) else None
     ck_name = ckpt.get("config_name") or (ck_cfg or {}).get("name")
-    if ck_name is not None and ck_name != cfg.name:
-        hint = ("" if config_explicit else f"; pass --config {ck_name} to evaluate them on {benchmark} anyway")
-        raise EvalError(f"weights {str(path)!r} were trained with config {ck_name!r}, but this evaluation uses "
-                        f"config {cfg.name!r}{hint}")
+    if ck_name is not None and ck_name != cfg.name and not config_explicit:
+        # the network comes from the checkpoint's own config; only a different scale is refused
+        from oaaformer.config import config_to_dict
+        ck_scale = _scale(ck_cfg) if ck_cfg is not None else None
+        ev_scale = _scale(config_to_dict(cfg))
+        if ck_scale != ev_scale:
+            got = (f"voxel {ck_scale[0]:g} {ck_scale[1]}" if ck_scale is not None else "an unrecorded scale")
+            raise EvalError(f"weights {str(path)!r} were trained with config {ck_name!r} ({got}), but benchmark "
+                            f"{benchmark} is at voxel {ev_scale[0]:g} {ev_scale[1]}; pass weights trained at that "
+                            f"scale, or --config {ck_name} to evaluate them on {benchmark} anyway")
     model_cfg = cfg
     if ck_cfg is not None:
         try:

@@ -10,7 +10,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 from oaaformer.io.atomic import atomic_write
 
-__all__ = ["format_table", "write_json", "write_csv", "csv_paths", "UNTRAINED_LABEL"]
+__all__ = ["format_table", "coverage_lines", "write_json", "write_csv", "csv_paths", "UNTRAINED_LABEL"]
 
 UNTRAINED_LABEL = "UNTRAINED (smoke mode)"
 
@@ -73,6 +73,10 @@ def format_table(result: Mapping[str, Any]) -> str:
     else:
         # KITTI / ModelNet layout: one row per method
         lines += _grid(["Method"] + [h for h, _ in cols], [[result["method_label"]] + [v for _, v in cols]])
+    coverage = result.get("coverage")
+    if coverage:
+        lines.append("")
+        lines += coverage_lines(coverage)
     bands = s.get("rr_by_overlap")
     if bands:
         lines.append("RR by GT overlap:  " + "  |  ".join(
@@ -90,6 +94,24 @@ def format_table(result: Mapping[str, Any]) -> str:
     if t.get("cached_model_s") is not None and result["cache"]["hits"]:
         lines.append("  (%s time of the run that filled the cache: %s s/pair)" % (stage, _num(t["cached_model_s"], ".3f")))
     return "\n".join(lines)
+
+
+def coverage_lines(coverage: Sequence[Mapping[str, Any]]) -> List[str]:
+    """``<scene>: <evaluated> of <listed> pairs`` per scene (pairs whose fragments were absent, or
+    beyond --max-pairs, were not evaluated)."""
+    out = ["Pairs evaluated per scene (of the benchmark's):"]
+    for c in coverage:
+        note = ""
+        if c["available"] == 0:
+            note = "  (fragments absent)"
+        elif c["evaluated"] < c["available"]:
+            note = f"  ({c['available']} with both fragments; --max-pairs)"
+        elif c["available"] < c["listed"]:
+            note = f"  ({c['listed'] - c['available']} without both fragments)"
+        out.append(f"  {c['scene']}: {c['evaluated']} of {c['listed']} pairs{note}")
+    tot = [sum(c[k] for c in coverage) for k in ("evaluated", "listed")]
+    out.append(f"  total: {tot[0]} of {tot[1]} pairs")
+    return out
 
 
 def _clean(obj):

@@ -58,6 +58,8 @@ class EvalOptions:
     overrides: Sequence[str] = field(default_factory=tuple)
     progress: bool = True
     write_files: bool = True
+    scenes: Optional[Sequence[str]] = None   # 3dmatch / 3dlomatch: evaluate these scenes only
+    benchmarks_dir: Optional[str] = None     # 3dmatch / 3dlomatch: folder holding 3DMatch/ and 3DLoMatch/
 
 
 def resolve_device(device: Optional[str]) -> str:
@@ -92,6 +94,12 @@ def _validate(opts: EvalOptions) -> BenchmarkSpec:
                         f"(FPFH correspondences have no patches for lgr and no confidences for svd)")
     if opts.rotated and not spec.rotatable:
         raise EvalError(f"--rotated applies to 3dmatch and 3dlomatch only, got benchmark {opts.benchmark!r}")
+    if (opts.scenes or opts.benchmarks_dir) and spec.protocol != "3dmatch":
+        flag = "--scenes" if opts.scenes else "--benchmarks-dir"
+        raise EvalError(f"{flag} applies to 3dmatch and 3dlomatch only, got benchmark {opts.benchmark!r}")
+    if opts.benchmarks_dir and not Path(opts.benchmarks_dir).is_dir():
+        raise EvalError(f"--benchmarks-dir {opts.benchmarks_dir!r} does not exist or is not a folder; pass the "
+                        f"folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/<scene>/gt.log")
     if opts.max_pairs is not None and opts.max_pairs < 1:
         raise EvalError(f"--max-pairs expected a positive integer, got {opts.max_pairs}")
     if spec.needs_data:
@@ -182,6 +190,36 @@ def _fpfh_stage(item, cfg) -> Dict[str, np.ndarray]:
     return fpfh_record(src_corr, ref_corr, src_feats, ref_feats)
 
 
+def _pair_list_key(dataset) -> Optional[str]:
+    """A hash of the dataset's pair list (scene, ref, src), so that cached entries (stored by
+    index) are never reused for another selection of pairs (--scenes, fragments added)."""
+    pairs = getattr(dataset, "pairs", None)
+    if not isinstance(pairs, list) or not pairs or not isinstance(pairs[0], dict) or "scene" not in pairs[0]:
+        return None
+    import hashlib
+    text = ";".join(f"{r['scene']}/{r['ref_frame']}/{r['src_frame']}" for r in pairs)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _extra_data_dirs(opts: EvalOptions, cfg, spec: BenchmarkSpec) -> Optional[Dict[str, str]]:
+    """Fingerprints of the data folders given outside --data-root (data.data_dir, data.metadata_dir,
+    --benchmarks-dir): their files enter the cache key like the root's."""
+    if not spec.needs_data:
+        return None
+    dirs = {"data_dir": cfg.data.data_dir, "metadata_dir": cfg.data.metadata_dir, "benchmarks_dir": opts.benchmarks_dir}
+    out = {k: data_fingerprint(v) for k, v in dirs.items() if v and Path(v).is_dir()}
+    return out or None
+
+
+def _coverage_rows(coverage: Dict[str, tuple], rows: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
+    """Per scene: the benchmark's pairs, those whose fragments exist, and those evaluated (--max-pairs)."""
+    done: Dict[str, int] = {}
+    for r in rows:
+        done[r["scene"]] = done.get(r["scene"], 0) + 1
+    return [{"scene": sc, "listed": listed, "available": kept, "evaluated": done.get(sc, 0)}
+            for sc, (kept, listed) in coverage.items()]
+
+
 def _check_output_locations(opts: EvalOptions, out_path: Path, cache_root: Path) -> None:
     """Fail at once, not after the network ran, when the results or the cache cannot be written."""
     from oaaformer.io.outputs import OutputLocationError, check_writable_dir
@@ -214,6 +252,11 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     spec = _validate(opts)
     device = resolve_device(opts.device)
     cfg = _load_config(opts, spec)
+    if opts.method == "fpfh" and not any(o.strip().startswith("pose.ransac_checkers") for o in opts.overrides):
+        # the classical baseline: Open3D-style RANSAC with the edge-length and distance checkers
+        # (--set pose.ransac_checkers=false for plain RANSAC)
+        from oaaformer.config import apply_overrides
+        cfg = apply_overrides(cfg, ["pose.ransac_checkers=true"])
     estimator = opts.estimator or cfg.pose.method
     if estimator not in ESTIMATORS:
         raise EvalError(f"config {cfg.name!r} sets pose.method={estimator!r}; expected one of {ESTIMATORS}")
@@ -229,9 +272,16 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     untrained = choice is not None and choice.untrained
 
     try:
-        dataset = build_dataset(spec, opts.data_root, rotated=opts.rotated)
+        dataset = build_dataset(spec, opts.data_root, rotated=opts.rotated, data_cfg=cfg.data, scenes=opts.scenes,
+                                benchmarks_dir=opts.benchmarks_dir)
     except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
         raise EvalError(f"cannot open benchmark {opts.benchmark} under {opts.data_root!r}: {exc}") from None
+    coverage = getattr(dataset, "coverage", None)
+    if spec.protocol == "3dmatch" and len(dataset) == 0:
+        where = Path(dataset.data_dir) / "test"
+        raise EvalError(f"no {spec.title} pair has both fragments under {where} (expected "
+                        f"{where}/<scene>/cloud_bin_N.pth for the pairs of gt.log); pass --data-root (or "
+                        f"--set data.data_dir=...) pointing at the folder that holds test/<scene>/")
     total = len(dataset)
     n = total if opts.max_pairs is None else min(total, opts.max_pairs)
 
@@ -243,8 +293,10 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
         "method": opts.method, "benchmark": opts.benchmark, "rotated": opts.rotated,
         "data_root": str(Path(opts.data_root).resolve()) if (opts.data_root and spec.needs_data) else None,
         "data_files": data_fingerprint(opts.data_root) if (opts.data_root and spec.needs_data and opts.use_cache) else None,
+        "data_dirs": _extra_data_dirs(opts, cfg, spec) if opts.use_cache else None,
         "weights_sha256": None if choice is None else choice.sha256,
         "untrained_seed": model_cfg.train.seed if untrained else None,
+        "pair_list": _pair_list_key(dataset),
         "config": model_dict if opts.method == "oaaformer" else {"voxel": cfg.backbone.init_voxel_size},
         "version": oaaformer.__version__,
         "code": code_fingerprint() if opts.method == "oaaformer" else code_fingerprint(("data", "ops", "registration")),
@@ -349,6 +401,8 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
         "untrained": untrained, "config_name": model_cfg.name, "config": config_to_dict(model_cfg),
         "data_root": opts.data_root, "num_pairs_total": total, "partial": n < total,
         "max_pairs": opts.max_pairs, "version": oaaformer.__version__, "git_sha": _git_sha(),
+        "scenes": list(opts.scenes) if opts.scenes else None,
+        "coverage": _coverage_rows(coverage, rows) if coverage is not None else None,
         "summary": summary,
         "timing": {"data_s": mean(t_data), "model_s": mean(t_model), "pose_s": mean(t_pose),
                    "cached_model_s": mean(cached_model_times),
