@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from oaaformer import ops
+from oaaformer.io import read_points
 
 _DEFAULT_FRAGMENT = (Path(__file__).resolve().parents[1].parent / "shared" / "data" / "3dmatch"
                      / "pairs" / "regtr_redkitchen_0_5" / "cloud_bin_0.pth")
@@ -136,12 +137,11 @@ def main() -> None:
     if args.threads:
         ops.set_num_threads(args.threads)
 
-    import torch
     inputs = []
     if args.only == "synthetic":
         pass
     elif args.fragment.exists():
-        frag = np.asarray(torch.load(args.fragment, weights_only=False), dtype=np.float64)
+        frag = read_points(args.fragment)  # (N, 3) float64; .pth through the restricted unpickler
         inputs.append(("3DMatch fragment", frag))
     else:
         print(f"fragment not found: {args.fragment} (skipping it)")

@@ -43,7 +43,7 @@ launcher() {  # ranks: one process, or that many torchrun ranks sharing the GPU 
 }
 
 state_step() {  # checkpoint or fp16 export -> its global step
-  python3 -c "import sys, torch; c = torch.load(sys.argv[1], map_location='cpu', weights_only=False); \
+  python3 -c "import sys; from oaaformer.io import load_checkpoint; c = load_checkpoint(sys.argv[1]); \
 print(c['extra']['train_state']['global_step'])" "$1"
 }
 

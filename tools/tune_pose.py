@@ -148,7 +148,9 @@ def load_records(path, key: dict):
     import os
     if not path or not os.path.exists(path):
         return None
-    blob = torch.load(path, weights_only=False)
+    from oaaformer.io.safe_pickle import torch_load
+    # the restricted loader: numbers, strings, containers and numeric arrays only, no code runs
+    blob = torch_load(path, caller="tune_pose --records", what="cached validation records")
     if blob.get("key") != key:
         print(f"--records {path}: made from other weights/setting/pairs; recomputing")
         return None

@@ -176,13 +176,14 @@ def write_gt_overlap(path: PathLike, pairs, overlap) -> None:
 # pickled pair metadata
 
 def _load_pickle(func: str, path: PathLike, what: str):
+    """Unpickle admitting only plain data (lists, dicts, tuples of strings, numbers and numeric
+    numpy arrays): a file that would run code is refused and nothing from it runs."""
+    from oaaformer.io.safe_pickle import UnreadableFileError, load_pickle
     path = _require_file(func, path, what)
     try:
-        with open(path, "rb") as fh:
-            return pickle.load(fh)
-    except Exception as exc:  # corrupt or truncated pickle
-        raise ValueError(f"{func}: {path} is not a readable pickle ({what}): "
-                         f"{type(exc).__name__}: {exc}") from None
+        return load_pickle(path, caller=func, what=what)
+    except UnreadableFileError as exc:  # corrupt or truncated pickle
+        raise ValueError(f"{func}: {path} is not a readable pickle ({what}): {exc.detail}") from None
 
 
 def _rigid(func: str, path: Path, k: int, rot, trans) -> np.ndarray:
@@ -337,7 +338,14 @@ def _as_points(func: str, path: Path, arr, what: str) -> np.ndarray:
 
 def load_fragment(path: PathLike) -> np.ndarray:
     """Load a point file as ``(N,3) float32``: ``.pth`` (``torch.save`` of a numpy/torch (N,3)
-    array), ``.npy``, ``.bin`` (KITTI velodyne) or ``.ply`` (Open3D, imported lazily)."""
+    array, read by the restricted unpickler: numeric arrays only), ``.npy`` (no pickles), ``.bin``
+    (KITTI velodyne) or ``.ply`` (Open3D, imported lazily).
+
+    Raises:
+        UnsafeFileError: the ``.pth`` holds other pickled objects (nothing from it runs).
+        ValueError: corrupt file or not an (N,3) numeric array; FileNotFoundError: missing file.
+    """
+    from oaaformer.io.safe_pickle import UnreadableFileError, UnsafeFileError
     func = "load_fragment"
     path = Path(path)
     if not path.is_file():
@@ -347,8 +355,8 @@ def load_fragment(path: PathLike) -> np.ndarray:
         return read_velodyne_bin(path)
     try:
         if suffix == ".pth":
-            import torch
-            arr = torch.load(path, map_location="cpu", weights_only=False)
+            from oaaformer.io.safe_pickle import torch_load
+            arr = torch_load(path, caller=func, what="a saved (N,3) point array")
         elif suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
         elif suffix == ".ply":
@@ -356,6 +364,10 @@ def load_fragment(path: PathLike) -> np.ndarray:
             arr = np.asarray(o3d.io.read_point_cloud(str(path)).points)
         else:
             raise ValueError(f"{func}: {path}: expected a .pth, .npy, .bin or .ply file, got suffix {suffix!r}")
+    except UnsafeFileError:  # names the file and what was refused; nothing from it ran
+        raise
+    except UnreadableFileError as exc:
+        raise ValueError(f"{func}: {path} is corrupt: expected a saved (N,3) point array ({exc.detail})") from None
     except ValueError as exc:
         if str(exc).startswith(func):
             raise

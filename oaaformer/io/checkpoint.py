@@ -24,8 +24,8 @@ import functools
 import hashlib
 import os
 import subprocess
-from pathlib import Path
 from collections import OrderedDict
+from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Union
 
 import torch

@@ -6,8 +6,10 @@ float32 later, after the API has centred the coordinates). Supported:
 - ``.ply``, ``.pcd``: Open3D (imported lazily);
 - ``.xyz``, ``.txt``, ``.csv``: whitespace/comma separated text, first three columns x, y, z;
 - ``.npy``: an ``(N, 3+)`` array; ``.npz``: the key ``points`` (or ``xyz``, ``pcd``, or the only array);
-- ``.pth``/``.pt``: ``torch.load(weights_only=False)`` of an ``(N, 3+)`` numpy array or tensor
-  (3DMatch fragments from Predator/GeoTransformer/RegTR), or a dict holding one under ``points``;
+- ``.pth``/``.pt``: a ``torch.save``d ``(N, 3+)`` numpy array or tensor (3DMatch fragments from
+  Predator/GeoTransformer/RegTR), or a dict holding one under ``points``, read with the restricted
+  unpickler of :mod:`.safe_pickle` (numbers and numeric arrays only: a file that would run code
+  is refused);
 - ``.bin``: KITTI Velodyne scans, little-endian ``float32 (N, 4)`` = x, y, z, reflectance.
 
 Every problem raises :class:`PointCloudFileError` (a ``ValueError``) or ``FileNotFoundError`` with
@@ -22,6 +24,8 @@ from typing import Union
 
 import numpy as np
 
+from .safe_pickle import UnsafeFileError
+
 PathLike = Union[str, os.PathLike]
 
 READ_EXTENSIONS = (".ply", ".pcd", ".xyz", ".txt", ".csv", ".npy", ".npz", ".pth", ".pt", ".bin")
@@ -35,6 +39,11 @@ class PointCloudError(ValueError):
 
 class PointCloudFileError(PointCloudError):
     """A point cloud file exists but cannot be used (format, shape or values)."""
+
+
+class UnsafePointCloudFileError(PointCloudFileError, UnsafeFileError):
+    """A ``.pth``/``.pt`` point file holds pickled objects other than numbers and arrays; it was
+    refused and nothing from it ran."""
 
 
 def _ext(path: Path) -> str:
@@ -123,7 +132,8 @@ def _read_open3d(path: Path) -> np.ndarray:
     except ImportError as exc:  # pragma: no cover - open3d is a declared dependency
         raise PointCloudFileError(
             f"read_points: reading {path.suffix} files needs Open3D (pip install open3d): {exc}") from None
-    expected = _check_ply_header(path) if path.suffix.lower() == ".ply" else None
+    from .point_headers import check_pcd, check_ply
+    expected = check_ply(path) if path.suffix.lower() == ".ply" else check_pcd(path)
     # Open3D logs warnings and its PLY parser (RPly) prints to the C stderr; keep both out of the
     # user's terminal and report problems as one error instead.
     # On a truncated file Open3D returns the declared number of points (partly uninitialised
@@ -132,36 +142,16 @@ def _read_open3d(path: Path) -> np.ndarray:
         pcd = o3d.io.read_point_cloud(str(path), format="auto", print_progress=False)
     points = np.asarray(pcd.points)
     text = " ".join(log.text().replace("\x1b[1;33m", "").replace("\x1b[0;m", "").split())
-    if (expected is not None and len(points) != expected) or (points.size and "failed" in text.lower()):
+    if (expected is not None and points.size and len(points) != expected) or (points.size and "failed" in text.lower()):
         raise PointCloudFileError(
-            f"read_points: {str(path)!r} is truncated or corrupt"
-            + (f": its header declares {expected} vertices" if expected is not None else "")
-            + (f" ({text[:160]})" if text else ""))
+            f"read_points: {str(path)!r} is truncated or corrupt: its header declares {expected} points, "
+            f"Open3D read {len(points)}" + (f" ({text[:160]})" if text else ""))
     if points.size == 0:
         # Open3D only logs a warning for unreadable files; tell a bad header from an empty cloud.
         raise PointCloudFileError(
             f"read_points: {str(path)!r} could not be read as {path.suffix} or holds no points "
             f"(Open3D found 0 vertices)")
     return points
-
-
-def _check_ply_header(path: Path) -> None:
-    with open(path, "rb") as fh:
-        head = fh.read(65536)
-    if not head.startswith(b"ply") or head[3:4] not in (b"\n", b"\r"):
-        raise PointCloudFileError(f"read_points: {str(path)!r} is not a PLY file (it does not start with 'ply')")
-    if b"end_header" not in head:
-        raise PointCloudFileError(f"read_points: {str(path)!r} has a truncated or malformed PLY header (no end_header)")
-    header = head[:head.index(b"end_header")].decode("ascii", errors="replace").splitlines()
-    counts = [line.split() for line in header if line.startswith("element vertex")]
-    if not counts or len(counts[0]) != 3 or not counts[0][2].isdigit():
-        raise PointCloudFileError(f"read_points: {str(path)!r} PLY header has no 'element vertex <count>' line")
-    if int(counts[0][2]) == 0:
-        raise PointCloudFileError(f"read_points: {str(path)!r} holds no points (element vertex 0)")
-    names = [line.split()[-1] for line in header if line.startswith("property")]
-    if not {"x", "y", "z"} <= set(names):
-        raise PointCloudFileError(f"read_points: {str(path)!r} PLY vertices lack x, y, z properties (found {names[:8]})")
-    return int(counts[0][2])
 
 
 class _captured_output:
@@ -256,13 +246,14 @@ def _read_npz(path: Path) -> np.ndarray:
 
 def _read_torch(path: Path) -> np.ndarray:
     import torch  # torch is a core dependency; imported here to keep `oaaformer.io` light
+
+    from .safe_pickle import UnreadableFileError, torch_load
     try:
-        # 3DMatch fragments are torch.save()d numpy arrays, which weights_only=True refuses.
-        obj = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for corrupt files (pickle, zip, EOF)
-        raise PointCloudFileError(
-            f"read_points: {str(path)!r} is not a readable torch file ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+        obj = torch_load(path, caller="read_points", what="a torch-saved point array")
+    except UnsafeFileError as exc:  # names the file and what was refused; nothing from it ran
+        raise UnsafePointCloudFileError(str(exc)) from None
+    except UnreadableFileError as exc:
+        raise PointCloudFileError(f"read_points: {str(path)!r} is not a readable torch file ({exc.detail})") from None
     if isinstance(obj, dict):
         for key in _NPZ_KEYS:
             if key in obj:

@@ -27,7 +27,8 @@ import numpy as np
 
 PathLike = Union[str, os.PathLike]
 
-__all__ = ["UnsafeFileError", "load_pickle", "torch_load", "torch_safe_globals", "resolve_arrays",
+__all__ = ["UnsafeFileError", "UnreadableFileError", "load_pickle", "torch_load", "torch_safe_globals",
+           "resolve_arrays",
            "check_plain_data", "refusal_reason", "NUMERIC_KINDS"]
 
 NUMERIC_KINDS = "biufc"  # numpy dtype kinds admitted: bool, int, uint, float, complex
@@ -36,6 +37,15 @@ ALLOWED_DATA = "numbers, strings, lists, tuples, dicts and numeric arrays"
 
 class UnsafeFileError(ValueError):
     """A file holds pickled objects beyond plain data (loading it could run code); it was not loaded."""
+
+
+class UnreadableFileError(ValueError):
+    """A file is not a readable pickle / torch file (truncated, corrupt, another format).
+    ``.detail`` holds the underlying error as ``"<type>: <first line>"``."""
+
+    def __init__(self, message: str, detail: str):
+        super().__init__(message)
+        self.detail = detail
 
 
 class _Rejected(pickle.UnpicklingError):
@@ -168,7 +178,7 @@ for _mod in ("numpy.core", "numpy._core"):
 _NUMPY_GLOBALS["numpy.ndarray"] = _NdarrayClass
 # how protocols 0-2 store bytes: _codecs.encode(latin1 text), and bytes() for empty ones
 _NUMPY_GLOBALS["_codecs.encode"] = _latin1_bytes
-_NUMPY_GLOBALS["__builtin__.bytes"] = _NUMPY_GLOBALS["builtins.bytes"] = _empty_bytes
+_NUMPY_GLOBALS["builtins.bytes"] = _empty_bytes
 _NUMPY_GLOBALS["numpy.dtype"] = _DtypeSpec
 
 
@@ -176,7 +186,7 @@ def torch_safe_globals() -> list:
     """``(stand-in, dotted name)`` pairs for ``torch.serialization.safe_globals``: exactly numpy's
     numeric array, dtype and scalar pickles. Values load as stand-ins; pass the result of
     ``torch.load`` through :func:`resolve_arrays`."""
-    pairs = [(obj, name) for name, obj in _NUMPY_GLOBALS.items() if "." in name and not name.startswith(("_codecs.", "__builtin__.", "builtins."))]
+    pairs = [(obj, name) for name, obj in _NUMPY_GLOBALS.items() if not name.startswith(("_codecs.", "builtins."))]
     # torch applies BUILD only to allow-listed types; list the array stand-in under its own name
     pairs.append((_ArraySpec, f"{__name__}._ArraySpec"))
     return pairs
@@ -184,6 +194,8 @@ def torch_safe_globals() -> list:
 
 class _Unpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
+        if module == "__builtin__":  # protocols 0-2 name builtins as Python 2 did
+            module = "builtins"
         full = f"{module}.{name}"
         if full in _NUMPY_GLOBALS:
             return _NUMPY_GLOBALS[full]
@@ -297,7 +309,8 @@ def refusal_reason(exc: BaseException) -> Optional[str]:
         return None
     match = _GLOBAL_RE.search(text)
     if match:
-        return f"it holds a pickled reference to {match.group(1)}"
+        name = match.group(1)  # torch drops the "builtins." of builtins
+        return f"it holds a pickled reference to {name if '.' in name else 'builtins.' + name}"
     detail = text.split("WeightsUnpickler error:", 1)[1] if "WeightsUnpickler error:" in text else ""
     detail = next((ln.strip() for ln in detail.splitlines() if ln.strip()), "")
     if detail.startswith(_TORCH_REFUSALS):  # other opcodes a damaged file trips over read as corrupt
@@ -311,10 +324,11 @@ def _refused(caller: str, path: Path, what: str, reason: str) -> UnsafeFileError
         f"allowed, because unpickling anything else can run code from the file")
 
 
-def _unreadable(caller: str, path: Path, what: str, exc: BaseException) -> ValueError:
+def _unreadable(caller: str, path: Path, what: str, exc: BaseException) -> UnreadableFileError:
     first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    return ValueError(f"{caller}: {str(path)!r} is corrupt or truncated and cannot be read as {what} "
-                      f"({type(exc).__name__}: {first[:160]})")
+    detail = f"{type(exc).__name__}: {first[:160]}"
+    return UnreadableFileError(f"{caller}: {str(path)!r} is corrupt or truncated and cannot be read as {what} "
+                               f"({detail})", detail)
 
 
 def load_pickle(path: PathLike, *, caller: str, what: str) -> Any:
@@ -330,7 +344,7 @@ def load_pickle(path: PathLike, *, caller: str, what: str) -> Any:
 
     Raises:
         UnsafeFileError: the file names another global or holds other objects (nothing is run).
-        ValueError: the file is not a readable pickle.
+        UnreadableFileError: the file is not a readable pickle.
     """
     path = Path(path)
     data = path.read_bytes()
@@ -363,7 +377,7 @@ def torch_load(path: PathLike, *, caller: str, what: str, map_location="cpu", pl
 
     Raises:
         UnsafeFileError: the file holds other objects (nothing is run).
-        ValueError: the file is not a readable torch file.
+        UnreadableFileError: the file is not a readable torch file.
     """
     import torch
 
