@@ -6,6 +6,7 @@ namespace oaaformer::bindings {
 void register_all(pybind11::module_& m) {
   bind_ops(m);
   bind_registration(m);
+  bind_kpconv(m);
 }
 
 }  // namespace oaaformer::bindings

@@ -13,7 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kpconv import KPConv
+from .kpconv import KPConv, _fused_available
 
 LEAKY_SLOPE = 0.1
 
@@ -100,7 +100,28 @@ def maxpool(s_feats: torch.Tensor, neighbors: torch.Tensor, chunk_elements: int 
 
     Because a padded row includes the zero, the result depends on the list width H (the widest
     row of the stack, capped by the neighbour limit); with calibrated limits every level is
-    capped and H does not depend on the other clouds of the batch."""
+    capped and H does not depend on the other clouds of the batch.
+
+    CPU inference runs ``oaaformer._ext.neighbor_max`` (no ``(Nq, H, C)`` gather; the same max,
+    bit for bit); otherwise :func:`_maxpool_torch`."""
+    if _fused_ok(s_feats):
+        from oaaformer.ops._ext_loader import ext
+        fn = ext().neighbor_max if s_feats.dtype == torch.float32 else ext().neighbor_max_f64
+        out = fn(s_feats.detach().contiguous().numpy(), neighbors.detach().to(torch.int64).contiguous().numpy(),
+                 torch.get_num_threads())
+        return torch.from_numpy(out)
+    return _maxpool_torch(s_feats, neighbors, chunk_elements)
+
+
+def _fused_ok(x: torch.Tensor) -> bool:
+    """The C++ kernels serve CPU inference: no gradient, float32/float64, no autocast."""
+    return (x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+            and not torch.is_autocast_enabled("cpu") and not (torch.is_grad_enabled() and x.requires_grad)
+            and _fused_available())
+
+
+def _maxpool_torch(s_feats: torch.Tensor, neighbors: torch.Tensor, chunk_elements: int = 1 << 24) -> torch.Tensor:
+    """:func:`maxpool` as torch ops (training, other devices; the C++ path's reference)."""
     padded = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
     chunk = max(1, chunk_elements // max(1, neighbors.shape[1] * s_feats.shape[1]))
     outs = [padded[neighbors[i:i + chunk]].max(dim=1)[0] for i in range(0, neighbors.shape[0], chunk)]

@@ -1,4 +1,9 @@
-"""Rigid KPConv (SPEC §3.1), chunked over queries so that large clouds fit in memory."""
+"""Rigid KPConv (SPEC §3.1), chunked over queries so that large clouds fit in memory.
+
+CPU inference (no gradient) runs the neighbour aggregation in the C++ core
+(``oaaformer._ext.kpconv_aggregate``: influences computed inside the neighbour loop, one pass, no
+gather); training and other devices use the torch formulation :meth:`KPConv._chunk`, which is also
+the reference the C++ path is tested against (float64)."""
 from __future__ import annotations
 
 import math
@@ -9,6 +14,14 @@ import torch.nn as nn
 from .kernel_points import kernel_points
 
 SHADOW_COORD = 1e6  # coordinate of the shadow support row (far from every kernel point)
+
+
+def _fused_available() -> bool:
+    try:
+        from oaaformer.ops._ext_loader import ext
+        return hasattr(ext(), "kpconv_aggregate")
+    except ImportError:  # pragma: no cover - only on a broken install
+        return False
 
 
 class KPConv(nn.Module):
@@ -74,6 +87,8 @@ class KPConv(nn.Module):
         if neighbors.dim() != 2 or neighbors.shape[0] != q_points.shape[0]:
             raise ValueError(f"KPConv.forward: neighbors must be (Nq={q_points.shape[0]}, H), "
                              f"got {tuple(neighbors.shape)}")
+        if self._use_fused(s_feats):
+            return self._forward_fused(s_feats, q_points, s_points, neighbors)
         s_points = torch.cat([s_points, s_points.new_full((1, 3), SHADOW_COORD)], 0)
         s_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
         num_q, h = neighbors.shape
@@ -90,6 +105,43 @@ class KPConv(nn.Module):
             out = s_feats.new_zeros((0, self.out_channels))
         if self.bias is not None:
             out = out + self.bias
+        return out
+
+    def _use_fused(self, s_feats: torch.Tensor) -> bool:
+        """The C++ aggregation serves CPU inference (no gradient, float32/float64, no autocast)."""
+        if s_feats.device.type != "cpu" or s_feats.dtype not in (torch.float32, torch.float64):
+            return False
+        if torch.is_autocast_enabled("cpu") or not _fused_available():
+            return False
+        return not (torch.is_grad_enabled() and (s_feats.requires_grad or self.weights.requires_grad))
+
+    def _forward_fused(self, s_feats, q_points, s_points, neighbors):
+        """:meth:`forward` through ``oaaformer._ext.kpconv_aggregate``: the influences are computed
+        on the fly inside the neighbour loop (no ``(c, H, K)`` influence, ``(c, H, C_in)`` gather or
+        count temporaries); the same formula as :meth:`_chunk` (tested against it in float64)."""
+        from oaaformer.ops._ext_loader import ext
+        dtype = s_feats.dtype
+        fn = ext().kpconv_aggregate if dtype == torch.float32 else ext().kpconv_aggregate_f64
+
+        def arr(t):
+            return t.detach().to(dtype).contiguous().numpy()
+
+        feats = s_feats.detach().contiguous()
+        sums, s_np, f_np, kp = arr(feats.sum(-1)), arr(s_points), feats.numpy(), arr(self.kernel_points)
+        nb = neighbors.detach().to(torch.int64).contiguous()
+        num_q, k = nb.shape[0], self.kernel_size
+        weights = self.weights.detach().reshape(k * self.in_channels, self.out_channels).to(dtype)
+        chunk = max(1, self.chunk_elements // max(1, k * self.in_channels))
+        threads = torch.get_num_threads()
+        out = torch.empty((num_q, self.out_channels), dtype=dtype)
+        for start in range(0, num_q, chunk):
+            end = min(start + chunk, num_q)
+            agg, count = fn(arr(q_points[start:end]), s_np, f_np, sums, nb[start:end].numpy(), kp, self.sigma,
+                            threads)
+            torch.mm(torch.from_numpy(agg).view(end - start, -1), weights, out=out[start:end])
+            out[start:end].div_(torch.from_numpy(count).to(dtype).unsqueeze(1))
+        if self.bias is not None:
+            out.add_(self.bias.detach().to(dtype))
         return out
 
     def _chunk(self, s_feats, s_points, q_points, idx, weights):

@@ -1,0 +1,108 @@
+#include "oaaformer/kpconv.h"
+
+#include <cmath>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "oaaformer/parallel.h"
+
+namespace oaaformer {
+
+namespace {
+void check_neighbors(const Index* neighbors, Index size, Index ns, const char* func) {
+  for (Index i = 0; i < size; ++i) {
+    if (neighbors[i] < 0 || neighbors[i] > ns) {
+      throw std::invalid_argument(std::string(func) + ": neighbour index " + std::to_string(neighbors[i]) +
+                                  " outside [0, " + std::to_string(ns) + "]");
+    }
+  }
+}
+}  // namespace
+
+template <class T>
+void kpconv_aggregate(const T* q_points, Index nq, const T* s_points, const T* feats, const T* feat_sums,
+                      Index ns, Index c, const Index* neighbors, Index h, const T* kernel_points, Index k,
+                      double sigma, T* out, Index* count, int num_threads) {
+  if (!(sigma > 0)) throw std::invalid_argument("kpconv_aggregate: sigma must be positive");
+  check_neighbors(neighbors, nq * h, ns, "kpconv_aggregate");
+  const int threads = resolve_threads(num_threads);
+  const T inv_sigma = static_cast<T>(1.0 / sigma);
+#ifdef OAAFORMER_HAVE_OPENMP
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+#endif
+  for (Index q = 0; q < nq; ++q) {
+    T* acc = out + q * k * c;
+    for (Index i = 0; i < k * c; ++i) acc[i] = T(0);
+    const T qx = q_points[3 * q], qy = q_points[3 * q + 1], qz = q_points[3 * q + 2];
+    Index n_valid = 0;
+    for (Index a = 0; a < h; ++a) {
+      const Index j = neighbors[q * h + a];
+      if (j == ns) continue;  // pad (the zero shadow row)
+      if (feat_sums[j] > T(0)) ++n_valid;
+      const T yx = s_points[3 * j] - qx, yy = s_points[3 * j + 1] - qy, yz = s_points[3 * j + 2] - qz;
+      const T* f = feats + j * c;
+      for (Index b = 0; b < k; ++b) {
+        const T dx = yx - kernel_points[3 * b], dy = yy - kernel_points[3 * b + 1],
+                dz = yz - kernel_points[3 * b + 2];
+        const T w = T(1) - std::sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma;
+        if (!(w > T(0))) continue;
+        T* row = acc + b * c;
+#ifdef OAAFORMER_HAVE_OPENMP
+#pragma omp simd
+#endif
+        for (Index e = 0; e < c; ++e) row[e] += w * f[e];
+      }
+    }
+    count[q] = n_valid > 0 ? n_valid : 1;
+  }
+}
+
+template <class T>
+void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Index nq, Index h, T* out,
+                  int num_threads) {
+  check_neighbors(neighbors, nq * h, ns, "neighbor_max");
+  const int threads = resolve_threads(num_threads);
+#ifdef OAAFORMER_HAVE_OPENMP
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+#endif
+  for (Index q = 0; q < nq; ++q) {
+    T* row = out + q * c;
+    const Index* nb = neighbors + q * h;
+    bool has_pad = h == 0;
+    Index first = -1;
+    for (Index a = 0; a < h; ++a) {
+      if (nb[a] == ns) has_pad = true;
+      else if (first < 0) first = nb[a];
+    }
+    if (first < 0) {  // only pads (or no neighbour): the zero row
+      for (Index e = 0; e < c; ++e) row[e] = T(0);
+      continue;
+    }
+    const T* f0 = feats + first * c;
+    for (Index e = 0; e < c; ++e) row[e] = f0[e];
+    for (Index a = 0; a < h; ++a) {
+      const Index j = nb[a];
+      if (j == ns || j == first) continue;
+      const T* f = feats + j * c;
+      for (Index e = 0; e < c; ++e) {
+        const T v = f[e];
+        row[e] = (v > row[e] || v != v) ? v : row[e];
+      }
+    }
+    if (has_pad) {
+      for (Index e = 0; e < c; ++e) row[e] = (T(0) > row[e]) ? T(0) : row[e];
+    }
+  }
+}
+
+template void neighbor_max<float>(const float*, Index, Index, const Index*, Index, Index, float*, int);
+template void neighbor_max<double>(const double*, Index, Index, const Index*, Index, Index, double*, int);
+
+template void kpconv_aggregate<float>(const float*, Index, const float*, const float*, const float*, Index, Index,
+                                      const Index*, Index, const float*, Index, double, float*, Index*, int);
+template void kpconv_aggregate<double>(const double*, Index, const double*, const double*, const double*, Index,
+                                       Index, const Index*, Index, const double*, Index, double, double*, Index*,
+                                       int);
+
+}  // namespace oaaformer
