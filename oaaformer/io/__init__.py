@@ -1,9 +1,12 @@
-"""File I/O: point clouds (:mod:`.points`) and self-describing checkpoints (:mod:`.checkpoint`)."""
-from .checkpoint import (CheckpointError, CheckpointMismatchError, load_checkpoint,
+"""File I/O: point clouds (:mod:`.points`), self-describing checkpoints (:mod:`.checkpoint`) and the
+restricted unpickler both read through (:mod:`.safe_pickle`)."""
+from .checkpoint import (CheckpointError, CheckpointMismatchError, UnsafeCheckpointError, load_checkpoint,
                          load_state_checked, save_checkpoint)
 from .points import (READ_EXTENSIONS, WRITE_EXTENSIONS, PointCloudError, PointCloudFileError,
-                     check_points, read_points, write_points)
+                     UnsafePointCloudFileError, check_points, read_points, write_points)
+from .safe_pickle import UnsafeFileError
 
 __all__ = ["read_points", "write_points", "check_points", "PointCloudError", "PointCloudFileError", "READ_EXTENSIONS",
            "WRITE_EXTENSIONS", "save_checkpoint", "load_checkpoint", "load_state_checked",
-           "CheckpointError", "CheckpointMismatchError"]
+           "CheckpointError", "CheckpointMismatchError", "UnsafeFileError", "UnsafeCheckpointError",
+           "UnsafePointCloudFileError"]

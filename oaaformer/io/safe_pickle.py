@@ -20,6 +20,7 @@ import io
 import os
 import pickle
 import re
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Optional, Union
 
@@ -205,7 +206,7 @@ class _Unpickler(pickle.Unpickler):
         _fail("persistent ids (external objects) are not allowed")
 
 
-def resolve_arrays(obj: Any, where: str = "") -> Any:
+def resolve_arrays(obj: Any) -> Any:
     """Replace the numpy stand-ins in a freshly unpickled object by real arrays and scalars.
 
     Lists and dicts are updated in place (shared and self-referencing containers stay so); tuples
@@ -244,7 +245,8 @@ def resolve_arrays(obj: Any, where: str = "") -> Any:
             for k, (nk, nv) in changed.items():
                 del x[k]
                 x[nk] = nv
-        elif isinstance(x, tuple) and type(x) is tuple:
+        elif type(x) is tuple:
+            seen[key] = x  # a cycle back into this tuple (through a list) sees it as it is
             items = [walk(v) for v in x]
             if any(a is not b for a, b in zip(items, x)):
                 x = tuple(items)
@@ -281,7 +283,7 @@ def check_plain_data(obj: Any) -> Optional[str]:
         seen.add(id(x))
         if type(x) in (list, tuple):
             stack.extend(x)
-        elif type(x) is dict or type(x).__name__ == "OrderedDict" and isinstance(x, dict):
+        elif type(x) in (dict, OrderedDict):
             stack.extend(x.keys())
             stack.extend(x.values())
         else:
@@ -291,8 +293,7 @@ def check_plain_data(obj: Any) -> Optional[str]:
 
 _GLOBAL_RE = re.compile(r"GLOBAL ([\w.]+)")
 # torch's weights-only unpickler refusing an object (rather than tripping over damaged bytes)
-_TORCH_REFUSALS = ("Can only build", "Can only create new object", "Trying to call reduce",
-                   "Can only append", "Can only setitem", "Trying to")
+_TORCH_REFUSALS = ("Can only", "Trying to")
 
 
 def refusal_reason(exc: BaseException) -> Optional[str]:
