@@ -101,11 +101,18 @@ def parameter_hash(state: Mapping[str, Any]) -> str:
     return digest.hexdigest()
 
 
+def _all_finite(t: torch.Tensor) -> bool:
+    if t.device.type == "cpu" and t.dtype in (torch.float16, torch.float32, torch.float64, torch.complex64,
+                                              torch.complex128):
+        import numpy as np
+        return bool(np.isfinite(t.detach().numpy()).all())  # one thread: no pool start-up per tensor
+    return bool(torch.isfinite(t).all())
+
+
 def non_finite_entries(state: Mapping[str, Any]) -> list:
     """Names of the floating-point tensors in ``state`` holding NaN or Inf, in state order."""
     return [name for name, v in state.items()
-            if isinstance(v, torch.Tensor) and (v.is_floating_point() or v.is_complex())
-            and not bool(torch.isfinite(v).all())]
+            if isinstance(v, torch.Tensor) and (v.is_floating_point() or v.is_complex()) and not _all_finite(v)]
 
 
 _PLAIN = (str, bytes, int, float, complex, bool, type(None), torch.Tensor, torch.dtype, torch.device, torch.Size)
