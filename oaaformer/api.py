@@ -221,7 +221,11 @@ def load_model(weights: Union[str, os.PathLike, None] = None, config=None, devic
             raise RegistrationInputError(
                 f"load_model: {str(path)!r} stores no config (a bare state dict); pass config=<preset> "
                 f"naming the config it was trained with")
-        cfg = config_from_dict(ckpt["config"])
+        try:
+            cfg = config_from_dict(ckpt["config"])
+        except (ValueError, TypeError) as exc:
+            raise RegistrationInputError(f"load_model: {str(path)!r} stores an invalid config: "
+                                         f"{' '.join(str(exc).split())}") from None
     if cfg.backbone.neighbor_limits is None and ckpt.get("neighbor_limits"):
         cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(
             cfg.backbone, neighbor_limits=list(ckpt["neighbor_limits"])))

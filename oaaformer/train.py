@@ -97,8 +97,14 @@ def main(argv=None) -> int:
                           resume_weights=None if args.resume else args.resume_weights)
         trainer.fit(epochs=args.epochs)
     except KeyboardInterrupt:
-        print(f"oaaformer.train: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",
-              file=sys.stderr)
+        saved = trainer is not None and trainer.interrupt_checkpoint is not None
+        if saved:
+            print(f"oaaformer.train: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",
+                  file=sys.stderr)
+        else:
+            print("oaaformer.train: interrupted; no checkpoint written by this run"
+                  + (f" ({out}/last.pth keeps the previous save; resume with --resume)"
+                     if (out / "last.pth").is_file() else ""), file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))

@@ -116,7 +116,11 @@ def _build(cls, data: Mapping[str, Any], where: str):
             kwargs[name] = _build(hint, base, key)
         else:
             kwargs[name] = _coerce(value, hint, key)
-    return cls(**kwargs)
+    out = cls(**kwargs)
+    if cls is Config:  # every loaded config: presets, YAML, overrides, checkpoints
+        from .validate import validate_config
+        validate_config(out)
+    return out
 
 
 def _parse_override(text: str) -> Dict[str, Any]:

@@ -24,6 +24,31 @@ class RunLogger:
             except Exception as exc:  # tensorboard missing: keep the text logs
                 self.info(f"TensorBoard disabled ({exc.__class__.__name__}: {exc})")
 
+    def drop_history_after(self, step: int, epoch: int) -> int:
+        """Resuming at ``step`` (``epoch``): remove the records a run wrote after its last saved
+        step (it runs those steps again), i.e. train records of steps > ``step``, validation
+        records of epochs >= ``epoch``, and a line cut short by a kill. Returns how many went."""
+        path = self.run_dir / "history.jsonl"
+        self._history.close()
+        kept, dropped = [], 0
+        for line in path.read_text().splitlines() if path.is_file() else []:
+            try:
+                record = json.loads(line)
+                late = int(record.get("step", 0)) > step or (
+                    record.get("tag") == "val" and int(record.get("epoch", -1)) >= epoch)
+            except (ValueError, TypeError, AttributeError):
+                late = True
+            if late:
+                dropped += 1
+            else:
+                kept.append(line)
+        if dropped:
+            from ..io.atomic import atomic_write
+            with atomic_write(path, "w") as fh:
+                fh.write("".join(line + "\n" for line in kept))
+        self._history = open(path, "a", buffering=1)
+        return dropped
+
     def info(self, message: str) -> None:
         self._text.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
 

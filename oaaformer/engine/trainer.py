@@ -1,12 +1,17 @@
 """Device-agnostic, seeded, resumable training loop (single process or torchrun DDP)."""
 from __future__ import annotations
 
+import contextlib
+import copy
 import hashlib
 import json
 import math
 import os
 import random
+import re
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -26,6 +31,10 @@ from .sampler import ResumableSampler, steps_per_epoch
 LOSS_KEYS = ("loss", "coarse", "fine", "overlap")
 # 2: the step schedule applies train.warmup_steps (checkpoints record it in extra.lr_schedule)
 LR_SCHEDULE_VERSION = 2
+# temporary files of atomic_write (io/atomic.py: ".<name>.<8 random chars>.tmp") that a run
+# writes in its folder; a SIGKILL during a write leaves one behind. Only these are cleaned up.
+_STALE_TEMP = re.compile(r"^\.(last\.pth|best\.pth|neighbor_limits\.json)\.[a-z0-9_]{8}\.tmp$")
+_STOP_SIGNALS = ("SIGINT", "SIGTERM")
 
 
 def seed_everything(seed: int) -> None:
@@ -110,11 +119,31 @@ class TrainState:
     history: List[Dict[str, float]] = field(default_factory=list)
 
 
+def remove_stale_temp_files(run_dir: Path) -> List[Path]:
+    """Delete the temporary checkpoint files a killed run left in ``run_dir`` (only names of
+    the form ``.last.pth.XXXXXXXX.tmp``; any other file is left alone). Returns those removed."""
+    removed = []
+    if not Path(run_dir).is_dir():
+        return removed
+    for path in Path(run_dir).iterdir():
+        if _STALE_TEMP.match(path.name) and path.is_file() and not path.is_symlink():
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+                removed.append(path)
+    return removed
+
+
 class Trainer:
     """Trains ``build_model(cfg)`` on the datasets named by ``cfg.data.dataset``.
 
     Checkpoints (``<run>/last.pth``, ``<run>/best.pth``) hold the model, optimiser, scheduler,
     RNG states and the position in the epoch, so ``resume=True`` continues the same loss curve.
+
+    Stopping: within :meth:`fit`, SIGINT (Ctrl-C) and SIGTERM are held while a step runs and act
+    when it completes; between steps (data loading, validation) they act at once. Either way the
+    checkpoint holds the last completed step (weights, optimiser, RNG states and position taken
+    together), so a resumed run continues bit for bit. A second signal during a step stops at
+    once without saving that step (``last.pth`` then keeps the previous save).
     """
 
     def __init__(self, cfg: Config, run_dir: Path, device: str = "cpu", data_root: Optional[str] = None,
@@ -141,7 +170,17 @@ class Trainer:
 
         seed_everything(cfg.train.seed + dist_info.rank)
         self._set_determinism(cfg)
+        if dist_info.is_main:
+            stale = remove_stale_temp_files(self.run_dir)
         self.logger = RunLogger(self.run_dir) if dist_info.is_main else None
+        if self.logger and stale:
+            self.logger.info("removed temporary files of an interrupted checkpoint write: "
+                             + ", ".join(p.name for p in stale))
+        self._committed = None      # (TrainState, raw RNG states) of the last completed step
+        self._in_step = False       # a signal now is held until the step completes
+        self._mutating = False      # weights/optimiser partly updated: the step cannot be saved
+        self._pending_signal = None
+        self.interrupt_checkpoint: Optional[Path] = None  # what an interrupted fit() saved
 
         resume_ckpt = None
         if resume:
@@ -177,6 +216,11 @@ class Trainer:
         self.init_weights = None
         if resume_ckpt is not None:
             self._restore(resume_ckpt)
+            if self.logger:
+                dropped = self.logger.drop_history_after(self.state.global_step, self.state.epoch)
+                if dropped:
+                    self.logger.info(f"resuming at step {self.state.global_step}: dropped {dropped} history "
+                                     f"record(s) of steps after it (they are run again)")
         elif init_weights is not None:
             self.init_weights = self._load_init_weights(init_weights)
         if self.logger:
@@ -206,7 +250,16 @@ class Trainer:
         path = self.run_dir / "last.pth"
         if not path.is_file():
             raise FileNotFoundError(f"train --resume: no checkpoint at {path}; start without --resume")
-        return load_checkpoint(path, map_location="cpu")
+        ckpt = load_checkpoint(path, map_location="cpu")
+        extra = ckpt.get("extra") if isinstance(ckpt.get("extra"), dict) else {}
+        if ckpt.get("config") is None or not isinstance(extra.get("train_state"), dict):
+            raise ValueError(f"train --resume: {path} holds no training state (config and extra.train_state; "
+                             f"e.g. exported or bare weights); fine-tune from it with --init-weights in a new "
+                             f"--out folder instead")
+        if ckpt.get("optimizer") is not None and ckpt.get("scheduler") is None:
+            raise ValueError(f"train --resume: {path} holds an optimiser state but no scheduler state "
+                             f"(an incomplete checkpoint)")
+        return ckpt
 
     def _config_of(self, ckpt, cfg: Config) -> Config:
         """The resumed run's stored config. Two settings come from this invocation: the DataLoader
@@ -271,6 +324,10 @@ class Trainer:
             self.scheduler._last_lr = [group["lr"] for group in self.optimizer.param_groups]
         self.init_weights = extra.get("init_weights")  # provenance survives resuming
         st = extra.get("train_state", {})
+        known = {f for f in TrainState.__dataclass_fields__}
+        if not isinstance(st, dict) or set(st) - known:
+            raise ValueError(f"train --resume: the checkpoint's extra.train_state has unknown fields "
+                             f"{sorted(set(st) - known) if isinstance(st, dict) else type(st).__name__}")
         self.state = TrainState(**st)
         rng = extra.get("rng")
         if rng is not None:
@@ -290,16 +347,32 @@ class Trainer:
             self.logger.info(f"initialised the model from {path} (step {ckpt.get('step')}, sha256 {digest[:16]})")
         return source
 
-    def save(self, name: str) -> Optional[Path]:
+    def _raw_rng(self):
+        return (random.getstate(), np.random.get_state(), torch.get_rng_state(),
+                torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None)
+
+    def _commit(self) -> None:
+        """Record the position and RNG states after a completed step (or epoch end): what an
+        interrupted run saves, whatever happened since (a half-run step, data loading, validation)."""
+        self._committed = (copy.deepcopy(self.state), self._raw_rng())
+
+    def save(self, name: str, committed: bool = False) -> Optional[Path]:
+        """Write ``<run>/<name>.pth``: the current state, or with ``committed`` the position and RNG
+        states recorded by the last completed step (the weights and optimiser are those of that
+        step whenever no step is half-applied)."""
         if not self.dist.is_main:
             return None
         from ..io.checkpoint import save_checkpoint
-        from ..io.rng_state import capture_rng_state
-        rng = capture_rng_state(self.device)
+        from ..io.rng_state import plain_rng_state
+        if committed and self._committed is not None:
+            state, raw = self._committed
+        else:
+            state, raw = self.state, self._raw_rng()
+        rng = plain_rng_state(dict(zip(("python", "numpy", "torch", "cuda"), raw)))
         path = self.run_dir / f"{name}.pth"
-        save_checkpoint(path, self.model, self.cfg, step=self.state.global_step, optimizer=self.optimizer,
+        save_checkpoint(path, self.model, self.cfg, step=state.global_step, optimizer=self.optimizer,
                         scheduler=self.scheduler,
-                        extra={"train_state": self.state.__dict__.copy(), "rng": rng,
+                        extra={"train_state": copy.deepcopy(state.__dict__), "rng": rng,
                                "init_weights": self.init_weights, "world_size": self.dist.world_size,
                                "lr_schedule": LR_SCHEDULE_VERSION})
         return path
@@ -331,6 +404,7 @@ class Trainer:
         losses["loss"].backward()
         if self.cfg.train.grad_clip:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+        self._mutating = True  # until fit() records the completed step
         self.optimizer.step()
         self.scheduler.step()
         values = {k: float(losses[k].detach()) for k in LOSS_KEYS if k in losses}
@@ -352,8 +426,15 @@ class Trainer:
             total_steps = min(total_steps, self.max_steps)
         started = time.perf_counter()
         out_of_time = False
+        self._mutating = False
+        self._commit()
+        self.interrupt_checkpoint = None
+        held = contextlib.ExitStack()
         try:
-            while self.state.global_step < total_steps and self.state.epoch < epochs and not out_of_time:
+            held.enter_context(self._held_signals())
+            # an epoch whose last step completed before a stop still owes its validation
+            while (self.state.global_step < total_steps or self.state.step_in_epoch >= self.steps_per_epoch) \
+                    and self.state.epoch < epochs and not out_of_time:
                 self.sampler.set_epoch(self.state.epoch, self.state.step_in_epoch * self.cfg.train.batch_size)
                 if hasattr(self.train_dataset, "set_epoch"):  # fresh synthetic pairs / augmentation per epoch
                     self.train_dataset.set_epoch(self.state.epoch)
@@ -365,9 +446,12 @@ class Trainer:
                 for batch in loader:
                     waited = time.perf_counter() - t0  # input-bound when this is a large part of the step
                     logged = (self.state.global_step + 1) % self.log_every == 0 or self.state.global_step == 0
+                    self._in_step = True  # a stop signal from here on waits for the step's end
                     values = self.train_step(batch, diagnostics=logged)
                     self.state.global_step += 1
                     self.state.step_in_epoch += 1
+                    self._commit()
+                    self._mutating = False
                     step_s = max(1e-9, time.perf_counter() - t0)
                     pairs_per_s = self.cfg.train.batch_size * self.dist.world_size / step_s
                     t0 = time.perf_counter()
@@ -389,6 +473,7 @@ class Trainer:
                                   file=sys.stderr, flush=True)
                     if self.state.global_step % self.checkpoint_every == 0:
                         self.save("last")
+                    self._end_step()
                     if self.state.global_step >= total_steps or self.state.step_in_epoch >= self.steps_per_epoch:
                         break
                     if self.time_limit is not None and self._all_ranks_agree(
@@ -400,19 +485,74 @@ class Trainer:
                 bar.close()
                 if self.state.step_in_epoch >= self.steps_per_epoch:
                     metrics = self.validate()
+                    self._in_step = True  # the epoch's bookkeeping and saves complete together
                     self.state.epoch += 1
                     self.state.step_in_epoch = 0
                     self._end_of_epoch(metrics)
+                    self._commit()
+                    self._end_step()
             self.save("last")
             self._record_rank_digests()
         except KeyboardInterrupt:
-            path = self.save("last")
+            if self._mutating:
+                # a second signal inside optimizer.step(): these weights belong to no step
+                self._in_step = self._mutating = False
+                if self.logger:
+                    self.logger.info(f"interrupted twice during step {self.state.global_step + 1}: not saved; "
+                                     f"last.pth keeps the previous save")
+                if self.dist.is_main:
+                    print("oaaformer.train: interrupted during an optimiser update; not saved (last.pth keeps "
+                          "the previous save)", file=sys.stderr, flush=True)
+                raise
+            self._in_step = False
+            path = self.save("last", committed=True)
+            self.interrupt_checkpoint = path
             if self.logger:
-                self.logger.info(f"interrupted: checkpoint saved to {path}")
+                self.logger.info(f"interrupted: checkpoint of step {self._committed[0].global_step} saved to {path}")
             raise
         finally:
+            held.close()
             barrier(self.dist)
         return self.state
+
+    # ------------------------------------------------------------------ signals
+    def _end_step(self) -> None:
+        """Leave the held section of a step; a signal that arrived during it stops the run now."""
+        self._in_step = False
+        signum, self._pending_signal = self._pending_signal, None
+        if signum is not None:
+            raise KeyboardInterrupt(f"signal {signum}")
+
+    def _on_stop_signal(self, signum, frame) -> None:
+        if self._in_step and self._pending_signal is None:
+            self._pending_signal = signum
+            if self.dist.is_main:
+                print(f"oaaformer.train: {signal.Signals(signum).name}: stopping after step "
+                      f"{self.state.global_step + 1} completes (send it again to stop at once)",
+                      file=sys.stderr, flush=True)
+            return
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    @contextlib.contextmanager
+    def _held_signals(self):
+        """SIGINT and SIGTERM -> :meth:`_on_stop_signal` for the duration (main thread only;
+        elsewhere signals keep their handlers). The previous handlers come back afterwards."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {}
+        for name in _STOP_SIGNALS:
+            sig = getattr(signal, name)
+            if signal.getsignal(sig) is signal.SIG_IGN:
+                continue  # e.g. a background job started without SIGINT: keep ignoring it
+            previous[sig] = signal.signal(sig, self._on_stop_signal)
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            self._in_step = False
+            self._pending_signal = None
 
     def _all_ranks_agree(self, flag: bool) -> bool:
         """True on every rank when any rank's ``flag`` is: ranks that stopped at different steps
@@ -442,11 +582,13 @@ class Trainer:
 
     def _end_of_epoch(self, metrics: Dict[str, float]) -> None:
         self.state.history.append({"epoch": self.state.epoch - 1, **metrics})
-        self.save("last")
         key = metrics.get("RR", 0.0) - 1e-3 * metrics.get("loss", 0.0)
+        # best.pth before last.pth: a run killed in between resumes before this epoch's end,
+        # validates again and rewrites both (the other order would keep a stale best.pth)
         if key > self.state.best_metric:
             self.state.best_metric = key
             self.save("best")
+        self.save("last")
         if self.logger:
             self.logger.scalars("val", metrics, self.state.global_step, {"epoch": self.state.epoch - 1})
             self.logger.info(f"validation epoch {self.state.epoch - 1}: "
