@@ -98,7 +98,9 @@ def build_extension(reference: Path, build_dir: Path, verbose: bool = False):
     ext_dir = reference / "geotransformer" / "extensions"
     stub = build_dir / "stub_include" / "ATen" / "cuda"
     stub.mkdir(parents=True, exist_ok=True)
-    (stub / "CUDAContext.h").write_text("#pragma once\n")
+    header = stub / "CUDAContext.h"
+    if not header.is_file():  # rewritten, its new mtime would make ninja rebuild everything
+        header.write_text("#pragma once\n")
     unity = build_dir / "geotransformer_ext_unity.cpp"
     text = "".join(f'#include "{ext_dir / s}"\n' for s in _EXT_SOURCES)
     if not unity.is_file() or unity.read_text() != text:
@@ -110,6 +112,20 @@ def build_extension(reference: Path, build_dir: Path, verbose: bool = False):
                extra_cflags=["-O2"], build_directory=str(out), verbose=verbose)
     sys.modules["geotransformer.ext"] = ext
     return ext
+
+
+class cpu_only:
+    """While active, ``Tensor.cuda()`` returns the tensor itself: the reference calls ``.cuda()``
+    unconditionally in a few places (point_to_node_partition, weighted_procrustes, ...)."""
+
+    def __enter__(self):
+        self._saved = torch.Tensor.cuda
+        torch.Tensor.cuda = lambda self, *args, **kwargs: self
+        return self
+
+    def __exit__(self, *exc):
+        torch.Tensor.cuda = self._saved
+        return False
 
 
 def import_reference(reference: Path, build_dir: Path):
@@ -172,6 +188,27 @@ def precompute(points: torch.Tensor, lengths: torch.Tensor, cfg, neighbor_limits
     """The reference collate's input preparation (``precompute_data_stack_mode``)."""
     from geotransformer.utils.data import precompute_data_stack_mode
 
-    return precompute_data_stack_mode(points.float().contiguous(), lengths.long(), cfg.backbone.num_stages,
-                                      cfg.backbone.init_voxel_size, cfg.backbone.init_radius,
-                                      list(neighbor_limits))
+    out = precompute_data_stack_mode(points.float().contiguous(), lengths.long(), cfg.backbone.num_stages,
+                                     cfg.backbone.init_voxel_size, cfg.backbone.init_radius, list(neighbor_limits))
+    # its neighbour tables are column slices; its trainer's to_cuda copies make them contiguous
+    # (its index_select uses .view): the same copy here
+    return {k: [t.contiguous() for t in v] for k, v in out.items()}
+
+
+class Float32Module(torch.nn.Module):
+    """Runs ``module`` on float32 copies of its floating inputs: the reference's
+    LocalGlobalRegistration allocates float32 buffers (``convert_to_batch``), so in a float64
+    model it runs in float32, as it does in the official float32 model."""
+
+    def __init__(self, module: torch.nn.Module):
+        super().__init__()
+        self.module = module
+
+    def __getattr__(self, name):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self._modules["module"], name)
+
+    def forward(self, *args):
+        return self.module(*[a.float() if torch.is_tensor(a) and a.is_floating_point() else a for a in args])

@@ -35,6 +35,48 @@ def shared_data() -> Path:
     return root
 
 
+def find_geotransformer_reference() -> Path | None:
+    """The official GeoTransformer checkout (a test oracle only): ``$OAAFORMER_GEOTR_REFERENCE``
+    if set, else ``../shared/reference/geotransformer`` next to the repository."""
+    env = os.environ.get("OAAFORMER_GEOTR_REFERENCE")
+    cand = Path(env) if env else _REPO.parent / "shared" / "reference" / "geotransformer"
+    return cand if (cand / "geotransformer" / "modules").is_dir() and (cand / "experiments").is_dir() else None
+
+
+@pytest.fixture(scope="session")
+def geotransformer_reference() -> Path:
+    """Root of the official GeoTransformer code (qinzheng93/GeoTransformer, unchanged); skips
+    (with the reason) when it is absent."""
+    root = find_geotransformer_reference()
+    if root is None:
+        pytest.skip("official GeoTransformer code not found: set OAAFORMER_GEOTR_REFERENCE or place it "
+                    "at ../shared/reference/geotransformer")
+    return root
+
+
+@pytest.fixture(scope="session")
+def geotransformer_official(geotransformer_reference, request, tmp_path_factory):
+    """The official GeoTransformer code made importable (tests/_geotransformer_official.py): its
+    extension compiled once into pytest's cache folder (``.pytest_cache/d/geotransformer-ext``; a
+    session tmp folder with the cache plugin off). ``.experiment(preset)`` loads an experiment folder."""
+    import types
+
+    spec = importlib.util.spec_from_file_location("_geotransformer_official", _REPO / "tests" / "_geotransformer_official.py")
+    helper = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(helper)
+    cache = getattr(request.config, "cache", None)
+    build = Path(cache.mkdir("geotransformer-ext")) if cache is not None else tmp_path_factory.mktemp("geotransformer-ext")
+    helper.import_reference(geotransformer_reference, build)
+    experiments = {}
+
+    def experiment(preset):
+        if preset not in experiments:
+            experiments[preset] = helper.Experiment(geotransformer_reference, preset)
+        return experiments[preset]
+    return types.SimpleNamespace(root=geotransformer_reference, experiment=experiment, precompute=helper.precompute,
+                                 helper=helper)
+
+
 def _sigint_default() -> None:
     # A shell without job control starts background jobs with SIGINT ignored, and a child inherits
     # that, so Python would install no KeyboardInterrupt handler: give the child the default back.
