@@ -58,7 +58,8 @@ def _raise_keyboard_interrupt(signum, frame):
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    # overrides may come before, between or after the options
+    args = build_parser().parse_intermixed_args(argv)
     import torch
 
     from .config import apply_overrides, load_config
@@ -70,7 +71,22 @@ def main(argv=None) -> int:
         _fail("--device cuda was requested but no CUDA device is available; use --device cpu")
     if args.init_weights and args.resume_weights:
         _fail("--init-weights (fine-tune, fresh schedule) and --resume-weights (continue a run) exclude each other")
+    for flag, value, minimum in (("--epochs", args.epochs, 1), ("--max-steps", args.max_steps, 1),
+                                 ("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
+                                 ("--checkpoint-every", args.checkpoint_every, 1),
+                                 ("--log-every", args.log_every, 1)):
+        if value is not None and value < minimum:
+            _fail(f"{flag} must be >= {minimum}, got {value}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        _fail(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {str(out)!r} is a file; expected a run folder")
+    from .io.outputs import OutputLocationError, check_writable_dir
+    try:  # before any work: a run that cannot save its checkpoints is lost
+        check_writable_dir(out, f"--out {str(out)!r}", may_create=True)
+    except OutputLocationError as exc:
+        _fail(str(exc))
     if out.exists() and (out / "last.pth").exists() and not args.resume:
         _fail(f"{out} already holds a run (last.pth); pass --resume to continue it or choose another --out")
     try:

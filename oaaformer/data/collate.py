@@ -32,6 +32,9 @@ def resolve_neighbor_limits(cfg) -> List[int]:
     return default_neighbor_limits(bb.num_stages, bb.init_voxel_size, bb.init_radius)
 
 
+MIN_POINTS = 2  # per cloud
+
+
 def _points(func: str, item: dict, key: str, k: int) -> np.ndarray:
     if not isinstance(item, dict) or key not in item:
         got = sorted(item) if isinstance(item, dict) else type(item).__name__
@@ -43,6 +46,8 @@ def _points(func: str, item: dict, key: str, k: int) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.dtype.kind not in "fiu":
         raise ValueError(f"{func}: items[{k}][{key!r}] expected a (N, 3) float array, got "
                          f"{pts.dtype} array of shape {pts.shape}")
+    if len(pts) < MIN_POINTS:  # one point leaves the backbone's neighbourhoods empty
+        raise ValueError(f"{func}: items[{k}][{key!r}] expected at least {MIN_POINTS} points, got {len(pts)}")
     return np.ascontiguousarray(pts, dtype=np.float32)
 
 

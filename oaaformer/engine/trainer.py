@@ -170,18 +170,8 @@ class Trainer:
 
         seed_everything(cfg.train.seed + dist_info.rank)
         self._set_determinism(cfg)
-        if dist_info.is_main:
-            stale = remove_stale_temp_files(self.run_dir)
-        self.logger = RunLogger(self.run_dir) if dist_info.is_main else None
-        if self.logger and stale:
-            self.logger.info("removed temporary files of an interrupted checkpoint write: "
-                             + ", ".join(p.name for p in stale))
-        self._committed = None      # (TrainState, raw RNG states) of the last completed step
-        self._in_step = False       # a signal now is held until the step completes
-        self._mutating = False      # weights/optimiser partly updated: the step cannot be saved
-        self._pending_signal = None
-        self.interrupt_checkpoint: Optional[Path] = None  # what an interrupted fit() saved
-
+        # checkpoints and configs are checked before anything is written to the run folder
+        self._notes: List[str] = []
         resume_ckpt = None
         if resume:
             resume_ckpt = self._read_resume_checkpoint()
@@ -189,6 +179,25 @@ class Trainer:
         elif resume_weights is not None:
             resume_ckpt = self._read_compact_checkpoint(resume_weights)
             cfg = self._config_of(resume_ckpt, cfg)
+        init_source = None
+        if resume_ckpt is None and init_weights is not None:
+            init_source = self._read_weights(init_weights, "train --init-weights")
+            from ..io.geotransformer_weights import init_config, is_geotransformer_import
+            if is_geotransformer_import(init_source[1]):  # its trained weights keep their kernel points
+                cfg = init_config(cfg)
+        stale = remove_stale_temp_files(self.run_dir) if dist_info.is_main else []
+        self.logger = RunLogger(self.run_dir) if dist_info.is_main else None
+        if self.logger and stale:
+            self._notes.append("removed temporary files of an interrupted checkpoint write: "
+                               + ", ".join(p.name for p in stale))
+        for note in self._notes if self.logger else ():
+            self.logger.info(note)
+        self._committed = None      # (TrainState, raw RNG states) of the last completed step
+        self._in_step = False       # a signal now is held until the step completes
+        self._mutating = False      # weights/optimiser partly updated: the step cannot be saved
+        self._pending_signal = None
+        self.interrupt_checkpoint: Optional[Path] = None  # what an interrupted fit() saved
+
         if cfg.backbone.neighbor_limits is None:
             cfg = calibrated_config(cfg, data_root, self.run_dir, dist_info)
         self.cfg = cfg
@@ -221,8 +230,8 @@ class Trainer:
                 if dropped:
                     self.logger.info(f"resuming at step {self.state.global_step}: dropped {dropped} history "
                                      f"record(s) of steps after it (they are run again)")
-        elif init_weights is not None:
-            self.init_weights = self._load_init_weights(init_weights)
+        elif init_source is not None:
+            self.init_weights = self._load_init_weights(init_source)
         if self.logger:
             self.logger.info(f"config {cfg.name}: {json.dumps(config_to_dict(cfg))}")
             self.logger.info(f"parameters: {sum(p.numel() for p in model.parameters())}; device {self.device}; "
@@ -266,13 +275,18 @@ class Trainer:
         workers, and the per-rank batch, which splits the stored pairs per step over this run's
         ranks (so the data order, the epoch length and the schedule carry on unchanged)."""
         from ..config import apply_overrides, config_from_dict
-        stored = config_from_dict(ckpt["config"])
+        try:
+            stored = config_from_dict(ckpt["config"])
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"train --resume: the checkpoint stores an invalid config: "
+                             f"{' '.join(str(exc).split())}") from None
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
         stored, legacy = schedule_as_trained(ckpt, stored)
-        if legacy and getattr(self, "logger", None):
-            self.logger.info(f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
-                             f"continues so (train.warmup_steps {legacy} -> 0)")
+        if legacy:  # logged once the run's logger exists
+            getattr(self, "_notes", []).append(
+                f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
+                f"continues so (train.warmup_steps {legacy} -> 0)")
         world = self.dist.world_size
         if "world_size" not in ckpt.get("extra", {}):
             # written before checkpoints recorded their rank count: keep the per-rank batch
@@ -334,13 +348,19 @@ class Trainer:
             from ..io.rng_state import restore_rng_state
             restore_rng_state(rng, self.device)
 
-    def _load_init_weights(self, weights: str) -> Dict[str, Any]:
+    def _load_init_weights(self, source) -> Dict[str, Any]:
         """Fine-tuning: start from another run's model weights (checkpoint, exported fp16 weights or
         a bundled name) with a fresh optimiser, schedule and step count. The architecture must match
         (a readable key listing otherwise); loss, data and training settings may differ."""
         from ..io.checkpoint import load_state_checked
-        path, ckpt = self._read_weights(weights, "train --init-weights")
-        load_state_checked(self.model, ckpt, checkpoint_config=ckpt.get("config"))
+        path, ckpt = source  # from _read_weights
+        from ..io.geotransformer_weights import is_geotransformer_import, load_shared_weights
+        if is_geotransformer_import(ckpt):  # GeoTransformer's modules loaded, OAAFormer's start fresh
+            fresh = load_shared_weights(self.model, ckpt)
+            if self.logger:
+                self.logger.info(f"GeoTransformer weights: {len(fresh)} OAAFormer parameter(s) start fresh")
+        else:
+            load_state_checked(self.model, ckpt, checkpoint_config=ckpt.get("config"))
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         source = {"path": str(path), "sha256": digest, "step": ckpt.get("step")}
         if self.logger:
