@@ -5,6 +5,8 @@ from typing import NamedTuple
 
 import torch
 
+from .indexing import index_rows
+
 
 class Partition(NamedTuple):
     """One cloud's patches.
@@ -85,4 +87,4 @@ def point_to_node_partition(points: torch.Tensor, nodes: torch.Tensor, k: int) -
 def gather_rows(table: torch.Tensor, index: torch.Tensor, pad_value: float = 0.0) -> torch.Tensor:
     """``table (m, C)`` gathered at ``index (...)`` with ``index == m`` giving ``pad_value`` rows."""
     padded = torch.cat([table, table.new_full((1, table.shape[1]), pad_value)], 0)
-    return padded[index]
+    return index_rows(padded, index)

@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..indexing import index_rows
 from .kpconv import KPConv, _fused_available
 
 LEAKY_SLOPE = 0.1
@@ -124,7 +125,8 @@ def _maxpool_torch(s_feats: torch.Tensor, neighbors: torch.Tensor, chunk_element
     """:func:`maxpool` as torch ops (training, other devices; the C++ path's reference)."""
     padded = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
     chunk = max(1, chunk_elements // max(1, neighbors.shape[1] * s_feats.shape[1]))
-    outs = [padded[neighbors[i:i + chunk]].max(dim=1)[0] for i in range(0, neighbors.shape[0], chunk)]
+    outs = [index_rows(padded, neighbors[i:i + chunk]).max(dim=1)[0]
+            for i in range(0, neighbors.shape[0], chunk)]
     if not outs:
         return s_feats.new_zeros((0, s_feats.shape[1]))
     return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
@@ -134,7 +136,7 @@ def nearest_upsample(s_feats: torch.Tensor, upsampling: torch.Tensor) -> torch.T
     """Copy the features of column 0 of ``upsampling (Nq, H)`` (nearest coarse point; a pad gives
     zeros). ``s_feats (Ns, C)`` -> ``(Nq, C)``."""
     padded = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
-    return padded[upsampling[:, 0]]
+    return index_rows(padded, upsampling[:, 0])
 
 
 class ConvBlock(nn.Module):

@@ -11,6 +11,7 @@ import math
 import torch
 import torch.nn as nn
 
+from ..indexing import index_rows
 from .kernel_points import kernel_points
 
 SHADOW_COORD = 1e6  # coordinate of the shadow support row (far from every kernel point)
@@ -152,7 +153,7 @@ class KPConv(nn.Module):
             kp = self.kernel_points.to(y.dtype)
             d2 = (y * y).sum(-1, keepdim=True) - 2.0 * (y @ kp.t()) + (kp * kp).sum(-1)   # (c, H, K)
         influence = torch.clamp(1.0 - torch.sqrt(torch.clamp(d2, min=0.0)) / self.sigma, min=0.0)
-        nbr_feats = s_feats[idx]                                               # (c, H, C_in)
+        nbr_feats = index_rows(s_feats, idx)                                   # (c, H, C_in)
         weighted = torch.matmul(influence.transpose(1, 2), nbr_feats)          # (c, K, C_in)
         out = weighted.reshape(weighted.shape[0], -1) @ weights                # (c, C_out)
         count = (nbr_feats.sum(-1) > 0).sum(-1).clamp(min=1)                   # (c,)
