@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="oaaformer", description="OAAFormer point cloud registration: two scans in, a pose out.",
                 epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"oaaformer {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="{register,demo,info}", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="{register,demo,info,import-weights}", parser_class=_Parser)
 
     r = sub.add_parser("register", help="estimate the rigid transform that maps SRC onto REF",
                        description="Estimate the 4x4 rigid transform that maps SRC onto REF "
@@ -93,6 +93,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     d.add_argument("--force", action="store_true", help="overwrite an existing figure")
 
+    w = sub.add_parser("import-weights", help="convert official GeoTransformer weights into an oaaformer checkpoint",
+                       description="Convert an official GeoTransformer checkpoint (qinzheng93/GeoTransformer "
+                                   "releases: geotransformer-{3dmatch,kitti,modelnet}.pth.tar, read with "
+                                   "torch.load(weights_only=True)) into an oaaformer checkpoint of the "
+                                   "all-modules-off configuration (the GeoTransformer baseline) of its preset, "
+                                   "usable with --weights and train --init-weights.")
+    w.add_argument("src", help="official checkpoint ({'model': state_dict, ...})")
+    w.add_argument("dst", help="oaaformer checkpoint to write (.pth)")
+    w.add_argument("--preset", choices=["3dmatch", "kitti", "modelnet"], default=None,
+                   help="the official experiment; default: detected from the keys and shapes")
+    w.add_argument("--force", action="store_true", help="overwrite DST if it exists")
     sub.add_parser("info", help="versions, build flags, threads and devices",
                    description="Print the package version, C++ build type and flags, thread counts, "
                                "OpenMP, torch / Open3D / numpy versions, CUDA devices and the "
@@ -339,6 +350,24 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_import_weights(args) -> int:
+    from oaaformer.io.geotransformer_weights import GeoTransformerWeightsError, import_geotransformer_weights
+    dst = Path(args.dst)
+    if dst.exists() and not args.force:
+        raise FileExistsError(f"import-weights: {str(dst)!r} exists (pass --force to overwrite)")
+    try:
+        path = import_geotransformer_weights(args.src, dst, preset=args.preset)
+    except GeoTransformerWeightsError as exc:
+        raise UsageError(str(exc)) from None
+    from oaaformer.io import load_checkpoint
+    ckpt = load_checkpoint(path)
+    info = ckpt["extra"]["imported_from"]
+    print(f"wrote {path}: GeoTransformer {info['preset']} weights ({len(ckpt['model'])} tensors, "
+          f"source sha256 {info['sha256'][:16]}) as the all-modules-off '{ckpt['config_name']}' config; "
+          f"use --weights {path} (register, python -m oaaformer.eval) or --init-weights {path} (train)")
+    return 0
+
+
 # ----------------------------------------------------------------------------------------- main
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -350,7 +379,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        return {"register": _cmd_register, "demo": _cmd_demo, "info": _cmd_info}[args.command](args)
+        return {"register": _cmd_register, "demo": _cmd_demo, "info": _cmd_info,
+                "import-weights": _cmd_import_weights}[args.command](args)
     except KeyboardInterrupt:
         print("oaaformer: interrupted", file=sys.stderr)
         return 130

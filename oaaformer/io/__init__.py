@@ -4,9 +4,12 @@ from .checkpoint import (CheckpointError, CheckpointMismatchError, UnsafeCheckpo
                          load_state_checked, save_checkpoint)
 from .points import (READ_EXTENSIONS, WRITE_EXTENSIONS, PointCloudError, PointCloudFileError,
                      UnsafePointCloudFileError, check_points, read_points, write_points)
+from .geotransformer_weights import (GeoTransformerWeightsError, convert_state_dict,
+                                     import_geotransformer_weights)
 from .safe_pickle import UnsafeFileError
 
 __all__ = ["read_points", "write_points", "check_points", "PointCloudError", "PointCloudFileError", "READ_EXTENSIONS",
            "WRITE_EXTENSIONS", "save_checkpoint", "load_checkpoint", "load_state_checked",
            "CheckpointError", "CheckpointMismatchError", "UnsafeFileError", "UnsafeCheckpointError",
-           "UnsafePointCloudFileError"]
+           "UnsafePointCloudFileError", "import_geotransformer_weights", "convert_state_dict",
+           "GeoTransformerWeightsError"]

@@ -212,7 +212,10 @@ def read_official_checkpoint(path: PathLike) -> Dict[str, Any]:
         else:
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # UnpicklingError (a global outside the allow-list), corrupt zip, ...
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        text = str(exc).strip()
+        # torch's refusal names the global further down ("Unsupported global: GLOBAL x.y ...")
+        named = [ln.strip() for ln in text.splitlines() if "GLOBAL" in ln or "Unsupported" in ln]
+        first = named[0] if named else (text.splitlines()[0] if text else type(exc).__name__)
         raise GeoTransformerWeightsError(
             f"read_official_checkpoint: {str(path)!r} cannot be read safely (torch.load with "
             f"weights_only=True): {first}") from None
@@ -253,3 +256,55 @@ def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: Optional
             if isinstance(meta.get(k), (int, float)):
                 info[k] = meta[k]
     return save_checkpoint(dst, state, cfg, extra={"imported_from": info})
+
+
+# ------------------------------------------------------------------ fine-tuning from an import
+
+FRESH_MODULES = ("overlap_head.", "ltm.")  # OAAFormer's own modules (paper §4.3, §5.3): not in GeoTransformer
+
+
+def is_geotransformer_import(ckpt: Mapping[str, Any]) -> bool:
+    """Whether an OAAFormer checkpoint dict was written by :func:`import_geotransformer_weights`."""
+    extra = ckpt.get("extra") if isinstance(ckpt, Mapping) else None
+    info = extra.get("imported_from") if isinstance(extra, Mapping) else None
+    return isinstance(info, Mapping) and info.get("source") == SOURCE
+
+
+def init_config(cfg):
+    """``cfg`` for a model initialised from imported GeoTransformer weights: the same, with the
+    weights' own kernel points (``backbone.kernel_points = "stored"``)."""
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kernel_points="stored"))
+
+
+def load_shared_weights(model: torch.nn.Module, ckpt: Mapping[str, Any]) -> List[str]:
+    """Load an imported GeoTransformer checkpoint into any OAAFormer model of the same preset
+    (built from :func:`init_config`): every shared weight (backbone with its kernel points, coarse
+    transformer, Sinkhorn) comes from the checkpoint; the OAAFormer modules (overlap head, linear
+    transformer) keep their fresh initialisation.
+
+    Returns:
+        The fresh (not loaded) state-dict keys.
+
+    Raises:
+        GeoTransformerWeightsError: a checkpoint key the model lacks, a shape that differs, or a
+            missing key outside the OAAFormer modules (another preset or architecture).
+    """
+    state = ckpt["model"] if isinstance(ckpt, Mapping) and isinstance(ckpt.get("model"), Mapping) else ckpt
+    own = model.state_dict()
+    unexpected = sorted(k for k in state if k not in own)
+    mismatched = sorted(f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                        for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape))
+    fresh = sorted(k for k in own if k not in state)
+    foreign = [k for k in fresh if not k.startswith(FRESH_MODULES)]
+    if unexpected or mismatched or foreign:
+        parts = [f"{len(v)} {what} [{', '.join(v[:6])}{', ...' if len(v) > 6 else ''}]"
+                 for what, v in (("key(s) the model lacks", unexpected), ("shape mismatch(es)", mismatched),
+                                 ("missing shared key(s)", foreign)) if v]
+        preset = ckpt.get("config_name") if isinstance(ckpt, Mapping) else None
+        raise GeoTransformerWeightsError(
+            f"load_shared_weights: the imported GeoTransformer weights (preset {preset}) do not fit this model "
+            f"(config {getattr(getattr(model, 'cfg', None), 'name', '?')}): " + "; ".join(parts)
+            + (" (kernel points: build the model from init_config(cfg))"
+               if any(k.endswith("kernel_points") for k in unexpected) else ""))
+    model.load_state_dict(state, strict=False)
+    return fresh
