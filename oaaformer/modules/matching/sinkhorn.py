@@ -109,7 +109,11 @@ class LearnableLogOptimalTransport(nn.Module):
         # in place on the CPU; one fused op per log-sum-exp elsewhere (fewer dispatches for a
         # host-bound GPU step, and the caching allocator makes its temporaries cheap)
         in_place = not fewest_ops(z.device)
-        return _SinkhornIterations.apply(z, log_mu, log_nu, self.num_iterations, in_place) - norm.view(M, 1, 1)
+        # CPU: the factored rounds (exp once, two batched mat-vecs per round) where they are exact
+        # to rounding (see _scaled_rounds); every pair needs a valid row and column
+        scaled = in_place and bool((n_r > 0).all()) and bool((n_c > 0).all())
+        return (_SinkhornIterations.apply(z, log_mu, log_nu, self.num_iterations, in_place, bad_cols, scaled)
+                - norm.view(M, 1, 1))
 
     def extra_repr(self) -> str:
         return f"num_iterations={self.num_iterations}"
@@ -145,17 +149,22 @@ class _SinkhornIterations(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, z: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int,
-                in_place: bool) -> Tensor:
+                in_place: bool, bad_cols: Optional[Tensor] = None, scaled: bool = False) -> Tensor:
         M, R, C = z.shape
         kept = num_iterations if ctx.needs_input_grad[0] else 1
         rows, us = z.new_empty(kept, M, R), z.new_empty(kept, M, R)     # r_t, u_t
         cols, vs = z.new_empty(kept, M, C), z.new_empty(kept + 1, M, C)  # c_t, v_t (vs[0] = v_0 = 0)
         vs[0].zero_()
-        buf = torch.empty_like(z)
         # per-round views made once (each view op costs a dispatch on a host-bound GPU step)
         row_t, col_t = rows.unbind(0), cols.unbind(0)
         u_t, u_col = us.unbind(0), us.unsqueeze(3).unbind(0)
         v_t, v_row = vs.unbind(0), vs.unsqueeze(2).unbind(0)
+        if scaled and _scaled_rounds(z, log_mu, log_nu, num_iterations, kept, bad_cols, row_t, col_t, u_t, v_t):
+            if kept == num_iterations:
+                ctx.save_for_backward(z, rows, cols, us, vs)
+            return torch.add(z, u_col[-1]).add_(v_row[-1])
+        vs[0].zero_()
+        buf = torch.empty_like(z)
         for t in range(num_iterations):
             i = min(t, kept - 1)  # without a backward, one slot is overwritten every round
             torch.add(z, v_row[min(t, kept)], out=buf)
@@ -188,4 +197,54 @@ class _SinkhornIterations(torch.autograd.Function):
             grad_z.sub_(buf)
             grad_v = buf.sum(dim=1).neg_()
             grad_u = None  # u_{t-1} reaches the loss only through round t-1's column update
-        return grad_z, None, None, None, None
+        return grad_z, None, None, None, None, None, None
+
+
+# smallest log of a factored row/column sum that keeps full precision (float32: 2^-126 ~ e^-87)
+_SCALED_FLOOR = {torch.float32: -60.0, torch.float64: -600.0}
+
+
+def _scaled_rounds(z, log_mu, log_nu, num_iterations, kept, bad_cols, row_t, col_t, u_t, v_t) -> bool:
+    """The rounds of :class:`_SinkhornIterations` with every log-sum-exp factored (CPU): with the
+    row maxima ``m_i = max_j Z_ij`` and ``E = exp(Z - m)`` (computed once, entries in [0, 1]),
+
+        LSE_j(Z_ij + v_j) = m_i + a + log sum_j E_ij exp(v_j - a)          (a = max over valid j of v_j)
+        LSE_i(Z_ij + u_i) = b + log sum_i E_ij exp(m_i + u_i - b)          (b = max_i (m_i + u_i))
+
+    i.e. two batched mat-vecs per round instead of two exponentials of the whole ``(M, R, C)``
+    matrix: the same numbers up to rounding (tested against the log-domain rounds in float64).
+    A masked column (all ``-inf`` = -1e12) is given the log-domain value ``-inf + LSE_i u_i`` (its
+    factored sum is 0). Writes ``r_t, c_t, u_t, v_t`` like the log-domain loop (``v_t[0]``
+    is zero). Returns False, having written nothing that the caller keeps, when a factored sum
+    falls below :data:`_SCALED_FLOOR` (scores spread over ~60 nats or more): the caller then
+    runs the log-domain rounds."""
+    floor = _SCALED_FLOOR.get(z.dtype)
+    if floor is None or bad_cols is None:
+        return False
+    top = z.amax(dim=2, keepdim=True)                              # (M, R, 1)
+    e = (z - top).exp_()                                           # (M, R, C)
+    e_t = e.transpose(1, 2)                                        # (M, C, R) view
+    top = top.squeeze(2)                                           # (M, R)
+    valid_cols = ~bad_cols
+    lowest = z.new_full((), float("inf"))
+    v = v_t[0]
+    for t in range(num_iterations):
+        i = min(t, kept - 1)
+        a = v.masked_fill(bad_cols, float("-inf")).amax(dim=1, keepdim=True)            # (M, 1)
+        s_row = torch.bmm(e, (v - a).exp_().unsqueeze(2)).squeeze(2)                    # (M, R)
+        lowest = torch.minimum(lowest, s_row.amin())
+        r = row_t[i]
+        torch.add(s_row.log_(), top, out=r).add_(a)
+        u = torch.sub(log_mu, r, out=u_t[i])
+        w = top + u                                                                      # (M, R)
+        b = w.amax(dim=1, keepdim=True)
+        ew = (w - b).exp_()
+        s_col = torch.bmm(e_t, ew.unsqueeze(2)).squeeze(2)                               # (M, C)
+        lowest = torch.minimum(lowest, s_col.masked_fill(~valid_cols, 1.0).amin())
+        c = col_t[i]
+        # masked columns: -inf + LSE_i(u_i), as the log-domain LSE_i(Z_ij + u_i) with Z_ij = -inf
+        # gives (-inf: the masked value, which log nu also holds there)
+        lse_u = torch.logsumexp(u, dim=1, keepdim=True)
+        torch.where(bad_cols, log_nu + lse_u, s_col.log_() + b, out=c)
+        v = torch.sub(log_nu, c, out=v_t[i + 1])
+    return bool(lowest.log() >= floor)

@@ -123,7 +123,7 @@ def _unrolled(ot, scores, rmask, cmask):
     """The iterations as plain autograd ops (200 log-sum-exp nodes): the gradient reference."""
     import oaaformer.modules.matching.sinkhorn as sk
 
-    def plain(z, log_mu, log_nu, iters, in_place):
+    def plain(z, log_mu, log_nu, iters, in_place, *scaled_args):  # bad_cols, scaled: CPU speed-up only
         v = torch.zeros_like(log_nu)
         for _ in range(iters):
             u = log_mu - torch.logsumexp(z + v.unsqueeze(1), dim=2)
