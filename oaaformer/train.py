@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     # a scheduler's SIGTERM (preemption) is handled like Ctrl-C: checkpoint, then exit
-    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    previous_sigterm = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     info = init_distributed(device)
     if device.startswith("cuda") and info.enabled:
         device = f"cuda:{info.gpu}"
@@ -131,6 +131,7 @@ def main(argv=None) -> int:
         del trainer
         gc.collect()
         cleanup(info)
+        signal.signal(signal.SIGTERM, previous_sigterm)  # main() may run inside a larger program
     return 0
 
 

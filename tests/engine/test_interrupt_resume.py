@@ -83,10 +83,11 @@ def test_sigterm_mid_step_finishes_the_step_and_resumes_exactly(tmp_path, refere
             os.kill(os.getpid(), signal.SIGTERM)
         return out
     t.compute_loss = loss_then_signal
+    handler = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
         t.fit(epochs=2)
     assert t.state.global_step == 3 and t.interrupt_checkpoint == tmp_path / "run" / "last.pth"
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # fit() put the handler back
+    assert signal.getsignal(signal.SIGTERM) is handler  # fit() put the handler back
     from oaaformer.io.checkpoint import load_checkpoint
     ckpt = load_checkpoint(tmp_path / "run" / "last.pth")
     assert ckpt["step"] == 3 == ckpt["extra"]["train_state"]["global_step"]
