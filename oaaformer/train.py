@@ -9,6 +9,13 @@ Examples::
     torchrun --nproc_per_node=4 -m oaaformer.train --config synthetic --out runs/objects-ddp
 
 Extra ``key=value`` arguments override the config (``train.lr=5e-5 soft_matching=false``).
+
+Stopping: Ctrl-C or SIGTERM lets the running step finish, saves it to <out>/last.pth and exits
+with 130; --resume then continues exactly as an uninterrupted run would. A second signal during
+a step stops at once (that step is not saved).
+
+Exit codes: 0 done; 2 bad arguments, config, checkpoint or --out folder (one line on stderr,
+nothing written); 130 interrupted (checkpoint saved); 1 an internal error (traceback).
 """
 from __future__ import annotations
 
