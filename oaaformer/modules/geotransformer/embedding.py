@@ -392,8 +392,9 @@ class _TableLookup(torch.autograd.Function):
                         red.add_(v)
                 if reduction != "max":
                     red.div_(k)
-                r.add_(red)
-            out[s:e] = r
+                torch.add(r, red, out=out[s:e])  # straight into the output (no extra copy)
+            else:
+                out[s:e] = r
 
     @staticmethod
     @torch.autograd.function.once_differentiable

@@ -223,7 +223,9 @@ def _scaled_rounds(z, log_mu, log_nu, num_iterations, kept, bad_cols, row_t, col
         return False
     top = z.amax(dim=2, keepdim=True)                              # (M, R, 1)
     e = (z - top).exp_()                                           # (M, R, C)
-    e_t = e.transpose(1, 2)                                        # (M, C, R) view
+    # both sums as a row vector times a matrix (bmm of (M, 1, .) by (M, ., .): several times
+    # faster on the CPU than a matrix times a column vector), so E is kept in both layouts
+    e_t = e.transpose(1, 2).contiguous()                           # (M, C, R)
     top = top.squeeze(2)                                           # (M, R)
     valid_cols = ~bad_cols
     lowest = z.new_full((), float("inf"))
@@ -231,7 +233,7 @@ def _scaled_rounds(z, log_mu, log_nu, num_iterations, kept, bad_cols, row_t, col
     for t in range(num_iterations):
         i = min(t, kept - 1)
         a = v.masked_fill(bad_cols, float("-inf")).amax(dim=1, keepdim=True)            # (M, 1)
-        s_row = torch.bmm(e, (v - a).exp_().unsqueeze(2)).squeeze(2)                    # (M, R)
+        s_row = torch.bmm((v - a).exp_().unsqueeze(1), e_t).squeeze(1)                  # (M, R)
         lowest = torch.minimum(lowest, s_row.amin())
         r = row_t[i]
         torch.add(s_row.log_(), top, out=r).add_(a)
@@ -239,7 +241,7 @@ def _scaled_rounds(z, log_mu, log_nu, num_iterations, kept, bad_cols, row_t, col
         w = top + u                                                                      # (M, R)
         b = w.amax(dim=1, keepdim=True)
         ew = (w - b).exp_()
-        s_col = torch.bmm(e_t, ew.unsqueeze(2)).squeeze(2)                               # (M, C)
+        s_col = torch.bmm(ew.unsqueeze(1), e).squeeze(1)                                 # (M, C)
         lowest = torch.minimum(lowest, s_col.masked_fill(~valid_cols, 1.0).amin())
         c = col_t[i]
         # masked columns: -inf + LSE_i(u_i), as the log-domain LSE_i(Z_ij + u_i) with Z_ij = -inf
