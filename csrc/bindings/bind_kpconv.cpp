@@ -68,6 +68,27 @@ py::array_t<T> neighbor_max_py(const Arr<T>& feats, const IndexArray& neighbors,
   return out;
 }
 
+template <class T>
+py::array_t<T> table_lookup_py(const Arr<T>& rho, const Arr<T>& alpha, const Arr<T>& t_d, const Arr<T>& t_a,
+                               double inv_d, double inv_a, int reduction, int num_threads) {
+  constexpr const char* f = "embedding_table_lookup";
+  check_2d(alpha, -1, "alpha", f);
+  check_2d(t_d, -1, "t_d", f);
+  check_2d(t_a, t_d.shape(1), "t_a", f);
+  const Index n = alpha.shape(0), k = alpha.shape(1), d = t_d.shape(1);
+  if (rho.ndim() != 1 || rho.shape(0) != n) {
+    throw std::invalid_argument("embedding_table_lookup: rho must be (N,) for alpha (N, k)");
+  }
+  py::array_t<T> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(d)});
+  T* po = out.mutable_data();
+  {
+    py::gil_scoped_release release;
+    embedding_table_lookup<T>(rho.data(), alpha.data(), n, k, t_d.data(), t_d.shape(0), t_a.data(), t_a.shape(0), d,
+                              inv_d, inv_a, reduction, po, num_threads);
+  }
+  return out;
+}
+
 }  // namespace
 
 void bind_kpconv(py::module_& m) {
@@ -85,6 +106,13 @@ void bind_kpconv(py::module_& m) {
       "oaaformer/modules/kpconv/blocks.py maxpool";
   m.def("neighbor_max", &neighbor_max_py<float>, "feats"_a, "neighbors"_a, "num_threads"_a = 0, doc_max);
   m.def("neighbor_max_f64", &neighbor_max_py<double>, "feats"_a, "neighbors"_a, "num_threads"_a = 0, doc_max);
+  const char* doc_table =
+      "(N,) rho, (N,k) alpha, (G_d,d) t_d, (G_a,d) t_a, inv_d, inv_a, reduction (0 max, 1 mean) -> (N,d) "
+      "interpolated structure embedding; see oaaformer/modules/geotransformer/embedding.py";
+  m.def("embedding_table_lookup", &table_lookup_py<float>, "rho"_a, "alpha"_a, "t_d"_a, "t_a"_a, "inv_d"_a, "inv_a"_a,
+        "reduction"_a, "num_threads"_a = 0, doc_table);
+  m.def("embedding_table_lookup_f64", &table_lookup_py<double>, "rho"_a, "alpha"_a, "t_d"_a, "t_a"_a, "inv_d"_a,
+        "inv_a"_a, "reduction"_a, "num_threads"_a = 0, doc_table);
 }
 
 }  // namespace oaaformer::bindings

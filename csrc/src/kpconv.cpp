@@ -96,6 +96,63 @@ void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Ind
   }
 }
 
+template <class T>
+void embedding_table_lookup(const T* rho, const T* alpha, Index n, Index k, const T* t_d, Index g_d, const T* t_a,
+                            Index g_a, Index d, double inv_d, double inv_a, int reduction, T* out,
+                            int num_threads) {
+  if (g_d < 2 || g_a < 2) throw std::invalid_argument("embedding_table_lookup: tables need >= 2 rows");
+  if (reduction != 0 && reduction != 1) throw std::invalid_argument("embedding_table_lookup: reduction 0 or 1");
+  const int threads = resolve_threads(num_threads);
+  const T id = static_cast<T>(inv_d), ia = static_cast<T>(inv_a);
+  auto bin = [](T u, T inv, Index g, Index& left) {
+    T x = u * inv;
+    x = x < T(0) ? T(0) : (x > T(g - 1) ? T(g - 1) : x);
+    left = static_cast<Index>(std::floor(x));
+    if (left > g - 2) left = g - 2;
+    return x - static_cast<T>(left);
+  };
+  const T inv_k = k > 0 ? T(1) / static_cast<T>(k) : T(0);
+#ifdef OAAFORMER_HAVE_OPENMP
+#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+#endif
+  for (Index i = 0; i < n; ++i) {
+    T* row = out + i * d;
+    if (k > 0) {
+      for (Index m = 0; m < k; ++m) {
+        Index left;
+        const T f = bin(alpha[i * k + m], ia, g_a, left);
+        const T* a0 = t_a + left * d;
+        const T* a1 = a0 + d;
+        if (m == 0) {
+          for (Index c = 0; c < d; ++c) row[c] = a0[c] + f * (a1[c] - a0[c]);
+        } else if (reduction == 0) {
+          for (Index c = 0; c < d; ++c) {
+            const T v = a0[c] + f * (a1[c] - a0[c]);
+            row[c] = (v > row[c] || v != v) ? v : row[c];
+          }
+        } else {
+          for (Index c = 0; c < d; ++c) row[c] += a0[c] + f * (a1[c] - a0[c]);
+        }
+      }
+      if (reduction == 1) {
+        for (Index c = 0; c < d; ++c) row[c] *= inv_k;
+      }
+    } else {
+      for (Index c = 0; c < d; ++c) row[c] = T(0);
+    }
+    Index left;
+    const T f = bin(rho[i], id, g_d, left);
+    const T* d0 = t_d + left * d;
+    const T* d1 = d0 + d;
+    for (Index c = 0; c < d; ++c) row[c] += d0[c] + f * (d1[c] - d0[c]);
+  }
+}
+
+template void embedding_table_lookup<float>(const float*, const float*, Index, Index, const float*, Index,
+                                            const float*, Index, Index, double, double, int, float*, int);
+template void embedding_table_lookup<double>(const double*, const double*, Index, Index, const double*, Index,
+                                             const double*, Index, Index, double, double, int, double*, int);
+
 template void neighbor_max<float>(const float*, Index, Index, const Index*, Index, Index, float*, int);
 template void neighbor_max<double>(const double*, Index, Index, const Index*, Index, Index, double*, int);
 

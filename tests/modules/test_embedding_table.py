@@ -171,3 +171,33 @@ def test_transformer_inference_table_vs_exact():
         b = tr(ref, src, rf, sf)
     for x, y in zip(a, b):
         assert (x - y).abs().max().item() < 1e-4
+
+
+@pytest.mark.parametrize("reduction", ["max", "mean"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_cpp_lookup_equals_torch_lookup(reduction, dtype):
+    """CPU inference's C++ lookup (``_ext.embedding_table_lookup``) against the torch chunks
+    (``_TableLookup._run``, which training uses), including values clamped at the grid ends."""
+    from oaaformer.modules.geotransformer.embedding import _lookup_op, _TableLookup
+    assert _lookup_op() is not None
+    m = gse(reduction, 1e-4).to(dtype)
+    pts = cloud(40, 2.0).to(dtype)
+    tables = m.tables_for([pts])
+    knn = angle_knn(pts, 3)
+    rho, alpha = embedding_indices(pts, knn, 0, 40, m.sigma_d, m.sigma_a)
+    rho, alpha = rho.reshape(-1).clone(), alpha.reshape(-1, 3).clone()
+    rho[0], alpha[1, 2] = 1e9, -1.0  # beyond the grid: clamped, as in the torch path
+    with torch.no_grad():
+        fast = m.embed(rho, alpha, tables)
+    ref = torch.empty_like(fast)
+    _TableLookup._run(ref, None, rho, alpha, tables.t_d.detach(), tables.t_a.detach(), tables.inv_d, tables.inv_a,
+                      reduction)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert (fast - ref).abs().max().item() <= tol
+    op = _lookup_op()[0 if dtype == torch.float32 else 1]
+    none = op(rho.numpy(), alpha[:, :0].contiguous().numpy(), tables.t_d.detach().numpy(),
+              tables.t_a.detach().numpy(), tables.inv_d, tables.inv_a, 0, 1)
+    ref0 = torch.empty_like(fast)
+    _TableLookup._run(ref0, None, rho, alpha[:, :0], tables.t_d.detach(), tables.t_a.detach(), tables.inv_d,
+                      tables.inv_a, reduction)
+    assert (torch.from_numpy(none) - ref0).abs().max().item() <= tol

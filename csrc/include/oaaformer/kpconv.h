@@ -26,4 +26,14 @@ template <class T>
 void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Index nq, Index h, T* out,
                   int num_threads);
 
+// Interpolated geometric structure embedding (oaaformer/modules/geotransformer/embedding.py, table
+// path) for inference: out[n, :] = lerp(t_d, rho[n] * inv_d) + red_m lerp(t_a, alpha[n, m] * inv_a)
+// with red = max (reduction 0) or mean (1) over the k angle neighbours; lerp(t, x) at
+// x clamped to [0, G-1], left row min(floor(x), G-2). t_d (g_d, d), t_a (g_a, d), alpha (n, k),
+// out (n, d), row-major; g_d, g_a >= 2.
+template <class T>
+void embedding_table_lookup(const T* rho, const T* alpha, Index n, Index k, const T* t_d, Index g_d, const T* t_a,
+                            Index g_a, Index d, double inv_d, double inv_a, int reduction, T* out,
+                            int num_threads);
+
 }  // namespace oaaformer

@@ -26,6 +26,7 @@ is needed, the exact path in training), ``always`` or ``off``.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Optional, Sequence, Tuple
 
@@ -338,6 +339,19 @@ def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> Tuple[t
     return torch.stack([left, left + 1], 1), torch.stack([1.0 - f, f], 1)
 
 
+@functools.lru_cache(maxsize=None)
+def _lookup_op():
+    """``(float32, float64)`` C++ table lookups (``oaaformer._ext.embedding_table_lookup``), or None."""
+    try:
+        from oaaformer.ops._ext_loader import ext
+        e = ext()
+    except ImportError:  # pragma: no cover - only on a broken install
+        return None
+    if not hasattr(e, "embedding_table_lookup"):
+        return None
+    return e.embedding_table_lookup, e.embedding_table_lookup_f64
+
+
 def _interp(table: torch.Tensor, u: torch.Tensor, inv: float) -> torch.Tensor:
     """``(c, d)`` linear interpolation of ``table`` at ``u (c,)``: one two-row embedding bag."""
     idx, wt = _bins(u, inv, table.shape[0], table.dtype)
@@ -364,11 +378,22 @@ class _TableLookup(torch.autograd.Function):
     @staticmethod
     def forward(ctx, rho, alpha, t_d, t_a, inv_d: float, inv_a: float, reduction: str, dtype: torch.dtype):
         n, k = alpha.shape
-        out = torch.empty((n, t_d.shape[1]), dtype=dtype, device=t_d.device)
+        shape = (n, t_d.shape[1])
         track = k > 0 and reduction == "max" and ctx.needs_input_grad[3]
-        winner = torch.zeros(out.shape, dtype=torch.uint8, device=out.device) if track else None
-        with torch.autocast(device_type=out.device.type, enabled=False):
-            _TableLookup._run(out, winner, rho, alpha, t_d, t_a, inv_d, inv_a, reduction)
+        winner = torch.zeros(shape, dtype=torch.uint8, device=t_d.device) if track else None
+        ops = _lookup_op()
+        if (ops is not None and not any(ctx.needs_input_grad[2:4]) and t_d.device.type == "cpu"
+                and dtype == t_d.dtype == t_a.dtype and dtype in (torch.float32, torch.float64)):
+            # CPU inference: one C++ pass, the output written once (same formula; tested)
+            def arr(t):
+                return t.detach().to(dtype).contiguous().numpy()
+            op = ops[0 if dtype == torch.float32 else 1]
+            out = torch.from_numpy(op(arr(rho), arr(alpha), arr(t_d), arr(t_a), inv_d, inv_a,
+                                      0 if reduction == "max" else 1, torch.get_num_threads()))
+        else:
+            out = torch.empty(shape, dtype=dtype, device=t_d.device)
+            with torch.autocast(device_type=t_d.device.type, enabled=False):
+                _TableLookup._run(out, winner, rho, alpha, t_d, t_a, inv_d, inv_a, reduction)
         ctx.save_for_backward(rho, alpha, winner)
         ctx.reduction, ctx.inv = reduction, (inv_d, inv_a)
         ctx.shapes = (t_d.shape, t_a.shape, t_d.dtype)
