@@ -2,7 +2,8 @@
 
 The official checkpoints (``geotransformer-{3dmatch,kitti,modelnet}.pth.tar``) are ``torch.save``d
 dicts ``{'model': state_dict, ...}`` of the experiment folders' ``GeoTransformer`` model. With
-every OAAFormer module off (paper §4.6 baseline: no SMM, no ODM, no LTM) our network is that
+every OAAFormer module off (no soft matching or overlap detection of paper Sec. 3.1, no
+linear transformer of Sec. 3.2) our network is that
 model, so the weights map one to one, by name (:data:`KEY_RULES`, nothing positional):
 
 ==========================================================  =====================================
@@ -260,7 +261,7 @@ def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: Optional
 
 # ------------------------------------------------------------------ fine-tuning from an import
 
-FRESH_MODULES = ("overlap_head.", "ltm.")  # OAAFormer's own modules (paper §4.3, §5.3): not in GeoTransformer
+FRESH_MODULES = ("overlap_head.", "ltm.")  # OAAFormer's own modules (paper Sec. 3.1, 3.2): not in GeoTransformer
 
 
 def is_geotransformer_import(ckpt: Mapping[str, Any]) -> bool:
