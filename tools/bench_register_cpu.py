@@ -1,0 +1,309 @@
+#!/usr/bin/env python
+"""CPU end-to-end timing of ``oaaformer register`` on a real 3DMatch pair, next to the official
+GeoTransformer forward on the same pair in the same run.
+
+Rows (median of ``--repeats`` runs after one warm-up, ``--threads`` torch threads):
+
+* ``oaaformer`` - what ``oaaformer register SRC REF`` does after its imports: read both files
+  (``oaaformer.io.read_points``), prepare (centre, grid subsample, cap, neighbour pyramid:
+  ``preprocess`` + ``collate``), network (``backbone``, ``coarse``: structure embedding,
+  transformer, overlap head, coarse matching; ``fine``: regions, LTM, Sinkhorn, hard matching) and
+  ``pose`` (estimator + diagnostics: the support-margin re-solve and the overlap check). The model
+  is loaded once through the public API (``oaaformer.load_model``), as a long-lived caller would;
+  ``--exact`` adds a row with the exact structure embedding (``cfg.coarse.embedding_table='off'``).
+* ``oaaformer CLI`` (``--cli``) - the console script as a subprocess (interpreter start, imports,
+  model load included): wall time of the whole process.
+* ``GeoTransformer (official)`` - the reference checkout's 3DMatch model
+  (``experiments/geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn``: its config and
+  ``create_model``, random weights), its extension compiled on the fly (CPU sources,
+  ``torch.utils.cpp_extension.load``, cached), its data preparation
+  (``registration_collate_fn_stack_mode`` with its 3DMatch demo neighbour limits) and its forward
+  (backbone, transformer, coarse matching, Sinkhorn, fine matching + LGR pose). Read = ``torch.load``
+  of the two fragments.
+
+``--large N`` adds peak memory (VmHWM, fresh process per row) for an N-points-per-cloud case:
+copies of the pair tiled 30 m apart until each cloud holds N points after the model's 2.5 cm grid
+(``max_points=N``). The official model is skipped there unless ``--large-official`` (its dense
+``(n, n, k, d)`` embedding needs tens of GB at that size).
+
+    python tools/bench_register_cpu.py                      # redkitchen 5 -> 0, 2 threads, 5 runs
+    python tools/bench_register_cpu.py --scene sun3d-home_md-home_md_scan9_2012_sep_30 --src 3 --ref 0
+    python tools/bench_register_cpu.py --repeats 9 --cli --exact --large 100000
+
+Not a test; prints a markdown table (and ``--json`` a JSON line). The machine's load average is
+printed with the table: timings on a shared machine are noisy.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(HERE))
+from _common import cpu_name, data_root  # noqa: E402
+
+REFERENCE = Path(os.environ.get("GEOTRANSFORMER_REFERENCE", REPO.parent / "shared" / "reference" / "geotransformer"))
+GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo neighbour limits
+STAGES = ("read", "prepare", "backbone", "coarse", "fine", "pose")
+
+
+def fragment(scene: str, index: int) -> Path:
+    return data_root() / "3dmatch" / "test" / scene / f"cloud_bin_{index}.pth"
+
+
+def vm_kib(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    return 0
+
+
+# ----------------------------------------------------------------------------------- oaaformer
+def run_ours(src: Path, ref: Path, model, repeats: int, **kw) -> dict:
+    import torch
+    from oaaformer import api
+    from oaaformer.io import read_points
+    model.profile_stages = True
+    runs = []
+    for r in range(repeats + 1):  # the first is a warm-up
+        model.stage_stats = {}
+        t0 = time.perf_counter()
+        s, t = read_points(src), read_points(ref)
+        t_read = time.perf_counter() - t0
+        res = api.register(s, t, model=model, **kw)
+        total = time.perf_counter() - t0
+        st = {k: v["time_s"] for k, v in model.stage_stats.items()}
+        tm = res.timings
+        row = {"read": t_read, "prepare": tm["preprocess"] + tm["collate"], "backbone": st.get("backbone", 0.0),
+               "coarse": st.get("coarse", 0.0), "fine": st.get("fine", 0.0),
+               "pose": tm["pose"] + tm.get("diagnostics", 0.0), "network": tm["network"], "total": total,
+               "correspondences": len(res.corr_scores)}
+        if r:
+            runs.append(row)
+    model.profile_stages = False
+    return {k: (int if k == "correspondences" else float)(statistics.median(r[k] for r in runs)) for k in runs[0]}
+
+
+def run_cli(src: Path, ref: Path, repeats: int, threads: int) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OAAFORMER_NUM_THREADS=str(threads))
+    times = []
+    for r in range(repeats + 1):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "oaaformer.cli", "register", str(src), str(ref), "--device", "cpu"],
+                       check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if r:
+            times.append(time.perf_counter() - t0)
+    return {"total": statistics.median(times)}
+
+
+# ------------------------------------------------------------------------------------ official
+def load_official(build_dir: Path):
+    sys.path.insert(0, str(REPO / "tests"))
+    from _geotransformer_official import Experiment, cpu_only, import_reference  # the tests' oracle loader
+    import_reference(REFERENCE, build_dir)
+    exp = Experiment(REFERENCE, "3dmatch")
+    model = exp.build_model(seed=0).eval()
+    return exp, model, cpu_only
+
+
+def run_official(src: Path, ref: Path, repeats: int, build_dir: Path, points=None) -> dict:
+    import torch
+    exp, model, cpu_only = load_official(build_dir)
+    from geotransformer.utils.data import registration_collate_fn_stack_mode
+    cfg = exp.cfg
+    spans = {}
+
+    def timed(name, module):
+        def pre(*_):
+            spans[name + "_t0"] = time.perf_counter()
+
+        def post(*_):
+            spans[name] = spans.get(name, 0.0) + time.perf_counter() - spans.pop(name + "_t0")
+        module.register_forward_pre_hook(pre)
+        module.register_forward_hook(post)
+
+    timed("backbone", model.backbone)
+    timed("transformer", model.transformer)
+    runs = []
+    for r in range(repeats + 1):
+        spans.clear()
+        t0 = time.perf_counter()
+        if points is None:
+            src_pts = torch.load(src, weights_only=False).astype(np.float32)
+            ref_pts = torch.load(ref, weights_only=False).astype(np.float32)
+        else:
+            src_pts, ref_pts = points
+        t_read = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        data = {"ref_points": ref_pts, "src_points": src_pts,
+                "ref_feats": np.ones((len(ref_pts), 1), np.float32), "src_feats": np.ones((len(src_pts), 1), np.float32),
+                "transform": np.eye(4, dtype=np.float32)}
+        batch = registration_collate_fn_stack_mode([data], cfg.backbone.num_stages, cfg.backbone.init_voxel_size,
+                                                   cfg.backbone.init_radius, GEOTR_LIMITS)
+        batch["transform"] = torch.from_numpy(data["transform"])
+        # its neighbour tables are column slices; its trainer's to_cuda copies make them
+        # contiguous (its index_select uses .view): the same copy here
+        batch = {k: [t.contiguous() for t in v] if isinstance(v, list) else v for k, v in batch.items()}
+        t_prep = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        with torch.no_grad(), cpu_only():
+            out = model(batch)
+        t_net = time.perf_counter() - t2
+        total = time.perf_counter() - t0
+        bb, tr = spans.get("backbone", 0.0), spans.get("transformer", 0.0)
+        # coarse = transformer + the coarse matching around it; the rest of the forward is the
+        # fine level with its LGR pose (one call in the official model)
+        row = {"read": t_read, "prepare": t_prep, "backbone": bb, "coarse": tr, "fine": t_net - bb - tr,
+               "pose": float("nan"), "network": t_net, "total": total,
+               "correspondences": int(out["src_corr_points"].shape[0])}
+        if r:
+            runs.append(row)
+    return {k: (int if k == "correspondences" else float)(statistics.median(r[k] for r in runs)) for k in runs[0]}
+
+
+# --------------------------------------------------------------------------------- large case
+def tiled_pair(scene: str, src: int, ref: int, target: int, voxel: float = 0.025):
+    """Copies of the pair 30 m apart (x) until each cloud holds ``target`` points after the grid."""
+    import torch
+    from oaaformer.ops import grid_subsample
+    s = torch.load(fragment(scene, src), weights_only=False)
+    r = torch.load(fragment(scene, ref), weights_only=False)
+    n = len(grid_subsample(np.asarray(s, np.float32), np.array([len(s)]), voxel).points)
+    copies = int(np.ceil(target / max(n, 1)))
+    shift = np.zeros(3)
+    out_s, out_r = [], []
+    for c in range(copies):
+        shift[0] = 30.0 * c
+        out_s.append(s + shift)
+        out_r.append(r + shift)
+    return np.concatenate(out_s).astype(np.float32), np.concatenate(out_r).astype(np.float32)
+
+
+def child_large(args) -> dict:
+    import torch
+    torch.set_num_threads(args.threads)
+    src, ref = tiled_pair(args.scene, args.src, args.ref, args.large)
+    if args.child == "official":
+        base = vm_kib("VmRSS")
+        row = run_official(None, None, 0, Path(args.build_dir), points=(src, ref))
+    else:
+        import oaaformer
+        model = oaaformer.load_model(args.weights, device="cpu")
+        if args.child == "exact":
+            model.transformer.embedding.table = "off"
+        base = vm_kib("VmRSS")
+        from oaaformer import api
+        model.profile_stages = True
+        model.stage_stats = {}
+        t0 = time.perf_counter()
+        res = api.register(src, ref, model=model, device="cpu", max_points=args.large)
+        row = {"total": time.perf_counter() - t0, "points": [len(res.src_points), len(res.ref_points)]}
+    row.update(peak_mib=vm_kib("VmHWM") / 1024, above_start_mib=(vm_kib("VmHWM") - base) / 1024)
+    return row
+
+
+def large_rows(args) -> dict:
+    rows = {}
+    kinds = ["ours"] + (["exact"] if args.exact else []) + (["official"] if args.large_official else [])
+    for kind in kinds:
+        cmd = [sys.executable, __file__, "--child", kind, "--large", str(args.large), "--threads", str(args.threads),
+               "--scene", args.scene, "--src", str(args.src), "--ref", str(args.ref), "--build-dir", args.build_dir]
+        if args.weights:
+            cmd += ["--weights", args.weights]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode != 0:
+            rows[kind] = {"error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"rc {out.returncode}"}
+        else:
+            rows[kind] = json.loads(out.stdout.strip().splitlines()[-1])
+    return rows
+
+
+# ----------------------------------------------------------------------------------------- main
+def fmt(x) -> str:
+    return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.2f}"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--scene", default="7-scenes-redkitchen", help="3DMatch test scene under shared/data/3dmatch/test")
+    p.add_argument("--src", type=int, default=5, help="source fragment index (default 5)")
+    p.add_argument("--ref", type=int, default=0, help="reference fragment index (default 0)")
+    p.add_argument("--threads", type=int, default=2, help="torch (and C++ op) threads (default 2)")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per row after one warm-up (default 5)")
+    p.add_argument("--weights", default=None, help="oaaformer weights (default: the bundled 'scenes')")
+    p.add_argument("--exact", action="store_true", help="add a row with the exact structure embedding")
+    p.add_argument("--cli", action="store_true", help="add the console script as a subprocess (startup included)")
+    p.add_argument("--no-official", action="store_true", help="skip the official GeoTransformer row")
+    p.add_argument("--large", type=int, default=0, metavar="N", help="peak memory for N points per cloud (0: skip)")
+    p.add_argument("--large-official", action="store_true", help="also run the official model on the large case")
+    p.add_argument("--build-dir", default=str(Path.home() / ".cache" / "oaaformer" / "geotransformer-ext"),
+                   help="cache folder of the official extension build")
+    p.add_argument("--json", action="store_true", help="also print the results as one JSON line")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    os.environ.setdefault("OAAFORMER_NUM_THREADS", str(args.threads))
+    if args.child:
+        print(json.dumps(child_large(args)))
+        return 0
+
+    import torch
+    import oaaformer
+    torch.set_num_threads(args.threads)
+    src, ref = fragment(args.scene, args.src), fragment(args.scene, args.ref)
+    for f in (src, ref):
+        if not f.is_file():
+            p.error(f"no fragment {f}")
+    load0 = os.getloadavg()[0]
+    rows = {}
+    model = oaaformer.load_model(args.weights, device="cpu")
+    rows["oaaformer"] = run_ours(src, ref, model, args.repeats, device="cpu")
+    if args.exact:
+        model.transformer.embedding.table = "off"
+        rows["oaaformer, exact embedding"] = run_ours(src, ref, model, args.repeats, device="cpu")
+        model.transformer.embedding.table = "inference"
+    if args.cli:
+        rows["oaaformer CLI (process)"] = run_cli(src, ref, args.repeats, args.threads)
+    if not args.no_official:
+        rows["GeoTransformer (official)"] = run_official(src, ref, args.repeats, Path(args.build_dir))
+    large = large_rows(args) if args.large else {}
+    load1 = os.getloadavg()[0]
+
+    print(f"\n{args.scene} cloud_bin_{args.src} -> cloud_bin_{args.ref}, CPU {cpu_name()}, {args.threads} threads, "
+          f"torch {torch.__version__}, median of {args.repeats} (load average {load0:.1f} -> {load1:.1f})\n")
+    print("| row | " + " | ".join(STAGES) + " | network | total (s) | corr |")
+    print("|---|" + "---:|" * (len(STAGES) + 3))
+    for name, r in rows.items():
+        print(f"| {name} | " + " | ".join(fmt(r.get(s)) for s in STAGES)
+              + f" | {fmt(r.get('network'))} | **{fmt(r['total'])}** | {r.get('correspondences', '-')} |")
+    off = rows.get("GeoTransformer (official)")
+    if off:
+        print(f"\noaaformer total vs official total: {off['total'] / rows['oaaformer']['total']:.1f}x faster; "
+              f"network vs official forward: {off['network'] / rows['oaaformer']['network']:.1f}x")
+    if large:
+        print(f"\nPeak memory, {args.large} points per cloud (fresh process each, VmHWM):\n")
+        print("| row | points after prep (src, ref) | time (s) | peak RSS (MiB) | above start (MiB) |")
+        print("|---|---|---:|---:|---:|")
+        for name, r in large.items():
+            if "error" in r:
+                print(f"| {name} | failed: {r['error']} | | | |")
+            else:
+                print(f"| {name} | {r.get('points', '-')} | {fmt(r.get('total'))} | {r['peak_mib']:.0f} | "
+                      f"{r['above_start_mib']:.0f} |")
+    if args.json:
+        print(json.dumps({"rows": rows, "large": large, "threads": args.threads, "load": [load0, load1]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
