@@ -200,6 +200,8 @@ class _Unpickler(pickle.Unpickler):
         full = f"{module}.{name}"
         if full in _NUMPY_GLOBALS:
             return _NUMPY_GLOBALS[full]
+        if not (_DOTTED_NAME.fullmatch(module) and _DOTTED_NAME.fullmatch(name)):
+            raise pickle.UnpicklingError(f"malformed global name {full[:60]!r}")  # damaged bytes, not a name
         raise _Rejected(f"it holds a pickled reference to {full}")
 
     def persistent_load(self, pid):
@@ -291,7 +293,9 @@ def check_plain_data(obj: Any) -> Optional[str]:
     return None
 
 
-_GLOBAL_RE = re.compile(r"GLOBAL ([\w.]+)")
+# a refused global as torch reports it (a damaged file's stray "c" opcode yields names like "orrup.")
+_GLOBAL_RE = re.compile(r"GLOBAL ([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)(?=\s)")
+_DOTTED_NAME = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
 # torch's weights-only unpickler refusing an object (rather than tripping over damaged bytes)
 _TORCH_REFUSALS = ("Can only", "Trying to")
 
@@ -326,7 +330,10 @@ def _refused(caller: str, path: Path, what: str, reason: str) -> UnsafeFileError
 
 
 def _unreadable(caller: str, path: Path, what: str, exc: BaseException) -> UnreadableFileError:
-    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    text = str(exc)
+    if "WeightsUnpickler error:" in text:  # torch's own advice lines come first; its finding after
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     detail = f"{type(exc).__name__}: {first[:160]}"
     return UnreadableFileError(f"{caller}: {str(path)!r} is corrupt or truncated and cannot be read as {what} "
                                f"({detail})", detail)

@@ -159,6 +159,13 @@ def test_truncated_and_foreign_files_are_unreadable(tmp_path):
         with pytest.raises(UnreadableFileError, match=rf"reader: .*{name}' is corrupt or truncated") as info:
             _load(tmp_path / name)
         assert not isinstance(info.value, UnsafeFileError)
+    # b"c..." is the GLOBAL opcode followed by a broken name: damaged bytes, not a refused global
+    for name, data in (("word.pkl", b"corrupt\n"), ("word.pth", b"corrupt")):
+        (tmp_path / name).write_bytes(data)
+        reader = torch_load if name.endswith(".pth") else load_pickle
+        with pytest.raises(UnreadableFileError, match=rf"{name}' is corrupt or truncated") as info:
+            reader(tmp_path / name, caller="reader", what="test data")
+        assert not isinstance(info.value, UnsafeFileError)
     (tmp_path / "cut.pth").write_bytes(b"\x80\x02\x8a\ngarbage")
     with pytest.raises(UnreadableFileError, match="cut.pth' is corrupt or truncated"):
         torch_load(tmp_path / "cut.pth", caller="reader", what="test data")
