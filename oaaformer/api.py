@@ -46,7 +46,7 @@ import torch
 from .io import check_points, load_checkpoint, load_state_checked, read_points
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-# bundled weights name -> the preset it was trained with (issue 7); see docs/model_card.md
+# bundled weights name -> the preset it was trained with; see docs/model_card.md
 BUNDLED = {"scenes": "synthetic-scenes", "objects": "synthetic", "objects-tiny": "tiny"}
 DEFAULT_WEIGHTS = "scenes"   # indoor scans, 2.5 cm voxels
 DEMO_WEIGHTS = "objects"     # the demo's object-scale model

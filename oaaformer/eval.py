@@ -41,7 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Evaluate OAAFormer (or the FPFH baseline) on a registration "
                                        "benchmark and print the paper's table.")
     p.add_argument("--benchmark", metavar="NAME", help="one of: " + ", ".join(BENCHMARKS))
-    p.add_argument("--rotated", action="store_true", help="rotated 3DMatch / 3DLoMatch (SPEC D18)")
+    p.add_argument("--rotated", action="store_true",
+                   help="rotated 3DMatch / 3DLoMatch: each fragment turned by its own random rotation "
+                        "(seeded), the estimate un-rotated before scoring")
     p.add_argument("--data-root", metavar="PATH",
                    help="dataset folder (not needed for synthetic*); 3dmatch: GeoTransformer's layout "
                         "(data/test/<scene>, metadata/benchmarks) or Predator's (test/<scene> + benchmarks/); "

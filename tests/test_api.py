@@ -51,7 +51,7 @@ def _similar(T: np.ndarray, k: float, c: np.ndarray) -> np.ndarray:
 
 def _needs_bundled(name: str):
     if name not in api.bundled_weights():
-        pytest.skip(f"needs bundled weights oaaformer/weights/{name}.pth (not shipped yet; trained in issue 7): "
+        pytest.skip(f"needs bundled weights oaaformer/weights/{name}.pth (absent from this checkout): "
                     f"this accuracy check runs once they exist")
 
 

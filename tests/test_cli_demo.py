@@ -57,7 +57,7 @@ def test_demo_refuses_to_overwrite(demo_run, capfd):
 
 def test_demo_accuracy_with_bundled_weights(demo_run):
     if "objects" not in api.bundled_weights():
-        pytest.skip("needs bundled weights oaaformer/weights/objects.pth (not shipped yet; trained in issue 7): "
+        pytest.skip("needs bundled weights oaaformer/weights/objects.pth (absent from this checkout): "
                     "the demo's accuracy check runs once they exist")
     doc = json.loads(demo_run[1])
     assert doc["demo"]["registered"] and doc["success"], doc["demo"]

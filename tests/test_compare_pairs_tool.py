@@ -21,7 +21,7 @@ def write_pairs(path, outcomes):
 
 
 def test_counts_sign_test_and_interval(tool, tmp_path, capsys):
-    # 200 pairs: 170 both, 15 only A, 7 only B, 8 neither (session 14's `synthetic` discordance)
+    # 200 pairs: 170 both, 15 only A, 7 only B, 8 neither (a `synthetic` evaluation's discordance)
     a = [True] * 170 + [True] * 15 + [False] * 7 + [False] * 8
     b = [True] * 170 + [False] * 15 + [True] * 7 + [False] * 8
     write_pairs(tmp_path / "a.csv", a)

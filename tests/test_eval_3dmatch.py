@@ -74,7 +74,7 @@ def test_3dmatch_protocol_on_a_real_pair(tree, tmp_path, capsys, rotated):
 
 
 def test_a_benchmark_file_fixed_in_place_is_read_again(shared_data, tmp_path):
-    """The cache holds each pair's ground truth; replacing gt.info in place (SPEC §9.1's remedy for
+    """The cache holds each pair's ground truth; replacing gt.info in place (the remedy for
     a bad entry), even with the same size and mtime, must not leave the old Σ in use."""
     import os
     import re

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark the OAAFormer network (issue 4): parameters, per-stage forward time and peak memory on
+"""Benchmark the OAAFormer network: parameters, per-stage forward time and peak memory on
 a 3DMatch-size pair, fine-stage scaling with the overlap region, and large inputs.
 
 Sections (each prints a markdown table):
@@ -13,7 +13,7 @@ Sections (each prints a markdown table):
    (sampled every ms, so it includes allocator caching).
 3. ``scaling`` - the model's fine stage on the pair tiled 1x / 2x / 4x (copies placed 50 m apart,
    so the overlap region, the coarse matches and every fine tensor grow exactly k times); as the
-   random weights predict no real overlap, the region is the GT overlap (labels of SPEC §8.2) and
+   random weights predict no real overlap, the region is the GT overlap (the overlap labels, paper Eq. 13) and
    the coarse matches are the ``--coarse`` best GT matches, i.e. what a trained model selects.
    Fine-stage time should grow linearly.
 4. ``large``   - forward on the pair densified to ``--large`` points per cloud (jittered resampling,
@@ -26,7 +26,7 @@ Weights are random (``torch.manual_seed(0)``): timings are representative, match
     python tools/bench_model.py --device cuda --threads 8        # e.g. on an H100
     python tools/bench_model.py --sections pair scaling --repeats 5
 
-Not a test; results go to docs/benchmarks.md ("## Network (issue 4)").
+Not a test; results go to docs/benchmarks.md ("## Network").
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ from oaaformer.modules.partition import Partition
 from _common import cpu_name, cuda_sync, data_root, read_real_pair
 
 DEFAULT_PAIR = data_root() / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
-GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo limits (SPEC §2.6)
+GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo limits
 STAGES = ("input", "backbone", "coarse", "fine", "estimator")
 
 

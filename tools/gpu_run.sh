@@ -9,7 +9,7 @@
 # objects / scenes; a name starting with scenes trains synthetic-scenes).
 # `both` trains objects and scenes side by side on the one GPU (small object clouds leave it mostly
 # idle); `pack` bundles every log into $OUT/logs.tar.gz (the device returns at most 8 files).
-# Between sessions: join the returned parts into .whl/state/<name>.pth; the next fresh machine
+# Between machines: join the returned parts into .whl/state/<name>.pth; the next fresh machine
 # continues from them (`train --resume-weights`). MAX_STEPS caps every run's global step (equal budgets).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -63,7 +63,7 @@ carried_state() {  # run-name -> the fp16 state a fresh machine continues from (
 train() {  # run-name workers-per-rank "extra args (first chunk)" ranks; objects* / scenes* runs
   local cfg=synthetic; case "$1" in scenes*) cfg=synthetic-scenes ;; esac
   # resume a warm machine's run; on a fresh machine, continue from the fp16 weights of an earlier
-  # session carried in .whl/state/ (the full checkpoint is too large to travel); a resume splits the
+  # machine's run carried in .whl/state/ (the full checkpoint is too large to travel); a resume splits the
   # run's pairs per step over the ranks; the extra args (init weights, overrides) only start a run
   local start="$3" state
   state=$(carried_state "$1")
@@ -111,7 +111,7 @@ run_stage() {
   case "$1" in
     setup) setup ;;
     tests) timeout 120 python3 -m pytest -q -m gpu tests 2>&1 | tail -15 | tee "$OUT/gpu_tests.txt" ;;
-    quicktests)  # the CUDA checks of what changed since the last GPU session (the Sinkhorn node)
+    quicktests)  # the quick CUDA checks (the Sinkhorn node)
       timeout 90 python3 -m pytest -q -m gpu tests/modules/matching/test_sinkhorn.py \
         "tests/models/test_gpu.py::test_cpu_and_cuda_forward_agree" 2>&1 | tail -6 | tee "$OUT/gpu_quicktests.txt" ;;
     bench)

@@ -1,4 +1,4 @@
-// pybind11 glue of the pose estimators: weighted_svd (SPEC §2.4) and fsr_register (§2.5).
+// pybind11 glue of the pose estimators: weighted_svd and fsr_register.
 // Shapes are checked here, values (finiteness, ranges) by the core; std::invalid_argument
 // becomes ValueError. The GIL is released while the kernels run.
 #include <pybind11/numpy.h>
@@ -186,7 +186,7 @@ void bind_registration(py::module_& m) {
   using namespace pybind11::literals;
   m.def("weighted_svd", &weighted_svd_py, "src"_a, "ref"_a, "weights"_a = py::none(),
         "eps"_a = kSvdEps, "num_threads"_a = 0,
-        "Batched weighted Kabsch (SPEC 6.1): (B,N,3) f64 x2, (B,N) | None -> (T (B,4,4), ok (B,)).");
+        "Batched weighted Kabsch: (B,N,3) f64 x2, (B,N) | None -> (T (B,4,4), ok (B,)).");
   m.def("fsr_register", &fsr_py, "src"_a, "ref"_a, "scores"_a = py::none(),
         "src_feats"_a = py::none(), "ref_feats"_a = py::none(), "acceptance_radius"_a = 0.1,
         "compat_radius"_a = 0.0, "nms_radius"_a = -1.0, "seed_ratio"_a = 0.3, "k"_a = 20,
@@ -194,7 +194,7 @@ void bind_registration(py::module_& m) {
         "knn_space"_a = "compat", "power_iterations"_a = 10, "power_tol"_a = 1e-6,
         "cm_zero_diag"_a = false, "cm_length"_a = true, "max_corr"_a = 5000,
         "spectral_max"_a = 1000, "svd_eps"_a = kSvdEps, "num_threads"_a = 0,
-        "return_hypotheses"_a = false, "FSR (SPEC 6.3); returns a dict (see oaaformer.registration.fsr).");
+        "return_hypotheses"_a = false, "FSR (paper Section 3.4); returns a dict (see oaaformer.registration.fsr).");
 }
 
 }  // namespace oaaformer::bindings

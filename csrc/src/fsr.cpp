@@ -1,14 +1,15 @@
-// FSR (SPEC §6.3). Deviations from the SPEC text, each an option (fsr.h):
+// FSR (paper Section 3.4). Deviations from the paper's text, each an option (fsr.h; the
+// decisions behind the defaults: docs/design.md, Design decisions):
 //  * Spectral step for N > spectral_max (default 1000): the leading eigenvector is computed on
 //    m = spectral_max anchor correspondences (the top m by z, or an even stride without z) and
 //    extended to all N by one power step of the full M restricted to the anchor columns
 //    (Nystrom extension, v = M[:, S] v_S). Reason: the exact power iteration needs ~10 passes
 //    over N^2 pairs (25M at N = 5000, ~50 ms on 2 cores) which alone exceeds the time budget;
-//    the extension costs one pass over N*m pairs. spectral_max <= 0 gives the exact SPEC step
+//    the extension costs one pass over N*m pairs. spectral_max <= 0 gives the exact spectral step
 //    (dense float32 M up to N = 8000, recomputed row-blockwise beyond).
 //  * CM = min(D_a, D_b) * L_ab, L the length-consistency term inside the consensus set with
-//    L_aa = 1 (issue 3: "combined with the pairwise length-consistency term"); the SPEC's
-//    min(D_a, D_b) alone is cm_length = false.
+//    L_aa = 1, so that correspondences that are not rigidly consistent with each other get no
+//    weight however similar their features; the paper's min(D_a, D_b) alone is cm_length = false.
 //  * The SVD weights of each consensus set are |v| / max|v| (the fit is invariant to the scale
 //    of the weights except through the 1e-5 normaliser, which this keeps negligible).
 //  * Hypotheses are scored with float32 residuals (SIMD); refinement and the final inlier mask
@@ -40,7 +41,7 @@ namespace {
 using fsr_detail::SoaView;
 
 constexpr const char* kFunc = "fsr";
-constexpr Index kDenseMax = 8000;   // SPEC: store M (float32) up to this N
+constexpr Index kDenseMax = 8000;   // store M (float32) up to this N
 constexpr Index kSerialMax = 2048;  // dense spectral steps up to this size run on one thread
 
 [[noreturn]] void fail(const std::string& what) {
@@ -141,7 +142,7 @@ struct Soa {
   }
 };
 
-// Power iteration (§6.4) on a dense row-major float32 (n, n) matrix, rows by dot16.
+// Power iteration (power_iteration.h) on a dense row-major float32 (n, n) matrix, rows by dot16.
 void dense_power_iteration(const std::vector<float>& M, Index n, double* v, const FsrOptions& o,
                            int threads) {
   auto matvec = [&](const double* x, double* y) {
@@ -165,7 +166,7 @@ std::vector<Index> top_by_z(const std::vector<double>& z, Index m) {
   return order;
 }
 
-// Leading eigenvector of M over the rows of `c` (SPEC §6.3 step 2, §6.4); see the header
+// Leading eigenvector of M over the rows of `c` (the spectral step); see the header
 // comment for the anchor (Nystrom) variant used when n > spectral_max.
 std::vector<double> spectral_vector(const Soa& c, const std::vector<double>* z,
                                     const FsrOptions& o, float inv_dc2, int threads) {
@@ -253,7 +254,7 @@ std::vector<double> spectral_vector(const Soa& c, const std::vector<double>* z,
   double sq = 0.0;
   for (Index i = 0; i < n; ++i) sq += v[i] * v[i];
   const double nrm = std::sqrt(sq);
-  if (nrm < 1e-12) {  // nothing compatible with the anchors: uniform, as §6.4 for A = 0
+  if (nrm < 1e-12) {  // nothing compatible with the anchors: uniform, as power_iteration.h for A = 0
     std::fill(v.begin(), v.end(), 1.0 / std::sqrt(static_cast<double>(n)));
   } else {
     for (auto& x : v) x /= nrm;
@@ -261,7 +262,7 @@ std::vector<double> spectral_vector(const Soa& c, const std::vector<double>* z,
   return v;
 }
 
-// Radius NMS (SPEC §6.3 step 3): i is a local maximum if s_i >= s_j for every j != i with
+// Radius NMS: i is a local maximum if s_i >= s_j for every j != i with
 // |p_i - p_j| < R (float64). Neighbours are found through a spatial hash of cells of size R;
 // colliding cells only add candidates, every candidate is checked by its true distance.
 std::vector<uint8_t> local_maxima(const double* src, const std::vector<Index>& rows,

@@ -18,7 +18,7 @@ namespace oaaformer {
 
 namespace {
 
-constexpr size_t kLeafSize = 10;  // kd-tree leaf size (SPEC 2.2)
+constexpr size_t kLeafSize = 10;  // kd-tree leaf size
 
 // d2 = (dx*dx + dy*dy) + dz*dz in float32 with d = q - s: nanoflann's L2_Simple_Adaptor computes
 // the same ((0 + dx*dx) + dy*dy) + dz*dz, so tree and grid paths agree bit for bit.

@@ -1,4 +1,4 @@
-// FSR (SPEC §6.3): exact recovery with 90% outliers, thread invariance, every spectral and
+// FSR: exact recovery with 90% outliers, thread invariance, every spectral and
 // consensus variant, hypotheses == single weighted SVDs, status codes and input validation.
 #include <Eigen/Dense>
 #include <cmath>

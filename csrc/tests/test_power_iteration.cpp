@@ -1,4 +1,4 @@
-// Power iteration (SPEC §6.4) against Eigen's SelfAdjointEigenSolver, the zero-matrix special
+// Power iteration against Eigen's SelfAdjointEigenSolver, the zero-matrix special
 // case, early stopping, float == double storage and thread invariance.
 #include <Eigen/Dense>
 #include <cmath>

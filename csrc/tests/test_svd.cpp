@@ -1,4 +1,4 @@
-// Weighted SVD (SPEC §6.1) against Horn's closed-form quaternion solution, plus the degenerate
+// Weighted SVD against Horn's closed-form quaternion solution, plus the degenerate
 // cases, the reflection fix and batched == single.
 #include <Eigen/Dense>
 #include <cmath>

@@ -1,5 +1,6 @@
-"""Typed configuration schema. Defaults are the 3DMatch preset (SPEC §3.3, §4-§9); the other
-presets in ``oaaformer/configs/*.yaml`` are overlays on these defaults. Importing does nothing."""
+"""Typed configuration schema. Defaults are the 3DMatch preset; the other
+presets in ``oaaformer/configs/*.yaml`` are overlays on these defaults. Where the paper leaves a
+value open, the default is the one of docs/design.md, Design decisions. Importing does nothing."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -11,7 +12,7 @@ class DataConfig:
     dataset: str = "3dmatch"          # 3dmatch | kitti | modelnet | synthetic | synthetic-scenes
     root: Optional[str] = None
     point_limit: Optional[int] = 30000  # random subset per cloud at train time (None: no limit)
-    matching_radius: float = 0.05     # r_m: superpoint-overlap / fine GT radius (SPEC §7, §8.1)
+    matching_radius: float = 0.05     # r_m: superpoint-overlap / fine GT radius
     augment_noise: float = 0.005      # uniform noise amplitude (3DMatch: (U-0.5)*0.005)
     augment_rotation: str = "full"    # full | none | modelnet (protocol-specific)
     augment_scale: Optional[List[float]] = None  # KITTI: [0.8, 1.2]
@@ -19,10 +20,10 @@ class DataConfig:
     units: str = "m"
     # dataset selection (oaaformer.data.build_dataset)
     benchmark: str = "3DMatch"        # 3DMatch | 3DLoMatch (test split of 3dmatch)
-    rotated: bool = False             # rotated 3DMatch/3DLoMatch (SPEC §9.1, D18)
+    rotated: bool = False             # rotated 3DMatch/3DLoMatch (Haar-uniform rotation per fragment)
     overlap: str = "normal"           # ModelNet / synthetic: normal | lo (ModelLoNet)
-    # synthetic training pairs: normal | lo | all (both ranges); None: objects normal (SPEC D19:
-    # p_keep 0.7), scenes all
+    # synthetic training pairs: normal | lo | all (both ranges); None: objects normal (p_keep
+    # 0.7: one model serves both settings), scenes all
     train_overlap: Optional[str] = None
     data_dir: Optional[str] = None    # fragments elsewhere than <root>/data (e.g. Predator layout)
     metadata_dir: Optional[str] = None  # metadata elsewhere than <root>/metadata
@@ -55,19 +56,19 @@ class BackboneConfig:
     init_dim: int = 64
     output_dim: int = 256
     group_norm: int = 32
-    neighbor_limits: Optional[List[int]] = None  # None: calibrate once per dataset (SPEC §2.6)
+    neighbor_limits: Optional[List[int]] = None  # None: calibrate once per dataset
     subsample_first_level: bool = False  # level 1 uses the input points as they are
-    # fixed: the D2 table x radius (not saved with the weights); stored: each KPConv's own kernel
+    # fixed: the fixed kernel table x radius (not saved with the weights); stored: each KPConv's own kernel
     # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
     kernel_points: str = "fixed"
-    # fixed: the D2 table x radius (not saved with the weights); stored: each KPConv's own kernel
+    # fixed: the fixed kernel table x radius (not saved with the weights); stored: each KPConv's own kernel
     # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
     kernel_points: str = "fixed"
 
 
 @dataclass
 class CoarseConfig:
-    """GeoTransformer coarse transformer (SPEC §4.1-4.2)."""
+    """GeoTransformer coarse transformer (paper Section 3.2)."""
     input_dim: int = 1024             # C_c
     hidden_dim: int = 256             # d_h
     output_dim: int = 256
@@ -90,71 +91,71 @@ class CoarseConfig:
 
 @dataclass
 class OverlapConfig:
-    """Overlap region detection module (SPEC §4.3)."""
-    theta_o: float = 0.5              # D4
-    logit_scale: Optional[float] = None  # D3: None means 1/sqrt(d); 1.0 is the paper's literal form
-    label_overlap: float = 0.0        # D17
+    """Overlap region detection module (paper Section 3.2, Eqs. 1-4)."""
+    theta_o: float = 0.5              # theta_o: a superpoint overlaps when O > theta_o
+    logit_scale: Optional[float] = None  # s of the weight map: None means 1/sqrt(d); 1.0 is the paper's literal form
+    label_overlap: float = 0.0        # o-bar = 1 for the nodes of pairs of A with overlap > this
 
 
 @dataclass
 class CoarseMatchingConfig:
-    """Soft matching (SPEC §4.4) and the GeoTr dual-normalised top-k (SPEC §4.6)."""
-    tau: float = 0.1                  # D5
+    """Soft matching (paper Section 3.2, Eqs. 5-6) and the GeoTr dual-normalised top-k."""
+    tau: float = 0.1                  # softmax temperature of the soft matching
     theta_m: float = 0.05
     k_s: int = 3
-    max_coarse: int = 1024            # D6
+    max_coarse: int = 1024            # cap on the coarse matches (the top ones by score)
     num_correspondences: int = 256    # dual_topk k (3DMatch/KITTI 256, ModelNet 128)
     num_targets: int = 128            # GT matches sampled for the fine stage at train time
-    overlap_threshold: float = 0.1    # positive-pair overlap for training targets (SPEC §8.3)
+    overlap_threshold: float = 0.1    # positive-pair overlap for training targets
     num_points_in_patch: int = 64     # K (3DMatch 64, KITTI/ModelNet 128)
 
 
 @dataclass
 class FineConfig:
-    """Linear-attention fine level (SPEC §5.2-5.4)."""
-    fine_level: int = 2               # D1 (1-based level index; ModelNet uses 1)
+    """Linear-attention fine level (paper Section 3.3)."""
+    fine_level: int = 2               # 1-based level index of the fine features (ModelNet: 1)
     hidden_dim: int = 256
     num_heads: int = 4
     blocks: List[str] = field(default_factory=lambda: ["self", "cross"] * 3)
-    pe_scale: Optional[float] = None  # D9: None means the fine level's voxel size
-    rope_in_cross: bool = False       # D8
-    region_source: str = "union"      # D7: union | gt | pred
-    region_guard_ratio: float = 0.1   # SPEC §5.2 guard: top fraction of superpoints by O if empty
+    pe_scale: Optional[float] = None  # s_pe: None means the fine level's voxel size
+    rope_in_cross: bool = False       # RoPE in cross layers too
+    region_source: str = "union"      # union | gt | pred
+    region_guard_ratio: float = 0.1   # guard: top fraction of superpoints by O if empty
     abs_pe_num_frequencies: Optional[int] = None  # absolute-PE ablation; None: RoPE's d_h // 6
-    attention_eps: float = 1e-6       # linear-attention denominator epsilon (SPEC §5.3)
+    attention_eps: float = 1e-6       # linear-attention denominator epsilon
 
 
 @dataclass
 class PointMatchingConfig:
-    """Sinkhorn optimal transport + hard matching (SPEC §5.5)."""
+    """Sinkhorn optimal transport + hard matching (paper Section 3.3)."""
     num_iterations: int = 100
     topk: int = 3                     # k_f (KITTI 2)
     threshold: float = 0.05
-    mutual: bool = True               # GeoTr's mutual top-k on every benchmark (SPEC §5.5, §13)
+    mutual: bool = True               # GeoTr's mutual top-k on every benchmark
 
 
 @dataclass
 class FSRConfig:
-    """FSR options (SPEC §6.3); names match oaaformer.registration.fsr keyword arguments."""
+    """FSR options (paper Section 3.4); names match oaaformer.registration.fsr keyword arguments."""
     max_corr: int = 5000
     seed_ratio: float = 0.3           # N_s = 30% of |C|
-    nms_radius: Optional[float] = None  # R (D11): None means acceptance_radius
+    nms_radius: Optional[float] = None  # R: None means acceptance_radius
     k: int = 20
     sigma_s: float = 10.0
-    refine_steps: int = 5             # D14
-    seed_score: str = "eig_conf"      # D10: eig_conf | eig | conf
-    knn_space: str = "compat"         # D12: compat | xyz | score
+    refine_steps: int = 5             # LGR-style steps on the winner's inliers (0: the paper's form)
+    seed_score: str = "eig_conf"      # eig_conf (v * z) | eig | conf
+    knn_space: str = "compat"         # compat | xyz | score
     compat_radius: Optional[float] = None  # d_c of M: None means acceptance_radius
     spectral_max: int = 1000          # exact spectral step up to this N, anchors beyond (0: exact)
-    cm_length: bool = True            # issue 3: CM = feature term x length term (False: SPEC's min(D))
+    cm_length: bool = True            # CM = feature term x length term (False: the feature term alone)
     cm_zero_diag: bool = False
 
 
 @dataclass
 class PoseConfig:
     method: str = "lgr"               # lgr | fsr | svd | ransac
-    acceptance_radius: float = 0.1    # tau_a (D15): FSR, SVD inliers; also tau_lgr unless set below
-    lgr_acceptance_radius: Optional[float] = None  # tau_lgr (SPEC 6.2); None means acceptance_radius
+    acceptance_radius: float = 0.1    # tau_a: FSR, SVD inliers; also tau_lgr unless set below
+    lgr_acceptance_radius: Optional[float] = None  # tau_lgr; None means acceptance_radius
     lgr_refine_steps: int = 5
     lgr_min_local_correspondences: int = 3
     svd_top_n: int = 250

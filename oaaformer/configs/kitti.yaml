@@ -1,4 +1,4 @@
-# KITTI odometry (SPEC §3.3 L=5, v=0.3 m; §4.1 sigma_d=4.8, d_h=128; §6 radii 0.6 m)
+# KITTI odometry (GeoTransformer's KITTI setting: L=5, v=0.3 m; sigma_d=4.8, d_h=128; radii 0.6 m)
 name: kitti
 data: {dataset: kitti, matching_radius: 0.6, point_limit: 30000, augment_noise: 0.01,
        augment_rotation: full, augment_scale: [0.8, 1.2], augment_shift: 2.0}

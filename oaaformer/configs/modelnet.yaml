@@ -1,4 +1,4 @@
-# ModelNet / ModelLoNet (SPEC §3.3 L=3, v=0.05 object units, fine level = input level)
+# ModelNet / ModelLoNet (GeoTransformer's ModelNet setting: L=3, v=0.05 object units, fine level = input level)
 name: modelnet
 data: {dataset: modelnet, matching_radius: 0.05, point_limit: null, augment_noise: 0.0, augment_rotation: modelnet, units: object}
 backbone: {num_stages: 3, init_voxel_size: 0.05, init_radius: 0.125, init_sigma: 0.1}

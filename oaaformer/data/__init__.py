@@ -1,9 +1,9 @@
 """Datasets, file formats, augmentation and the stacked-batch input preparation.
 
-- ``collate(items, cfg)``: the model batch (docs/ARCHITECTURE.md batch contract); ``Collate(cfg)``
+- ``collate(items, cfg)``: the model batch (docs/design.md, Batch contract); ``Collate(cfg)``
   is the picklable ``collate_fn``; ``build_dataloader(dataset, cfg, ...)``.
-- ``build_pyramid(points, lengths, ...)``: the multi-level input preparation (SPEC §2.6).
-- ``calibrate_neighbor_limits(dataset, cfg, ...)``: neighbour limits per level (SPEC §2.6).
+- ``build_pyramid(points, lengths, ...)``: the multi-level input preparation.
+- ``calibrate_neighbor_limits(dataset, cfg, ...)``: neighbour limits per level.
 - Datasets (torch ``Dataset``, one pair per item): ``ThreeDMatch``, ``KittiOdometry``,
   ``ModelNet``, ``SyntheticPairs``, ``FragmentCrops`` (training pairs cut from real fragments);
   ``build_dataset(cfg, split, root=None)``.

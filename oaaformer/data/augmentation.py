@@ -1,4 +1,4 @@
-"""Training augmentations and random rotations (SPEC §9.1-§9.3), numpy, explicit generators.
+"""Training augmentations and random rotations of GeoTransformer's protocols, numpy, explicit generators.
 
 Every function takes its random generator explicitly (``np.random.Generator``, or a legacy
 ``np.random.RandomState`` for the ModelNet protocol, which must reproduce the reference's legacy
@@ -124,7 +124,7 @@ def _rotate_one(ref, src, T, rng, rotation_factor):
 
 def augment_3dmatch(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: float = 0.005,
                     rotation: bool = True, rotation_factor: float = 1.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """3DMatch training augmentation (SPEC §9.1, GeoTr): a random ZYX rotation of ref (p = 0.5)
+    """3DMatch training augmentation (GeoTr's): a random ZYX rotation of ref (p = 0.5)
     or src, then uniform noise ``(U[0,1) - 0.5) * noise`` on every coordinate of both clouds.
 
     Args: ``ref (M,3)``, ``src (N,3)`` float32, ``T (4,4)`` src -> ref. Returns the new triple."""
@@ -140,7 +140,7 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: f
                   rotation: bool = True, rotation_factor: float = 1.0,
                   scale: Optional[Sequence[float]] = (0.8, 1.2),
                   shift: float = 2.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """KITTI training augmentation (SPEC §9.2, GeoTr order): noise ``(U - 0.5) * noise``; a
+    """KITTI training augmentation (GeoTr's, in its order): noise ``(U - 0.5) * noise``; a
     random ZYX rotation of one cloud (p = 0.5); a common scale from U[scale]; independent shifts
     U[-shift, shift]^3 per cloud. ``T`` is updated throughout (src -> ref)."""
     T = np.asarray(T, np.float64)
@@ -164,12 +164,12 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: f
 
 
 def transform_rotated_pair(T: np.ndarray, ref_rotation: np.ndarray, src_rotation: np.ndarray) -> np.ndarray:
-    """Ground truth after ``ref <- A_Q ref``, ``src <- A_P src``: ``A_Q T A_P^T`` (SPEC §9.1)."""
+    """Ground truth after ``ref <- A_Q ref``, ``src <- A_P src``: ``A_Q T A_P^T``."""
     return rigid(ref_rotation) @ np.asarray(T, np.float64) @ rigid(src_rotation).T
 
 
 # ---------------------------------------------------------------------------------------------
-# ModelNet (RPM-Net protocol as used by Predator/RegTR, SPEC §9.3). ``rs`` is a legacy
+# ModelNet (RPM-Net protocol as used by Predator/RegTR). ``rs`` is a legacy
 # np.random.RandomState so that the reference's stream is reproduced draw for draw.
 
 def uniform_2_sphere(rs) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Neighbour-limit calibration (SPEC §2.6; GeoTransformer's ``calibrate_neighbors_stack_mode``).
+"""Neighbour-limit calibration (GeoTransformer's ``calibrate_neighbors_stack_mode``).
 
 Items of the (training) dataset are collated one pair at a time with the histogram bound
 ``h = ceil(4/3 pi (r/v + 1)^3)`` as limit; the per-query neighbour counts of every level's

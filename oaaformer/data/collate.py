@@ -1,6 +1,6 @@
-"""Stacked-batch collate (docs/ARCHITECTURE.md "Batch contract"); runs inside DataLoader workers.
+"""Stacked-batch collate (docs/design.md, "Batch contract"); runs inside DataLoader workers.
 
-A batch of B pairs stacks the clouds as ``[ref_1..ref_B, src_1..src_B]`` (SPEC §0) and runs the
+A batch of B pairs stacks the clouds as ``[ref_1..ref_B, src_1..src_B]`` and runs the
 input preparation of :mod:`oaaformer.data.pyramid` on the stack, so every neighbour search stays
 inside its own cloud.
 """

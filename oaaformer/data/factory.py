@@ -44,7 +44,7 @@ def build_dataset(cfg, split: str, root: Optional[str] = None, world_size: int =
                              augment_scale=d.augment_scale, augment_shift=d.augment_shift, seed=d.seed)
     if name == "modelnet":
         from .modelnet import ModelNet
-        # one model is trained with p_keep 0.7 and evaluated on both settings (D19)
+        # one model is trained with p_keep 0.7 and evaluated on both settings (docs/design.md, Design decisions)
         return ModelNet(root, split=split, overlap="normal" if train else d.overlap, seed=d.seed)
     if d.synthetic_fraction:
         raise ValueError(f"build_dataset: data.synthetic_fraction mixes synthetic-scenes pairs into 3dmatch "

@@ -1,4 +1,4 @@
-"""Readers and writers for the on-disk formats of the registration benchmarks (SPEC §9).
+"""Readers and writers for the on-disk formats of the registration benchmarks.
 
 * 3DMatch ``gt.log`` (blocks of 5 lines: ``id0 id1 n`` + 4x4 matrix mapping fragment id1 into
   fragment id0's frame), ``gt.info`` (blocks of 7 lines: header + 6x6 information matrix) and

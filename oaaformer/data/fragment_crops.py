@@ -1,6 +1,5 @@
 """Training pairs cut from real scans: two overlapping ball crops of one fragment, each resampled
-on its own and moved by its own rigid motion (issue 7: "random crops and rigid motions of the
-real fragments").
+on its own and moved by its own rigid motion.
 
 Item ``i`` (seeded by ``(seed, epoch, i)``, like ``SyntheticPairs``):
 1. a fragment ``k`` of the given list (voxelised at ``voxel_size`` once, at construction);

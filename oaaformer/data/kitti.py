@@ -1,4 +1,4 @@
-"""KITTI odometry scan pairs (SPEC §9.2).
+"""KITTI odometry scan pairs (the D3Feat/Predator protocol, GeoTransformer's metadata).
 
 Layout (the official odometry one; ``<root>/dataset/...`` is accepted too)::
 
@@ -32,7 +32,7 @@ __all__ = ["KittiOdometry", "kitti_pair_walk", "SPLIT_SEQUENCES", "TR_VELO_TO_CA
 SPLIT_SEQUENCES = {"train": (0, 1, 2, 3, 4, 5), "val": (6, 7), "test": (8, 9, 10)}
 _DROPPED = {"test": {(8, 15, 58)}}  # known-bad test pair (Predator/D3Feat)
 
-# The fixed velodyne -> camera0 calibration used by D3Feat/Predator for every sequence (SPEC §9.2)
+# The fixed velodyne -> camera0 calibration used by D3Feat/Predator for every sequence
 TR_VELO_TO_CAM = np.array([
     [7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
     [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
@@ -48,7 +48,7 @@ def relative_velodyne_pose(pose_src: np.ndarray, pose_ref: np.ndarray, tr: np.nd
 
 def kitti_pair_walk(positions: np.ndarray, frame_ids: Iterable[int], min_distance: float = 10.0,
                     window: int = 100) -> List[Tuple[int, int]]:
-    """D3Feat/Predator pair selection on one sequence (SPEC §9.2).
+    """D3Feat/Predator pair selection on one sequence.
 
     From frame ``c`` (the first available frame): find the first frame in ``[c, c + window)`` whose
     camera is more than ``min_distance`` from ``c``'s; its predecessor (the last frame within
@@ -95,11 +95,11 @@ class KittiOdometry(PairDataset):
             used when present unless ``use_metadata=False``.
         refine: ``"icp"`` (cached ICP refinement) | ``"none"`` (raw poses) without a pkl.
         cache_path: ICP cache file (default ``<root>/icp_cache/<split>.pkl``).
-        calibration: ``"fixed"`` (the D3Feat/Predator Tr of SPEC §9.2) | ``"file"``
+        calibration: ``"fixed"`` (the D3Feat/Predator Tr) | ``"file"``
             (``sequences/XX/calib.txt``'s ``Tr``).
         voxel_size: grid used to voxelise raw scans when no ``downsampled/XX/NNNNNN.npy`` exists.
         point_limit: random subset per cloud (default 30000 for train, None else).
-        augment: SPEC §9.2 training augmentation (default ``split == "train"``), with
+        augment: GeoTransformer's training augmentation (default ``split == "train"``), with
             ``augment_noise``, ``augment_rotation``, ``augment_scale``, ``augment_shift``.
         seed: base seed of the augmentation.
 

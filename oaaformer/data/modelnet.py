@@ -1,4 +1,4 @@
-"""ModelNet40 / ModelLoNet partial-overlap pairs (RPM-Net protocol as used by Predator/RegTR, SPEC §9.3).
+"""ModelNet40 / ModelLoNet partial-overlap pairs (RPM-Net protocol as used by Predator/RegTR).
 
 Layout: ``<root>/{shape_names.txt, train_files.txt, test_files.txt, ply_data_*.h5}`` (the
 ``modelnet40_ply_hdf5_2048`` folder); each h5 holds ``data (B,2048,3)`` and ``label (B,1)``.

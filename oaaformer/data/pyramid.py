@@ -1,4 +1,4 @@
-"""Multi-level input preparation of SPEC §2.6 (GeoTransformer's ``precompute_data_stack_mode``).
+"""Multi-level input preparation (GeoTransformer's ``precompute_data_stack_mode``).
 
 Level ``l`` (0-based) has voxel ``v * 2**l`` and radius ``r_l = r * 2**l``. Level 0 is the input
 points (grid-subsampled at ``v`` only when ``subsample_first_level``); level ``l >= 1`` is
@@ -22,7 +22,7 @@ __all__ = ["build_pyramid", "histogram_bound", "default_neighbor_limits"]
 
 def histogram_bound(voxel_size: float, radius: float) -> int:
     """Upper bound on the neighbour count of a grid-subsampled cloud, ``ceil(4/3 pi (r/v + 1)^3)``
-    (180 for 3DMatch/ModelNet, 607 for KITTI); the calibration histogram length (SPEC §2.6)."""
+    (180 for 3DMatch/ModelNet, 607 for KITTI); the calibration histogram length."""
     return int(math.ceil(4.0 / 3.0 * math.pi * (radius / voxel_size + 1.0) ** 3))
 
 

@@ -2,11 +2,11 @@
 
 ``SyntheticPairs(kind="objects")``: random asymmetric compositions of 2-5 primitives sampled on
 their surface (2048 points in the unit sphere, like ModelNet40) and cropped by the ModelNet
-partial-overlap protocol of SPEC §9.3 (``overlap="normal"``: p_keep 0.7, ``"lo"``: 0.5);
+partial-overlap protocol (``overlap="normal"``: p_keep 0.7, ``"lo"``: 0.5);
 see ``synthetic_objects``.
 
 ``SyntheticPairs(kind="scenes")``: procedural rooms ray cast by a virtual depth camera and fused
-into two fragments voxelised at 2.5 cm like 3DMatch (SPEC §9.1), with a measured overlap in
+into two fragments voxelised at 2.5 cm like 3DMatch, with a measured overlap in
 [0.3, 0.7] (``"normal"``) or [0.1, 0.3] (``"lo"``); see ``synthetic_scenes``.
 
 Item ``i`` depends only on ``(seed, split, kind, overlap, i)`` and the epoch (``set_epoch``; numpy
@@ -31,10 +31,10 @@ from .synthetic_scenes import generate_scene_pair
 KINDS = ("objects", "scenes")
 OVERLAPS = ("normal", "lo", "all")                         # "all": both ranges (training)
 SPLITS = ("train", "val", "test")
-P_KEEP = {"normal": 0.7, "lo": 0.5}                       # objects: SPEC §9.3
+P_KEEP = {"normal": 0.7, "lo": 0.5}                       # objects: ModelNet's p_keep
 P_KEEP_ALL = (0.5, 0.7)                                    # objects "all": p_keep ~ U[0.5, 0.7]
 SCENE_OVERLAP_RANGE = {"normal": (0.3, 0.7), "lo": (0.1, 0.3), "all": (0.1, 0.7)}
-AUGMENT_NOISE = {"objects": 0.0, "scenes": 0.005}          # default uniform noise amplitude (SPEC §9.1)
+AUGMENT_NOISE = {"objects": 0.0, "scenes": 0.005}          # default uniform noise amplitude (3DMatch's)
 VAL_PAIRS = {"objects": 200, "scenes": 100}                # from_config's validation set sizes
 
 # The fixed evaluation sets: everyone who evaluates on these names gets the same pairs.
@@ -68,7 +68,7 @@ class SyntheticPairs(Dataset):
         split: ``"train"``, ``"val"`` or ``"test"`` (disjoint random streams).
         augment: training augmentation after the protocol: one of the two clouds (p = 0.5) is
             rotated by a ZYX Euler rotation with angles U[0, 2 pi), and uniform noise
-            ``(U - 0.5) * augment_noise`` is added to both clouds (SPEC §9.1); seeded by the index.
+            ``(U - 0.5) * augment_noise`` is added to both clouds; seeded by the index.
         augment_noise: the noise amplitude; None: 0.005 for scenes (metres), 0 for objects (the
             protocol's Gaussian jitter is their noise).
         crops, crops_fraction: scenes only - a ``FragmentCrops`` (crops of real fragments) whose
@@ -127,8 +127,8 @@ class SyntheticPairs(Dataset):
         train: ``cfg.train.iterations_per_epoch * batch_size * world_size`` pairs (iterations 1000
         if unset; ``batch_size`` is per rank, so an epoch is that many optimiser steps), seed
         ``cfg.data.seed``; the overlap setting ``cfg.data.train_overlap``, by default objects with
-        p_keep 0.7 (one model serves both settings, D19) and scenes with overlap in [0.1, 0.7]; at
-        most ``cfg.data.point_limit`` points per cloud (a random subset, SPEC §9.1); augmentation
+        p_keep 0.7 (one model serves both settings, docs/design.md, Design decisions) and scenes with overlap in [0.1, 0.7]; at
+        most ``cfg.data.point_limit`` points per cloud (a random subset); augmentation
         when ``cfg.data.augment_rotation == "full"`` (the 3DMatch-based scene preset), noise
         ``cfg.data.augment_noise``. Call ``set_epoch`` each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
         fixed evaluation set of that name (``benchmark_dataset``).
@@ -231,7 +231,7 @@ class SyntheticPairs(Dataset):
                 "transform": pair.transform, "overlap": pair.overlap}
 
     def _limit(self, item: dict, i: int) -> None:
-        """SPEC §9.1: a random subset of ``point_limit`` points of a larger cloud (own RNG stream,
+        """A random subset of ``point_limit`` points of a larger cloud (own RNG stream,
         so pairs under the limit are unchanged)."""
         rng = self._rng(i, _STREAM_LIMIT)
         for key in ("ref_points", "src_points"):

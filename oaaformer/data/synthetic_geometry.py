@@ -69,7 +69,7 @@ def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
 
 
 def voxel_barycentres(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Grid subsampling like ``oaaformer.ops.grid_subsample`` (SPEC §2.1): one point per occupied
+    """Grid subsampling like ``oaaformer.ops.grid_subsample``: one point per occupied
     voxel of the grid aligned to multiples of ``voxel_size``, equal to the barycentre of its points
     (accumulated in float64). Output order is by sorted voxel key (deterministic).
 

@@ -1,6 +1,6 @@
 """Synthetic objects: random asymmetric compositions of 2-5 primitives sampled uniformly by area on
 the surface of their union, normalised into the unit sphere like ModelNet40's 2048-point clouds,
-then turned into a registration pair by the ModelNet partial-overlap protocol (SPEC §9.3).
+then turned into a registration pair by the ModelNet partial-overlap protocol.
 
 Primitives (local frame, centred at the origin): box, sphere, cylinder (with caps), cone (with
 base), torus, triangular prism. Each is placed with a Haar-random rotation; every primitive after
@@ -27,7 +27,7 @@ from .synthetic_geometry import axis_angle_to_matrix, make_transform, random_rot
 
 PRIMITIVE_TYPES = ("box", "sphere", "cylinder", "cone", "torus", "prism")
 NUM_RAW_POINTS = 2048          # ModelNet40 hdf5 clouds
-NUM_PROTOCOL_POINTS = 717      # SPEC §9.3 step 4 (hard-coded in the reference)
+NUM_PROTOCOL_POINTS = 717      # ModelNet protocol's resampling size (hard-coded in the reference)
 # Asymmetry test (see is_asymmetric). Symmetric clouds score a ratio of ~1.0-1.2.
 MIN_EIGEN_GAP = 0.15           # reject nearly isotropic clouds (principal axes undefined;
                                # sampling noise alone gives gaps up to ~0.07)
@@ -324,14 +324,14 @@ def generate_object(rng: np.random.Generator, max_tries: int = 100) -> tuple:
 
 
 # ----------------------------------------------------------------------------------------------
-# ModelNet partial-overlap protocol (SPEC §9.3), with this module's generator instead of the
+# ModelNet partial-overlap protocol, with this module's generator instead of the
 # legacy global numpy RNG; the draw order follows the reference.
 
 
 def crop_mask(points: np.ndarray, p_keep: float, rng: np.random.Generator) -> np.ndarray:
     """Random half-space crop: keep ``(x - c)·n > percentile((x - c)·n, 100 (1 - p_keep))``.
 
-    Unlike the ModelNet loader (``augmentation.modelnet_crop``, SPEC §9.3: threshold 0 when
+    Unlike the ModelNet loader (``augmentation.modelnet_crop``: threshold 0 when
     p_keep == 0.5, keeping 41-58 %), the percentile is used for p_keep 0.5 too, so every
     ``synthetic-lo`` crop keeps exactly half of the points. Kept as is: the fixed benchmark and
     every number reported on it were made with it."""

@@ -10,7 +10,7 @@ A room is 3-8 m x 3-8 m x 2.4-3.2 m (ceiling with p = 0.6) holding, like the roo
   wall-mounted shelves; lamps hanging from the ceiling.
 
 The clutter and wall details matter for learning: without them most 10 cm neighbourhoods of a
-fragment are planar (62-68 % against ~20 % on the real 3DMatch fragments, ``tools/scene_realism.py``)
+fragment are planar (62-68 % against ~20 % on the real 3DMatch fragments)
 and superpoint features have nothing to tell apart. Every draw comes from the generator passed in.
 """
 from __future__ import annotations

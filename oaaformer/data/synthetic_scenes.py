@@ -1,5 +1,5 @@
 """Synthetic scenes: procedural rooms scanned by a virtual depth camera, fused into two
-3DMatch-like fragments (SPEC §9.1 scale: metres, 2.5 cm voxels) with a controlled overlap.
+3DMatch-like fragments (3DMatch's scale: metres, 2.5 cm voxels) with a controlled overlap.
 
 One pair, given a generator ``rng``:
 1. ``random_room`` (``synthetic_rooms``): a 3-8 m room (floor, walls, ceiling with p = 0.6) with

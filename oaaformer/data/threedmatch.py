@@ -1,4 +1,4 @@
-"""3DMatch / 3DLoMatch (+ rotated) fragment pairs, Predator preprocessing (SPEC §9.1).
+"""3DMatch / 3DLoMatch (+ rotated) fragment pairs, Predator preprocessing.
 
 Default layout (GeoTransformer's)::
 
@@ -34,7 +34,7 @@ _SPLITS = ("train", "val", "test")
 
 
 def unrotate_transform(transform: np.ndarray, ref_rotation: np.ndarray, src_rotation: np.ndarray) -> np.ndarray:
-    """Map an estimate on a rotated pair back to the original frames: ``A_Q^T T A_P`` (SPEC D18),
+    """Map an estimate on a rotated pair back to the original frames: ``A_Q^T T A_P``,
     so the ``gt.info`` RMSE protocol applies unchanged."""
     return aug.rigid(ref_rotation).T @ np.asarray(transform, np.float64) @ aug.rigid(src_rotation)
 
@@ -48,12 +48,12 @@ class ThreeDMatch(PairDataset):
         split: ``"train"`` | ``"val"`` | ``"test"``.
         benchmark: ``"3DMatch"`` | ``"3DLoMatch"`` (test split).
         rotated: rotate both fragments of every pair by independent Haar-uniform rotations
-            seeded by ``(rotation_seed, pair index)`` (SPEC §9.1, D18); the rotations are on the
+            seeded by ``(rotation_seed, pair index)`` (docs/design.md, Design decisions); the rotations are on the
             item (``ref_rotation``, ``src_rotation``) so that an estimate can be un-rotated.
         data_dir: folder holding ``train/`` and ``test/`` fragments (default ``<root>/data``).
         metadata_dir: folder holding the pkl files and ``benchmarks/`` (default ``<root>/metadata``).
         point_limit: random subset per cloud (None: all points); default 30000 for train, None else.
-        augment: training augmentation of SPEC §9.1 (default: ``split == "train"``).
+        augment: GeoTransformer's training augmentation (default: ``split == "train"``).
         augment_noise: noise amplitude; ``augment_rotation``: rotate one cloud (full range).
         min_overlap: keep only train/val pairs with overlap above this (None: all); the pkl value,
             or with ``scenes`` the pose-derived one (``threedmatch_pairs.pair_overlap``).

@@ -10,7 +10,7 @@ from .distributed import DistInfo, barrier
 
 
 def calibrated_config(cfg: Config, data_root: Optional[str], run_dir: Path, dist_info: DistInfo) -> Config:
-    """Return ``cfg`` with ``backbone.neighbor_limits`` calibrated once on the training set (SPEC §2.6).
+    """Return ``cfg`` with ``backbone.neighbor_limits`` calibrated once on the training set.
 
     The main rank calibrates and stores the limits in ``<run>/neighbor_limits.json``; other ranks
     wait and read that file, so every rank builds the same batches.

@@ -2,10 +2,11 @@
 
 A coarse-feature collapse (every superpoint of both clouds mapped to nearly the same L2-normalised
 feature) leaves the circle loss near a plateau that looks like slow progress, while coarse matching
-is already random. Session 5 found both early GPU runs in that state after a few hundred steps at
-a learning rate above SPEC's 1e-4: per-dimension spread 1e-4, against ~0.02-0.05 at
-initialisation and ~0.1-0.2 for a model that registers. Session 8 traced it to the first steps
-without a learning-rate warm-up (the cross-attention turns uniform; docs/benchmarks.md).
+is already random. Runs reach that state after a few hundred steps at a learning rate above
+GeoTransformer's 1e-4 without a warm-up: per-dimension spread 1e-4, against ~0.02-0.05 at
+initialisation and ~0.1-0.2 for a model that registers. It starts in the first steps without a
+learning-rate warm-up (the cross-attention turns uniform; docs/guide/training.md, "Warm-up and the
+coarse-feature collapse").
 """
 from __future__ import annotations
 
@@ -31,11 +32,11 @@ def coarse_feature_spread(out: Dict[str, Any]) -> Optional[torch.Tensor]:
 
 def collapse_message(spread: float, lr: float, warmup_steps: int = 0) -> Optional[str]:
     """A warning when ``spread`` says the coarse features have collapsed, else None. The fix it
-    names: a warm-up first (session 8: a 100-step warm-up keeps a 4x lr alive), else a lower lr."""
+    names: a warm-up first (a 100-step warm-up keeps a 4x lr alive), else a lower lr."""
     if spread >= COLLAPSE_SPREAD:
         return None
     fix = (f"restart it with an lr warm-up (train.warmup_steps=100; now {warmup_steps})" if warmup_steps <= 0
            else f"restart it with a longer warm-up (train.warmup_steps, now {warmup_steps}) or a lower train.lr")
     return (f"coarse features have collapsed (per-dimension spread {spread:.2e} < {COLLAPSE_SPREAD:g}): "
             f"every superpoint gets nearly the same feature, so coarse matching is random and the run will "
-            f"not recover; {fix} (train.lr now {lr:.1e}; SPEC: 1e-4)")
+            f"not recover; {fix} (train.lr now {lr:.1e}; the presets' 1e-4)")

@@ -77,12 +77,14 @@ def schedule_as_trained(ckpt, stored: Config):
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg: Config, steps_per_epoch: int):
-    """SPEC §9.4 schedules as a per-iteration LambdaLR (so resuming restores it exactly).
+    """GeoTransformer's schedules (docs/design.md, Design decisions) as a per-iteration LambdaLR
+    (so resuming restores it exactly).
 
     ``step``: lr * decay ** (epoch // lr_decay_steps), times a linear warm-up from warmup_factor
-    over the first warmup_steps iterations when warmup_steps > 0 (SPEC's 3DMatch/KITTI schedules
-    have none; the synthetic presets use one, see their YAML). ``cosine_warmup``: linear warm-up
-    from warmup_factor over warmup_steps, then cosine decay to min_lr_factor at the last iteration.
+    over the first warmup_steps iterations when warmup_steps > 0 (GeoTransformer's 3DMatch/KITTI
+    schedules have none; the synthetic presets use one, see their YAML). ``cosine_warmup``: linear
+    warm-up from warmup_factor over warmup_steps, then cosine decay to min_lr_factor at the last
+    iteration.
     """
     t = cfg.train
     total = t.max_iterations or t.epochs * steps_per_epoch
@@ -433,8 +435,8 @@ class Trainer:
         return values
 
     def fit(self, epochs: Optional[int] = None) -> TrainState:
-        """Train until ``epochs`` (default cfg.train.epochs), ``cfg.train.max_iterations`` (SPEC
-        §9.4: ModelNet runs 400k iterations, where its cosine schedule ends) or ``max_steps``
+        """Train until ``epochs`` (default cfg.train.epochs), ``cfg.train.max_iterations``
+        (ModelNet runs 400k iterations, where its cosine schedule ends) or ``max_steps``
         global steps, whichever comes first."""
         from tqdm import tqdm
 

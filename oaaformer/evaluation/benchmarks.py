@@ -25,7 +25,7 @@ class BenchmarkSpec:
     title: str
     needs_data: bool
     overlap: str = "normal"    # normal | lo
-    rotatable: bool = False    # --rotated allowed (SPEC §9.1, D18)
+    rotatable: bool = False    # --rotated allowed
 
 
 BENCHMARKS: Dict[str, BenchmarkSpec] = {s.name: s for s in [

@@ -47,7 +47,7 @@ def data_fingerprint(root: os.PathLike, metadata_bytes: int = 16 << 20, max_file
     """SHA-256 over the dataset files below a root: the content of metadata files up to
     ``metadata_bytes`` (gt.log, gt.info, pkl, poses) and the size and mtime of point clouds and
     larger files. Cached model outputs and ground truth are reused only while this is unchanged,
-    so fixing a benchmark file in place (SPEC §9.1's gt.info) takes effect. Hidden entries
+    so fixing a benchmark file in place (a gt.info entry, say) takes effect. Hidden entries
     (``.eval_cache`` among them) are skipped; beyond ``max_files`` only the count enters."""
     root = Path(root)
     h = hashlib.sha256()

@@ -29,7 +29,7 @@ def select_top(arrays: Mapping[str, np.ndarray], num_samples: int) -> Dict[str, 
 
 def surrogate_features(corr_feat_sqdist: np.ndarray):
     """1-D features ``(sqrt(d), 0)`` whose squared distance is exactly ``d``: FSR only uses
-    ``||f^P_k - f^Q_k||²`` (SPEC §6.3 step 5), so the cache keeps just that. Returns
+    ``||f^P_k - f^Q_k||²`` (its feature-similarity term), so the cache keeps just that. Returns
     ``(src_feats (K,1), ref_feats (K,1)) float32``."""
     d = np.sqrt(np.maximum(np.asarray(corr_feat_sqdist, dtype=np.float64), 0.0))
     return d[:, None].astype(np.float32), np.zeros((len(d), 1), np.float32)

@@ -5,7 +5,7 @@ metrics need), ``meta`` JSON-able values (pair identity, GT, timings). Stored pe
 
 * correspondences: ``src_corr_points, ref_corr_points (K,3) float32``, ``corr_scores (K,)``,
   ``corr_patch (K,) int64`` (LGR), ``corr_feat_sqdist (K,) float32`` = ``||f^P_k - f^Q_k||²`` of the
-  L2-normalised fine features, which is all FSR reads of the features (SPEC §6.3 step 5);
+  L2-normalised fine features, which is all FSR reads of the features (its feature-similarity term);
   storing it instead of two ``(K,256)`` tables keeps 3DMatch's cache ~100x smaller;
 * coarse level: ``ref_points_c, src_points_c``, ``ref_overlap, src_overlap``,
   ``coarse_matches (M,2)``, ``coarse_scores`` and, when available, the GT set A
@@ -68,7 +68,7 @@ def feature_sqdist(src_feats, ref_feats) -> np.ndarray:
 
 def _req(out: Mapping[str, Any], key: str, func: str) -> Any:
     if key not in out:
-        raise KeyError(f"{func}: model output lacks {key!r} (the ARCHITECTURE output contract); "
+        raise KeyError(f"{func}: model output lacks {key!r} (docs/design.md, Model output contract); "
                        f"got keys {sorted(out)}")
     return out[key]
 

@@ -1,4 +1,4 @@
-"""Printed tables in the paper's layouts (SPEC §11) and the JSON / CSV writers."""
+"""Printed tables in the paper's layouts (its Tables 1-6) and the JSON / CSV writers."""
 from __future__ import annotations
 
 import csv

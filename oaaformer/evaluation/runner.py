@@ -387,7 +387,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     else:
         sw = model_cfg.model
         family = ("GeoTransformer" if not (sw.soft_matching or sw.overlap_detection or sw.linear_transformer)
-                  else "OAAFormer")  # all three modules off is the GeoTr baseline (SPEC §4.6, §5.6)
+                  else "OAAFormer")  # all three modules off is the GeoTr baseline
         label = f"{family} ({model_cfg.name}), {estimator_label(estimator, model_cfg.pose)}"
         if untrained:
             label += " [UNTRAINED (smoke mode)]"

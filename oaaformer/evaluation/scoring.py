@@ -1,4 +1,4 @@
-"""Per-pair metrics and the per-benchmark summary (SPEC §10) from cached records."""
+"""Per-pair metrics and the per-benchmark summary from cached records."""
 from __future__ import annotations
 
 import math
@@ -13,7 +13,7 @@ __all__ = ["unrotate", "score_pair", "summarize", "pair_scene", "pair_key3"]
 
 def unrotate(T_est: np.ndarray, rotation_ref: np.ndarray, rotation_src: np.ndarray) -> np.ndarray:
     """``A_Q^{-1} T_est A_P`` (homogeneous): an estimate between rotated fragments expressed between
-    the original fragments, so the gt.log / gt.info protocol applies (SPEC §10, D18)."""
+    the original fragments, so the gt.log / gt.info protocol applies (docs/design.md, Design decisions)."""
     AQ = np.eye(4)
     AQ[:3, :3] = rotation_ref
     AP = np.eye(4)
@@ -86,7 +86,7 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
         row["pir"] = M.patch_inlier_ratio(arrays["coarse_matches"], arrays["gt_node_corr"],
                                           arrays.get("gt_node_overlaps"))
         if {"ref_overlap", "src_overlap"} <= set(arrays):
-            if {"ref_overlap_labels", "src_overlap_labels"} <= set(arrays):  # the model's §8.2 labels
+            if {"ref_overlap_labels", "src_overlap_labels"} <= set(arrays):  # the model's overlap labels
                 ref_l, src_l = arrays["ref_overlap_labels"], arrays["src_overlap_labels"]
             else:
                 ref_l, src_l = M.overlap_labels_from_corr(arrays["gt_node_corr"], len(arrays["ref_overlap"]),

@@ -2,8 +2,8 @@
 
 The official checkpoints (``geotransformer-{3dmatch,kitti,modelnet}.pth.tar``) are ``torch.save``d
 dicts ``{'model': state_dict, ...}`` of the experiment folders' ``GeoTransformer`` model. With
-every OAAFormer module off (no soft matching or overlap detection of paper Sec. 3.1, no
-linear transformer of Sec. 3.2) our network is that
+every OAAFormer module off (no soft matching or overlap detection of paper Sec. 3.2, no
+linear transformer of Sec. 3.3) our network is that
 model, so the weights map one to one, by name (:data:`KEY_RULES`, nothing positional):
 
 ==========================================================  =====================================
@@ -24,7 +24,7 @@ everything else (``transformer.embedding.proj_d|proj_a``,    same name
 
 Kernel points: the official KPConv rotates its kernel disposition by a random angle about z and
 adds noise when the layer is built, and saves the result with the weights; ours uses the fixed
-table (SPEC decision D2). The trained weights belong to their own kernel points, so the imported
+table (docs/design.md, Design decisions). The trained weights belong to their own kernel points, so the imported
 checkpoint keeps them: its config sets ``backbone.kernel_points = "stored"`` (every KPConv's
 ``kernel_points`` buffer is then part of the state dict).
 
@@ -261,7 +261,7 @@ def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: Optional
 
 # ------------------------------------------------------------------ fine-tuning from an import
 
-FRESH_MODULES = ("overlap_head.", "ltm.")  # OAAFormer's own modules (paper Sec. 3.1, 3.2): not in GeoTransformer
+FRESH_MODULES = ("overlap_head.", "ltm.")  # OAAFormer's own modules (paper Sec. 3.2, 3.3): not in GeoTransformer
 
 
 def is_geotransformer_import(ckpt: Mapping[str, Any]) -> bool:

@@ -1,4 +1,4 @@
-"""Losses (SPEC §7): ``L = L_c + L_f + 0.5 L_o`` (weights from ``cfg.loss``).
+"""Losses (paper Section 3.5): ``L = L_c + L_f + 0.5 L_o`` (weights from ``cfg.loss``).
 
 ``compute_loss(out, batch, cfg)`` takes the model output of a forward pass that computed GT
 targets (training mode, or ``compute_gt=True``) and the batch (for ``transform``).

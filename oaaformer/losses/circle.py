@@ -1,4 +1,4 @@
-"""Overlap-aware circle loss on the coarse features (SPEC §7 ``L_c``, D16: post-ODM ``H_o``)."""
+"""Overlap-aware circle loss on the coarse features (paper Section 3.5 ``L_c``; on the post-ODM ``H_o``, docs/design.md, Design decisions)."""
 from __future__ import annotations
 
 from typing import List

@@ -1,4 +1,4 @@
-"""Overlap BCE (SPEC §7 ``L_o``): ``(L_o^P + L_o^Q) / 2`` over superpoints with non-empty patches."""
+"""Overlap BCE (paper Eq. 12, ``L_o``): ``(L_o^P + L_o^Q) / 2`` over superpoints with non-empty patches."""
 from __future__ import annotations
 
 from typing import List, Optional

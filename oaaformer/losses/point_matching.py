@@ -1,4 +1,4 @@
-"""Fine point-matching loss ``L_f`` (SPEC §7, §8.4): negative log-likelihood of the GT assignment.
+"""Fine point-matching loss ``L_f`` (paper Section 3.5): negative log-likelihood of the GT assignment.
 
 For every supervised patch pair (ref patch ``q_u``, src patch ``p_v``) and the GT pose ``T``:
 
@@ -41,7 +41,7 @@ def _check(ref_points: Tensor, src_points: Tensor, ref_masks: Tensor, src_masks:
 @torch.no_grad()
 def fine_gt_map(ref_points: Tensor, src_points: Tensor, ref_masks: Tensor, src_masks: Tensor,
                 transform: Tensor, positive_radius: float) -> Tensor:
-    """Fine GT correspondences per patch pair (SPEC §8.4).
+    """Fine GT correspondences per patch pair.
 
     Args:
         ref_points: ``(M, K, 3)`` ref patch points; src_points: ``(M, L, 3)`` src patch points
@@ -75,7 +75,7 @@ def point_matching_labels(ref_points: Tensor, src_points: Tensor, ref_masks: Ten
 def point_matching_loss(matching_scores: Tensor, ref_points: Tensor, src_points: Tensor,
                         ref_masks: Tensor, src_masks: Tensor, transform: Tensor,
                         positive_radius: float) -> Tensor:
-    """``L_f``: mean negative log-assignment over the labelled entries (SPEC §7).
+    """``L_f``: mean negative log-assignment over the labelled entries.
 
     Args:
         matching_scores: ``(M, K+1, L+1)`` float log-assignment (Sinkhorn output, with dustbins).

@@ -1,4 +1,4 @@
-"""Registration metrics of the paper (SPEC §10). numpy / float64; inputs may be tensors.
+"""Registration metrics of the paper (docs/guide/evaluating.md, Protocols). numpy / float64; inputs may be tensors.
 
 * :func:`inlier_ratio`, :func:`feature_matching_recall` — IR / FMR.
 * :func:`info_rmse_squared`, :func:`registration_recall_3dmatch` — 3DMatch RR (gt.info protocol);

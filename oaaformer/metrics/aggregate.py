@@ -1,4 +1,4 @@
-"""Per-scene then mean-over-scenes reporting (3DMatch protocol, SPEC §10), and recall per band of
+"""Per-scene then mean-over-scenes reporting (3DMatch protocol), and recall per band of
 ground-truth overlap."""
 from __future__ import annotations
 

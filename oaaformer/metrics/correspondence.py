@@ -1,4 +1,4 @@
-"""Correspondence metrics: Inlier Ratio and Feature Matching Recall (SPEC §10)."""
+"""Correspondence metrics: Inlier Ratio and Feature Matching Recall."""
 from __future__ import annotations
 
 from typing import Iterable
@@ -34,7 +34,7 @@ def inlier_ratio(src_corr_points, ref_corr_points, transform_gt, radius: float =
 
 
 def feature_match_success(ir: float, threshold: float = 0.05) -> bool:
-    """One pair's FMR indicator: ``IR >= threshold`` (GeoTr uses ``>=``; SPEC §10)."""
+    """One pair's FMR indicator: ``IR >= threshold`` (GeoTr uses ``>=``; the paper says "exceeding")."""
     return bool(ir >= threshold)
 
 

@@ -1,4 +1,4 @@
-"""KITTI odometry registration metrics (SPEC §10): RR with RRE < 5° and RTE < 2 m; RRE and RTE
+"""KITTI odometry registration metrics: RR with RRE < 5° and RTE < 2 m; RRE and RTE
 averaged over the successful pairs only; RTE reported in centimetres."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""ModelNet / ModelLoNet metrics (RPM-Net definitions, SPEC §10): isotropic RRE / RTE (see
+"""ModelNet / ModelLoNet metrics (RPM-Net definitions): isotropic RRE / RTE (see
 :func:`oaaformer.metrics.rotation.isotropic_errors`) and the modified Chamfer distance."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Coarse-level ablation metrics (SPEC §10): Patch Inlier Ratio and Patch Overlap Precision."""
+"""Coarse-level ablation metrics (paper Table 3): Patch Inlier Ratio and Patch Overlap Precision."""
 from __future__ import annotations
 
 import numpy as np
@@ -12,8 +12,7 @@ def patch_inlier_ratio(coarse_matches, gt_node_corr, gt_node_overlaps=None) -> f
     Args:
         coarse_matches: ``(M, 2) int64`` ``[ref_node, src_node]``.
         gt_node_corr: ``(G, 2) int64`` ``[ref_node, src_node]``, the superpoint pairs of A.
-        gt_node_overlaps: optional ``(G,)``; when given, A keeps only pairs with overlap > 0
-            (SPEC §8.4).
+        gt_node_overlaps: optional ``(G,)``; when given, A keeps only pairs with overlap > 0.
     Returns:
         PIR in [0, 1]; no predicted match gives 0.
     """
@@ -38,7 +37,7 @@ def overlap_precision(scores, labels, theta_o: float = 0.5) -> float:
 
     Args:
         scores: ``(n,)`` ODM scores O in [0, 1].
-        labels: ``(n,)`` GT labels ō (bool / {0, 1}, SPEC §8.2).
+        labels: ``(n,)`` GT labels ō (bool / {0, 1}, paper Eq. 13).
     Returns:
         precision in [0, 1]; no predicted-overlap superpoint gives 0.
     """
@@ -53,13 +52,13 @@ def overlap_precision(scores, labels, theta_o: float = 0.5) -> float:
 
 def patch_overlap_precision(ref_scores, ref_labels, src_scores, src_labels,
                             theta_o: float = 0.5) -> float:
-    """POP [D21]: :func:`overlap_precision` averaged over the two clouds (P and Q) of a pair."""
+    """POP (docs/design.md, Design decisions): :func:`overlap_precision` averaged over the two clouds (P and Q) of a pair."""
     return 0.5 * (overlap_precision(ref_scores, ref_labels, theta_o)
                   + overlap_precision(src_scores, src_labels, theta_o))
 
 
 def overlap_labels_from_corr(gt_node_corr, num_ref: int, num_src: int, gt_node_overlaps=None):
-    """ODM labels ō from A (SPEC §8.2): a node is 1 when it appears on its side of some pair.
+    """ODM labels ō from A (paper Eq. 13): a node is 1 when it appears on its side of some pair.
 
     Returns:
         ``(ref_labels (num_ref,) bool, src_labels (num_src,) bool)``.

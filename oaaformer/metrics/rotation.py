@@ -1,6 +1,6 @@
-"""Rotation / translation errors and nibabel's quaternion convention (SPEC §10).
+"""Rotation / translation errors and nibabel's quaternion convention.
 
-All inputs are float64 (converted); transforms map source onto reference (ARCHITECTURE).
+All inputs are float64 (converted); transforms map source onto reference (docs/design.md, Conventions).
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def transform_errors(T_est, T_gt) -> Tuple[float, float]:
 
 
 def isotropic_errors(T_est, T_gt) -> Tuple[float, float]:
-    """RPM-Net isotropic ``(RRE degrees, RTE)`` from ``D = T_gt^{-1} T_est`` (ModelNet, SPEC §10).
+    """RPM-Net isotropic ``(RRE degrees, RTE)`` from ``D = T_gt^{-1} T_est`` (ModelNet).
 
     RRE is the angle of ``D``'s rotation, RTE the norm of ``D``'s translation
     ``R_gt^T (t_est - t_gt)``. For orthonormal rotations these equal :func:`transform_errors`;

@@ -1,4 +1,4 @@
-"""3DMatch / 3DLoMatch registration recall by the info-matrix protocol (SPEC §10, §9.1).
+"""3DMatch / 3DLoMatch registration recall by the info-matrix protocol.
 
 Convention: ``T_gt`` (gt.log) maps fragment id1 (source) into fragment id0 (reference); the
 estimate ``T_est`` has the same direction. ``info`` is the 6x6 gt.info matrix Σ in the order
@@ -74,7 +74,7 @@ def info_rmse_squared(T_est, T_gt, info) -> float:
 
 
 def info_registration_success(T_est, T_gt, info, rmse_threshold: float = 0.2) -> bool:
-    """One pair's RR indicator: ``RMSE² < rmse_threshold²`` (SPEC §10, strict)."""
+    """One pair's RR indicator: ``RMSE² < rmse_threshold²`` (strict)."""
     return bool(info_rmse_squared(T_est, T_gt, info) < rmse_threshold ** 2)
 
 

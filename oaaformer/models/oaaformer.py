@@ -1,17 +1,18 @@
-"""The OAAFormer network (paper §3, SPEC §1 pipeline S2-S13), with every module switchable.
+"""The OAAFormer network (paper Section 3, stages S1-S5), with every module switchable.
 
 ``cfg.model`` switches (the paper's ablations; all off = the GeoTransformer baseline):
 
-* ``soft_matching``: SMM (§4.4) for the coarse matches, else GeoTr's dual-normalised top-k (§4.6);
+* ``soft_matching``: SMM (paper Section 3.2) for the coarse matches, else GeoTr's dual-normalised
+  top-k;
 * ``overlap_detection``: an overlap head after the coarse transformer (``overlap_head``:
-  ``odm`` §4.3 or ``mlp`` "MLP-directly"); off: ``H_o = H``, no overlap filter, no ``L_o``;
-* ``linear_transformer``: the LTM (§5.3) on the fine points of the selected region, with
-  ``position_embedding`` ``rope | absolute | none``; off: backbone fine features go to §5.5.
+  ``odm``, paper Eqs. 1-4, or ``mlp`` "MLP-directly"); off: ``H_o = H``, no overlap filter, no ``L_o``;
+* ``linear_transformer``: the LTM (paper Section 3.3) on the fine points of the selected region, with
+  ``position_embedding`` ``rope | absolute | none``; off: backbone fine features go to the hard matching.
 
-Batches follow the ARCHITECTURE batch contract (stacked ``[ref_1..ref_B, src_1..src_B]``). The
+Batches follow the batch contract of docs/design.md (stacked ``[ref_1..ref_B, src_1..src_B]``). The
 backbone runs once on the whole stack (GroupNorm statistics per pair); everything after it runs
 per pair. Ground truth is read only when ``compute_gt`` (default: training) and is never used by
-the estimate; at training time the fine stage runs on sampled GT coarse matches (§8.3).
+the estimate; at training time the fine stage runs on sampled GT coarse matches.
 """
 from __future__ import annotations
 
@@ -118,7 +119,7 @@ class OAAFormer(nn.Module):
         out = dict(batch)
         for key in _BATCH_LISTS:
             if key not in batch:
-                raise ValueError(f"OAAFormer.forward: batch is missing {key!r} (see the ARCHITECTURE batch contract)")
+                raise ValueError(f"OAAFormer.forward: batch is missing {key!r} (see the batch contract in docs/design.md)")
             out[key] = [t.to(dev, non_blocking=True) for t in batch[key]]
         out["features"] = batch["features"].to(dev, non_blocking=True)
         if "transform" in batch and batch["transform"] is not None:
@@ -143,7 +144,7 @@ class OAAFormer(nn.Module):
             method: estimator ``lgr | fsr | svd | ransac``; default ``cfg.pose.method``.
 
         Returns:
-            B == 1: one pair's dict (docs/ARCHITECTURE.md "Model output contract");
+            B == 1: one pair's dict (docs/design.md, "Model output contract");
             B > 1: ``{"pairs": [dict, ...], "transform": (B, 4, 4)`` (when estimated), ``"batch_size"``}.
         """
         compute_gt = self.training if compute_gt is None else bool(compute_gt)
@@ -176,7 +177,7 @@ class OAAFormer(nn.Module):
 
         ref_c = [span(off_c, b) for b in range(num_pairs)]
         src_c = [span(off_c, num_pairs + b) for b in range(num_pairs)]
-        with self._stage("coarse"):  # S6-S7 for all pairs at once
+        with self._stage("coarse"):  # coarse transformer and overlap head for all pairs at once
             coarse_feats = self.transformer.forward_pairs([pts_c[r0:r1] for r0, r1 in ref_c],
                                                           [pts_c[s0:s1] for s0, s1 in src_c],
                                                           [feats_c[r0:r1] for r0, r1 in ref_c],
@@ -209,7 +210,7 @@ class OAAFormer(nn.Module):
     # ------------------------------------------------------------------ one pair
     def _pair_until_regions(self, ref_points_c, src_points_c, coarse_feats, ref_points_f,
                             src_points_f, ref_feats_f, src_feats_f, transform: Optional[torch.Tensor]):
-        """S4-S9 of one pair, given its coarse transformer output ``coarse_feats = (H^Q, H^P)``:
+        """Partition to fine regions of one pair, given its coarse transformer output ``coarse_feats = (H^Q, H^P)``:
         ``(out, ctx)``; ``ctx`` carries what the fine level needs (partitions, GT, overlap scores,
         fine features, the fine matches and, with the LTM, the region point indices)."""
         out: Dict[str, Any] = {"ref_points_c": ref_points_c, "src_points_c": src_points_c,
@@ -222,7 +223,7 @@ class OAAFormer(nn.Module):
         return out, ctx
 
     def _batched_ltm(self, fronts) -> None:
-        """S10 for every pair of the batch at once (one padded batch, see ``LinearTransformer.forward_pairs``)."""
+        """The LTM for every pair of the batch at once (one padded batch, see ``LinearTransformer.forward_pairs``)."""
         if self.ltm is None:
             return
         ctxs = [ctx for _, ctx in fronts]
@@ -234,7 +235,7 @@ class OAAFormer(nn.Module):
             c.update(ref_region_feats=ref_region_feats, src_region_feats=src_region_feats)
 
     def _batched_transport(self, fronts) -> List[torch.Tensor]:
-        """S11's Sinkhorn for every pair of the batch in one call: patch pairs are independent, so
+        """The Sinkhorn for every pair of the batch in one call: patch pairs are independent, so
         stacking them along the patch axis (padded to the batch's largest patch width, pads
         masked: they carry no mass) gives each pair's result unchanged while a batch of B pairs
         launches the 100 iterations once instead of B times (GPU training is bound by kernel
@@ -259,7 +260,7 @@ class OAAFormer(nn.Module):
         with self._stage("fine"):
             self._hard_matching(out, pending, matching_scores)
         ref_points_c = out["ref_points_c"]
-        if estimate:  # S13 pose (never reads the GT)
+        if estimate:  # pose (never reads the GT)
             with self._stage("estimator"):
                 result = self.estimate(out, method)
             out["transform"] = torch.tensor(np.array(result.transform), dtype=torch.float32,
@@ -268,7 +269,7 @@ class OAAFormer(nn.Module):
         return out
 
     def _coarse_stage(self, out, ref_feats_c, src_feats_c, transform, coarse_feats=None):
-        """S4-S8: partition, GT (when asked), coarse transformer and overlap head (unless their
+        """Partition, GT (when asked), coarse transformer and overlap head (unless their
         output is given: ``coarse_feats = (H^Q, H^P)``, with the overlap head
         ``(H_o^Q, H_o^P, O^Q, O^P)``), coarse matching."""
         cfg = self.cfg
@@ -276,13 +277,13 @@ class OAAFormer(nn.Module):
         ref_points_c, src_points_c = out["ref_points_c"], out["src_points_c"]
         ref_points_f, src_points_f = out["ref_points_f"], out["src_points_f"]
         dev = ref_points_c.device
-        # S4 point-to-node partition
+        # point-to-node partition
         ref_part = point_to_node_partition(ref_points_f, ref_points_c, cm.num_points_in_patch)
         src_part = point_to_node_partition(src_points_f, src_points_c, cm.num_points_in_patch)
         out.update(ref_node_masks=ref_part.node_masks, src_node_masks=src_part.node_masks,
                    ref_patch_idx=ref_part.patch_idx, src_patch_idx=src_part.patch_idx,
                    ref_patch_mask=ref_part.patch_mask, src_patch_mask=src_part.patch_mask)
-        # S5 ground truth (only when asked; never used by the estimate)
+        # ground truth (only when asked; never used by the estimate)
         gt = None
         if transform is not None:
             with float32_region(dev):
@@ -292,7 +293,7 @@ class OAAFormer(nn.Module):
             ref_lab, src_lab = overlap_labels(gt, ref_points_c.shape[0], src_points_c.shape[0], ov.label_overlap)
             out.update(gt_node_corr_indices=gt.indices, gt_node_corr_overlaps=gt.overlaps,
                        ref_overlap_labels=ref_lab, src_overlap_labels=src_lab)
-        # S6 coarse transformer, S7 overlap head
+        # coarse transformer, overlap head
         if coarse_feats is None:
             coarse_feats = self.transformer(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
             if self.overlap_head is not None:
@@ -306,7 +307,7 @@ class OAAFormer(nn.Module):
             ref_overlap, src_overlap = ref_h.new_ones(ref_h.shape[0]).float(), src_h.new_ones(src_h.shape[0]).float()
         ref_hn, src_hn = F.normalize(ref_h.float(), p=2, dim=1), F.normalize(src_h.float(), p=2, dim=1)
         out.update(ref_feats_c=ref_hn, src_feats_c=src_hn, ref_overlap=ref_overlap, src_overlap=src_overlap)
-        # S8 coarse matching (no gradient)
+        # coarse matching (no gradient)
         with torch.no_grad(), float32_region(dev):
             o_q = None if ref_o is None else ref_o.detach()
             o_p = None if src_o is None else src_o.detach()
@@ -323,18 +324,18 @@ class OAAFormer(nn.Module):
         return ref_part, src_part, gt, ref_o, src_o
 
     def _fine_level(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f) -> None:
-        """S9-S12 of one pair: fine stage, optimal transport, hard matching (benchmarks use it)."""
+        """Fine stage, optimal transport and hard matching of one pair (benchmarks use it)."""
         pending = self._fine_stage(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
         self._hard_matching(out, pending, self._batched_transport([(out, pending)])[0])
 
     def _fine_stage(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f):
-        """S9-S11 of one pair up to the transport: (training: sampled GT matches), region + LTM, patches."""
+        """Fine stage of one pair up to the transport: (training: sampled GT matches), region + LTM, patches."""
         ctx = self._fine_regions(out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f)
         self._batched_ltm([(out, ctx)])
         return self._fine_patches(out, ctx)
 
     def _fine_regions(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f) -> Dict[str, Any]:
-        """S8'-S9: the fine stage's node matches (training: sampled GT matches, §4.5, §8.3) and,
+        """The fine stage's node matches (training: sampled GT matches) and,
         with the LTM, the overlap-region point indices; returns the pair's fine-level context."""
         cfg = self.cfg
         cm, ov = cfg.coarse_matching, cfg.overlap
@@ -366,7 +367,7 @@ class OAAFormer(nn.Module):
         return ctx
 
     def _fine_patches(self, out, ctx) -> Dict[str, Any]:
-        """S11 patches of one pair (the optimal transport runs batched over the pairs:
+        """The patches of one pair (the optimal transport runs batched over the pairs:
         _batched_transport); returns the context with its ``patches`` (what the hard matching needs)."""
         from ..modules.matching import gather_patches
         ref_part, src_part = ctx["ref_part"], ctx["src_part"]
@@ -380,7 +381,7 @@ class OAAFormer(nn.Module):
         return ctx
 
     def _hard_matching(self, out, pending, matching_scores):
-        """S12: correspondences from one pair's Sinkhorn output, with their fine features."""
+        """Correspondences from one pair's Sinkhorn output, with their fine features."""
         from ..modules.matching import extract_correspondences, scatter_region_features
         pb = pending["patches"]
         ref_feats_f, src_feats_f = pending["ref_feats_f"], pending["src_feats_f"]

@@ -1,4 +1,4 @@
-"""Network building blocks (see docs/ARCHITECTURE.md for the owners of each subpackage).
+"""Network building blocks (docs/design.md, Package layout, lists what each subpackage holds).
 
 Nothing is imported eagerly so that ``import oaaformer.modules`` stays cheap.
 """

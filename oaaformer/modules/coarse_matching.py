@@ -1,5 +1,5 @@
-"""Superpoint (coarse) matching: the soft matching module (SMM, SPEC §4.4) and GeoTransformer's
-dual-normalised global top-k (§4.6), with the D6 guards. No gradient flows through either.
+"""Superpoint (coarse) matching: the soft matching module (SMM, paper Section 3.2, Eqs. 5-6) and
+GeoTransformer's dual-normalised global top-k, with a cap and an empty-set fallback (docs/design.md, Design decisions). No gradient flows through either.
 
 Matrices are laid out ``[ref, src]``: ``D2[j, i] = |h^Q_j - h^P_i|^2 = 2 - 2 h^Q_j . h^P_i`` for
 L2-normalised features. Only superpoints with non-empty patches take part.
@@ -39,7 +39,7 @@ def dual_topk_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_mas
     """GeoTr matching: ``S = exp(-D2)``, ``S~ = (S / sum_src S) * (S / sum_ref S)``, global top-k.
 
     With overlap scores given, pairs where either ``O <= theta_o`` are excluded before the top-k
-    (SPEC §4.6: ``S~ = 0`` there); if that excludes every pair the unfiltered top-k is used
+    (``S~ = 0`` there); if that excludes every pair the unfiltered top-k is used
     (``fallback=True``).
 
     Args:
@@ -76,7 +76,7 @@ def soft_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_points: 
                   ref_overlap: Optional[torch.Tensor] = None, src_overlap: Optional[torch.Tensor] = None, *,
                   tau: float = 0.1, theta_m: float = 0.05, k_s: int = 3, theta_o: float = 0.5,
                   max_coarse: int = 1024, fallback_k: int = 256) -> CoarseMatches:
-    """Soft matching module (SPEC §4.4 steps 1-8).
+    """Soft matching module (paper Section 3.2, Eqs. 5-6).
 
     ``S_0 = softmax over ref of -D2/tau`` (per src column), ``S_1 = softmax over src`` (per ref row).
     Source side: for each src i take ``j* = argmax_j S_ij`` and the ``k_s`` spatial neighbours of

@@ -1,4 +1,4 @@
-"""Ground truth during training / evaluation (SPEC §8): superpoint overlaps (set A), overlap
+"""Ground truth during training / evaluation: superpoint overlaps (set A), overlap
 labels and the GT coarse matches sampled for the fine stage. Everything is gradient-free and
 pairwise only over superpoints (patch-pair distances are chunked)."""
 from __future__ import annotations
@@ -24,7 +24,7 @@ def superpoint_overlaps(ref_nodes: torch.Tensor, src_nodes: torch.Tensor, ref_pa
                         src_patch_points: torch.Tensor, ref_patch_mask: torch.Tensor, src_patch_mask: torch.Tensor,
                         transform: torch.Tensor, matching_radius: float,
                         chunk_elements: int = 1 << 24) -> NodeCorrespondences:
-    """Set A of SPEC §8.1.
+    """Set A: the superpoint pairs whose patches overlap (GeoTransformer's ground-truth coarse matches).
 
     Source nodes and patches are moved by ``transform``. Candidates satisfy
     ``r_j + r_i + r_m > |q_j - p_i|`` (r = patch radius) with both patches non-empty. For each
@@ -76,7 +76,7 @@ def superpoint_overlaps(ref_nodes: torch.Tensor, src_nodes: torch.Tensor, ref_pa
 
 @torch.no_grad()
 def overlap_labels(corr: NodeCorrespondences, num_ref: int, num_src: int, label_overlap: float = 0.0):
-    """SPEC §8.2 (D17): ``ō = 1`` for superpoints on either side of a pair of A with overlap >
+    """Overlap labels (paper Eq. 13): ``ō = 1`` for superpoints on either side of a pair of A with overlap >
     ``label_overlap``. Returns ``ref_labels (a,)``, ``src_labels (b,)`` float32 in {0, 1}."""
     sel = corr.indices[corr.overlaps > label_overlap]
     ref = corr.overlaps.new_zeros((num_ref,))
@@ -89,7 +89,7 @@ def overlap_labels(corr: NodeCorrespondences, num_ref: int, num_src: int, label_
 @torch.no_grad()
 def sample_gt_matches(corr: NodeCorrespondences, num_targets: int, overlap_threshold: float,
                       generator: Optional[torch.Generator] = None) -> NodeCorrespondences:
-    """SPEC §8.3: the pairs of A with overlap > ``overlap_threshold``; at most ``num_targets``
+    """Coarse targets of the fine stage: the pairs of A with overlap > ``overlap_threshold``; at most ``num_targets``
     of them drawn at random without replacement (``generator``: a CPU torch.Generator or None for
     the global RNG)."""
     keep = corr.overlaps > overlap_threshold

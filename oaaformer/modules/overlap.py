@@ -1,4 +1,4 @@
-"""Overlap region detection (SPEC §4.3) and the "MLP-directly" ablation head (Table 3 (a)).
+"""Overlap region detection (paper Section 3.2, Eqs. 1-4) and the "MLP-directly" ablation head (Table 3 (a)).
 
 Both heads map the coarse features ``H^Q (a, d)``, ``H^P (b, d)`` to overlap-aware features
 ``H_o`` and per-superpoint overlap scores ``O`` in ``[0, 1]``.
@@ -29,7 +29,7 @@ class OverlapRegionDetection(nn.Module):
     Args:
         d_model: d (256).
         num_heads: h (4).
-        logit_scale: ``s`` of the weight map ``sigmoid(s H_o G_o^T)``; None: ``1/sqrt(d)`` (D3).
+        logit_scale: ``s`` of the weight map ``sigmoid(s H_o G_o^T)``; None: ``1/sqrt(d)`` (docs/design.md, Design decisions).
     """
 
     def __init__(self, d_model: int, num_heads: int, logit_scale: Optional[float] = None):

@@ -1,4 +1,4 @@
-"""Point-to-node partition (SPEC §5.1) without any (points x nodes) table beyond a chunk."""
+"""Point-to-node partition without any (points x nodes) table beyond a chunk."""
 from __future__ import annotations
 
 from typing import NamedTuple

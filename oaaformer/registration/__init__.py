@@ -1,4 +1,4 @@
-"""Robust pose estimation from putative correspondences (SPEC §6).
+"""Robust pose estimation from putative correspondences (paper Section 3.4 and the baselines).
 
 - :func:`fsr` — OAAFormer's FSR (C++, batched over seeds, OpenMP): the fast robust estimator.
 - :func:`ransac` — Open3D RANSAC baseline (optionally with its correspondence checkers).

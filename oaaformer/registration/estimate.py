@@ -1,4 +1,4 @@
-"""``estimate_transform``: one entry point for the four pose estimators (SPEC §6), used by the
+"""``estimate_transform``: one entry point for the four pose estimators, used by the
 model (``OAAFormer.estimate``) and the evaluation."""
 from __future__ import annotations
 
@@ -25,9 +25,9 @@ def estimate_transform(method: str, src_corr, ref_corr, scores=None, src_feats=N
     """Pose from correspondences with ``method``.
 
     Args:
-        method: ``fsr`` (SPEC §6.3, options ``cfg_pose.fsr``), ``lgr`` (§6.2, needs
-            ``corr_patch``), ``svd`` (§6.1 on the top ``svd_top_n`` by score, weighted by the
-            scores) or ``ransac`` (§6.5, Open3D, ``ransac_*`` options).
+        method: ``fsr`` (options ``cfg_pose.fsr``), ``lgr`` (needs
+            ``corr_patch``), ``svd`` (on the top ``svd_top_n`` by score, weighted by the
+            scores) or ``ransac`` (Open3D, ``ransac_*`` options).
         src_corr, ref_corr: ``(K, 3)`` correspondences (numpy or torch on any device).
         scores: ``(K,)`` confidences or None (``svd`` then uses uniform weights).
         src_feats, ref_feats: ``(K, D)`` endpoint features for FSR, or None.
@@ -87,7 +87,7 @@ def _lgr(src_corr, ref_corr, scores, corr_patch, cfg) -> RegistrationResult:
 
     src = tensor(src_corr)
     device = src.device
-    dtype = torch.float64  # SPEC §0 / §6.1: the SVDs in float64, whatever the model's precision
+    dtype = torch.float64  # the SVDs in float64 (docs/design.md, Conventions), whatever the model's precision
     src = src.to(dtype)
     ref = tensor(ref_corr, dtype).to(device)
     n = src.shape[0]

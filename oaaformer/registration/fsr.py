@@ -1,4 +1,4 @@
-"""FSR, OAAFormer's feature-similarity-based efficient registration (paper §3.3, SPEC §6.3),
+"""FSR, OAAFormer's feature-similarity-based efficient registration (paper Section 3.4),
 running in the C++ core (Eigen + OpenMP over seeds, SIMD pair kernels).
 
 Steps (details and every decision in ``csrc/include/oaaformer/fsr.h`` and ``csrc/src/fsr.cpp``):
@@ -10,10 +10,11 @@ consistency); weights ``|eigvec(CM)|``; one weighted SVD per seed; the hypothesi
 ``|R p + t - q| < acceptance_radius`` wins (ties: larger inlier sum of z, then earlier seed);
 ``refine_steps`` weighted SVDs on its inliers.
 
-Deviations from the SPEC text (each an option): ``spectral_max`` (exact spectral step up to
-1000 correspondences, beyond it the eigenvector of 1000 anchors extended by one power step of
-the full M; ``spectral_max=0`` is exact); ``cm_length`` (issue 3 combines the feature term with
-the length term; ``False`` is SPEC's feature term alone); scores are divided by their maximum;
+Deviations from the paper's text (each an option; the reasons in docs/design.md, Design
+decisions, and ``csrc/src/fsr.cpp``): ``spectral_max`` (exact spectral step up to 1000
+correspondences, beyond it the eigenvector of 1000 anchors extended by one power step of the full
+M; ``spectral_max=0`` is exact); ``cm_length`` (the feature term times the length term;
+``False`` is the paper's feature term alone); scores are divided by their maximum;
 hypotheses are counted with float32 residuals (final mask float64).
 
 Without ``scores`` the confidence is ``v / max v`` (spectral matching on the correspondences);
@@ -54,7 +55,7 @@ def _choice(value: Any, options, arg: str) -> str:
     if not isinstance(value, str) or value not in options:
         extra = ""
         if value == "sc2":
-            extra = " (SPEC's sc2 variant is GPU-torch only and not part of the C++ solver)"
+            extra = " (SC2-PCR's second-order variant is not part of the C++ solver)"
         raise ValueError(f"fsr: {arg} must be one of {options}, got {value!r}{extra}")
     return value
 
@@ -92,11 +93,11 @@ def fsr(src_corr, ref_corr, scores=None, src_feats=None, ref_feats=None, *,
         knn_space: consensus by ``compat`` (spatial compatibility with the seed), ``xyz``
             (source-point kNN) or ``score`` (nearest confidence).
         spectral_max: exact spectral step up to this N, anchor + extension beyond (0: exact).
-        cm_length: include the length-consistency term in CM (issue 3); False = SPEC's
+        cm_length: include the length-consistency term in CM; False = the paper's
             feature term alone (only meaningful with features).
         cm_zero_diag: zero the diagonal of CM.
-        power_iterations, power_tol: power iteration limits (SPEC §6.4: 10, 1e-6).
-        svd_eps: weighted-SVD normaliser (SPEC §6.1: 1e-5).
+        power_iterations, power_tol: power iteration limits (SC2-PCR's 10, 1e-6).
+        svd_eps: weighted-SVD normaliser (GeoTransformer's 1e-5).
         num_threads: OpenMP threads; the result is identical for every value. Default:
             one thread for problems below ``AUTO_THREADS_MIN_WORK`` pair evaluations (every
             N <= 5000 with the default options; there a call takes milliseconds and thread

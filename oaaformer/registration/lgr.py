@@ -1,4 +1,4 @@
-"""GeoTransformer's local-to-global registration (LGR), SPEC §6.2, in torch (any device).
+"""GeoTransformer's local-to-global registration (LGR), in torch (any device).
 
 1. one weighted SVD (weights = scores) per coarse match with >= ``min_local_correspondences``
    correspondences (all patches batched);

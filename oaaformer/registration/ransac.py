@@ -1,5 +1,5 @@
-"""RANSAC baseline: a thin wrapper over Open3D's ``registration_ransac_based_on_correspondence``
-(SPEC §6.5). Open3D is imported lazily."""
+"""RANSAC baseline: a thin wrapper over Open3D's ``registration_ransac_based_on_correspondence``.
+Open3D is imported lazily."""
 from __future__ import annotations
 
 import time
@@ -25,8 +25,8 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
         inlier_threshold: Open3D's ``max_correspondence_distance`` (m): inlier radius of its
             hypothesis scoring and of the returned mask (3DMatch 0.05, KITTI 0.3).
         max_iterations: iteration cap (50,000 = "RANSAC-50k").
-        confidence: Open3D's early-stop confidence (0.999 here; SPEC §6.5 uses 1.0 for the
-            paper's protocol, where Open3D never stops early).
+        confidence: Open3D's early-stop confidence (0.999 here; the paper's protocol uses 1.0,
+            where Open3D never stops early).
         seed: seeds Open3D's global RNG (``o3d.utility.random.seed``) for reproducibility;
             Open3D's multi-threaded loop may still vary between runs.
         ransac_n: points per minimal sample (3; KITTI 4).

@@ -1,4 +1,4 @@
-"""Weighted rigid fit (Kabsch / Arun), SPEC §6.1: float64 C++ (``weighted_svd``) and batched
+"""Weighted rigid fit (Kabsch / Arun): float64 C++ (``weighted_svd``) and batched
 differentiable torch (``weighted_svd_torch``, used inside the network).
 
 Both follow the same steps: weights below 0 are zeroed, ``w <- w / (sum(w) + eps)``; centroids
@@ -27,7 +27,7 @@ def weighted_svd(src: Any, ref: Any, weights: Any = None, *, eps: float = 1e-5,
         ref: same shape as ``src``, the corresponding reference points.
         weights: ``(N,)`` / ``(B, N)`` non-negative weights, or None (all ones). Negative
             weights are treated as 0.
-        eps: the normaliser of SPEC §6.1 (``w / (sum w + eps)``; GeoTransformer's 1e-5).
+        eps: the weight normaliser (``w / (sum w + eps)``; GeoTransformer's 1e-5).
         return_ok: also return ``ok`` (bool, or ``(B,)`` bool): False for a degenerate fit.
         num_threads: batch parallelism (default ``oaaformer.ops.get_num_threads()``); results
             do not depend on it.

@@ -1,4 +1,4 @@
-"""collate(items, cfg) produces the ARCHITECTURE batch contract, checked against brute force."""
+"""collate(items, cfg) produces the batch contract of docs/design.md, checked against brute force."""
 import numpy as np
 import pytest
 import torch
@@ -121,7 +121,7 @@ def test_collate_real_3dmatch_pairs(shared_data):
     assert batch["lengths"][0].tolist() == [18977, 25337, 19084, 14602]
     rows = np.sort(np.random.default_rng(0).choice(len(batch["points"][0]), 8000, replace=False))
     _check_contract(batch, items, cfg, level0_rows=rows)
-    # coarse level: a few hundred superpoints per fragment (SPEC §13 review note: 300-450)
+    # coarse level: a few hundred superpoints per fragment (300-450 on the 3DMatch samples)
     assert all(100 < n < 1000 for n in batch["lengths"][-1].tolist())
 
 

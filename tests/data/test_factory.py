@@ -30,7 +30,7 @@ def test_build_kitti_and_modelnet(shared_data, tmp_path):
     test = build_dataset(cfg, "test", root=str(tmp_path / "mn"))
     train = build_dataset(cfg, "train", root=str(tmp_path / "mn"))
     assert isinstance(test, ModelNet) and test.p_keep == 0.5 and test.deterministic
-    assert train.p_keep == 0.7 and not train.deterministic  # one model trained on p_keep 0.7 (D19)
+    assert train.p_keep == 0.7 and not train.deterministic  # one model trained on p_keep 0.7
 
 
 def test_build_synthetic_and_unknown():

@@ -30,7 +30,7 @@ def test_gt_log_round_trip_real_files(shared_data, tmp_path):
         back = F.read_gt_log(out)
         for a, b in zip(log, back):
             np.testing.assert_array_equal(a, b)  # exact: repr() round-trips float64
-    assert total == {"3DMatch": 1623, "3DLoMatch": 1781}  # SPEC §9.1 pair counts
+    assert total == {"3DMatch": 1623, "3DLoMatch": 1781}  # the benchmarks' pair counts
 
 
 def test_gt_info_and_overlap_round_trip_real_files(shared_data, tmp_path):

@@ -1,4 +1,4 @@
-"""build_pyramid against brute-force grid subsampling and radius search (SPEC §2.6)."""
+"""build_pyramid against brute-force grid subsampling and radius search."""
 import numpy as np
 import pytest
 
@@ -63,7 +63,7 @@ def test_pyramid_one_level_and_duplicates():
 
 
 def test_histogram_bound_values():
-    # SPEC §2.6: 180 for 3DMatch (v=2.5 cm, r=6.25 cm) and ModelNet, 607 for KITTI (0.3 m, 1.275 m)
+    # 180 for 3DMatch (v=2.5 cm, r=6.25 cm) and ModelNet, 607 for KITTI (0.3 m, 1.275 m)
     assert histogram_bound(0.025, 0.0625) == 180
     assert histogram_bound(0.05, 0.125) == 180
     assert histogram_bound(0.3, 1.275) == 607

@@ -1,4 +1,4 @@
-"""Synthetic objects: surface sampling, asymmetry filter, the ModelNet crop protocol (SPEC §9.3)
+"""Synthetic objects: surface sampling, asymmetry filter, the ModelNet crop protocol
 and the ``SyntheticPairs(kind="objects")`` items, checked against brute-force numpy oracles."""
 from __future__ import annotations
 
@@ -139,7 +139,7 @@ def _oracle_crop(points, p_keep, phi, cos_t):
 def test_protocol_against_oracle(p_keep):
     raw, _ = so.generate_object(np.random.default_rng(6))
     rng = np.random.default_rng(7)
-    twin = copy.deepcopy(rng)  # replay the draw order of SPEC §9.3: phi, cos(theta) for src, then ref
+    twin = copy.deepcopy(rng)  # replay the reference's draw order: phi, cos(theta) for src, then ref
     out = so.modelnet_protocol(raw, p_keep, rng)
     a = _oracle_crop(raw, p_keep, twin.uniform(0, 2 * np.pi), twin.uniform(-1, 1))
     b = _oracle_crop(raw, p_keep, twin.uniform(0, 2 * np.pi), twin.uniform(-1, 1))

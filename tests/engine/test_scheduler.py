@@ -1,4 +1,4 @@
-"""Learning-rate schedules (SPEC §9.4 plus the synthetic presets' warm-up) against hand-computed values."""
+"""Learning-rate schedules (GeoTransformer's plus the synthetic presets' warm-up) against hand-computed values."""
 from __future__ import annotations
 
 import math

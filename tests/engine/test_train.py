@@ -89,7 +89,7 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
 
 
 def test_max_iterations_ends_the_run(tmp_path):
-    """SPEC §9.4: ModelNet trains 400k iterations, however many epochs that is; the run stops at
+    """ModelNet trains 400k iterations, however many epochs that is; the run stops at
     train.max_iterations mid-epoch, as its cosine schedule does."""
     data = _Fixed(4)
     t = Trainer(_cfg("train.max_iterations=3", "train.epochs=5"), tmp_path / "run", train_dataset=data,

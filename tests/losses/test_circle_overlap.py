@@ -1,4 +1,4 @@
-"""Coarse circle loss and overlap BCE (SPEC §7) against float64 loop references."""
+"""Coarse circle loss and overlap BCE (paper Section 3.5) against float64 loop references."""
 import math
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Fine NLL L_f (SPEC §7, §8.4): hand-computed case and a brute-force loop reference."""
+"""Fine NLL L_f: hand-computed case and a brute-force loop reference."""
 import numpy as np
 import pytest
 import torch

@@ -144,7 +144,7 @@ def test_training_batch_equals_single_pairs_with_gradients(make_batch, overrides
 # Parameters whose only effect is a per-query constant inside a softmax (exactly zero gradient):
 # the key bias and the position-projection bias of softmax attention, the GSE biases (constant
 # over all pairs), and the query/key projections of the ODM step-3 layer, whose attention has a
-# single key (SPEC §4.3). They are kept for parity with the reference layers.
+# single key (paper Eq. 2). They are kept for parity with the reference layers.
 def is_softmax_invariant(name: str) -> bool:
     return (name.endswith("attention.proj_k.bias") or name.endswith("attention.proj_p.bias")
             or name in ("transformer.embedding.proj_d.bias", "transformer.embedding.proj_a.bias")

@@ -45,7 +45,7 @@ def test_tiny_overfits_one_pair():
     first = losses[0]
     last = {k: np.mean([l[k] for l in losses[-10:]]) for k in first}
     # the total cannot fall much below ~0.45: with the reference's unmasked log-sum-exp the circle
-    # loss of a perfect embedding is about 2 log(#superpoints) / gamma (SPEC §7)
+    # loss of a perfect embedding is about 2 log(#superpoints) / gamma
     assert last["loss"] < first["loss"] / 2.5, (first, last)
     assert last["fine"] < first["fine"] / 2.5, (first, last)
     assert last["overlap"] < first["overlap"] / 10, (first, last)

@@ -1,4 +1,4 @@
-"""Coarse matching (SPEC §4.4, §4.6) against loop-wise numpy references and hand-made cases."""
+"""Coarse matching (soft matching and GeoTransformer's top-k) against loop-wise numpy references and hand-made cases."""
 import numpy as np
 import pytest
 import torch
@@ -8,7 +8,7 @@ from oaaformer.modules.coarse_matching import dual_topk_matching, soft_matching
 
 
 def smm_reference(hq, hp, pq, pp, mq, mp, oq, op, tau, theta_m, k, theta_o):
-    """Straightforward float64 SMM: dicts and loops (SPEC §4.4 steps 1-7, no guards)."""
+    """Straightforward float64 SMM: dicts and loops (paper Eqs. 5-6 and the filters, no guards)."""
     ri, si = np.flatnonzero(mq), np.flatnonzero(mp)
     d2 = np.array([[np.sum((hq[j] - hp[i]) ** 2) for i in si] for j in ri])
     logit = -d2 / tau

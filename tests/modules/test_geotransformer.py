@@ -1,4 +1,4 @@
-"""Coarse level (SPEC §4.1-4.2): sinusoidal code, GSE indices vs brute force, rigid invariance,
+"""Coarse level (paper Section 3.2): sinusoidal code, GSE indices vs brute force, rigid invariance,
 row-blocked embedding and attention vs explicit reference formulas."""
 import math
 

@@ -1,4 +1,4 @@
-"""Overlap heads (SPEC §4.3): ODM steps against a hand composition, the single-key message,
+"""Overlap heads (paper Eqs. 1-4): ODM steps against a hand composition, the single-key message,
 weight-map scale, MLP head."""
 import math
 

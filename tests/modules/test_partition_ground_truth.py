@@ -1,4 +1,4 @@
-"""Point-to-node partition (SPEC §5.1) and ground truth (§8) against numpy brute force."""
+"""Point-to-node partition and ground truth against numpy brute force."""
 import numpy as np
 import pytest
 import torch

@@ -19,7 +19,8 @@ def lattice_batch(rng: np.random.Generator, sizes, step: float = 0.25, extent: i
 
 
 def adversarial_batches(rng: np.random.Generator):
-    """(name, points, lengths) covering the degenerate cases of issue 2."""
+    """(name, points, lengths) covering the degenerate cases: duplicates, one voxel,
+    negative and huge coordinates, empty clouds and inputs, a single point."""
     cases = []
     p, l = lattice_batch(rng, [50, 40])
     cases.append(("duplicates", np.concatenate([p, p[:30]]), np.array([50, 40 + 30])))

@@ -1,6 +1,7 @@
-"""Independent numpy float64 references for the pose estimators (SPEC §6.1-6.4).
+"""Independent numpy float64 references for the pose estimators.
 
-They follow the SPEC text line by line with plain loops/broadcasting and share no code with
+They follow the estimators' definitions (FSR: paper Section 3.4 with the choices of
+docs/design.md, Design decisions; GeoTransformer's LGR and weighted SVD) line by line with plain loops/broadcasting and share no code with
 the package. Where the C++ core computes in float32 on purpose (the spatial compatibility M and
 the hypothesis residuals of FSR), the reference evaluates the same float32 expression in the
 same operation order, which numpy does exactly (IEEE, no fused multiply-add).
@@ -13,7 +14,7 @@ import numpy as np
 
 
 def weighted_svd_ref(src, ref, w=None, eps=1e-5):
-    """SPEC §6.1 -> (T (4,4), ok)."""
+    """Weighted Kabsch -> (T (4,4), ok)."""
     src = np.asarray(src, np.float64)
     ref = np.asarray(ref, np.float64)
     n = len(src)
@@ -38,7 +39,7 @@ def weighted_svd_ref(src, ref, w=None, eps=1e-5):
 
 
 def power_iteration_ref(A, max_iters=10, tol=1e-6):
-    """SPEC §6.4."""
+    """Power iteration from the uniform vector (the uniform vector when ``A v`` vanishes)."""
     n = A.shape[0]
     v = np.full(n, 1.0 / math.sqrt(n))
     for _ in range(max_iters):
@@ -84,7 +85,7 @@ def inliers_f32(T, P, Q, tau):
 
 def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_s=10.0,
             refine_steps=5):
-    """SPEC §6.3 with the issue-3 CM (feature term x length term), knn_space=compat,
+    """FSR with CM = feature term x length term, knn_space=compat,
     seed_score=eig_conf, N <= spectral_max (exact spectral step). Returns a dict."""
     src = np.asarray(src, np.float64)
     ref = np.asarray(ref, np.float64)
@@ -149,7 +150,7 @@ def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_
 
 
 def lgr_ref(ref, src, scores, patch, tau=0.1, refine_steps=5, min_local=3):
-    """SPEC §6.2 with plain loops over the patches."""
+    """LGR with plain loops over the patches."""
     best_T, best_count = None, -1
     for pid in np.unique(patch):
         idx = np.flatnonzero(patch == pid)

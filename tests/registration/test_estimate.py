@@ -95,7 +95,7 @@ def test_ransac_settings_reach_open3d_wrapper(monkeypatch):
 
 
 def test_lgr_solves_in_float64_on_float32_model_outputs(rng):
-    """SPEC §0 / §6.1: the SVDs run in float64 even when the correspondences come as float32.
+    """The SVDs run in float64 even when the correspondences come as float32.
     KITTI-scale coordinates (~100 m) where a float32 solve is off by ~1e-5; reference: the float64
     weighted SVD of the same (float32-rounded) points, every correspondence an inlier."""
     from scipy.spatial.transform import Rotation

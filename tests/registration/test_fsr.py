@@ -1,4 +1,4 @@
-"""FSR (C++) against the numpy reference of SPEC §6.3, exact recovery, the real fragment,
+"""FSR (C++) against the numpy reference of paper Section 3.4, exact recovery, the real fragment,
 thread invariance, batched hypotheses == single weighted SVDs, and the bad-input list."""
 from __future__ import annotations
 
@@ -172,7 +172,7 @@ BAD = [
     (dict(seed_ratio=0.0), ValueError, "fsr: seed_ratio"),
     (dict(nms_radius=-1.0), ValueError, "fsr: nms_radius"),
     (dict(seed_score="bogus"), ValueError, "fsr: seed_score must be one of"),
-    (dict(knn_space="sc2"), ValueError, "GPU-torch only"),
+    (dict(knn_space="sc2"), ValueError, "second-order variant is not part"),
     (dict(refine_steps=-1), ValueError, "fsr: refine_steps"),
 ]
 

@@ -1,5 +1,5 @@
-// FSR, the feature-similarity-based efficient registration of OAAFormer (paper §3.3), following
-// SPEC §6.3 step by step; see fsr.cpp for the deviations (all of them options).
+// FSR, the feature-similarity-based efficient registration of OAAFormer (paper Section 3.4),
+// step by step; see fsr.cpp for the deviations from the paper's text (all of them options).
 //
 // Input: N correspondences (src_i, ref_i) as (N, 3) float64, optional confidences z (N,) >= 0
 // and optional features of both endpoints (N, D) float32. Output: the 4x4 transform mapping src
@@ -49,11 +49,11 @@ struct FsrOptions {
   FsrKnnSpace knn_space = FsrKnnSpace::Compat;
   int power_iterations = 10;
   double power_tol = 1e-6;
-  bool cm_zero_diag = false;       // SPEC [T]: the diagonal of CM is kept by default
-  bool cm_length = true;           // issue 3: CM includes the length-consistency term
+  bool cm_zero_diag = false;       // the diagonal of CM is kept by default
+  bool cm_length = true;           // CM includes the length-consistency term (fsr.cpp)
   Index max_corr = 5000;           // <= 0: use every correspondence
   Index spectral_max = 1000;       // exact spectral step up to this N; beyond: Nystrom (fsr.cpp)
-  double svd_eps = 1e-5;           // weighted-SVD normaliser (SPEC §6.1)
+  double svd_eps = 1e-5;           // weighted-SVD normaliser (svd.h)
   int num_threads = 0;             // <= 0: all hardware threads
   bool return_hypotheses = false;  // fill FsrResult::hypotheses / consensus / consensus_weights
 };

@@ -1,4 +1,4 @@
-// Leading eigenvector of a symmetric non-negative matrix by power iteration, SPEC §6.4.
+// Leading eigenvector of a symmetric non-negative matrix by power iteration.
 //
 //   v_0 = 1/sqrt(n);  repeat at most max_iters times:
 //     y = A v;  if ||y|| < 1e-12: stop and keep v (A == 0: v stays uniform);
@@ -22,7 +22,7 @@ struct PowerIterationInfo {
   double norm = 0.0;       // ||A v|| of the last matvec (an estimate of the leading eigenvalue)
 };
 
-constexpr int kPowerMaxIters = 10;      // SC2-PCR value (SPEC §6.4)
+constexpr int kPowerMaxIters = 10;      // SC2-PCR value
 constexpr double kPowerTol = 1e-6;
 
 // matvec(const double* v, double* y) computes y = A v for vectors of length n.

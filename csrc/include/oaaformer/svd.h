@@ -1,6 +1,6 @@
-// Weighted rigid fit (Kabsch / Arun) in float64, SPEC §6.1 and §2.4.
+// Weighted rigid fit (Kabsch / Arun) in float64.
 //
-// Maps src onto ref: ref_i ~= R src_i + t. Steps (SPEC §6.1):
+// Maps src onto ref: ref_i ~= R src_i + t. Steps:
 //   1. w_i <- max(w_i, 0); degenerate if sum(w) < 1e-8 or fewer than 3 weights are > 0;
 //      w <- w / (sum(w) + eps)  (GeoTransformer's normaliser; eps = 1e-5 by default);
 //   2. centroids p = sum w_i src_i, q = sum w_i ref_i;

@@ -1,4 +1,4 @@
-"""Fine level of OAAFormer (SPEC §5.2-5.4): region selection, linear attention, 3D RoPE, the LTM.
+"""Fine level of OAAFormer (paper Section 3.3): region selection, linear attention, 3D RoPE, the LTM.
 
 * :mod:`.region` -- ``select_region`` / ``region_from_nodes``: fine points entering the LTM.
 * :mod:`.linear_attention` -- ``elu_feature_map``, ``linear_attention``, ``MultiHeadLinearAttention``.

@@ -1,4 +1,4 @@
-"""Linear attention with the ``elu + 1`` kernel (SPEC §5.3 step 2) and optional 3D RoPE (§5.4).
+"""Linear attention with the ``elu + 1`` kernel (paper Eq. 7) and optional 3D RoPE.
 
 For queries ``q_i`` and keys/values ``(k_j, v_j)`` of one head, with ``phi(u) = elu(u) + 1``:
 
@@ -9,7 +9,7 @@ but costs ``O((L + S) d_h^2)`` instead of ``O(L S d_h)``. ``v`` is divided by th
 before the sum and the result multiplied back (LoFTR's overflow guard); this leaves the value
 unchanged.
 
-With RoPE (the RoFormer linear form, D9) the rotation acts on ``phi(q)`` and ``phi(k)`` in the
+With RoPE (the RoFormer linear form, docs/design.md, Design decisions) the rotation acts on ``phi(q)`` and ``phi(k)`` in the
 numerator only, the denominator stays un-rotated (and therefore positive):
 
     out_i = (R_i phi(q_i))^T sum_j (R_j phi(k_j)) v_j^T / (phi(q_i)^T sum_j phi(k_j) + eps)
@@ -47,7 +47,7 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: Optional[RopeCode]
         v: ``(..., S, H, Dv)`` values.
         q_rope, k_rope: ``(cos, sin)`` of shape ``(..., L, P)`` / ``(..., S, P)`` from
             :func:`~oaaformer.modules.fine.rope.rope_cos_sin`, or both ``None`` (no RoPE).
-        eps: added to the denominator (1e-6, SPEC §5.3).
+        eps: added to the denominator (1e-6).
         key_mask: ``(..., S)`` bool, True for real keys (zero-padded batches of sequences); each
             sequence then gives what it gives alone, zeros when it has no real key.
 
@@ -89,7 +89,7 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: Optional[RopeCode]
 
 
 class MultiHeadLinearAttention(nn.Module):
-    """Projections + :func:`linear_attention` + merge, all bias-free (SPEC §5.3 steps 1-3, no LN).
+    """Projections + :func:`linear_attention` + merge, all bias-free (no LN).
 
     ``q = W_q (x + x_pe)``, ``k = W_k (m + m_pe)``, ``v = W_v m``, split into ``num_heads`` heads
     of ``d_model // num_heads``; the result is ``W_merge concat_heads(out)``. ``x_pe``/``m_pe``

@@ -1,4 +1,4 @@
-"""The fine-level linear transformer (LTM, SPEC §5.3-5.4): interleaved linear self/cross layers.
+"""The fine-level linear transformer (LTM, paper Section 3.3, Eqs. 7-9): interleaved linear self/cross layers.
 
 One layer (LoFTR/Lepard encoder style, bias-free matrices, Xavier-uniform init)::
 
@@ -8,13 +8,13 @@ One layer (LoFTR/Lepard encoder style, bias-free matrices, Xavier-uniform init):
 
 ``m = x`` in self layers, the other cloud in cross layers. Each block has its own weights, shared
 by both clouds. Cross blocks are sequential, ref first: ``ref <- layer(ref, src)`` then
-``src <- layer(src, ref_updated)`` (as the coarse transformer, SPEC §4.2).
+``src <- layer(src, ref_updated)`` (as the coarse transformer).
 
 Position code (``pe``):
 
 * ``"rope"``: 3D RoPE on ``phi(q)``, ``phi(k)`` in the numerator of every **self** layer
-  (and of cross layers too when ``rope_in_cross=True``, D8). Coordinates are taken relative to
-  the pair's minimum corner and divided by ``pe_scale`` (D9: the fine voxel size).
+  (and of cross layers too when ``rope_in_cross=True``; docs/design.md, Design decisions). Coordinates are taken relative to
+  the pair's minimum corner and divided by ``pe_scale`` (the fine voxel size).
 * ``"absolute"``: the sinusoidal code (same frequencies as RoPE unless
   ``abs_pe_num_frequencies`` says otherwise, zero-padded to ``d``) added to the inputs of ``W_q``
   and ``W_k`` in every layer (Table 7 ablation).
@@ -42,7 +42,7 @@ _PE_TYPES = ("rope", "absolute", "none")
 
 
 class LinearTransformerLayer(nn.Module):
-    """One LTM layer (SPEC §5.3 steps 1-5).
+    """One LTM layer (LoFTR encoder layout).
 
     Args:
         d_model: feature width ``d``.
@@ -86,11 +86,11 @@ class LinearTransformer(nn.Module):
 
     Args:
         d: feature width (input and output), 256.
-        num_heads: heads per layer, 4 (D20); ``d % num_heads == 0``.
+        num_heads: heads per layer, 4 (as the coarse level); ``d % num_heads == 0``.
         blocks: sequence of ``"self"``/``"cross"``; default ``["self", "cross"] * 3`` (N_f = 3).
         pe: ``"rope"`` | ``"absolute"`` | ``"none"``.
-        pe_scale: ``s_pe`` (> 0), coordinates are divided by it (the fine voxel size, D9).
-        rope_in_cross: also rotate in cross layers (D8; off by default).
+        pe_scale: ``s_pe`` (> 0), coordinates are divided by it (the fine voxel size).
+        rope_in_cross: also rotate in cross layers (off by default: offsets between unaligned frames carry no meaning).
         abs_pe_num_frequencies: frequencies per axis of the absolute code; ``None`` means the
             RoPE count ``(d // num_heads) // 6``.
         eps: linear-attention denominator epsilon.

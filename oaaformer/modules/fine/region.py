@@ -1,4 +1,4 @@
-"""Region selection for the fine level (SPEC §5.2, D7): which fine points enter the LTM.
+"""Region selection for the fine level (paper Section 3.3): which fine points enter the LTM.
 
 Per cloud, the region is the sorted set of fine points in the patches of the selected
 superpoints::
@@ -10,7 +10,7 @@ Selected superpoints (``source``):
 * ``"pred"``: predicted overlap ``O > theta_o``; with the ODM off (``overlap_scores=None``) the
   superpoints of the coarse matches (``matched_nodes``);
 * ``"gt"``: the superpoints of the sampled GT matches (``gt_nodes``);
-* ``"union"`` (training default, D7): ``pred`` OR ``gt`` (GT optional), so every supervised patch
+* ``"union"`` (training default): ``pred`` OR ``gt`` (GT optional), so every supervised patch
   gets LTM features.
 
 Guard: if the region comes out empty, take the top 10 % (``guard_ratio``, at least one) of the
@@ -88,17 +88,17 @@ def select_region(patch_idx: Tensor, patch_mask: Tensor, overlap_scores: Optiona
                   theta_o: float = 0.5, gt_nodes: Optional[Tensor] = None,
                   matched_nodes: Optional[Tensor] = None, source: str = "pred",
                   guard_ratio: float = 0.1) -> RegionSelection:
-    """Fine points of one cloud that enter the LTM (SPEC §5.2).
+    """Fine points of one cloud that enter the LTM.
 
     Args:
         patch_idx: ``(a, K)`` int64 patch point indices (padded with the fine point count).
         patch_mask: ``(a, K)`` bool validity.
         overlap_scores: ``(a,)`` float ODM scores ``O``, or None when the ODM is off.
-        theta_o: overlap threshold (D4).
+        theta_o: overlap threshold (0.5).
         gt_nodes: ``(G,)`` int64 superpoints of this cloud in the sampled GT matches (training).
         matched_nodes: ``(M,)`` int64 superpoints of this cloud in the coarse matches (used for
             ``pred`` when ``overlap_scores`` is None).
-        source: ``"pred"`` | ``"gt"`` | ``"union"`` (D7).
+        source: ``"pred"`` | ``"gt"`` | ``"union"``.
         guard_ratio: fraction of non-empty superpoints taken by the empty-region guard.
 
     Returns:

@@ -1,4 +1,5 @@
-"""Position codes on 3D coordinates for the fine level (SPEC §5.4, D9).
+"""Position codes on 3D coordinates for the fine level (paper Section 3.3; construction in
+docs/design.md, Design decisions).
 
 Two codes, both built from the same frequencies ``omega_m = 10000 ** (-m / M)`` on the scaled
 coordinates ``u = (p - origin) / s_pe`` (``s_pe`` = fine voxel size by default):
@@ -36,7 +37,7 @@ __all__ = ["rope_num_pairs", "position_frequencies", "rope_cos_sin", "apply_rope
 
 
 def rope_num_pairs(head_dim: int) -> int:
-    """``M = head_dim // 6``: rotated channel pairs per axis (SPEC §5.4); 10 for d_h = 64."""
+    """``M = head_dim // 6``: rotated channel pairs per axis; 10 for d_h = 64."""
     if not isinstance(head_dim, int) or head_dim < 1:
         raise ValueError(f"rope_num_pairs: head_dim must be a positive int, got {head_dim!r}")
     return head_dim // 6
@@ -116,7 +117,7 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
 
 def absolute_position_embedding(points: Tensor, dim: int, scale: float, num_frequencies: int,
                                 origin: Optional[Tensor] = None) -> Tensor:
-    """Absolute 3D sinusoidal code (the ``fine.pe = absolute`` ablation of SPEC §5.4).
+    """Absolute 3D sinusoidal code (the ``fine.pe = absolute`` ablation).
 
     Args:
         points: ``(N, 3)`` float coordinates.

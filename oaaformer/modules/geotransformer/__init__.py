@@ -1,4 +1,4 @@
-"""Coarse level (SPEC §4.1-4.2): geometric structure embedding, attention layers, transformer."""
+"""Coarse level (paper Section 3.2): geometric structure embedding, attention layers, transformer."""
 from .attention import MultiHeadAttention, TransformerLayer
 from .embedding import (GeometricEmbedding, GeometricStructureEmbedding, angle_knn, embedding_indices,
                         sinusoidal_embedding)

@@ -1,4 +1,4 @@
-"""Multi-head attention layers of the coarse level (SPEC §4.2, GeoTransformer layout).
+"""Multi-head attention layers of the coarse level (paper Section 3.2, GeoTransformer layout).
 
 * :class:`MultiHeadAttention` - softmax attention of ``x (n, d)`` over a memory ``m (m, d)``;
   with ``position=True`` it adds the geometric term ``q_i . (W_P r_ij)`` (geometric

@@ -1,4 +1,4 @@
-"""Interleaved geometric transformer of the coarse level (SPEC §4.2)."""
+"""Interleaved geometric transformer of the coarse level (paper Section 3.2)."""
 from __future__ import annotations
 
 from typing import List, Sequence, Tuple
@@ -25,7 +25,7 @@ class GeometricTransformer(nn.Module):
         hidden_dim: d_h.
         num_heads: h (4).
         blocks: list of ``"self"`` / ``"cross"``.
-        sigma_d, sigma_a, angle_k, reduction_a: GSE parameters (§4.1).
+        sigma_d, sigma_a, angle_k, reduction_a: parameters of the geometric structure embedding.
         cache_elements: the ``(n, n, d_h)`` embedding is cached when it holds at most this many
             floats (or gradients are needed); otherwise it is recomputed block by block.
         embedding_table, embedding_table_tol: interpolated structure embedding (``inference``,

@@ -1,4 +1,4 @@
-"""Point matching of OAAFormer's fine level (SPEC §5.5): optimal transport and hard matching.
+"""Point matching of OAAFormer's fine level (paper Section 3.3, hard matching): optimal transport and hard matching.
 
 * :mod:`.sinkhorn` -- ``LearnableLogOptimalTransport`` (dustbin, 100 log-domain iterations).
 * :mod:`.point_matching` -- ``gather_patches``, ``scatter_region_features``, ``patch_similarity``,

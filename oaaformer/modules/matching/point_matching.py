@@ -1,4 +1,4 @@
-"""Patch-level point matching (SPEC §5.5): gather patches, score them, extract correspondences.
+"""Patch-level point matching (paper Section 3.3, hard matching): gather patches, score them, extract correspondences.
 
 Pipeline for one pair (M coarse matches, K points per patch, feature width d)::
 
@@ -15,7 +15,7 @@ from the ref side if it is among its row's top-k and ``> threshold``, from the s
 its column's top-k and ``> threshold``; mutual mode ANDs the sides (else OR), and both points must
 be valid. ``Z^C`` is the ``Pi`` value. Patches are disjoint per cloud, so no duplicates arise.
 
-Padding follows SPEC §0: patch indices padded with the fine point count, shadow rows of zero
+Padding follows the package's convention (docs/design.md, Conventions): patch indices padded with the fine point count, shadow rows of zero
 features and coordinates ``1e6`` (far from everything, so an unmasked pad cannot match).
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from ..precision import float32_region
 __all__ = ["PatchBatch", "Correspondences", "scatter_region_features", "gather_patches",
            "patch_similarity", "extract_correspondences", "PAD_COORDINATE"]
 
-PAD_COORDINATE = 1e6  # coordinates of the shadow point (SPEC §0)
+PAD_COORDINATE = 1e6  # coordinates of the shadow point
 
 
 class PatchBatch(NamedTuple):
@@ -57,7 +57,7 @@ class PatchBatch(NamedTuple):
 
 
 class Correspondences(NamedTuple):
-    """Hard-matching output (SPEC §5.5 step 5), ordered by (patch, ref slot, src slot).
+    """Hard-matching output, ordered by (patch, ref slot, src slot).
 
     ref_corr_points: ``(C, 3)`` float; src_corr_points: ``(C, 3)`` float (src frame);
     corr_scores: ``(C,)`` float ``Z^C``; ref_corr_indices / src_corr_indices: ``(C,)`` int64 into
@@ -111,7 +111,7 @@ def gather_patches(coarse_matches: Tensor, ref_patch_idx: Tensor, ref_patch_mask
                    ref_region: Optional[Tensor] = None, ref_region_feats: Optional[Tensor] = None,
                    src_region: Optional[Tensor] = None,
                    src_region_feats: Optional[Tensor] = None) -> PatchBatch:
-    """Gather the patch points, masks, indices and features of each coarse match (SPEC §5.5 step 1).
+    """Gather the patch points, masks, indices and features of each coarse match.
 
     Args:
         coarse_matches: ``(M, 2)`` int64 ``[ref_node, src_node]``.
@@ -151,7 +151,7 @@ def gather_patches(coarse_matches: Tensor, ref_patch_idx: Tensor, ref_patch_mask
 
 
 def patch_similarity(ref_feats: Tensor, src_feats: Tensor) -> Tensor:
-    """Scores ``F^Q F^P^T / sqrt(d)`` (SPEC §5.5 step 2): ``(M, K, d), (M, L, d) -> (M, K, L)``."""
+    """Scores ``F^Q F^P^T / sqrt(d)``: ``(M, K, d), (M, L, d) -> (M, K, L)``."""
     if ref_feats.dim() != 3 or src_feats.dim() != 3 or ref_feats.shape[::2] != src_feats.shape[::2]:
         raise ValueError(f"patch_similarity: expected (M, K, d) and (M, L, d), got "
                          f"{tuple(ref_feats.shape)} and {tuple(src_feats.shape)}")
@@ -166,7 +166,7 @@ def patch_similarity(ref_feats: Tensor, src_feats: Tensor) -> Tensor:
 @torch.no_grad()
 def extract_correspondences(matching_scores: Tensor, patches: PatchBatch, topk: int = 3,
                             threshold: float = 0.05, mutual: bool = True) -> Correspondences:
-    """Hard matching on the Sinkhorn output (SPEC §5.5 steps 4-5), without gradient.
+    """Hard matching on the Sinkhorn output, without gradient.
 
     Args:
         matching_scores: ``(M, K+1, L+1)`` log-assignment from

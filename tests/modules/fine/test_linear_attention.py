@@ -1,4 +1,4 @@
-"""Linear attention (SPEC §5.3 step 2, §5.4) equals explicit attention with the same kernel."""
+"""Linear attention (paper Eq. 7, with and without RoPE) equals explicit attention with the same kernel."""
 import numpy as np
 import pytest
 import torch

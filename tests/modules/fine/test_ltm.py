@@ -1,4 +1,4 @@
-"""The fine linear transformer (SPEC §5.3-5.4): shapes, gradients, position codes, block order."""
+"""The fine linear transformer (paper Section 3.3): shapes, gradients, position codes, block order."""
 import math
 
 import pytest
@@ -111,7 +111,7 @@ def test_absolute_pe_is_not_translation_invariant():
 
 
 def _manual_layer(layer, x, m):
-    """SPEC §5.3 steps 1-5 written out for pe='none' (independent of the module's forward)."""
+    """One LTM layer written out for pe='none' (independent of the module's forward)."""
     att = layer.attention
     h, dh = att.num_heads, att.head_dim
     q = (x @ att.q_proj.weight.T).view(-1, h, dh)

@@ -1,4 +1,4 @@
-"""Region selection (SPEC §5.2, D7) against a brute-force python set construction."""
+"""Region selection against a brute-force python set construction."""
 import math
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""3D rotary and absolute position codes (SPEC §5.4) against hand formulas in float64 numpy."""
+"""3D rotary and absolute position codes against hand formulas in float64 numpy."""
 import math
 
 import numpy as np
@@ -11,7 +11,7 @@ from oaaformer.modules.fine.rope import (absolute_position_embedding, apply_rope
 
 
 def _np_rotation_blocks(point, head_dim, scale, origin):
-    """(head_dim, head_dim) block-diagonal rotation of SPEC §5.4, built by loops."""
+    """(head_dim, head_dim) block-diagonal rotation of the 3D RoPE, built by loops."""
     M = head_dim // 6
     R = np.eye(head_dim)
     u = (np.asarray(point, np.float64) - origin) / scale
@@ -85,7 +85,7 @@ def test_scores_translation_invariant_not_rotation_invariant(rng):
     fixed = kernel_scores(q, k, rope_cos_sin(qp + t, head_dim, 0.05, torch.zeros(3, dtype=torch.float64)),
                           rope_cos_sin(kp + t, head_dim, 0.05, torch.zeros(3, dtype=torch.float64)))
     torch.testing.assert_close(fixed, base, rtol=1e-7, atol=1e-7)
-    # SPEC note: RoPE is not rotation invariant.
+    # RoPE is not rotation invariant (docs/design.md, Design decisions).
     c, s = math.cos(0.7), math.sin(0.7)
     R = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     rotated = _rope_scores(q, k, qp @ R.T, kp @ R.T, head_dim)

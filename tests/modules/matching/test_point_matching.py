@@ -1,4 +1,4 @@
-"""Patch gathering and hard matching (SPEC §5.5) against brute-force python/numpy references."""
+"""Patch gathering and hard matching against brute-force python/numpy references."""
 import math
 
 import numpy as np
