@@ -56,14 +56,13 @@ def geotransformer_reference() -> Path:
 
 @pytest.fixture(scope="session")
 def geotransformer_official(geotransformer_reference, request, tmp_path_factory):
-    """The official GeoTransformer code made importable (tests/_geotransformer_official.py): its
-    extension compiled once into pytest's cache folder (``.pytest_cache/d/geotransformer-ext``; a
-    session tmp folder with the cache plugin off). ``.experiment(preset)`` loads an experiment folder."""
+    """The official GeoTransformer code made importable (tools/geotransformer_reference.py, as
+    ``.helper``): its extension compiled once into pytest's cache folder
+    (``.pytest_cache/d/geotransformer-ext``; a session tmp folder with the cache plugin off).
+    ``.experiment(preset)`` loads an experiment folder; ``.build_dir`` is the build folder."""
     import types
 
-    spec = importlib.util.spec_from_file_location("_geotransformer_official", _REPO / "tests" / "_geotransformer_official.py")
-    helper = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(helper)
+    helper = _import_tool("geotransformer_reference")
     cache = getattr(request.config, "cache", None)
     build = Path(cache.mkdir("geotransformer-ext")) if cache is not None else tmp_path_factory.mktemp("geotransformer-ext")
     helper.import_reference(geotransformer_reference, build)
@@ -74,7 +73,7 @@ def geotransformer_official(geotransformer_reference, request, tmp_path_factory)
             experiments[preset] = helper.Experiment(geotransformer_reference, preset)
         return experiments[preset]
     return types.SimpleNamespace(root=geotransformer_reference, experiment=experiment, precompute=helper.precompute,
-                                 helper=helper)
+                                 helper=helper, build_dir=build)
 
 
 def _sigint_default() -> None:

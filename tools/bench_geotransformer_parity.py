@@ -4,7 +4,7 @@ Both models run in one process on the same real 3DMatch pair (the official input
 float32, eval mode, no gradient), the official one with random weights and ours with those
 weights mapped by name (oaaformer.io.geotransformer_weights), at the same thread count. The
 forward includes the pose (LGR in both). The official code is imported from a local checkout as
-the parity tests do (tests/_geotransformer_official.py: its CPU extension is compiled once into
+the parity tests do (tools/geotransformer_reference.py: its CPU extension is compiled once into
 --build-dir).
 
     python tools/bench_geotransformer_parity.py --threads 2 --repeats 3
@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -23,13 +23,8 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def _helper():
-    spec = importlib.util.spec_from_file_location("_geotransformer_official", REPO / "tests" / "_geotransformer_official.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+sys.path.insert(0, str(REPO / "tools"))
+import geotransformer_reference as g  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,8 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="timed forwards per model after one warm-up (default 3)")
     p.add_argument("--neighbor-limits", type=int, nargs=4, default=[38, 36, 36, 38],
                    help="neighbour limits per level, the same for both (default 38 36 36 38)")
-    p.add_argument("--build-dir", type=Path, default=Path.home() / ".cache" / "oaaformer" / "geotransformer-ext-parity",
-                   help="where the official CPU extension is compiled (once)")
+    p.add_argument("--build-dir", type=Path, default=g.default_build_dir(),
+                   help="where the official CPU extension is compiled (once; default $OAAFORMER_GEOTR_BUILD, "
+                        "else ~/.cache/oaaformer/geotransformer-ext)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     return p
 
@@ -57,7 +53,6 @@ def main(argv=None) -> int:
     from oaaformer.io.geotransformer_weights import convert_state_dict
 
     torch.set_num_threads(args.threads)
-    g = _helper()
     g.import_reference(args.reference, args.build_dir)
     exp = g.Experiment(args.reference, "3dmatch")
     theirs = exp.build_model(seed=0).eval()

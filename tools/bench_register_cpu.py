@@ -108,8 +108,7 @@ def run_cli(src: Path, ref: Path, repeats: int, threads: int) -> dict:
 
 # ------------------------------------------------------------------------------------ official
 def load_official(build_dir: Path):
-    sys.path.insert(0, str(REPO / "tests"))
-    from _geotransformer_official import Experiment, cpu_only, import_reference  # the tests' oracle loader
+    from geotransformer_reference import Experiment, cpu_only, import_reference  # the tests' oracle loader
     import_reference(REFERENCE, build_dir)
     exp = Experiment(REFERENCE, "3dmatch")
     model = exp.build_model(seed=0).eval()
