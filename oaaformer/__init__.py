@@ -20,10 +20,10 @@ _LAZY = {
     "RegistrationResult": "oaaformer.registration:RegistrationResult",
     "register": "oaaformer.api:register",
     "register_many": "oaaformer.api:register_many",
-    "load_model": "oaaformer.api:load_model",
+    "load_model": "oaaformer.pretrained:load_model",
 }
 _SUBMODULES = {"ops", "registration", "data", "modules", "models", "losses", "metrics", "config",
-               "io", "engine", "api", "viz"}
+               "io", "engine", "evaluation", "api", "pretrained", "prepare", "errors", "device", "demo", "viz"}
 
 __all__ = sorted(_LAZY) + ["__version__"]
 

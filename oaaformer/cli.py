@@ -43,9 +43,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _input_error_types() -> tuple:
-    from oaaformer.api import RegistrationInputError, WeightsNotAvailableError
+    from oaaformer.errors import RegistrationInputError
     from oaaformer.io import CheckpointError, PointCloudError
     from oaaformer.io.outputs import OutputLocationError
+    from oaaformer.pretrained import WeightsNotAvailableError
     return (UsageError, PointCloudError, CheckpointError, RegistrationInputError,
             WeightsNotAvailableError, FileNotFoundError, FileExistsError, IsADirectoryError,
             PermissionError, OutputLocationError)
@@ -159,7 +160,7 @@ def collect_info() -> dict:
         info["matplotlib"] = matplotlib.__version__
     except ImportError:
         info["matplotlib"] = None
-    from oaaformer.api import bundled_weights
+    from oaaformer.pretrained import bundled_weights
     info["bundled_weights"] = {name: str(path) for name, path in bundled_weights().items()}
     from oaaformer.config import available_presets
     info["presets"] = available_presets()
@@ -268,8 +269,8 @@ class _LiveWarnings(warnings.catch_warnings):
 
     def __enter__(self):
         super().__enter__()
-        from oaaformer import api
-        warnings.simplefilter("always", api.OAAFormerWarning)
+        from oaaformer.errors import OAAFormerWarning
+        warnings.simplefilter("always", OAAFormerWarning)
 
         def show(message, category, filename, lineno, file=None, line=None):
             print(f"warning: {message}", file=sys.stderr, flush=True)
@@ -319,10 +320,10 @@ def _cmd_register(args) -> int:
 # ----------------------------------------------------------------------------------------- demo
 
 def _cmd_demo(args) -> int:
-    from oaaformer import api
+    from oaaformer.demo import run_demo
     _check_outputs(args, ("viz",))
     with _LiveWarnings():
-        demo = api.run_demo(seed=args.seed, estimator=args.estimator, device=args.device)
+        demo = run_demo(seed=args.seed, estimator=args.estimator, device=args.device)
     res, m = demo["result"], demo["metrics"]
     label = "" if res.trained else "  [UNTRAINED MODEL: random weights, the estimate is meaningless]"
     if args.viz:

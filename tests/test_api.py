@@ -17,8 +17,9 @@ import pytest
 import torch
 
 import oaaformer
-from oaaformer import api
+from oaaformer import api, pretrained
 from oaaformer.api import OAAFormerWarning, RegistrationInputError
+from oaaformer.registration.confidence import success_signal
 
 pytestmark = pytest.mark.filterwarnings("ignore:the model is UNTRAINED")
 
@@ -100,16 +101,16 @@ def test_diagnostics_recomputed_independently(result):
     # the support margin: the competing pose may only use correspondences beyond 2x the radius
     assert r.support_margin == pytest.approx(r.num_inliers / max(1, r.num_competing_inliers))
     assert 0 <= r.num_competing_inliers <= int((resid >= api.SUPPORT_EXCLUSION * r.inlier_radius).sum())
-    ok, conf, status = api._success(r.num_inliers, r.support_margin, r.estimated_overlap)
+    ok, conf, status = success_signal(r.num_inliers, r.support_margin, r.estimated_overlap)
     assert conf == r.confidence and status in r.status and r.success is False  # untrained
     # the heuristic itself, by hand
-    assert api._success(20, 2.0, 0.10)[0] and not api._success(19, 5.0, 0.5)[0]
-    assert not api._success(100, 1.99, 0.5)[0] and not api._success(100, 5.0, 0.099)[0]
-    assert "support margin 1.20" in api._success(100, 1.2, 0.5)[2]
-    assert api._success(50, 3.0, 0.3)[1] == pytest.approx(1.0)
-    assert api._success(25, 3.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
-    assert api._success(50, 2.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
-    assert api._success(50, 1.0, 0.3)[1] == 0.0  # a tie: no confidence at all
+    assert success_signal(20, 2.0, 0.10)[0] and not success_signal(19, 5.0, 0.5)[0]
+    assert not success_signal(100, 1.99, 0.5)[0] and not success_signal(100, 5.0, 0.099)[0]
+    assert "support margin 1.20" in success_signal(100, 1.2, 0.5)[2]
+    assert success_signal(50, 3.0, 0.3)[1] == pytest.approx(1.0)
+    assert success_signal(25, 3.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
+    assert success_signal(50, 2.0, 0.3)[1] == pytest.approx(0.5 ** (1 / 3))
+    assert success_signal(50, 1.0, 0.3)[1] == 0.0  # a tie: no confidence at all
     np.testing.assert_allclose(r.apply(r.src_points), moved)
 
 
@@ -247,7 +248,7 @@ def test_load_model_from_checkpoint(tmp_path, tiny):
 
 
 def test_bundled_weights_missing_message(tmp_path, monkeypatch):
-    monkeypatch.setattr(api, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
+    monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
     assert api.bundled_weights() == {}
     with pytest.raises(api.WeightsNotAvailableError, match="bundled weights 'scenes' are not available.*weights="):
         api.load_model(None)

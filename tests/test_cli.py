@@ -152,8 +152,8 @@ def test_corrupt_and_missing_weights(capfd, clouds, tmp_path, tiny_weights):
 
 
 def test_bundled_weights_not_available(capfd, clouds, tmp_path, monkeypatch):
-    from oaaformer import api
-    monkeypatch.setattr(api, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
+    from oaaformer import pretrained
+    monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
     src, ref = clouds
     code, _, err = run_cli(capfd, "register", src, ref)
     assert_one_line_error(code, err, "bundled weights 'scenes' are not available", "--weights")

@@ -220,19 +220,19 @@ def test_a_root_without_any_benchmark_fragment_says_where_to_look(shared_data, t
 
 
 def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
-    import oaaformer.api as api
+    import oaaformer.pretrained as pretrained
     from oaaformer.config import load_config
     from oaaformer.evaluation import model as evm
 
     cfg = load_config("3dmatch")
-    if not (api.WEIGHTS_DIR / "scenes.pth").is_file():
+    if not (pretrained.WEIGHTS_DIR / "scenes.pth").is_file():
         pytest.skip("bundled scenes weights not installed")
     default = evm.choose_weights(None, cfg, "3dmatch", allow_untrained=False, config_explicit=False)
-    assert default.path == api.WEIGHTS_DIR / f"{evm.DEFAULT_BUNDLED['3dmatch']}.pth" and default.source == "bundled"
+    assert default.path == pretrained.WEIGHTS_DIR / f"{evm.DEFAULT_BUNDLED['3dmatch']}.pth" and default.source == "bundled"
     # the checkpoint's network config, the benchmark's protocol
     assert default.model_cfg.name == "synthetic-scenes" and default.model_cfg.pose == cfg.pose
     named = evm.choose_weights("scenes", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
-    by_path = evm.choose_weights(str(api.WEIGHTS_DIR / "scenes.pth"), cfg, "3dmatch", allow_untrained=False,
+    by_path = evm.choose_weights(str(pretrained.WEIGHTS_DIR / "scenes.pth"), cfg, "3dmatch", allow_untrained=False,
                                  config_explicit=False)
     assert named.path == by_path.path == default.path and named.sha256 == by_path.sha256
     with pytest.raises(evm.EvalError, match=r"'indoor' is neither a file nor a bundled name.*bundled: .*scenes"):
@@ -240,10 +240,10 @@ def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
     # once oaaformer/weights/indoor.pth exists, the name resolves
     wdir = tmp_path / "weights"
     wdir.mkdir()
-    (wdir / "indoor.pth").symlink_to(api.WEIGHTS_DIR / "scenes.pth")
-    monkeypatch.setattr(api, "WEIGHTS_DIR", wdir)
+    (wdir / "indoor.pth").symlink_to(pretrained.WEIGHTS_DIR / "scenes.pth")
+    monkeypatch.setattr(pretrained, "WEIGHTS_DIR", wdir)
     assert evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False).path == wdir / "indoor.pth"
     monkeypatch.undo()  # the object-scale weights are refused at 2.5 cm
-    if (api.WEIGHTS_DIR / "objects.pth").is_file():
+    if (pretrained.WEIGHTS_DIR / "objects.pth").is_file():
         with pytest.raises(evm.EvalError, match=r"trained with config 'synthetic' \(voxel 0.05.*--config synthetic"):
             evm.choose_weights("objects", cfg, "3dmatch", allow_untrained=False, config_explicit=False)

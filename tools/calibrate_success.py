@@ -65,26 +65,27 @@ def main() -> None:
     args = ap.parse_args()
 
     import oaaformer
-    from oaaformer import api
     from oaaformer.config.loader import apply_overrides
+    from oaaformer.pretrained import weights_path
+    from oaaformer.registration.confidence import MIN_SUPPORT_MARGIN, SUPPORT_EXCLUSION
 
     model = oaaformer.load_model(args.weights, device="cpu")
     model.cfg = cfg = apply_overrides(model.cfg, args.overrides)
     overlap = args.overlap or cfg.data.overlap
-    weights_file = str(api.weights_path(args.weights, "calibrate_success"))
+    weights_file = str(weights_path(args.weights, "calibrate_success"))
     key = cache_key(weights_file, overlap, args.pairs, args.overrides) if args.records else None
     records = load_records(args.records, key)
     if records is None:
         records = validation_records(model, cfg, overlap, args.pairs)
         save_records(args.records, key, records)
-    signals = [pair_signals(r, args.estimator, cfg.pose, cfg.eval, api.SUPPORT_EXCLUSION) for r in records]
+    signals = [pair_signals(r, args.estimator, cfg.pose, cfg.eval, SUPPORT_EXCLUSION) for r in records]
     ok = np.array([s[0] for s in signals])
     margin = np.array([s[1] for s in signals])
     old = np.array([s[2] for s in signals])
     print(f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}), {args.estimator}: {ok.sum()} registered")
     flagged_by = {"inlier ratio >= 5 % and >= 20 inliers": ~old}
     for th in THRESHOLDS:
-        mark = " (the API's)" if th == api.MIN_SUPPORT_MARGIN else ""
+        mark = " (the API's)" if th == MIN_SUPPORT_MARGIN else ""
         flagged_by[f"support margin >= {th:g}{mark}"] = margin < th
     print(flag_table(ok, flagged_by))
     for name, sel in (("registered", ok), ("failed", ~ok)):

@@ -45,9 +45,9 @@ class WeightsChoice:
 
 
 def bundled_weights_path(config_name: str) -> Path:
-    """The bundled weights trained with preset ``config_name`` (``oaaformer.api.BUNDLED`` names
+    """The bundled weights trained with preset ``config_name`` (``oaaformer.pretrained.BUNDLED`` names
     them: ``objects`` <- synthetic, ``scenes`` <- synthetic-scenes), else ``<config_name>.pth``."""
-    from ..api import BUNDLED, WEIGHTS_DIR
+    from ..pretrained import BUNDLED, WEIGHTS_DIR
     if config_name in DEFAULT_BUNDLED:
         return WEIGHTS_DIR / f"{DEFAULT_BUNDLED[config_name]}.pth"
     for name, preset in BUNDLED.items():
@@ -57,14 +57,14 @@ def bundled_weights_path(config_name: str) -> Path:
 
 
 def _bundled_names() -> list:
-    from ..api import WEIGHTS_DIR
+    from ..pretrained import WEIGHTS_DIR
     return sorted(p.stem for p in WEIGHTS_DIR.glob("*.pth")) if WEIGHTS_DIR.is_dir() else []
 
 
 def resolve_weights_argument(weights: str) -> tuple:
     """``--weights`` value -> ``(path, source)``: an existing file (``"argument"``), else a bundled
     name such as ``scenes`` / ``indoor`` (``"bundled"``: ``oaaformer/weights/<name>.pth``)."""
-    from ..api import WEIGHTS_DIR
+    from ..pretrained import WEIGHTS_DIR
     path = Path(weights)
     if path.is_file():
         return path, "argument"

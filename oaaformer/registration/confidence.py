@@ -11,11 +11,19 @@ separate successes from failures, because it depends on how many correspondences
 density yields.
 """
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 
+__all__ = ["SupportMargin", "residuals", "support_margin", "success_signal", "MIN_INLIERS",
+           "MIN_SUPPORT_MARGIN", "SUPPORT_EXCLUSION", "MIN_EST_OVERLAP"]
+
 MIN_CORRESPONDENCES = 3  # below this no second pose can be estimated: it has no support
+# the success signal of the register API (RegisterResult.success)
+MIN_INLIERS = 20
+MIN_SUPPORT_MARGIN = 2.0   # inliers of the pose / of the best competing pose
+SUPPORT_EXCLUSION = 2.0    # the competing pose may not use correspondences within 2x the inlier radius
+MIN_EST_OVERLAP = 0.10
 
 
 @dataclass(frozen=True)
@@ -70,3 +78,26 @@ def support_margin(src: np.ndarray, ref: np.ndarray, transform: np.ndarray,
         if alt is not None and alt.shape == (4, 4) and np.isfinite(alt).all():
             num_competing = int((residuals(src[keep], ref[keep], alt) < radius).sum())
     return SupportMargin(num_inliers, num_competing, num_inliers / max(1, num_competing))
+
+
+def success_signal(num_inliers: int, margin: float, overlap: float) -> Tuple[bool, float, str]:
+    """The register API's failure signal from a pose's inliers, support margin and estimated overlap.
+
+    Success needs at least :data:`MIN_INLIERS` inliers, a support margin of at least
+    :data:`MIN_SUPPORT_MARGIN` and an estimated overlap of at least :data:`MIN_EST_OVERLAP`.
+
+    Returns:
+        ``(success, confidence, status)``: ``confidence`` in [0, 1] is the geometric mean of the
+        three terms, each relative to a comfortable value (50 inliers, margin 3, 30 % overlap; a
+        margin of 1, a tie, gives 0); ``status`` is ``"ok"`` or says which checks failed.
+    """
+    checks = [(num_inliers >= MIN_INLIERS, f"only {num_inliers} inliers (< {MIN_INLIERS})"),
+              (margin >= MIN_SUPPORT_MARGIN, f"support margin {margin:.2f} (< {MIN_SUPPORT_MARGIN:g}): another "
+                                             f"pose is almost as well supported"),
+              (overlap >= MIN_EST_OVERLAP, f"estimated overlap {overlap:.1%} (< {MIN_EST_OVERLAP:.0%})")]
+    failed = [msg for ok, msg in checks if not ok]
+    # margin 1 (a tie) gives 0, margin 3 or more gives 1
+    terms = [min(1.0, num_inliers / 50.0), float(np.clip((margin - 1.0) / 2.0, 0.0, 1.0)), min(1.0, overlap / 0.3)]
+    confidence = float(np.prod(terms) ** (1.0 / 3.0))
+    status = "ok" if not failed else "likely failure: " + "; ".join(failed)
+    return not failed, confidence, status

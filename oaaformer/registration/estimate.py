@@ -11,9 +11,10 @@ import numpy as np
 from ._inputs import f64, is_torch, to_host
 from .result import STATUS_FAILED, STATUS_OK, RegistrationResult
 
-__all__ = ["estimate_transform", "METHODS"]
+__all__ = ["estimate_transform", "ESTIMATORS"]
 
-METHODS = ("fsr", "lgr", "svd", "ransac")
+# the pose estimators by name; the command lines, the register API and the evaluation use this list
+ESTIMATORS = ("fsr", "lgr", "svd", "ransac")
 
 
 def _inliers(T: np.ndarray, src: np.ndarray, ref: np.ndarray, radius: float) -> np.ndarray:
@@ -40,8 +41,8 @@ def estimate_transform(method: str, src_corr, ref_corr, scores=None, src_feats=N
     """
     from oaaformer.config.schema import PoseConfig
     cfg = PoseConfig() if cfg_pose is None else cfg_pose
-    if method not in METHODS:
-        raise ValueError(f"estimate_transform: method must be one of {METHODS}, got {method!r}")
+    if method not in ESTIMATORS:
+        raise ValueError(f"estimate_transform: method must be one of {ESTIMATORS}, got {method!r}")
     tau = float(cfg.acceptance_radius)
     if method == "lgr":
         return _lgr(src_corr, ref_corr, scores, corr_patch, cfg)
