@@ -2,7 +2,8 @@
 """CPU end-to-end timing of ``oaaformer register`` on a real 3DMatch pair, next to the official
 GeoTransformer forward on the same pair in the same run.
 
-Rows (median of ``--repeats`` runs after one warm-up, ``--threads`` torch threads):
+Rows (median of ``--repeats`` runs after one warm-up each, ``--threads`` torch threads; the rows
+take turns run by run, so that a change of a shared machine's load hits every row alike):
 
 * ``oaaformer`` - what ``oaaformer register SRC REF`` does after its imports: read both files
   (``oaaformer.io.read_points``), prepare (centre, grid subsample, cap, neighbour pyramid:
@@ -43,6 +44,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -69,13 +71,14 @@ def vm_kib(key: str) -> int:
 
 
 # ----------------------------------------------------------------------------------- oaaformer
-def run_ours(src: Path, ref: Path, model, repeats: int, **kw) -> dict:
-    import torch
+def ours_runner(src: Path, ref: Path, model, table: str = "inference", **kw):
+    """One timed ``register`` (read included) with the structure embedding in ``table`` mode."""
     from oaaformer import api
     from oaaformer.io import read_points
-    model.profile_stages = True
-    runs = []
-    for r in range(repeats + 1):  # the first is a warm-up
+
+    def once() -> dict:
+        model.transformer.embedding.table = table
+        model.profile_stages = True
         model.stage_stats = {}
         t0 = time.perf_counter()
         s, t = read_points(src), read_points(ref)
@@ -84,26 +87,40 @@ def run_ours(src: Path, ref: Path, model, repeats: int, **kw) -> dict:
         total = time.perf_counter() - t0
         st = {k: v["time_s"] for k, v in model.stage_stats.items()}
         tm = res.timings
-        row = {"read": t_read, "prepare": tm["preprocess"] + tm["collate"], "backbone": st.get("backbone", 0.0),
-               "coarse": st.get("coarse", 0.0), "fine": st.get("fine", 0.0),
-               "pose": tm["pose"] + tm.get("diagnostics", 0.0), "network": tm["network"], "total": total,
-               "correspondences": len(res.corr_scores)}
-        if r:
-            runs.append(row)
-    model.profile_stages = False
+        model.profile_stages = False
+        model.transformer.embedding.table = "inference"
+        return {"read": t_read, "prepare": tm["preprocess"] + tm["collate"], "backbone": st.get("backbone", 0.0),
+                "coarse": st.get("coarse", 0.0), "fine": st.get("fine", 0.0),
+                "pose": tm["pose"] + tm.get("diagnostics", 0.0), "network": tm["network"], "total": total,
+                "correspondences": len(res.corr_scores)}
+    return once
+
+
+def medians(runs) -> dict:
     return {k: (int if k == "correspondences" else float)(statistics.median(r[k] for r in runs)) for k in runs[0]}
 
 
-def run_cli(src: Path, ref: Path, repeats: int, threads: int) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OAAFORMER_NUM_THREADS=str(threads))
-    times = []
+def interleaved(runners: dict, repeats: int) -> dict:
+    """One warm-up each, then ``repeats`` rounds that run every row once (round-robin, so that a
+    change of the machine's load hits every row alike); medians per row."""
+    runs = {name: [] for name in runners}
     for r in range(repeats + 1):
+        for name, once in runners.items():
+            row = once()
+            if r:
+                runs[name].append(row)
+    return {name: medians(v) for name, v in runs.items()}
+
+
+def cli_runner(src: Path, ref: Path, threads: int):
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OAAFORMER_NUM_THREADS=str(threads))
+
+    def once() -> dict:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "oaaformer.cli", "register", str(src), str(ref), "--device", "cpu"],
                        check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        if r:
-            times.append(time.perf_counter() - t0)
-    return {"total": statistics.median(times)}
+        return {"total": time.perf_counter() - t0}
+    return once
 
 
 # ------------------------------------------------------------------------------------ official
@@ -115,7 +132,7 @@ def load_official(build_dir: Path):
     return exp, model, cpu_only
 
 
-def run_official(src: Path, ref: Path, repeats: int, build_dir: Path, points=None) -> dict:
+def official_runner(src: Optional[Path], ref: Optional[Path], build_dir: Path, points=None):
     import torch
     exp, model, cpu_only = load_official(build_dir)
     from geotransformer.utils.data import registration_collate_fn_stack_mode
@@ -133,8 +150,8 @@ def run_official(src: Path, ref: Path, repeats: int, build_dir: Path, points=Non
 
     timed("backbone", model.backbone)
     timed("transformer", model.transformer)
-    runs = []
-    for r in range(repeats + 1):
+
+    def once() -> dict:
         spans.clear()
         t0 = time.perf_counter()
         if points is None:
@@ -160,14 +177,12 @@ def run_official(src: Path, ref: Path, repeats: int, build_dir: Path, points=Non
         t_net = time.perf_counter() - t2
         total = time.perf_counter() - t0
         bb, tr = spans.get("backbone", 0.0), spans.get("transformer", 0.0)
-        # coarse = transformer + the coarse matching around it; the rest of the forward is the
-        # fine level with its LGR pose (one call in the official model)
-        row = {"read": t_read, "prepare": t_prep, "backbone": bb, "coarse": tr, "fine": t_net - bb - tr,
-               "pose": float("nan"), "network": t_net, "total": total,
-               "correspondences": int(out["src_corr_points"].shape[0])}
-        if r:
-            runs.append(row)
-    return {k: (int if k == "correspondences" else float)(statistics.median(r[k] for r in runs)) for k in runs[0]}
+        # coarse = the transformer; the rest of the forward is coarse matching and the fine level
+        # with its LGR pose (one call in the official model)
+        return {"read": t_read, "prepare": t_prep, "backbone": bb, "coarse": tr, "fine": t_net - bb - tr,
+                "pose": float("nan"), "network": t_net, "total": total,
+                "correspondences": int(out["src_corr_points"].shape[0])}
+    return once
 
 
 # --------------------------------------------------------------------------------- large case
@@ -194,7 +209,7 @@ def child_large(args) -> dict:
     src, ref = tiled_pair(args.scene, args.src, args.ref, args.large)
     if args.child == "official":
         base = vm_kib("VmRSS")
-        row = run_official(None, None, 0, Path(args.build_dir), points=(src, ref))
+        row = official_runner(None, None, Path(args.build_dir), points=(src, ref))()
     else:
         import oaaformer
         model = oaaformer.load_model(args.weights, device="cpu")
@@ -264,17 +279,15 @@ def main(argv=None) -> int:
         if not f.is_file():
             p.error(f"no fragment {f}")
     load0 = os.getloadavg()[0]
-    rows = {}
     model = oaaformer.load_model(args.weights, device="cpu")
-    rows["oaaformer"] = run_ours(src, ref, model, args.repeats, device="cpu")
+    runners = {"oaaformer": ours_runner(src, ref, model, device="cpu")}
     if args.exact:
-        model.transformer.embedding.table = "off"
-        rows["oaaformer, exact embedding"] = run_ours(src, ref, model, args.repeats, device="cpu")
-        model.transformer.embedding.table = "inference"
+        runners["oaaformer, exact embedding"] = ours_runner(src, ref, model, table="off", device="cpu")
     if args.cli:
-        rows["oaaformer CLI (process)"] = run_cli(src, ref, args.repeats, args.threads)
+        runners["oaaformer CLI (process)"] = cli_runner(src, ref, args.threads)
     if not args.no_official:
-        rows["GeoTransformer (official)"] = run_official(src, ref, args.repeats, Path(args.build_dir))
+        runners["GeoTransformer (official)"] = official_runner(src, ref, Path(args.build_dir))
+    rows = interleaved(runners, args.repeats)
     large = large_rows(args) if args.large else {}
     load1 = os.getloadavg()[0]
 
