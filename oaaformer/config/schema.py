@@ -61,9 +61,6 @@ class BackboneConfig:
     # fixed: the fixed kernel table x radius (not saved with the weights); stored: each KPConv's own kernel
     # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
     kernel_points: str = "fixed"
-    # fixed: the fixed kernel table x radius (not saved with the weights); stored: each KPConv's own kernel
-    # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
-    kernel_points: str = "fixed"
 
 
 @dataclass
@@ -83,8 +80,8 @@ class CoarseConfig:
     # block of rows in every self-attention layer (bounded memory, ~3x the GSE time)
     embedding_cache_elements: int = 1 << 28
     # speed knob (not a paper value): the structure embedding interpolated in per-forward tables of
-    # W_D e(rho) and W_A e(alpha) (modules/geotransformer/embedding.py): inference (when no gradient
-    # is needed) | always | off; each term's interpolation error is at most embedding_table_tol
+    # W_D e(rho) and W_A e(alpha) (modules/geotransformer/embedding.py): inference (on the CPU when no
+    # gradient is needed) | always | off; each term's interpolation error is at most embedding_table_tol
     embedding_table: str = "inference"
     embedding_table_tol: float = 1e-5
 

@@ -130,6 +130,8 @@ def test_mode_selection():
         assert m.tables_for([pts]) is None          # training: exact
     with torch.no_grad():
         assert isinstance(m.tables_for([pts]), EmbeddingTables)
+    with torch.no_grad():                            # inference on another device: exact
+        assert m.tables_for([pts.to("meta")]) is None
     m.table = "off"
     with torch.no_grad():
         assert m.tables_for([pts]) is None

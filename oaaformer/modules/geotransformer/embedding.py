@@ -21,8 +21,8 @@ for ``f(u) = sum_i a_i sin(w_i u) + b_i cos(w_i u)`` the error of linear interpo
 1-Lipschitz in the sup norm, so ``|r_table - r_exact| <= 2 tol`` per entry (plus rounding: ~1e-6 in
 float32, the exact float32 path's own error). Gradients reach W_D, b_D, W_A, b_A through the
 tables (the table rows are ordinary autograd outputs of the weights; :class:`_TableLookup` returns
-their gradient). ``cfg.coarse.embedding_table``: ``inference`` (default: the table when no gradient
-is needed, the exact path in training), ``always`` or ``off``.
+their gradient). ``cfg.coarse.embedding_table``: ``inference`` (default: the table on the CPU when
+no gradient is needed, the exact path in training and on other devices), ``always`` or ``off``.
 """
 from __future__ import annotations
 
@@ -176,6 +176,10 @@ class GeometricStructureEmbedding(nn.Module):
         """Tables covering every distance within ``clouds`` (a list of ``(n, 3)``), or None where the
         exact path is to be used (mode, or a grid above ``table_max_size``)."""
         if not self.uses_tables() or not clouds:
+            return None
+        if self.table == "inference" and clouds[0].device.type != "cpu":
+            # the tables pay where the exact path is arithmetic-bound (the CPU); on a GPU the exact
+            # embedding is a few large matrix products and the table lookups add kernel launches
             return None
         with torch.no_grad():
             span = max(float((p.amax(0) - p.amin(0)).norm()) if p.shape[0] else 0.0 for p in clouds)
