@@ -24,8 +24,8 @@ __all__ = ["WEIGHTS_DIR", "BUNDLED", "DEFAULT_WEIGHTS", "DEMO_WEIGHTS", "DEMO_FA
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # bundled weights name -> the preset it was trained with; see docs/model_card.md
-BUNDLED = {"scenes": "synthetic-scenes", "objects": "synthetic", "objects-tiny": "tiny"}
-DEFAULT_WEIGHTS = "scenes"   # indoor scans, 2.5 cm voxels
+BUNDLED = {"indoor": "3dmatch", "scenes": "synthetic-scenes", "objects": "synthetic", "objects-tiny": "tiny"}
+DEFAULT_WEIGHTS = "indoor"   # indoor scans, 2.5 cm voxels (trained on real 3DMatch fragments)
 DEMO_WEIGHTS = "objects"     # the demo's object-scale model
 # a small model trained on the CPU: the demo's weights where 'objects' is not installed
 DEMO_FALLBACK_WEIGHTS = "objects-tiny"
@@ -80,7 +80,7 @@ def weights_path(weights: str, caller: str = "load_model") -> Path:
                 f"{caller}: bundled weights {weights!r} are not available in this installation "
                 f"({path} is missing; bundled now: {', '.join(have) if have else 'none yet'}; "
                 f"planned: {known}); pass weights=<checkpoint.pth> (CLI: --weights), e.g. one "
-                f"trained with `python -m oaaformer.train`")
+                f"trained with `oaaformer train`")
         return path
     path = Path(weights)
     if not path.exists():

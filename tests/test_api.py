@@ -250,7 +250,7 @@ def test_load_model_from_checkpoint(tmp_path, tiny):
 def test_bundled_weights_missing_message(tmp_path, monkeypatch):
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
     assert api.bundled_weights() == {}
-    with pytest.raises(api.WeightsNotAvailableError, match="bundled weights 'scenes' are not available.*weights="):
+    with pytest.raises(api.WeightsNotAvailableError, match="bundled weights 'indoor' are not available.*weights="):
         api.load_model(None)
 
 

@@ -156,14 +156,14 @@ def test_bundled_weights_not_available(capfd, clouds, tmp_path, monkeypatch):
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
     src, ref = clouds
     code, _, err = run_cli(capfd, "register", src, ref)
-    assert_one_line_error(code, err, "bundled weights 'scenes' are not available", "--weights")
+    assert_one_line_error(code, err, "bundled weights 'indoor' are not available", "--weights")
 
 
 @pytest.mark.parametrize("argv, needle", [
     (["--estimator", "icp"], "invalid choice: 'icp'"),
     (["--voxel-size", "-1"], "--voxel-size must be a positive number"),
     (["--voxel-size", "abc"], "invalid float value"),
-    (["--device", "tpu"], "invalid choice: 'tpu'"),
+    (["--device", "tpu"], "--device must be cpu, cuda or cuda:N, got 'tpu'"),
     (["--out", "T.csv"], "--out 'T.csv' must end in .txt or .npy"),
     (["--save-aligned", "A.xyz"], "--save-aligned 'A.xyz' must end in .ply or .npy"),
     (["--viz", "fig.jpg"], "--viz 'fig.jpg' must end in .png"),

@@ -225,25 +225,29 @@ def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
     from oaaformer.evaluation import model as evm
 
     cfg = load_config("3dmatch")
-    if not (pretrained.WEIGHTS_DIR / "scenes.pth").is_file():
-        pytest.skip("bundled scenes weights not installed")
+    for name in ("indoor", "scenes"):
+        if not (pretrained.WEIGHTS_DIR / f"{name}.pth").is_file():
+            pytest.skip(f"bundled {name} weights not installed")
     default = evm.choose_weights(None, cfg, "3dmatch", allow_untrained=False, config_explicit=False)
     assert default.path == pretrained.WEIGHTS_DIR / f"{evm.DEFAULT_BUNDLED['3dmatch']}.pth" and default.source == "bundled"
-    # the checkpoint's network config, the benchmark's protocol
-    assert default.model_cfg.name == "synthetic-scenes" and default.model_cfg.pose == cfg.pose
-    named = evm.choose_weights("scenes", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
-    by_path = evm.choose_weights(str(pretrained.WEIGHTS_DIR / "scenes.pth"), cfg, "3dmatch", allow_untrained=False,
+    assert evm.DEFAULT_BUNDLED["3dmatch"] == "indoor"
+    # the checkpoint's network config and its stored inference settings, the benchmark's protocol
+    assert default.model_cfg.name == "3dmatch" and default.model_cfg.pose == cfg.pose
+    assert default.model_cfg.coarse_matching.tau == pytest.approx(0.03)
+    named = evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    by_path = evm.choose_weights(str(pretrained.WEIGHTS_DIR / "indoor.pth"), cfg, "3dmatch", allow_untrained=False,
                                  config_explicit=False)
     assert named.path == by_path.path == default.path and named.sha256 == by_path.sha256
-    with pytest.raises(evm.EvalError, match=r"'indoor' is neither a file nor a bundled name.*bundled: .*scenes"):
-        evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
-    # once oaaformer/weights/indoor.pth exists, the name resolves
+    # another bundled indoor model by name: its own network config, the same protocol
+    scenes = evm.choose_weights("scenes", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    assert scenes.path == pretrained.WEIGHTS_DIR / "scenes.pth" and scenes.model_cfg.name == "synthetic-scenes"
+    assert scenes.model_cfg.pose == cfg.pose
+    with pytest.raises(evm.EvalError, match=r"'outdoor' is neither a file nor a bundled name.*bundled: .*indoor"):
+        evm.choose_weights("outdoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    # a name resolves to <weights dir>/<name>.pth once that file exists
     wdir = tmp_path / "weights"
     wdir.mkdir()
-    (wdir / "indoor.pth").symlink_to(pretrained.WEIGHTS_DIR / "scenes.pth")
+    (wdir / "outdoor.pth").symlink_to(pretrained.WEIGHTS_DIR / "scenes.pth")
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", wdir)
-    assert evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False).path == wdir / "indoor.pth"
-    monkeypatch.undo()  # the object-scale weights are refused at 2.5 cm
-    if (pretrained.WEIGHTS_DIR / "objects.pth").is_file():
-        with pytest.raises(evm.EvalError, match=r"trained with config 'synthetic' \(voxel 0.05.*--config synthetic"):
-            evm.choose_weights("objects", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
+    assert evm.choose_weights("outdoor", cfg, "3dmatch", allow_untrained=False,
+                              config_explicit=False).path == wdir / "outdoor.pth"

@@ -26,7 +26,7 @@ __all__ = ["WeightsChoice", "DEFAULT_BUNDLED", "bundled_weights_path", "resolve_
 
 # Evaluation config -> the bundled weights it uses when --weights is not given. 3DMatch / 3DLoMatch
 # (config "3dmatch"): the best bundled indoor model; switch to "indoor" once oaaformer/weights/indoor.pth ships.
-DEFAULT_BUNDLED = {"3dmatch": "scenes"}
+DEFAULT_BUNDLED = {"3dmatch": "indoor"}
 _PATH_SUFFIXES = (".pth", ".pt", ".ckpt", ".tar", ".bin")
 
 
