@@ -1,4 +1,9 @@
-"""The ``oaaformer`` console script: ``register``, ``demo`` and ``info``.
+"""The ``oaaformer`` console command.
+
+Subcommands: ``register``, ``demo``, ``info``, ``eval`` (:mod:`oaaformer.eval`), ``train``
+(:mod:`oaaformer.train`), ``import-weights``, ``export-weights`` and ``bench``. ``oaaformer eval``
+and ``oaaformer train`` take exactly the arguments of ``python -m oaaformer.eval`` and
+``python -m oaaformer.train``, which remain as aliases.
 
 Exit codes:
   0    success
@@ -22,8 +27,13 @@ import warnings
 from pathlib import Path
 from typing import List, Optional, Sequence
 
-ESTIMATORS = ("fsr", "lgr", "svd", "ransac")
+from oaaformer.cli_options import add_device, add_overrides, add_threads, add_weights, apply_threads, check_threads
+from oaaformer.registration.estimate import ESTIMATORS
+
 TRANSFORM_EXTENSIONS = (".txt", ".npy")
+COMMANDS = ("register", "demo", "info", "eval", "train", "import-weights", "export-weights", "bench")
+# subcommands whose parser lives in their own module (the python -m form): argv goes there unchanged
+DELEGATED = {"eval": "oaaformer.eval", "train": "oaaformer.train"}
 EXIT_CODES = """exit codes:
   0    success
   1    internal error (a bug: the traceback is printed)
@@ -44,12 +54,12 @@ class _Parser(argparse.ArgumentParser):
 
 def _input_error_types() -> tuple:
     from oaaformer.errors import RegistrationInputError
-    from oaaformer.io import CheckpointError, PointCloudError
+    from oaaformer.io import CheckpointError, ExportError, PointCloudError
     from oaaformer.io.outputs import OutputLocationError
     from oaaformer.pretrained import WeightsNotAvailableError
     return (UsageError, PointCloudError, CheckpointError, RegistrationInputError,
             WeightsNotAvailableError, FileNotFoundError, FileExistsError, IsADirectoryError,
-            PermissionError, OutputLocationError)
+            PermissionError, OutputLocationError, ExportError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="oaaformer", description="OAAFormer point cloud registration: two scans in, a pose out.",
                 epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"oaaformer {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="{register,demo,info,import-weights}", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="{" + ",".join(COMMANDS) + "}", parser_class=_Parser)
 
     r = sub.add_parser("register", help="estimate the rigid transform that maps SRC onto REF",
                        description="Estimate the 4x4 rigid transform that maps SRC onto REF "
@@ -65,17 +75,15 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and KITTI .bin; prints the transform and diagnostics.")
     r.add_argument("src", help="source point cloud file")
     r.add_argument("ref", help="reference (target) point cloud file")
-    r.add_argument("--weights", default=None,
-                   help="checkpoint .pth (any config; its voxel size is used), a bundled name "
-                        "('scenes', 'objects') or 'untrained' (random weights, smoke tests only); "
-                        "default: the bundled 'scenes' weights")
+    add_weights(r, "or 'untrained' (random weights, smoke tests only); default: the bundled 'scenes' "
+                   "weights (any checkpoint's own voxel size is used)")
     r.add_argument("--estimator", choices=ESTIMATORS, default="fsr",
                    help="pose estimator on the network's correspondences (default: fsr)")
     r.add_argument("--voxel-size", type=float, default=None, metavar="V",
                    help="the size, in the input's units, that should match the model's voxel size "
                         "(the clouds are rescaled; the transform is returned in input units)")
-    r.add_argument("--device", choices=("cpu", "cuda"), default=None,
-                   help="default: cuda if available, else cpu")
+    add_device(r)
+    add_threads(r)
     r.add_argument("--out", default=None, metavar="T.txt|T.npy", help="write the 4x4 transform")
     r.add_argument("--save-aligned", default=None, metavar="OUT.ply",
                    help="write the source moved onto the reference (.ply or .npy)")
@@ -90,9 +98,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--viz", default=None, metavar="demo.png", help="write a figure of the demo pair")
     d.add_argument("--estimator", choices=ESTIMATORS, default="fsr", help="pose estimator (default: fsr)")
     d.add_argument("--seed", type=int, default=0, help="which built-in pair (default: 0)")
-    d.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="default: cpu")
+    add_device(d, default="cpu")
+    add_threads(d)
     d.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     d.add_argument("--force", action="store_true", help="overwrite an existing figure")
+
+    sub.add_parser("info", help="versions, build flags, threads and devices",
+                   description="Print the package version, C++ build type and flags, thread counts, "
+                               "OpenMP, torch / Open3D / numpy versions, CUDA devices and the "
+                               "bundled weights.")
+    # listed for the help; main() hands their argv to oaaformer.eval / oaaformer.train unchanged
+    sub.add_parser("eval", add_help=False, help="evaluate on a benchmark and print the paper's table "
+                                                "(oaaformer eval --help; same as python -m oaaformer.eval)")
+    sub.add_parser("train", add_help=False, help="train or fine-tune a model "
+                                                 "(oaaformer train --help; same as python -m oaaformer.train)")
 
     w = sub.add_parser("import-weights", help="convert official GeoTransformer weights into an oaaformer checkpoint",
                        description="Convert an official GeoTransformer checkpoint (qinzheng93/GeoTransformer "
@@ -105,10 +124,44 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--preset", choices=["3dmatch", "kitti", "modelnet"], default=None,
                    help="the official experiment; default: detected from the keys and shapes")
     w.add_argument("--force", action="store_true", help="overwrite DST if it exists")
-    sub.add_parser("info", help="versions, build flags, threads and devices",
-                   description="Print the package version, C++ build type and flags, thread counts, "
-                               "OpenMP, torch / Open3D / numpy versions, CUDA devices and the "
-                               "bundled weights.")
+
+    e = sub.add_parser("export-weights", help="a training checkpoint as compact fp16 inference weights",
+                       description="Write the fp16 inference weights of a checkpoint (no optimiser state; the run's "
+                                   "position travels along, so train --resume-weights can continue it), optionally "
+                                   "split into parts; --join puts the parts together again.",
+                       epilog="examples:\n"
+                              "  oaaformer export-weights runs/objects/last.pth objects.pth\n"
+                              "  oaaformer export-weights runs/objects/last.pth out/objects --split-mb 15\n"
+                              "  oaaformer export-weights --join out/objects objects.pth\n"
+                              "  oaaformer export-weights runs/scenes/best.pth scenes.pth "
+                              "--set coarse_matching.tau=0.03",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    e.add_argument("src", help="checkpoint to export (with --join: the prefix of the parts)")
+    e.add_argument("dst", help="weights file to write (.pth added if missing; with --split-mb the parts' prefix)")
+    e.add_argument("--split-mb", type=float, default=None, metavar="MB", help="split the file into parts of MB MiB")
+    e.add_argument("--join", action="store_true", help="join SRC.pth.part* (written by --split-mb) into DST")
+    e.add_argument("--protocol", default=None, metavar="PRESET",
+                   help="store this preset's pose and eval sections instead of the run's")
+    add_overrides(e, help="store these inference settings (sections coarse_matching, point_matching, pose, eval), "
+                          "e.g. --set coarse_matching.tau=0.03")
+
+    from oaaformer.bench import PAIRS, SECTIONS
+    b = sub.add_parser("bench", help="a short benchmark of the C++ ops and the network on built-in data",
+                       description="Time the C++ neighbourhood ops on a synthetic scene and the network forward "
+                                   "by stage on a built-in synthetic pair; prints medians in ms. No data needed.")
+    b.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
+                   help="what to run (default: both)")
+    b.add_argument("--repeats", type=int, default=5, metavar="N", help="timed runs per item (default: 5)")
+    b.add_argument("--points", type=int, default=200_000, metavar="N",
+                   help="points of the synthetic scene for the ops (default: 200000)")
+    b.add_argument("--pair", choices=PAIRS, default="objects",
+                   help="built-in pair for the network: objects (717 points, fast) or scenes (3DMatch scale)")
+    add_weights(b, "default: the demo's weights for objects, 'scenes' for scenes")
+    b.add_argument("--estimator", choices=ESTIMATORS, default=None,
+                   help="pose estimator (default: the model config's)")
+    add_device(b, default="cpu")
+    add_threads(b)
+    b.add_argument("--json", action="store_true", help="print the results as JSON")
     return p
 
 
@@ -278,6 +331,17 @@ class _LiveWarnings(warnings.catch_warnings):
         return self
 
 
+def _device_and_threads(args, prog: str):
+    """Resolve ``--device`` and apply ``--threads`` before any work (bad values: UsageError)."""
+    from oaaformer.device import resolve_device
+    message = check_threads(args.threads)
+    if message:
+        raise UsageError(f"{prog}: {message}")
+    device = resolve_device(args.device, prog, UsageError, flag="--device")
+    apply_threads(args.threads)
+    return device
+
+
 # ------------------------------------------------------------------------------------- register
 
 def _cmd_register(args) -> int:
@@ -288,13 +352,14 @@ def _cmd_register(args) -> int:
     _check_outputs(args, ("out", "save_aligned", "viz"))
     if args.voxel_size is not None and not (args.voxel_size > 0 and np.isfinite(args.voxel_size)):
         raise UsageError(f"oaaformer register: --voxel-size must be a positive number, got {args.voxel_size}")
+    device = _device_and_threads(args, "oaaformer register")
     t0 = time.perf_counter()
     src = read_points(args.src)
     ref = read_points(args.ref)
     t_load = time.perf_counter() - t0
     with _LiveWarnings():
         res = api.register(src, ref, weights=args.weights, estimator=args.estimator,
-                           voxel_size=args.voxel_size, device=args.device)
+                           voxel_size=args.voxel_size, device=device)
     res.timings = {"load": t_load, **res.timings}
     if args.out:
         _write_transform(Path(args.out), res.transform)
@@ -322,8 +387,9 @@ def _cmd_register(args) -> int:
 def _cmd_demo(args) -> int:
     from oaaformer.demo import run_demo
     _check_outputs(args, ("viz",))
+    device = _device_and_threads(args, "oaaformer demo")
     with _LiveWarnings():
-        demo = run_demo(seed=args.seed, estimator=args.estimator, device=args.device)
+        demo = run_demo(seed=args.seed, estimator=args.estimator, device=device)
     res, m = demo["result"], demo["metrics"]
     label = "" if res.trained else "  [UNTRAINED MODEL: random weights, the estimate is meaningless]"
     if args.viz:
@@ -365,8 +431,49 @@ def _cmd_import_weights(args) -> int:
     info = ckpt["extra"]["imported_from"]
     print(f"wrote {path}: GeoTransformer {info['preset']} weights ({len(ckpt['model'])} tensors, "
           f"source sha256 {info['sha256'][:16]}) as the all-modules-off '{ckpt['config_name']}' config; "
-          f"use --weights {path} (register, python -m oaaformer.eval) or --init-weights {path} (train)")
+          f"use --weights {path} (register, eval) or --init-weights {path} (train)")
     return 0
+
+
+def _cmd_export_weights(args) -> int:
+    from oaaformer.io.export import export_weights, join_parts
+    if args.join:
+        if args.split_mb is not None or args.protocol or args.overrides:
+            raise UsageError("oaaformer export-weights: --join takes no --split-mb, --protocol or --set")
+        join_parts(args.src, args.dst)
+        return 0
+    if args.split_mb is not None and not args.split_mb > 0:
+        raise UsageError(f"oaaformer export-weights: --split-mb must be a positive number, got {args.split_mb}")
+    try:
+        export_weights(args.src, args.dst, args.split_mb, args.protocol, args.overrides)
+    except ValueError as exc:  # an unknown or ill-typed --set key, a preset that does not exist
+        if isinstance(exc, _input_error_types()):
+            raise
+        raise UsageError(f"oaaformer export-weights: {exc}") from None
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from oaaformer.bench import run_bench
+    for flag, value, minimum in (("--repeats", args.repeats, 1), ("--points", args.points, 100)):
+        if value < minimum:
+            raise UsageError(f"oaaformer bench: {flag} must be >= {minimum}, got {value}")
+    device = _device_and_threads(args, "oaaformer bench")
+    with _LiveWarnings():
+        result = run_bench(args.sections, repeats=args.repeats, points=args.points, pair=args.pair,
+                           weights=args.weights, device=device, estimator=args.estimator)
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "report"}, indent=2))
+    else:
+        print(result["report"])
+    return 0
+
+
+def _delegate(command: str, argv: List[str]) -> int:
+    """``oaaformer eval|train ARGS``: the module's own ``main`` with ``ARGS`` and this command's name."""
+    import importlib
+    module = importlib.import_module(DELEGATED[command])
+    return module.main(argv, prog=f"oaaformer {command}")
 
 
 # ----------------------------------------------------------------------------------------- main
@@ -374,6 +481,9 @@ def _cmd_import_weights(args) -> int:
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of the console script; returns the exit code."""
     debug = os.environ.get("OAAFORMER_DEBUG", "") not in ("", "0")
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    if argv and argv[0] in DELEGATED:  # its own parser, errors and exit codes
+        return _delegate(argv[0], argv[1:])
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -381,7 +491,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             parser.print_help()
             return 2
         return {"register": _cmd_register, "demo": _cmd_demo, "info": _cmd_info,
-                "import-weights": _cmd_import_weights}[args.command](args)
+                "import-weights": _cmd_import_weights, "export-weights": _cmd_export_weights,
+                "bench": _cmd_bench}[args.command](args)
     except KeyboardInterrupt:
         print("oaaformer: interrupted", file=sys.stderr)
         return 130

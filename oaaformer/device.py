@@ -18,13 +18,14 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def resolve_device(device=None, caller: str = "device", error: Type[Exception] = ValueError,
+def resolve_device(device=None, caller: Optional[str] = "device", error: Type[Exception] = ValueError,
                    flag: Optional[str] = None) -> torch.device:
     """``device`` (None, ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a ``torch.device``) -> ``torch.device``.
 
     Args:
         device: the requested device; None picks :func:`default_device`.
-        caller: prefix of the error message (``"register"``, ``"python -m oaaformer.eval"``).
+        caller: prefix of the error message (``"register"``, ``"oaaformer bench"``); None: no prefix
+            (the caller adds its own).
         error: the exception type to raise (each caller's own input-error type).
         flag: how the caller names the argument (``"--device"`` on a command line); default
             ``"device"``.
@@ -33,15 +34,16 @@ def resolve_device(device=None, caller: str = "device", error: Type[Exception] =
         error: an unknown device, or CUDA requested on a machine without a CUDA GPU.
     """
     name = flag or "device"
+    prefix = f"{caller}: " if caller else ""
     if device is None:
         return torch.device(default_device())
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError):
-        raise error(f"{caller}: {name} must be cpu, cuda or cuda:N, got {device!r}") from None
+        raise error(f"{prefix}{name} must be cpu, cuda or cuda:N, got {device!r}") from None
     if dev.type not in ("cpu", "cuda"):
-        raise error(f"{caller}: {name} must be cpu, cuda or cuda:N, got {device!r}")
+        raise error(f"{prefix}{name} must be cpu, cuda or cuda:N, got {device!r}")
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise error(f"{caller}: {name} {str(dev)!r} requested, but CUDA is not available (torch "
+        raise error(f"{prefix}{name} {str(dev)!r} requested, but CUDA is not available (torch "
                     f"{torch.__version__}, CUDA build {torch.version.cuda or 'none'}); use {name} cpu")
     return dev

@@ -1,17 +1,18 @@
-"""``python -m oaaformer.eval``: evaluate on a benchmark and print the paper's table.
+"""``oaaformer eval`` (also ``python -m oaaformer.eval``): evaluate on a benchmark and print the
+paper's table.
 
 Examples::
 
-    python -m oaaformer.eval --benchmark 3dmatch --data-root data/3DMatch     # bundled indoor weights
-    python -m oaaformer.eval --benchmark 3dlomatch --data-root data/3DMatch --scenes 7-scenes-redkitchen
-    python -m oaaformer.eval --benchmark 3dmatch --data-root data/3DMatch --method fpfh   # FPFH + RANSAC-50k
-    python -m oaaformer.eval --benchmark 3dmatch --data-root data/3DMatch --weights w.pth \\
+    oaaformer eval --benchmark 3dmatch --data-root data/3DMatch     # bundled indoor weights
+    oaaformer eval --benchmark 3dlomatch --data-root data/3DMatch --scenes 7-scenes-redkitchen
+    oaaformer eval --benchmark 3dmatch --data-root data/3DMatch --method fpfh   # FPFH + RANSAC-50k
+    oaaformer eval --benchmark 3dmatch --data-root data/3DMatch --weights w.pth \\
         --estimator ransac --samples 5000
-    python -m oaaformer.eval --benchmark 3dmatch --rotated --data-root data/3DMatch --weights w.pth \\
+    oaaformer eval --benchmark 3dmatch --rotated --data-root data/3DMatch --weights w.pth \\
         --estimator fsr          # re-uses the cached network outputs of any earlier run
-    python -m oaaformer.eval --benchmark synthetic --config tiny --max-pairs 4   # untrained smoke run
-    python -m oaaformer.eval --benchmark kitti --data-root data/kitti --method fpfh --estimator fsr
-    python -m oaaformer.eval --combine eval_results/3dmatch_*.json eval_results/3dlomatch_*.json
+    oaaformer eval --benchmark synthetic --config tiny --max-pairs 4   # untrained smoke run
+    oaaformer eval --benchmark kitti --data-root data/kitti --method fpfh --estimator fsr
+    oaaformer eval --combine eval_results/3dmatch_*.json eval_results/3dlomatch_*.json
 
 Writes ``--out`` (JSON, default ``eval_results/<benchmark>_<method>_<estimator>_<samples>.json``)
 plus ``<stem>.csv`` (summary), ``<stem>_pairs.csv`` (per pair) and ``<stem>_scenes.csv`` (per
@@ -24,10 +25,12 @@ import argparse
 import sys
 from typing import List, Optional
 
+from .cli_options import add_device, add_overrides, add_threads, add_weights, apply_threads, check_threads
 from .evaluation.benchmarks import BENCHMARKS
 from .evaluation.errors import EvalError
-from .evaluation.pose import ESTIMATORS, SAMPLE_COUNTS
+from .evaluation.pose import SAMPLE_COUNTS
 from .evaluation.runner import METHODS, EvalOptions
+from .registration.estimate import ESTIMATORS
 
 PROG = "python -m oaaformer.eval"
 
@@ -37,8 +40,8 @@ class _Parser(argparse.ArgumentParser):
         raise EvalError(message)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Evaluate OAAFormer (or the FPFH baseline) on a registration "
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    p = _Parser(prog=prog, description="Evaluate OAAFormer (or the FPFH baseline) on a registration "
                                        "benchmark and print the paper's table.")
     p.add_argument("--benchmark", metavar="NAME", help="one of: " + ", ".join(BENCHMARKS))
     p.add_argument("--rotated", action="store_true",
@@ -53,22 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--benchmarks-dir", metavar="PATH",
                    help="3dmatch / 3dlomatch: the folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/ "
                         "(default: found under the data root)")
-    p.add_argument("--weights", metavar="PATH|NAME",
-                   help="checkpoint file or bundled name (e.g. scenes); default: the bundled weights for "
-                        "the benchmark (3dmatch / 3dlomatch: the indoor default), else (synthetic* only) an "
-                        "untrained model (smoke mode)")
+    add_weights(p, "default: the bundled weights for the benchmark (3dmatch / 3dlomatch: the indoor "
+                   "default), else (synthetic* only) an untrained model (smoke mode)")
     p.add_argument("--estimator", metavar="NAME", help="one of: " + ", ".join(ESTIMATORS)
                    + " (default: the config's pose.method; fpfh: ransac)")
     p.add_argument("--samples", type=int, default=5000, metavar="N",
                    help="keep the top-N correspondences by score: " + ", ".join(map(str, SAMPLE_COUNTS))
                         + " (default 5000)")
-    p.add_argument("--device", metavar="DEV", help="cpu or cuda (default: cuda when available)")
+    add_device(p)
+    add_threads(p)
     p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate only the first N pairs")
     p.add_argument("--out", metavar="FILE.json", help="results JSON (CSV files are written next to it)")
     p.add_argument("--method", default="oaaformer", metavar="NAME", help="one of: " + ", ".join(METHODS))
     p.add_argument("--config", metavar="NAME|YAML", help="config preset or YAML (default: the benchmark's)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable (e.g. --set eval.inlier_radius=0.1)")
+    add_overrides(p, example="eval.inlier_radius=0.1")
     p.add_argument("--cache-dir", metavar="DIR", help="model-output cache (default: .eval_cache next to --out)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -77,8 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_options(argv: Optional[List[str]] = None) -> EvalOptions:
-    a = build_parser().parse_args(argv)
+def parse_options(argv: Optional[List[str]] = None, prog: str = PROG) -> EvalOptions:
+    a = build_parser(prog).parse_args(argv)
     if a.benchmark is None:
         raise EvalError("the following arguments are required: --benchmark")
     return EvalOptions(benchmark=a.benchmark, estimator=a.estimator, samples=a.samples, rotated=a.rotated,
@@ -97,7 +98,7 @@ def _split_scenes(values: Optional[List[str]]) -> Optional[List[str]]:
     return names
 
 
-def _combine(paths: List[str]) -> str:
+def _combine(paths: List[str], prog: str = PROG) -> str:
     import json
     from .evaluation.report import format_combined
 
@@ -109,28 +110,35 @@ def _combine(paths: List[str]) -> str:
         except (OSError, ValueError) as exc:
             raise EvalError(f"--combine: cannot read results file {p!r}: {exc}") from None
         if not isinstance(r, dict) or "summary" not in r or "protocol" not in r:
-            raise EvalError(f"--combine: {p!r} is not a results file written by {PROG}")
+            raise EvalError(f"--combine: {p!r} is not a results file written by {prog}")
         results.append(r)
     return format_combined(results)
 
 
-def main(argv: Optional[List[str]] = None, model_builder=None) -> int:
-    """CLI entry point; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
+def main(argv: Optional[List[str]] = None, model_builder=None, prog: str = PROG) -> int:
+    """CLI entry point; returns the exit status (0 ok, 2 bad input, 130 interrupted).
+
+    ``prog`` names the command in help and messages (``oaaformer eval`` when run from the
+    ``oaaformer`` command)."""
     from .evaluation.report import format_table
     from .evaluation.runner import run_evaluation
 
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(prog).parse_args(argv)
+        message = check_threads(args.threads)
+        if message:
+            raise EvalError(message)
+        apply_threads(args.threads)
         if args.combine:
-            print(_combine(args.combine))
+            print(_combine(args.combine, prog))
             return 0
-        opts = parse_options(argv)
+        opts = parse_options(argv, prog)
         result = run_evaluation(opts, model_builder=model_builder)
     except EvalError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted (completed pairs stay in the cache)", file=sys.stderr)
+        print(f"{prog}: interrupted (completed pairs stay in the cache)", file=sys.stderr)
         return 130
     print(format_table(result))
     outs = result.get("outputs")

@@ -1,14 +1,16 @@
-"""``python -m oaaformer.train``: train OAAFormer on a benchmark or the built-in synthetic data.
+"""``oaaformer train`` (also ``python -m oaaformer.train``): train OAAFormer on a benchmark or the
+built-in synthetic data.
 
 Examples::
 
-    python -m oaaformer.train --config synthetic --out runs/objects
-    python -m oaaformer.train --config 3dmatch --data-root /data/3DMatch --out runs/3dm --device cuda
-    python -m oaaformer.train --config synthetic --out runs/objects --resume
-    python -m oaaformer.train --config synthetic --out runs/ft --init-weights objects train.lr=5e-5
+    oaaformer train --config synthetic --out runs/objects
+    oaaformer train --config 3dmatch --data-root /data/3DMatch --out runs/3dm --device cuda
+    oaaformer train --config synthetic --out runs/objects --resume
+    oaaformer train --config synthetic --out runs/ft --init-weights objects train.lr=5e-5
     torchrun --nproc_per_node=4 -m oaaformer.train --config synthetic --out runs/objects-ddp
 
-Extra ``key=value`` arguments override the config (``train.lr=5e-5 soft_matching=false``).
+Extra ``key=value`` arguments (or ``--set key=value``) override the config
+(``train.lr=5e-5 soft_matching=false``).
 
 Stopping: Ctrl-C or SIGTERM lets the running step finish, saves it to <out>/last.pth and exits
 with 130; --resume then continues exactly as an uninterrupted run would. A second signal during
@@ -23,11 +25,16 @@ import argparse
 import gc
 import signal
 import sys
+from functools import partial
 from pathlib import Path
 
+from .cli_options import add_device, add_overrides, add_threads, apply_threads, check_threads, overrides_of
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m oaaformer.train", description=__doc__,
+PROG = "python -m oaaformer.train"
+
+
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True,
                    help="preset (3dmatch, kitti, modelnet, synthetic, synthetic-scenes, tiny) or a YAML path")
@@ -38,25 +45,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fine-tune: start from these model weights (a checkpoint, exported weights or a bundled "
                         "name such as 'objects'); fresh optimiser and schedule; ignored with --resume")
     p.add_argument("--resume-weights", default=None, metavar="W",
-                   help="continue a run from compact weights that record its position (tools/export_weights.py "
+                   help="continue a run from compact weights that record its position (oaaformer export-weights "
                         "output) when the full last.pth is not at hand: same config, step, schedule and data order; "
                         "the optimiser's moments start afresh")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
     p.add_argument("--batch-size", type=int, default=None, help="pairs per process and step")
-    p.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda when available)")
+    add_device(p)
+    add_threads(p)
     p.add_argument("--workers", type=int, default=None, help="DataLoader workers per process")
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop cleanly (checkpoint saved) after this many seconds; resume later with --resume")
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between last.pth saves")
     p.add_argument("--log-every", type=int, default=10, help="steps between log lines / scalars (and step 1)")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    add_overrides(p, example="train.lr=5e-5")
+    p.add_argument("extra_overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, as --set")
     return p
 
 
-def _fail(message: str) -> "None":
-    print(f"oaaformer.train: error: {message}", file=sys.stderr)
+def _fail(message: str, prog: str = PROG) -> "None":
+    print(f"{prog}: error: {message}", file=sys.stderr)
     sys.exit(2)
 
 
@@ -64,48 +73,57 @@ def _raise_keyboard_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def main(argv=None) -> int:
+def main(argv=None, prog: str = PROG) -> int:
+    """Entry point; returns the exit code (bad input exits 2 through ``SystemExit``).
+
+    ``prog`` names the command in help and messages (``oaaformer train`` when run from the
+    ``oaaformer`` command)."""
+    fail = partial(_fail, prog=prog)
     # overrides may come before, between or after the options
-    args = build_parser().parse_intermixed_args(argv)
-    import torch
+    args = build_parser(prog).parse_intermixed_args(argv)
 
     from .config import apply_overrides, load_config
+    from .device import resolve_device
     from .engine.distributed import cleanup, init_distributed
     from .engine.trainer import Trainer
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        _fail("--device cuda was requested but no CUDA device is available; use --device cpu")
+    try:
+        device = str(resolve_device(args.device, None, ValueError, flag="--device"))
+    except ValueError as exc:
+        fail(str(exc))
+    if check_threads(args.threads):
+        fail(check_threads(args.threads))
     if args.init_weights and args.resume_weights:
-        _fail("--init-weights (fine-tune, fresh schedule) and --resume-weights (continue a run) exclude each other")
+        fail("--init-weights (fine-tune, fresh schedule) and --resume-weights (continue a run) exclude each other")
     for flag, value, minimum in (("--epochs", args.epochs, 1), ("--max-steps", args.max_steps, 1),
                                  ("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
                                  ("--checkpoint-every", args.checkpoint_every, 1),
                                  ("--log-every", args.log_every, 1)):
         if value is not None and value < minimum:
-            _fail(f"{flag} must be >= {minimum}, got {value}")
+            fail(f"{flag} must be >= {minimum}, got {value}")
     if args.time_limit is not None and not args.time_limit > 0:
-        _fail(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+        fail(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
-        _fail(f"--out {str(out)!r} is a file; expected a run folder")
+        fail(f"--out {str(out)!r} is a file; expected a run folder")
     from .io.outputs import OutputLocationError, check_writable_dir
     try:  # before any work: a run that cannot save its checkpoints is lost
         check_writable_dir(out, f"--out {str(out)!r}", may_create=True)
     except OutputLocationError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if out.exists() and (out / "last.pth").exists() and not args.resume:
-        _fail(f"{out} already holds a run (last.pth); pass --resume to continue it or choose another --out")
+        fail(f"{out} already holds a run (last.pth); pass --resume to continue it or choose another --out")
     try:
         cfg = load_config(args.config)
-        overrides = list(args.overrides)
+        overrides = overrides_of(args, args.extra_overrides)
         if args.batch_size is not None:
             overrides.append(f"train.batch_size={args.batch_size}")
         if args.workers is not None:
             overrides.append(f"train.num_workers={args.workers}")
         cfg = apply_overrides(cfg, overrides)
     except (ValueError, FileNotFoundError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
+    apply_threads(args.threads)
     # a scheduler's SIGTERM (preemption) is handled like Ctrl-C: checkpoint, then exit
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     info = init_distributed(device)
@@ -122,15 +140,15 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         saved = trainer is not None and trainer.interrupt_checkpoint is not None
         if saved:
-            print(f"oaaformer.train: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",
+            print(f"{prog}: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",
                   file=sys.stderr)
         else:
-            print("oaaformer.train: interrupted; no checkpoint written by this run"
+            print(f"{prog}: interrupted; no checkpoint written by this run"
                   + (f" ({out}/last.pth keeps the previous save; resume with --resume)"
                      if (out / "last.pth").is_file() else ""), file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     finally:
         # DDP's reducer holds the process group and may hold gloo work with tensors: release it
         # (while the interpreter is fully alive) before the group goes, so that nothing of gloo is

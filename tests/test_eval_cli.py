@@ -242,7 +242,7 @@ def _bad_cases(tmp_path):
          "cannot open benchmark 3dmatch"),
     ]
     if not torch.cuda.is_available():
-        cases.append((["--benchmark", "synthetic", "--device", "cuda"], "no CUDA GPU is available"))
+        cases.append((["--benchmark", "synthetic", "--device", "cuda"], "CUDA is not available"))
     return cases
 
 

@@ -113,9 +113,8 @@ def main(argv=None):
     ap.add_argument("--no-softmax", action="store_true", help="skip the softmax baseline")
     args = ap.parse_args(argv)
 
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("bench_fine: --device cuda requested but CUDA is not available")
+    from oaaformer.device import resolve_device
+    device = resolve_device(args.device, "bench_fine", SystemExit, flag="--device")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     blocks = ["self", "cross"] * 3

@@ -44,6 +44,7 @@ import oaaformer
 from oaaformer.config import available_presets
 from oaaformer.data import collate
 from oaaformer.modules.partition import Partition
+from oaaformer.registration.estimate import ESTIMATORS
 
 from _common import cpu_name, cuda_sync, data_root, read_real_pair
 
@@ -305,7 +306,7 @@ def main(argv=None):
     ap.add_argument("--config", default="3dmatch")
     ap.add_argument("--pair", default=str(DEFAULT_PAIR),
                     help="folder with gt.json and the two .pth fragments, or synthetic[:INDEX]")
-    ap.add_argument("--estimator", default=None, help="lgr | fsr | svd | ransac (default: the config's)")
+    ap.add_argument("--estimator", default=None, choices=ESTIMATORS, help="default: the config's pose.method")
     ap.add_argument("--neighbor-limits", type=int, nargs="+", default=GEOTR_LIMITS)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None,
@@ -318,9 +319,8 @@ def main(argv=None):
     ap.add_argument("--sections", nargs="+", default=["params", "pair", "scaling", "large"],
                     choices=["params", "pair", "scaling", "large"])
     args = ap.parse_args(argv)
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("bench_model: --device cuda requested but CUDA is not available")
+    from oaaformer.device import resolve_device
+    device = resolve_device(args.device, "bench_model", SystemExit, flag="--device")
     if args.threads or device.type == "cpu":
         torch.set_num_threads(args.threads or 1)
         from oaaformer.ops import set_num_threads

@@ -24,6 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tune_pose, also when imported by the tests
 from tune_pose import cache_key, load_records, registered, save_records, validation_records
 
+from oaaformer.registration.estimate import ESTIMATORS
+
 THRESHOLDS = (1.5, 1.75, 2.0, 2.25, 2.5, 3.0)
 
 
@@ -59,7 +61,7 @@ def main() -> None:
     ap.add_argument("--weights", required=True, help="bundled name, checkpoint or exported weights")
     ap.add_argument("--overlap", default=None, help="validation setting (default: the config's data.overlap)")
     ap.add_argument("--pairs", type=int, default=200)
-    ap.add_argument("--estimator", default="fsr", choices=["fsr", "lgr", "svd", "ransac"])
+    ap.add_argument("--estimator", default="fsr", choices=ESTIMATORS)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
     ap.add_argument("--records", default=None, help="cache of the network records (shared with tune_pose)")
     args = ap.parse_args()

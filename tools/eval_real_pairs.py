@@ -26,6 +26,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tools"))   # _common, also when imported (tests)
 
 from oaaformer.metrics import info_rmse_squared, inlier_ratio, transform_errors  # noqa: E402
+from oaaformer.registration.estimate import ESTIMATORS  # noqa: E402
 
 from _common import data_root, real_pairs  # noqa: E402
 
@@ -96,7 +97,7 @@ def _signal(row) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", required=True, help="bundled name or checkpoint path")
-    p.add_argument("--estimators", nargs="+", default=["fsr", "lgr"], choices=["fsr", "lgr", "svd", "ransac"])
+    p.add_argument("--estimators", nargs="+", default=["fsr", "lgr"], choices=ESTIMATORS)
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH + RANSAC-50k rows")
     p.add_argument("--seeds", type=int, default=3, help="RANSAC seeds per pair (successes are counted over seeds)")

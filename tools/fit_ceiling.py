@@ -24,6 +24,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from oaaformer.metrics import recall_by_overlap
+from oaaformer.registration.estimate import ESTIMATORS
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tune_pose import (cache_key, dataset_records, load_records, registered, save_records,  # noqa: E402
@@ -103,7 +104,7 @@ def main() -> None:
                     help="cloud-fit radii (default: the config's data.matching_radius and 0.6x it)")
     ap.add_argument("--records", default=None, help="cache of the network outputs (a .pth file), as tune_pose.py")
     ap.add_argument("--per-pair", action="store_true", help="also print one line per failure")
-    ap.add_argument("--estimators", nargs="+", default=["fsr"], choices=("fsr", "lgr", "ransac", "svd"),
+    ap.add_argument("--estimators", nargs="+", default=["fsr"], choices=ESTIMATORS,
                     help="pose estimators whose wrong poses are pooled for the ceiling (the first gives RR)")
     args = ap.parse_args()
     if args.pairs < 1:

@@ -21,12 +21,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="synthetic")
     ap.add_argument("--batch-size", type=int, default=None)
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available)")
     ap.add_argument("--workers", type=int, default=4)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args()
+    from oaaformer.device import resolve_device
+    a.device = str(resolve_device(a.device, "profile_train", SystemExit, flag="--device"))
 
     from torch.profiler import ProfilerActivity, profile
 

@@ -312,7 +312,7 @@ class Trainer:
 
     @classmethod
     def _read_compact_checkpoint(cls, weights: str):
-        """Weights that carry a run's position but no optimiser state (tools/export_weights.py output):
+        """Weights that carry a run's position but no optimiser state (``oaaformer export-weights`` output):
         what survives a trip between machines when the full last.pth is too large to move."""
         path, ckpt = cls._read_weights(weights, "train --resume-weights")
         if not (ckpt.get("extra") or {}).get("train_state"):

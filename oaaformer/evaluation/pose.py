@@ -5,9 +5,10 @@ from typing import Any, Dict, Mapping, Optional
 
 import numpy as np
 
+from oaaformer.registration.estimate import ESTIMATORS
+
 __all__ = ["ESTIMATORS", "SAMPLE_COUNTS", "select_top", "surrogate_features", "estimate"]
 
-ESTIMATORS = ("ransac", "svd", "lgr", "fsr")
 SAMPLE_COUNTS = (5000, 2500, 1000, 500, 250)
 _PER_CORR = ("src_corr_points", "ref_corr_points", "corr_scores", "corr_patch", "corr_feat_sqdist")
 

@@ -20,7 +20,7 @@ from .pose import ESTIMATORS, SAMPLE_COUNTS, estimate, select_top
 from .records import fpfh_record, item_record, model_record
 from .scoring import pair_key3, pair_scene, score_pair, summarize
 
-__all__ = ["EvalOptions", "run_evaluation", "METHODS", "default_out_path", "resolve_device"]
+__all__ = ["EvalOptions", "run_evaluation", "METHODS", "default_out_path"]
 
 METHODS = ("oaaformer", "fpfh")
 PROG_NAME = "python -m oaaformer.eval"
@@ -60,18 +60,6 @@ class EvalOptions:
     write_files: bool = True
     scenes: Optional[Sequence[str]] = None   # 3dmatch / 3dlomatch: evaluate these scenes only
     benchmarks_dir: Optional[str] = None     # 3dmatch / 3dlomatch: folder holding 3DMatch/ and 3DLoMatch/
-
-
-def resolve_device(device: Optional[str]) -> str:
-    import torch
-    if device is None:
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise EvalError(f"--device expected cpu or cuda, got {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise EvalError(f"--device {device} requested, but no CUDA GPU is available (torch "
-                        f"{torch.__version__}, cuda build: {torch.version.cuda}); use --device cpu")
-    return device
 
 
 def default_out_path(opts: EvalOptions, estimator: str) -> Path:
@@ -247,10 +235,12 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     """
     import oaaformer
     from oaaformer.config import config_to_dict
+    from oaaformer.device import resolve_device
+
     from .model import choose_weights
 
     spec = _validate(opts)
-    device = resolve_device(opts.device)
+    device = str(resolve_device(opts.device, None, EvalError, flag="--device"))
     cfg = _load_config(opts, spec)
     if opts.method == "fpfh" and not any(o.strip().startswith("pose.ransac_checkers") for o in opts.overrides):
         # the classical baseline: Open3D-style RANSAC with the edge-length and distance checkers

@@ -1,0 +1,63 @@
+"""The options every ``oaaformer`` command spells the same way: ``--device``, ``--weights``,
+``--threads`` and ``--set KEY=VALUE``.
+
+``oaaformer register|demo|eval|train|bench`` (and their ``python -m`` forms) build their parsers
+with these helpers, so a flag means the same everywhere and is checked in one place.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Optional, Sequence
+
+__all__ = ["add_device", "add_weights", "add_threads", "add_overrides", "apply_threads", "check_threads"]
+
+DEVICE_HELP = "cpu, cuda or cuda:N (default: cuda when available, else cpu)"
+
+
+def add_device(parser: argparse.ArgumentParser, default: Optional[str] = None, help: Optional[str] = None) -> None:
+    """``--device DEV``; the value is resolved by :func:`oaaformer.device.resolve_device`."""
+    parser.add_argument("--device", default=default, metavar="DEV",
+                        help=help or (DEVICE_HELP if default is None else f"cpu, cuda or cuda:N (default: {default})"))
+
+
+def add_weights(parser: argparse.ArgumentParser, default_help: str) -> None:
+    """``--weights PATH|NAME``: a checkpoint file or a bundled name (:mod:`oaaformer.pretrained`)."""
+    parser.add_argument("--weights", default=None, metavar="PATH|NAME",
+                        help="checkpoint .pth or a bundled name (e.g. 'scenes', 'objects'); " + default_help)
+
+
+def add_threads(parser: argparse.ArgumentParser) -> None:
+    """``--threads N``: CPU threads of torch and of the C++ ops (default: their defaults)."""
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="CPU threads for torch and the C++ ops (default: all cores, or "
+                             "OAAFORMER_NUM_THREADS / OMP_NUM_THREADS)")
+
+
+def add_overrides(parser: argparse.ArgumentParser, example: str = "coarse_matching.tau=0.03",
+                  help: Optional[str] = None) -> None:
+    """``--set KEY=VALUE [KEY=VALUE ...]``, repeatable, collected in ``args.overrides``."""
+    parser.add_argument("--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                        help=help or f"config override, repeatable (e.g. --set {example})")
+
+
+def check_threads(threads: Optional[int]) -> Optional[str]:
+    """The error message for a bad ``--threads`` value (without the command's name), else None."""
+    if threads is not None and threads < 1:
+        return f"--threads must be >= 1, got {threads}"
+    return None
+
+
+def apply_threads(threads: Optional[int]) -> None:
+    """Set torch's and the C++ ops' thread counts (nothing when ``threads`` is None)."""
+    if threads is None:
+        return
+    import torch
+
+    from oaaformer.ops import set_num_threads
+    torch.set_num_threads(int(threads))
+    set_num_threads(int(threads))
+
+
+def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> list:
+    """``--set`` values plus any positional overrides, in command-line order of the two groups."""
+    return list(getattr(args, "overrides", []) or []) + list(extra)
