@@ -3,7 +3,7 @@
 Two scans in, a pose out, with no dataset and no ground truth::
 
     import oaaformer
-    res = oaaformer.register("scan_a.ply", "scan_b.ply")      # bundled 'scenes' weights
+    res = oaaformer.register("scan_a.ply", "scan_b.ply")      # the bundled indoor weights
     res.transform       # (4, 4) float64: ref ~= src @ R.T + t
     print(res.summary())
 
@@ -335,7 +335,7 @@ def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: Optiona
     Args:
         src, ref: ``(N, 3)`` arrays or tensors (extra columns dropped), Open3D point clouds, or
             file paths (.ply .pcd .xyz .txt .csv .npy .npz .pth KITTI .bin).
-        weights: see :func:`load_model` (default: the bundled ``'scenes'`` weights).
+        weights: see :func:`load_model` (default: the bundled ``'indoor'`` weights).
         estimator: ``'fsr'`` (default), ``'lgr'``, ``'svd'`` or ``'ransac'``.
         voxel_size: the size in the inputs' units that should correspond to the model's voxel
             (the clouds are rescaled by ``model_voxel / voxel_size``; the returned transform is in

@@ -64,6 +64,7 @@ def _input_error_types() -> tuple:
 
 def build_parser() -> argparse.ArgumentParser:
     from oaaformer import __version__
+    from oaaformer.pretrained import DEFAULT_WEIGHTS
     p = _Parser(prog="oaaformer", description="OAAFormer point cloud registration: two scans in, a pose out.",
                 epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"oaaformer {__version__}")
@@ -75,8 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and KITTI .bin; prints the transform and diagnostics.")
     r.add_argument("src", help="source point cloud file")
     r.add_argument("ref", help="reference (target) point cloud file")
-    add_weights(r, "or 'untrained' (random weights, smoke tests only); default: the bundled 'scenes' "
-                   "weights (any checkpoint's own voxel size is used)")
+    add_weights(r, f"or 'untrained' (random weights, smoke tests only); default: the bundled "
+                   f"'{DEFAULT_WEIGHTS}' weights (any checkpoint's own voxel size is used)")
     r.add_argument("--estimator", choices=ESTIMATORS, default="fsr",
                    help="pose estimator on the network's correspondences (default: fsr)")
     r.add_argument("--voxel-size", type=float, default=None, metavar="V",

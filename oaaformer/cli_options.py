@@ -23,7 +23,7 @@ def add_device(parser: argparse.ArgumentParser, default: Optional[str] = None, h
 def add_weights(parser: argparse.ArgumentParser, default_help: str) -> None:
     """``--weights PATH|NAME``: a checkpoint file or a bundled name (:mod:`oaaformer.pretrained`)."""
     parser.add_argument("--weights", default=None, metavar="PATH|NAME",
-                        help="checkpoint .pth or a bundled name (e.g. 'scenes', 'objects'); " + default_help)
+                        help="checkpoint .pth or a bundled name (e.g. 'indoor', 'objects'); " + default_help)
 
 
 def add_threads(parser: argparse.ArgumentParser) -> None:

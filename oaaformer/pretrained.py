@@ -112,8 +112,8 @@ def load_model(weights: Union[str, os.PathLike, None] = None, config=None, devic
     """Build the network and load its weights, in eval mode on ``device``.
 
     Args:
-        weights: ``None`` (the bundled ``'scenes'`` weights), a bundled name (``'scenes'``,
-            ``'objects'``), a checkpoint path (any config: its stored config, voxel size and
+        weights: ``None`` (the bundled :data:`DEFAULT_WEIGHTS`), a bundled name (``'indoor'``,
+            ``'scenes'``, ``'objects'``), a checkpoint path (any config: its stored config, voxel size and
             neighbour limits are used), or ``'untrained'`` (random weights, seeded; for smoke
             tests and the demo before weights exist - results are meaningless).
         config: preset name, ``.yaml`` path or Config. Used for ``'untrained'`` (default the
