@@ -222,7 +222,7 @@ def test_a_root_without_any_benchmark_fragment_says_where_to_look(shared_data, t
 def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
     import oaaformer.pretrained as pretrained
     from oaaformer.config import load_config
-    from oaaformer.evaluation import model as evm
+    from oaaformer.evaluation import weights as evm
 
     cfg = load_config("3dmatch")
     for name in ("indoor", "scenes"):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from oaaformer.eval import PROG, main
-from oaaformer.evaluation.model import build_eval_model
+from oaaformer.evaluation.weights import build_eval_model
 
 BASE = ["--benchmark", "synthetic", "--config", "tiny", "--max-pairs", "4", "--device", "cpu", "--no-progress"]
 SUMMARY_METRICS = ("fmr", "ir", "rr", "rre_iso", "rte_iso", "cd", "pir", "pop", "rre_mean_all", "rte_mean_all")
@@ -46,7 +46,7 @@ def _run(argv, builder=None):
 def _no_bundled_weights(tmp_path_factory):
     """Smoke mode: these runs use the untrained tiny model whatever weights the package ships
     (the interim ``objects-tiny`` weights are bundled for the ``tiny`` config)."""
-    import oaaformer.evaluation.model as evm
+    import oaaformer.evaluation.weights as evm
     empty = tmp_path_factory.mktemp("no_bundled_weights")
     mp = pytest.MonkeyPatch()
     mp.setattr(evm, "bundled_weights_path", lambda name: empty / f"{name}.pth")
@@ -172,7 +172,7 @@ def test_protocol_sections_come_from_the_evaluation_config(tmp_path):
     """A checkpoint saved with other pose / eval settings is scored with the evaluation's (the
     preset's, plus --set), while its network sections stay the checkpoint's."""
     from oaaformer.config import apply_overrides, load_config
-    from oaaformer.evaluation.model import choose_weights
+    from oaaformer.evaluation.weights import choose_weights
     from oaaformer.io.checkpoint import save_checkpoint
     from oaaformer.models import build_model
 
@@ -265,7 +265,7 @@ def test_bad_input_subprocess_exit_status_and_no_traceback():
 
 
 def test_bundled_weights_are_used_without_weights_argument(tmp_path, monkeypatch):
-    import oaaformer.evaluation.model as evm
+    import oaaformer.evaluation.weights as evm
     from oaaformer.config import load_config
     from oaaformer.io.checkpoint import save_checkpoint
     from oaaformer.models import build_model

@@ -11,12 +11,12 @@ import yaml
 
 from .schema import Config, ModelSwitches
 
-PRESET_DIR = Path(__file__).resolve().parent.parent / "configs"
+PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 _SWITCHES = {f.name for f in dataclasses.fields(ModelSwitches)}
 
 
 def available_presets() -> list:
-    """Names of the packaged presets (``oaaformer/configs/*.yaml``, ablations excluded)."""
+    """Names of the packaged presets (``oaaformer/presets/*.yaml``, ablations excluded)."""
     return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 

@@ -1,5 +1,5 @@
 """Typed configuration schema. Defaults are the 3DMatch preset; the other
-presets in ``oaaformer/configs/*.yaml`` are overlays on these defaults. Where the paper leaves a
+presets in ``oaaformer/presets/*.yaml`` are overlays on these defaults. Where the paper leaves a
 value open, the default is the one of docs/design.md, Design decisions. Importing does nothing."""
 from __future__ import annotations
 

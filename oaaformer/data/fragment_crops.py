@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ._base import PairDataset
+from .pair_dataset import PairDataset
 from .synthetic_geometry import (apply_transform, axis_angle_to_matrix, invert_transform, make_transform,
                                  overlap_ratio, voxel_barycentres)
 

@@ -23,7 +23,7 @@ from typing import Iterable, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from . import augmentation as aug
-from ._base import PairDataset
+from .pair_dataset import PairDataset
 from .formats import (load_fragment, read_geotr_kitti_pkl, read_kitti_calib, read_kitti_poses, read_velodyne_bin,
                       write_geotr_kitti_pkl)
 

@@ -21,7 +21,7 @@ from typing import List, Optional, Sequence, Union
 import numpy as np
 
 from . import augmentation as aug
-from ._base import PairDataset
+from .pair_dataset import PairDataset
 
 __all__ = ["ModelNet", "modelnet_sample", "P_KEEP"]
 

@@ -24,7 +24,7 @@ from typing import List, Optional, Sequence, Union
 import numpy as np
 
 from . import augmentation as aug
-from ._base import PairDataset
+from .pair_dataset import PairDataset
 from .formats import load_fragment, read_3dmatch_metadata, read_gt_info, read_gt_log, read_gt_overlap
 
 __all__ = ["ThreeDMatch", "unrotate_transform"]

@@ -156,7 +156,7 @@ class Trainer:
         from ..data import build_dataset
         from ..losses import compute_loss
         from ..models import build_model
-        from .datasets import calibrated_config
+        from .calibration import calibrated_config
 
         self.run_dir = Path(run_dir)
         self.dist = dist_info

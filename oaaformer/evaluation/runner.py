@@ -144,7 +144,7 @@ class _ModelStage:
         """Build the model if needed; returns the seconds it took (0 when already built)."""
         if self.model is not None:
             return 0.0
-        from .model import build_eval_model
+        from .weights import build_eval_model
         t0 = time.perf_counter()
         self.model = (self.builder or build_eval_model)(self.choice, self.device)
         self.build_s = time.perf_counter() - t0
@@ -237,7 +237,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     from oaaformer.config import config_to_dict
     from oaaformer.device import resolve_device
 
-    from .model import choose_weights
+    from .weights import choose_weights
 
     spec = _validate(opts)
     device = str(resolve_device(opts.device, None, EvalError, flag="--device"))
