@@ -14,7 +14,7 @@ import torch
 
 from oaaformer.cli import COMMANDS, main
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 
 def run(capfd, *argv):

@@ -10,7 +10,7 @@ import pytest
 from oaaformer.eval import main
 from oaaformer.metrics import info_rmse_squared
 
-from .metrics._helpers import read_blocks
+from ..metrics._helpers import read_blocks
 
 SCENE = "7-scenes-redkitchen"
 
