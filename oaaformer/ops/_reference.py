@@ -1,7 +1,8 @@
 """Brute-force numpy oracles for the C++ ops (tests only; O(N^2) memory per cloud).
 
-They implement the documented semantics independently of the kd-tree code:
-voxel keys ``floor(p / v)`` in float64 with ``np.unique`` ordering; neighbour distances
+They implement the documented semantics independently of the C++ code: the official
+GeoTransformer grid in float32 (origin ``floor(min * float(1 / v)) * v``, voxel index
+``floor((p - origin) / v)``, float32 sums in input order) with ``np.unique`` ordering; neighbour distances
 ``d2 = (dx*dx + dy*dy) + dz*dz`` in float32, radius test ``float64(d2) < r*r``, order by
 ``(d2, index)`` via ``np.lexsort``.
 """
@@ -11,22 +12,36 @@ import numpy as np
 
 
 def grid_subsample_ref(points: np.ndarray, lengths: np.ndarray, voxel_size: float):
-    """``(N,3)``, ``(B,)`` -> ``((M,3) float32, (B,) int64)``, ascending voxel key per cloud."""
+    """``(N,3)``, ``(B,)`` -> ``((M,3) float32, (B,) int64)``, ascending voxel index per cloud.
+
+    The official grid_subsampling_cpu.cpp in numpy float32 (numpy's float32 operations round
+    as its C++ ones do): ``v = float32(voxel_size)``; per axis ``origin = floor(min *
+    float32(1 / v)) * v``, index ``floor((p - origin) / v)``, ``nX, nY`` the indices of the
+    maximum + 1. An index of -1 (the origin an ulp above the minimum) is decoded as its linear
+    key ``iX + nX iY + nX nY iZ`` decodes: a borrow from the next axis. Barycentre: float32 sums
+    in input order (``np.add.at`` is unbuffered) times ``float32(1 / count)``.
+    """
     points = np.asarray(points, dtype=np.float32)
+    v = np.float32(voxel_size)
+    inv = np.float32(1.0 / np.float64(v))
     out, out_len, start = [], [], 0
     for n in np.asarray(lengths, dtype=np.int64):
-        p = points[start:start + n].astype(np.float64)
+        p = points[start:start + n]
         start += n
         if n == 0:
             out_len.append(0)
             continue
-        keys = np.floor(p / voxel_size).astype(np.int64)
-        uniq, inv = np.unique(keys, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        sums = np.zeros((len(uniq), 3))
-        np.add.at(sums, inv, p)  # unbuffered, in input order
-        cnt = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
-        out.append((sums / cnt[:, None]).astype(np.float32))
+        origin = np.floor(p.min(0) * inv) * v
+        idx = np.floor((p - origin) / v).astype(np.int64)
+        size = np.floor((p.max(0) - origin) / v).astype(np.int64) + 1
+        lin = idx[:, 0] + size[0] * (idx[:, 1] + size[1] * idx[:, 2])  # exact: small test clouds
+        keys = np.stack([lin % size[0], (lin // size[0]) % size[1], lin // (size[0] * size[1])], 1)
+        uniq, inv_idx = np.unique(keys, axis=0, return_inverse=True)
+        inv_idx = inv_idx.reshape(-1)
+        sums = np.zeros((len(uniq), 3), np.float32)
+        np.add.at(sums, inv_idx, p)  # unbuffered, in input order, float32
+        cnt = np.bincount(inv_idx, minlength=len(uniq)).astype(np.float64)
+        out.append(sums * (1.0 / cnt).astype(np.float32)[:, None])
         out_len.append(len(uniq))
     pts = np.concatenate(out) if out else np.zeros((0, 3), np.float32)
     return pts.reshape(-1, 3), np.array(out_len, dtype=np.int64)

@@ -11,25 +11,15 @@ def offsets(lengths):
 
 
 def brute_grid_subsample(points, lengths, voxel):
-    """Per cloud, the float64 mean of each occupied voxel ``floor(p / v)``; rows sorted
-    lexicographically by coordinate (order-free comparison)."""
-    out, lens = [], []
-    o = offsets(lengths)
-    for b in range(len(lengths)):
-        p = np.asarray(points[o[b]:o[b + 1]], np.float64)
-        if len(p) == 0:
-            lens.append(0)
-            continue
-        keys = np.floor(p / voxel).astype(np.int64)
-        uniq, inv = np.unique(keys, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        sums = np.zeros((len(uniq), 3))
-        np.add.at(sums, inv, p)
-        means = (sums / np.bincount(inv)[:, None]).astype(np.float32)
-        out.append(means[np.lexsort(means.T[::-1])])
-        lens.append(len(uniq))
-    pts = np.concatenate(out) if out else np.zeros((0, 3), np.float32)
-    return pts, np.asarray(lens, np.int64)
+    """Per cloud, the barycentre of each occupied voxel of the official GeoTransformer grid (its
+    float32 arithmetic: ``oaaformer.ops._reference.grid_subsample_ref``, the numpy oracle the
+    op itself is tested against; ``floor(p / v)`` in float64 would put points lying on a voxel
+    face, common in quantised fragments, in other voxels); rows sorted lexicographically by
+    coordinate (order-free comparison)."""
+    from oaaformer.ops._reference import grid_subsample_ref
+
+    pts, lens = grid_subsample_ref(np.asarray(points, np.float32), np.asarray(lengths, np.int64), voxel)
+    return sort_rows_per_cloud(pts, lens), lens
 
 
 def sort_rows_per_cloud(points, lengths):

@@ -4,10 +4,10 @@ For the 3DMatch, KITTI and ModelNet experiments, the official model (its experim
 config.py / backbone.py / model.py / loss.py, random weights) and ours with its weights mapped by
 name (oaaformer.io.geotransformer_weights) run on the same real input in float64:
 
-* input preparation: level 0 and every neighbour table equal (up to the order of equidistant
-  neighbours); the subsampled levels differ only where the voxel assignment of a point lying on a
-  voxel face depends on rounding (our float64 ``floor(p / v)`` vs its float32
-  ``floor((p - o) / v)``, see ``test_grid_subsampling_differs_only_on_voxel_faces``);
+* input preparation: every subsampled level the same points in the same order, bit for bit (our
+  grid subsampling follows its float32 arithmetic and its hash map's order, which the next
+  level's float32 sums depend on), also on whole real fragments; level 0 and every neighbour
+  table equal (up to the order of equidistant neighbours);
 * on the official input pyramid: backbone features per level, coarse features after the
   transformer, superpoint correspondences, Sinkhorn matching matrices, final correspondences,
   transform and the loss terms for the same ground truth.
@@ -203,65 +203,81 @@ def test_input_preparation(cases, preset):
     assert len(ours["points"]) == len(data["points"])
 
 
-def _official_grid(points: np.ndarray, v: float) -> np.ndarray:
-    """The official voxel keys, its arithmetic emulated: float32 origin ``floor(min * (1/v)) * v``
-    and key ``floor((p - origin) / v)``, all in float32."""
-    v32 = np.float32(v)
-    origin = np.floor(points.min(0) * np.float32(1.0 / v)).astype(np.float32) * v32
-    return np.floor((points - origin) / v32).astype(np.int64)
-
-
-def _barycentres(points: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    sums = np.zeros((inv.max() + 1, 3))
-    np.add.at(sums, inv.ravel(), points.astype(np.float64))
-    return sums / np.bincount(inv.ravel())[:, None]
-
-
-def _same_points(a: np.ndarray, b: np.ndarray) -> None:
-    """Equal point sets (order free): same size, each point of one within float32 rounding of a
-    barycentre (the reference sums in float32: a few ulps of the largest coordinate) of the other."""
-    from scipy.spatial import cKDTree
-
-    assert a.shape == b.shape
-    atol = 8 * float(np.finfo(np.float32).eps) * max(1.0, float(np.abs(a).max(initial=0)))
-    d, i = cKDTree(b.astype(np.float64)).query(a.astype(np.float64))
-    assert float(d.max(initial=0)) < atol and len(np.unique(i)) == len(a)
+def _assert_same_levels(ours_points, ours_lengths, theirs_points, theirs_lengths, what):
+    assert len(ours_points) == len(theirs_points), what
+    for lv, (po, lo, pt, lt) in enumerate(zip(ours_points, ours_lengths, theirs_points, theirs_lengths)):
+        lo, lt = np.asarray(lo).tolist(), np.asarray(lt).tolist()
+        assert lo == lt, f"{what} level {lv}: {lo} points per cloud, the official {lt}"
+        np.testing.assert_array_equal(np.asarray(po, np.float32), np.asarray(pt, np.float32),
+                                      err_msg=f"{what} level {lv}")
 
 
 @pytest.mark.parametrize("preset", PRESETS)
-def test_grid_subsampling_differs_only_on_voxel_faces(cases, preset):
-    """Same grid (faces at multiples of v) in exact arithmetic; the official float32 arithmetic
-    rounds points lying on a face (the 3DMatch fragments are quantised, so many do) to either side.
-    Switching our voxel keys to its arithmetic reproduces its level exactly; every point whose
-    voxel differs lies within float32 rounding of a face."""
-    from oaaformer.ops import grid_subsample
-
+def test_grid_subsampling_equals_the_official(cases, preset):
+    """Our collate's pyramid is the official one point for point: the same voxel of every point
+    (its float32 origin and ``floor((p - o) / v)``, points on voxel faces included: the 3DMatch
+    fragments are quantised, so many lie on one), the same float32 barycentres and the same
+    order (its hash map's: the next level sums in it)."""
     c = cases(preset)
-    data, cfg = c["data"], c["cfg"]
-    lens = data["lengths"]
-    for lv in range(1, cfg.backbone.num_stages):
-        v = cfg.backbone.init_voxel_size * 2 ** lv
-        start = 0
-        prev = data["points"][lv - 1].float().numpy()
-        off_t = 0
-        for b in range(2):
-            cloud = prev[start:start + int(lens[lv - 1][b])]
-            start += len(cloud)
-            theirs = data["points"][lv].float().numpy()[off_t:off_t + int(lens[lv][b])]
-            off_t += len(theirs)
-            emulated = _barycentres(cloud, _official_grid(cloud, v)).astype(np.float32)
-            _same_points(theirs, emulated)
-            ours = np.asarray(grid_subsample(cloud, np.array([len(cloud)]), v).points)
-            mine = _barycentres(cloud, np.floor(cloud.astype(np.float64) / v).astype(np.int64)).astype(np.float32)
-            _same_points(ours, mine)
-            # the two partitions differ only by points on a face
-            ko = _official_grid(cloud, v)
-            km = np.floor(cloud.astype(np.float64) / v).astype(np.int64)
-            shift = km - ko
-            moved = (shift != np.median(shift, axis=0)).any(1)  # a constant shift is the origin
-            frac = np.abs(cloud[moved].astype(np.float64) / v - np.round(cloud[moved].astype(np.float64) / v))
-            assert frac.size == 0 or float(frac.min(1).max()) < 1e-5
+    ours, data = c["our_collate"], c["data"]
+    _assert_same_levels([p.numpy() for p in ours["points"]], [x.numpy() for x in ours["lengths"]],
+                        [p.float().numpy() for p in data["points"]], [x.numpy() for x in data["lengths"]], preset)
+
+
+def test_grid_subsampling_equals_the_official_on_whole_fragments(geotransformer_official, shared_data):
+    """The whole fragments of the real 3DMatch pair (19k points each), through our pyramid and the
+    official input preparation: every level identical. (With ``floor(p / v)`` in float64, level 1
+    of cloud_bin_0 had 5182 points against the official 5091.)"""
+    from oaaformer.data.pyramid import build_pyramid
+
+    exp = geotransformer_official.experiment("3dmatch")
+    bb = exp.cfg.backbone
+    d = shared_data / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
+    clouds = [torch.load(d / f, weights_only=False).astype(np.float32) for f in ("cloud_bin_0.pth", "cloud_bin_5.pth")]
+    points, lengths = np.concatenate(clouds), np.array([len(x) for x in clouds])
+    theirs = geotransformer_official.precompute(torch.from_numpy(points), torch.from_numpy(lengths), exp.cfg,
+                                                LIMITS["3dmatch"])
+    ours = build_pyramid(points, lengths, bb.num_stages, bb.init_voxel_size, bb.init_radius, LIMITS["3dmatch"])
+    _assert_same_levels(ours["points"], ours["lengths"], [p.numpy() for p in theirs["points"]],
+                        [x.numpy() for x in theirs["lengths"]], "regtr_redkitchen_0_5")
+    assert ours["lengths"][1].tolist() == [5091, 4886]
+
+
+def test_grid_subsampling_equals_the_official_extension_on_adversarial_clouds(geotransformer_official):
+    """Lattice clouds (points on voxel faces), clouds whose minimum sits where the official origin
+    rounds above it (0.9 with v = 0.1: an index of -1, merged by its linear key into another
+    voxel), jittered points, batches of several clouds, one and two threads: the official
+    extension's points, in its order."""
+    from geotransformer.modules.ops import grid_subsample as official_grid_subsample
+
+    from oaaformer import ops
+
+    rng = np.random.default_rng(0)
+    wrapped = 0
+    try:
+        for trial in range(120):
+            step = float(rng.choice([0.025, 0.05, 0.1, 0.3]))
+            sizes = rng.integers(1, 300, int(rng.integers(1, 4)))
+            clouds = []
+            for n in sizes:
+                base = 0.9 if trial % 3 == 0 else float(rng.integers(-40, 40)) * step
+                c = rng.integers(0, 12, (n, 3)) * step + base
+                jitter = rng.random(n) < 0.3
+                c[jitter] += rng.random((int(jitter.sum()), 3)) * step
+                clouds.append(c.astype(np.float32))
+            points, lengths = np.concatenate(clouds), np.array(sizes, np.int64)
+            ops.set_num_threads(1 + trial % 2)
+            for v in (0.05, 0.1, 0.3, float(rng.choice([0.025, 0.05, 0.1, 0.2]))):
+                want = official_grid_subsample(torch.from_numpy(points), torch.from_numpy(lengths), v)
+                got = ops.grid_subsample(points, lengths, v)
+                np.testing.assert_array_equal(got.lengths, want[1].numpy(), err_msg=f"trial {trial}, v={v}")
+                np.testing.assert_array_equal(got.points, want[0].numpy(), err_msg=f"trial {trial}, v={v}")
+                vf = np.float32(v)
+                for c in clouds:  # the official origin above the minimum: an index of -1 somewhere
+                    wrapped += bool((np.floor(c.min(0) * np.float32(1 / np.float64(vf))) * vf > c.min(0)).any())
+    finally:
+        ops.set_num_threads(None)
+    assert wrapped > 0  # the -1 index case was exercised
 
 
 @pytest.mark.parametrize("preset", PRESETS)

@@ -13,13 +13,26 @@ from oaaformer.ops._reference import grid_subsample_ref
 from ._cases import adversarial_batches, lattice_batch, random_batch
 
 
+def _sorted(points, lengths):
+    """Each cloud's rows in lexicographic order: the op lists voxels in the official hash map's
+    order (checked against that map in csrc/tests and against the official extension in
+    tests/models/test_geotransformer_parity.py), the oracle in ascending voxel index."""
+    parts, start = [], 0
+    for n in np.asarray(lengths).tolist():
+        part = np.asarray(points)[start:start + n]
+        parts.append(part[np.lexsort(part.T[::-1])])
+        start += n
+    return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+
+
 def _check(points, lengths, voxel):
     got_p, got_l = ops.grid_subsample(points, lengths, voxel)
     ref_p, ref_l = grid_subsample_ref(points, lengths, voxel)
     assert got_p.dtype == np.float32 and got_l.dtype == np.int64
     assert got_p.shape == ref_p.shape
     np.testing.assert_array_equal(got_l, ref_l)
-    np.testing.assert_array_equal(got_p, ref_p)  # same keys, same float64 sums: bit-identical
+    # same voxels, same float32 sums: bit-identical
+    np.testing.assert_array_equal(_sorted(got_p, got_l), _sorted(ref_p, ref_l))
     return got_p, got_l
 
 
@@ -44,13 +57,36 @@ def test_lattice_points_on_voxel_faces(rng):
     _check(p, l, 0.5)
 
 
+def test_point_on_a_face_goes_where_float32_puts_it():
+    # the official arithmetic: with v = 0.05, 0.35f is (0.35f - 0) / 0.05f = 7.0 in float32,
+    # voxel 7 (the official extension keeps the three points apart); floor(p / v) in float64
+    # (6.99999988) would have put it in voxel 6 with 0.3f
+    p = np.array([[0.0, 0, 0], [0.3, 0, 0], [0.35, 0, 0]], np.float32)
+    out, lens = ops.grid_subsample(p, [3], 0.05)
+    assert lens.tolist() == [3]
+    np.testing.assert_array_equal(_sorted(out, lens), p)
+
+
+def test_origin_above_the_minimum_wraps_as_the_official_key():
+    # v = 0.1, x_min = 0.9f: origin floor(0.9f * 10f) * 0.1f = 0.90000004f > 0.9f, so the first
+    # point's x index is -1 and the official linear key iX + nX iY + nX nY iZ puts it in voxel
+    # (nX - 1, iY - 1, iZ), the second point's: one barycentre of the two (as the official extension)
+    p = np.array([[0.9, 0.95, 0.95], [1.25, 0.85, 0.95], [1.0, 0.0, 0.0]], np.float32)
+    out, lens = ops.grid_subsample(p, [3], 0.1)
+    assert lens.tolist() == [2]
+    f = np.float32
+    np.testing.assert_array_equal(_sorted(out, lens), np.array([[1, 0, 0], [(f(0.9) + f(1.25)) * f(0.5),
+                                                                          (f(0.95) + f(0.85)) * f(0.5), 0.95]],
+                                                                        np.float32))
+
+
 def test_hand_computed():
     p = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.5, 0, 0], [-0.1, 0, 0], [0.49, 0.2, 0]], np.float32)
     out, lens = ops.grid_subsample(p, [5], 0.5)
-    # keys: (0,0,0) x3 [0, 0.1, 0.49/0.2], (1,0,0) [0.5], (-1,0,0) [-0.1]; ascending key order.
+    # voxels [-0.5, 0) [0, 0.5) [0.5, 1) in x: [-0.1], [0, 0.1, 0.49/0.2], [0.5]
     expected = np.array([[-0.1, 0, 0], [(0.0 + 0.1 + 0.49) / 3, 0.2 / 3, 0], [0.5, 0, 0]],
                         np.float32)
-    np.testing.assert_allclose(out, expected, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(_sorted(out, lens), expected, rtol=0, atol=1e-7)
     assert lens.tolist() == [3]
 
 
@@ -67,12 +103,11 @@ def test_duplicates_counted_with_multiplicity():
     np.testing.assert_allclose(out[0], [0.175, 0.175, 0.175], rtol=1e-6)
 
 
-def test_output_order_is_ascending_voxel_key(rng):
+def test_output_order_is_deterministic_and_one_point_per_voxel(rng):
     p, l = random_batch(rng, [2000], scale=4.0, offset=-2.0)
     out, _ = ops.grid_subsample(p, l, 0.3)
-    keys = np.floor(out.astype(np.float64) / 0.3).astype(np.int64)
-    order = np.lexsort(keys.T[::-1])
-    np.testing.assert_array_equal(order, np.arange(len(keys)))
+    np.testing.assert_array_equal(ops.grid_subsample(p.copy(), l, 0.3).points, out)
+    keys = np.floor(out.astype(np.float64) / 0.3).astype(np.int64)  # barycentres lie inside their voxel
     assert len(np.unique(keys, axis=0)) == len(keys)
 
 
@@ -84,12 +119,12 @@ def test_torch_in_torch_out_and_conversions(rng):
     out_p, out_l = ops.grid_subsample(t, torch.from_numpy(l), 0.1)
     assert isinstance(out_p, torch.Tensor) and out_p.dtype == torch.float32
     assert isinstance(out_l, torch.Tensor) and out_l.dtype == torch.int64
-    np.testing.assert_array_equal(out_p.numpy(), ref_p)
+    np.testing.assert_array_equal(_sorted(out_p.numpy(), out_l.numpy()), _sorted(ref_p, ref_l))
     np.testing.assert_array_equal(out_l.numpy(), ref_l)
     # numpy float64 with a stride, lengths as a list and int32 array
     out2 = ops.grid_subsample(np.asfortranarray(p.astype(np.float64)), list(l), 0.1)
     assert isinstance(out2.points, np.ndarray)
-    np.testing.assert_array_equal(out2.points, ref_p)
+    np.testing.assert_array_equal(_sorted(out2.points, out2.lengths), _sorted(ref_p, ref_l))
     out3 = ops.grid_subsample(p, l.astype(np.int32), 0.1)
     np.testing.assert_array_equal(out3.lengths, ref_l)
     # requires_grad tensors are accepted (preprocessing is not differentiable)
@@ -109,7 +144,7 @@ def test_thread_count_does_not_change_results(rng):
     for x, y in [(a, c), (b, d)]:
         np.testing.assert_array_equal(x.points, y.points)
         np.testing.assert_array_equal(x.lengths, y.lengths)
-    np.testing.assert_array_equal(b.points, grid_subsample_ref(pb, lb, 0.05)[0])
+    np.testing.assert_array_equal(_sorted(b.points, b.lengths), _sorted(*grid_subsample_ref(pb, lb, 0.05)))
 
 
 @st.composite
@@ -155,6 +190,8 @@ _P = np.zeros((4, 3), np.float32)
     ((np.array([[0, 0, np.nan]] * 4, np.float32), [4], 0.1), ValueError, "finite"),
     ((np.array([[0, np.inf, 0]] * 4), [4], 0.1), ValueError, "finite"),
     ((np.full((4, 3), 1e30, np.float32), [4], 1e-30), ValueError, "voxel_size too small"),
+    ((_P, [4], 1e-50), ValueError, "voxel_size must be within the float32 range"),
+    ((_P, [4], 1e39), ValueError, "voxel_size must be within the float32 range"),
 ])
 def test_bad_input(args, exc, needle):
     with pytest.raises(exc, match="^grid_subsample: .*" + needle.replace("(", r"\(").replace(")", r"\)")):

@@ -14,4 +14,12 @@ inline double floor_exact(double x) {
   return t > x ? t - 1.0 : t;
 }
 
+// The float32 std::floor(x) the same way (|x| >= 2^23 is integral); NaN and inf come back as
+// they are, so a caller's finiteness check still sees them.
+inline float floor_exact(float x) {
+  if (!(std::fabs(x) < 8388608.0f)) return x;  // 2^23
+  const float t = static_cast<float>(static_cast<int32_t>(x));
+  return t > x ? t - 1.0f : t;
+}
+
 }  // namespace oaaformer
