@@ -24,8 +24,9 @@ import platform
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import List, Optional
 
 from oaaformer.cli_options import add_device, add_overrides, add_threads, add_weights, apply_threads, check_threads
 from oaaformer.registration.estimate import ESTIMATORS

@@ -7,7 +7,8 @@ with these helpers, so a flag means the same everywhere and is checked in one pl
 from __future__ import annotations
 
 import argparse
-from typing import Optional, Sequence
+from collections.abc import Sequence
+from typing import Optional
 
 __all__ = ["add_device", "add_weights", "add_threads", "add_overrides", "apply_threads", "check_threads"]
 

@@ -100,6 +100,7 @@ def _split_scenes(values: Optional[List[str]]) -> Optional[List[str]]:
 
 def _combine(paths: List[str], prog: str = PROG) -> str:
     import json
+
     from .evaluation.report import format_combined
 
     results = []

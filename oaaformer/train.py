@@ -64,7 +64,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     return p
 
 
-def _fail(message: str, prog: str = PROG) -> "None":
+def _fail(message: str, prog: str = PROG) -> None:
     print(f"{prog}: error: {message}", file=sys.stderr)
     sys.exit(2)
 

@@ -39,14 +39,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import cpu_name, cuda_sync, data_root, read_real_pair
 
 import oaaformer
 from oaaformer.config import available_presets
 from oaaformer.data import collate
 from oaaformer.modules.partition import Partition
 from oaaformer.registration.estimate import ESTIMATORS
-
-from _common import cpu_name, cuda_sync, data_root, read_real_pair
 
 DEFAULT_PAIR = data_root() / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
 GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo limits
@@ -284,7 +283,7 @@ def densify(points: np.ndarray, n: int, rng, sigma=0.005) -> np.ndarray:
 
 
 def section_large(args, cfg, device, item):
-    print(f"\n### Large inputs (fragments densified to N points per cloud, 5 mm jitter)\n")
+    print("\n### Large inputs (fragments densified to N points per cloud, 5 mm jitter)\n")
     rng = np.random.default_rng(0)
     model = build(cfg, device)
     results = []

@@ -27,8 +27,7 @@ from oaaformer.metrics import recall_by_overlap
 from oaaformer.registration.estimate import ESTIMATORS
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from tune_pose import (cache_key, dataset_records, load_records, registered, save_records,  # noqa: E402
-                       validation_set)
+from tune_pose import cache_key, dataset_records, load_records, registered, save_records, validation_set  # noqa: E402
 
 
 def nearest_distances(src: np.ndarray, ref_tree: cKDTree, T: np.ndarray) -> np.ndarray:

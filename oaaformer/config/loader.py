@@ -4,8 +4,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 import typing
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Union
+from typing import Any, Dict, List, Union
 
 import yaml
 

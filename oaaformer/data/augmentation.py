@@ -8,7 +8,8 @@ stream). Transforms follow the package convention: ``T (4,4)`` maps src onto ref
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Tuple
+from collections.abc import Sequence
+from typing import Optional, Tuple
 
 import numpy as np
 

@@ -6,7 +6,8 @@ inside its own cloud.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch

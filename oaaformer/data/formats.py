@@ -14,8 +14,9 @@ raise ``FileNotFoundError`` naming the expected path.
 from __future__ import annotations
 
 import pickle
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Dict, Iterator, List, NamedTuple, Sequence, Union
+from typing import Dict, List, NamedTuple, Union
 
 import numpy as np
 

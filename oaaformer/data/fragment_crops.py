@@ -20,14 +20,20 @@ from must not be evaluated on (see ``docs/model_card.md``).
 from __future__ import annotations
 
 import operator
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from .pair_dataset import PairDataset
-from .synthetic_geometry import (apply_transform, axis_angle_to_matrix, invert_transform, make_transform,
-                                 overlap_ratio, voxel_barycentres)
+from .synthetic_geometry import (
+    apply_transform,
+    axis_angle_to_matrix,
+    invert_transform,
+    make_transform,
+    overlap_ratio,
+    voxel_barycentres,
+)
 
 MIN_CROP_POINTS = 2000
 FRAGMENT_EXTENSIONS = (".pth", ".pt", ".ply", ".pcd", ".npy", ".npz")  # point files; not .txt (3DMatch .info.txt)

@@ -17,15 +17,22 @@ which later runs (and other tools) reuse. Open3D is imported only while building
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, List, Optional, Sequence, Tuple, Union
+from typing import List, Optional, Tuple, Union
 
 import numpy as np
 
 from . import augmentation as aug
+from .formats import (
+    load_fragment,
+    read_geotr_kitti_pkl,
+    read_kitti_calib,
+    read_kitti_poses,
+    read_velodyne_bin,
+    write_geotr_kitti_pkl,
+)
 from .pair_dataset import PairDataset
-from .formats import (load_fragment, read_geotr_kitti_pkl, read_kitti_calib, read_kitti_poses, read_velodyne_bin,
-                      write_geotr_kitti_pkl)
 
 __all__ = ["KittiOdometry", "kitti_pair_walk", "SPLIT_SEQUENCES", "TR_VELO_TO_CAM", "relative_velodyne_pose"]
 

@@ -15,8 +15,9 @@ numpy RNG is reseeded with the sample index before the crop, the transform and t
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Sequence, Union
+from typing import List, Optional, Union
 
 import numpy as np
 

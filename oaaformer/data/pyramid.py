@@ -13,7 +13,8 @@ Indices are global into the stacked support points of that call, padded with the
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Optional, Sequence
+from collections.abc import Sequence
+from typing import Dict, List, Optional
 
 import numpy as np
 

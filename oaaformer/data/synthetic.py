@@ -120,15 +120,16 @@ class SyntheticPairs(Dataset):
         self.epoch = 0
 
     @classmethod
-    def from_config(cls, cfg, split: str, world_size: int = 1) -> "SyntheticPairs":
+    def from_config(cls, cfg, split: str, world_size: int = 1) -> SyntheticPairs:
         """The dataset ``oaaformer.data.build_dataset`` builds for ``cfg.data.dataset`` in
         (``"synthetic"`` -> objects, ``"synthetic-scenes"`` -> scenes).
 
         train: ``cfg.train.iterations_per_epoch * batch_size * world_size`` pairs (iterations 1000
         if unset; ``batch_size`` is per rank, so an epoch is that many optimiser steps), seed
         ``cfg.data.seed``; the overlap setting ``cfg.data.train_overlap``, by default objects with
-        p_keep 0.7 (one model serves both settings, docs/design.md, Design decisions) and scenes with overlap in [0.1, 0.7]; at
-        most ``cfg.data.point_limit`` points per cloud (a random subset); augmentation
+        p_keep 0.7 (one model serves both settings, docs/design.md, Design decisions) and scenes
+        with overlap in [0.1, 0.7]; at most ``cfg.data.point_limit`` points per cloud (a random
+        subset); augmentation
         when ``cfg.data.augment_rotation == "full"`` (the 3DMatch-based scene preset), noise
         ``cfg.data.augment_noise``. Call ``set_epoch`` each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
         fixed evaluation set of that name (``benchmark_dataset``).

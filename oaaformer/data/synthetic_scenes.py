@@ -28,8 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .synthetic_geometry import (apply_transform, axis_angle_to_matrix, invert_transform,
-                                 make_transform, overlap_ratio, voxel_barycentres)
+from .synthetic_geometry import (
+    apply_transform,
+    axis_angle_to_matrix,
+    invert_transform,
+    make_transform,
+    overlap_ratio,
+    voxel_barycentres,
+)
 from .synthetic_raycast import Camera, Room, inside_obstacle, look_pose, obstacle_mask, scan
 from .synthetic_rooms import random_room
 

@@ -18,14 +18,15 @@ and ``gt_overlap.log`` overlaps).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Sequence, Union
+from typing import List, Optional, Union
 
 import numpy as np
 
 from . import augmentation as aug
-from .pair_dataset import PairDataset
 from .formats import load_fragment, read_3dmatch_metadata, read_gt_info, read_gt_log, read_gt_overlap
+from .pair_dataset import PairDataset
 
 __all__ = ["ThreeDMatch", "unrotate_transform"]
 

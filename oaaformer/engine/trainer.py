@@ -305,8 +305,8 @@ class Trainer:
     @staticmethod
     def _read_weights(weights: str, caller: str):
         """``(path, checkpoint)`` of a checkpoint path or bundled weights name."""
-        from ..pretrained import weights_path
         from ..io.checkpoint import load_checkpoint
+        from ..pretrained import weights_path
         path = weights_path(str(weights), caller=caller)
         return path, load_checkpoint(path, map_location="cpu")
 

@@ -1,8 +1,9 @@
 """Benchmark registry: CLI name -> config preset, metric protocol and dataset factory."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional
 
 __all__ = ["BenchmarkSpec", "BENCHMARKS", "get_benchmark", "build_dataset"]
 

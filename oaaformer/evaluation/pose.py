@@ -1,7 +1,8 @@
 """The #samples protocol and the pose stage: top-N correspondences by score, then an estimator."""
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any, Dict, Optional
 
 import numpy as np
 

@@ -19,7 +19,8 @@ metrics need), ``meta`` JSON-able values (pair identity, GT, timings). Stored pe
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional, Tuple
+from collections.abc import Mapping
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
@@ -152,6 +153,7 @@ class _ModelStage:
 
     def __call__(self, item) -> Dict[str, np.ndarray]:
         import torch
+
         from oaaformer.data import collate
 
         self.ensure_model()

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Optional, Union
 
 __all__ = ["ExportError", "INFERENCE_SECTIONS", "with_inference_overrides", "export_weights", "join_parts"]
 

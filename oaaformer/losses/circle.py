@@ -1,4 +1,5 @@
-"""Overlap-aware circle loss on the coarse features (paper Section 3.5 ``L_c``; on the post-ODM ``H_o``, docs/design.md, Design decisions)."""
+"""Overlap-aware circle loss on the coarse features (paper Section 3.5 ``L_c``), on the post-ODM
+``H_o`` (docs/design.md, Design decisions)."""
 from __future__ import annotations
 
 from typing import List

@@ -13,12 +13,16 @@ from .aggregate import OVERLAP_BANDS, per_scene_mean, recall_by_overlap
 from .correspondence import feature_match_success, feature_matching_recall, inlier_ratio
 from .kitti import kitti_metrics, kitti_success
 from .modelnet import modified_chamfer_distance
-from .patches import (overlap_labels_from_corr, overlap_precision, patch_inlier_ratio,
-                      patch_overlap_precision)
-from .rotation import (isotropic_errors, mat2quat, relative_rotation_error,
-                       relative_translation_error, transform_errors)
-from .threedmatch import (info_registration_success, info_rmse_squared, information_matrix,
-                          is_evaluated_pair, overlap_information_matrix, registration_recall_3dmatch)
+from .patches import overlap_labels_from_corr, overlap_precision, patch_inlier_ratio, patch_overlap_precision
+from .rotation import isotropic_errors, mat2quat, relative_rotation_error, relative_translation_error, transform_errors
+from .threedmatch import (
+                      info_registration_success,
+                      info_rmse_squared,
+                      information_matrix,
+                      is_evaluated_pair,
+                      overlap_information_matrix,
+                      registration_recall_3dmatch,
+)
 
 __all__ = [
     "inlier_ratio", "feature_match_success", "feature_matching_recall",

@@ -2,7 +2,8 @@
 ground-truth overlap."""
 from __future__ import annotations
 
-from typing import Dict, Hashable, List, Sequence
+from collections.abc import Hashable, Sequence
+from typing import Dict, List
 
 import numpy as np
 

@@ -1,7 +1,7 @@
 """Correspondence metrics: Inlier Ratio and Feature Matching Recall."""
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

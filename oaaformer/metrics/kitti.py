@@ -2,7 +2,8 @@
 averaged over the successful pairs only; RTE reported in centimetres."""
 from __future__ import annotations
 
-from typing import Dict, Iterable
+from collections.abc import Iterable
+from typing import Dict
 
 import numpy as np
 

@@ -52,7 +52,8 @@ def overlap_precision(scores, labels, theta_o: float = 0.5) -> float:
 
 def patch_overlap_precision(ref_scores, ref_labels, src_scores, src_labels,
                             theta_o: float = 0.5) -> float:
-    """POP (docs/design.md, Design decisions): :func:`overlap_precision` averaged over the two clouds (P and Q) of a pair."""
+    """POP (docs/design.md, Design decisions): :func:`overlap_precision` averaged over the two
+    clouds (P and Q) of a pair."""
     return 0.5 * (overlap_precision(ref_scores, ref_labels, theta_o)
                   + overlap_precision(src_scores, src_labels, theta_o))
 

@@ -6,7 +6,8 @@ estimate ``T_est`` has the same direction. ``info`` is the 6x6 gt.info matrix Σ
 """
 from __future__ import annotations
 
-from typing import Dict, Hashable, Mapping, Optional, Tuple
+from collections.abc import Hashable, Mapping
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 

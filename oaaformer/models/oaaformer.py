@@ -119,7 +119,8 @@ class OAAFormer(nn.Module):
         out = dict(batch)
         for key in _BATCH_LISTS:
             if key not in batch:
-                raise ValueError(f"OAAFormer.forward: batch is missing {key!r} (see the batch contract in docs/design.md)")
+                raise ValueError(f"OAAFormer.forward: batch is missing {key!r} "
+                                 f"(see the batch contract in docs/design.md)")
             out[key] = [t.to(dev, non_blocking=True) for t in batch[key]]
         out["features"] = batch["features"].to(dev, non_blocking=True)
         if "transform" in batch and batch["transform"] is not None:

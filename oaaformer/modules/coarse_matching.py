@@ -1,5 +1,6 @@
 """Superpoint (coarse) matching: the soft matching module (SMM, paper Section 3.2, Eqs. 5-6) and
-GeoTransformer's dual-normalised global top-k, with a cap and an empty-set fallback (docs/design.md, Design decisions). No gradient flows through either.
+GeoTransformer's dual-normalised global top-k, with a cap and an empty-set fallback
+(docs/design.md, Design decisions). No gradient flows through either.
 
 Matrices are laid out ``[ref, src]``: ``D2[j, i] = |h^Q_j - h^P_i|^2 = 2 - 2 h^Q_j . h^P_i`` for
 L2-normalised features. Only superpoints with non-empty patches take part.

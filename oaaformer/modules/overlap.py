@@ -6,7 +6,8 @@ Both heads map the coarse features ``H^Q (a, d)``, ``H^P (b, d)`` to overlap-awa
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Sequence, Tuple
+from collections.abc import Sequence
+from typing import List, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -29,7 +30,8 @@ class OverlapRegionDetection(nn.Module):
     Args:
         d_model: d (256).
         num_heads: h (4).
-        logit_scale: ``s`` of the weight map ``sigmoid(s H_o G_o^T)``; None: ``1/sqrt(d)`` (docs/design.md, Design decisions).
+        logit_scale: ``s`` of the weight map ``sigmoid(s H_o G_o^T)``; None: ``1/sqrt(d)``
+            (docs/design.md, Design decisions).
     """
 
     def __init__(self, d_model: int, num_heads: int, logit_scale: Optional[float] = None):

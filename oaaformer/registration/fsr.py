@@ -26,7 +26,6 @@ import math
 import time
 from typing import Any, Optional
 
-
 from ._inputs import as_int, as_real, f32_opt, f64, f64_opt, num_threads_arg
 from .result import STATUS_FAILED, RegistrationResult
 

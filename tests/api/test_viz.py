@@ -6,8 +6,7 @@ import pytest
 from matplotlib import colors as mcolors
 from matplotlib import image as mimage
 
-from oaaformer.viz import (INLIER_COLOR, OUTLIER_COLOR, REF_COLOR, SRC_COLOR, is_png,
-                           render_registration)
+from oaaformer.viz import INLIER_COLOR, OUTLIER_COLOR, REF_COLOR, SRC_COLOR, is_png, render_registration
 
 
 def _rot(axis, deg):

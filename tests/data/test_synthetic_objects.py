@@ -9,8 +9,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from oaaformer.data import synthetic_objects as so
-from oaaformer.data.synthetic_geometry import axis_angle_to_matrix, random_rotation, rot_x, rot_y, rot_z
 from oaaformer.data.synthetic import SyntheticPairs
+from oaaformer.data.synthetic_geometry import axis_angle_to_matrix, random_rotation, rot_x, rot_y, rot_z
 
 from ._helpers import assert_proper_rigid as _proper_rigid
 

@@ -151,6 +151,7 @@ def test_full_shared_root_counts(shared_data):
 
 def test_geotransformer_variant_gt_info_is_preferred_when_beside(shared_data):
     import warnings
+
     from oaaformer.data import ThreeDMatch
 
     home = "sun3d-home_md-home_md_scan9_2012_sep_30"
@@ -229,7 +230,8 @@ def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
         if not (pretrained.WEIGHTS_DIR / f"{name}.pth").is_file():
             pytest.skip(f"bundled {name} weights not installed")
     default = evm.choose_weights(None, cfg, "3dmatch", allow_untrained=False, config_explicit=False)
-    assert default.path == pretrained.WEIGHTS_DIR / f"{evm.DEFAULT_BUNDLED['3dmatch']}.pth" and default.source == "bundled"
+    assert default.path == pretrained.WEIGHTS_DIR / f"{evm.DEFAULT_BUNDLED['3dmatch']}.pth"
+    assert default.source == "bundled"
     assert evm.DEFAULT_BUNDLED["3dmatch"] == "indoor"
     # the checkpoint's network config and its stored inference settings, the benchmark's protocol
     assert default.model_cfg.name == "3dmatch" and default.model_cfg.pose == cfg.pose

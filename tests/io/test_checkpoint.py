@@ -10,8 +10,7 @@ import torch
 from torch import nn
 
 from oaaformer.config import config_from_dict, load_config
-from oaaformer.io import (CheckpointError, CheckpointMismatchError, load_checkpoint,
-                          load_state_checked, save_checkpoint)
+from oaaformer.io import CheckpointError, CheckpointMismatchError, load_checkpoint, load_state_checked, save_checkpoint
 
 
 class Toy(nn.Module):

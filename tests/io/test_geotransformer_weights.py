@@ -12,8 +12,14 @@ import torch
 
 import oaaformer
 from oaaformer.cli import main as cli
-from oaaformer.io.geotransformer_weights import (GeoTransformerWeightsError, convert_state_dict, detect_preset,
-                                                 init_config, load_shared_weights, map_key)
+from oaaformer.io.geotransformer_weights import (
+    GeoTransformerWeightsError,
+    convert_state_dict,
+    detect_preset,
+    init_config,
+    load_shared_weights,
+    map_key,
+)
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from oaaformer.modules.geotransformer import (GeometricStructureEmbedding, GeometricTransformer, MultiHeadAttention,
-                                              TransformerLayer, angle_knn, embedding_indices, sinusoidal_embedding)
+from oaaformer.modules.geotransformer import (
+    GeometricStructureEmbedding,
+    GeometricTransformer,
+    MultiHeadAttention,
+    TransformerLayer,
+    angle_knn,
+    embedding_indices,
+    sinusoidal_embedding,
+)
 
 
 def random_rotation(rng):

@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from oaaformer.modules.ground_truth import (NodeCorrespondences, overlap_labels, sample_gt_matches,
-                                            superpoint_overlaps)
+from oaaformer.modules.ground_truth import NodeCorrespondences, overlap_labels, sample_gt_matches, superpoint_overlaps
 from oaaformer.modules.partition import gather_rows, nearest_node, point_to_node_partition
 
 

@@ -9,8 +9,9 @@ but costs ``O((L + S) d_h^2)`` instead of ``O(L S d_h)``. ``v`` is divided by th
 before the sum and the result multiplied back (LoFTR's overflow guard); this leaves the value
 unchanged.
 
-With RoPE (the RoFormer linear form, docs/design.md, Design decisions) the rotation acts on ``phi(q)`` and ``phi(k)`` in the
-numerator only, the denominator stays un-rotated (and therefore positive):
+With RoPE (the RoFormer linear form, docs/design.md, Design decisions) the rotation acts on
+``phi(q)`` and ``phi(k)`` in the numerator only, the denominator stays un-rotated (and therefore
+positive):
 
     out_i = (R_i phi(q_i))^T sum_j (R_j phi(k_j)) v_j^T / (phi(q_i)^T sum_j phi(k_j) + eps)
 

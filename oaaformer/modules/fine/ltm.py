@@ -13,8 +13,9 @@ by both clouds. Cross blocks are sequential, ref first: ``ref <- layer(ref, src)
 Position code (``pe``):
 
 * ``"rope"``: 3D RoPE on ``phi(q)``, ``phi(k)`` in the numerator of every **self** layer
-  (and of cross layers too when ``rope_in_cross=True``; docs/design.md, Design decisions). Coordinates are taken relative to
-  the pair's minimum corner and divided by ``pe_scale`` (the fine voxel size).
+  (and of cross layers too when ``rope_in_cross=True``; docs/design.md, Design decisions).
+  Coordinates are taken relative to the pair's minimum corner and divided by ``pe_scale`` (the
+  fine voxel size).
 * ``"absolute"``: the sinusoidal code (same frequencies as RoPE unless
   ``abs_pe_num_frequencies`` says otherwise, zero-padded to ``d``) added to the inputs of ``W_q``
   and ``W_k`` in every layer (Table 7 ablation).
@@ -27,7 +28,8 @@ Usage::
 """
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from collections.abc import Sequence
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -131,7 +133,7 @@ class LinearTransformer(nn.Module):
                 nn.init.xavier_uniform_(p)
 
     @classmethod
-    def from_config(cls, cfg) -> "LinearTransformer":
+    def from_config(cls, cfg) -> LinearTransformer:
         """Build from a :class:`oaaformer.config.Config` (``cfg.fine``, ``cfg.model.position_embedding``)."""
         f = cfg.fine
         return cls(d=f.hidden_dim, num_heads=f.num_heads, blocks=f.blocks,

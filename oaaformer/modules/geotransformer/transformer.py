@@ -1,7 +1,8 @@
 """Interleaved geometric transformer of the coarse level (paper Section 3.2)."""
 from __future__ import annotations
 
-from typing import List, Sequence, Tuple
+from collections.abc import Sequence
+from typing import List, Tuple
 
 import torch
 import torch.nn as nn

@@ -15,8 +15,9 @@ from the ref side if it is among its row's top-k and ``> threshold``, from the s
 its column's top-k and ``> threshold``; mutual mode ANDs the sides (else OR), and both points must
 be valid. ``Z^C`` is the ``Pi`` value. Patches are disjoint per cloud, so no duplicates arise.
 
-Padding follows the package's convention (docs/design.md, Conventions): patch indices padded with the fine point count, shadow rows of zero
-features and coordinates ``1e6`` (far from everything, so an unmasked pad cannot match).
+Padding follows the package's convention (docs/design.md, Conventions): patch indices padded with
+the fine point count, shadow rows of zero features and coordinates ``1e6`` (far from everything,
+so an unmasked pad cannot match).
 """
 from __future__ import annotations
 

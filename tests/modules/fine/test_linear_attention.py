@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from oaaformer.modules.fine.linear_attention import (MultiHeadLinearAttention, elu_feature_map,
-                                                     linear_attention)
+from oaaformer.modules.fine.linear_attention import MultiHeadLinearAttention, elu_feature_map, linear_attention
 from oaaformer.modules.fine.rope import rope_cos_sin
 
 

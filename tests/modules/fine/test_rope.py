@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from oaaformer.modules.fine.linear_attention import kernel_scores
-from oaaformer.modules.fine.rope import (absolute_position_embedding, apply_rope, rope_cos_sin,
-                                         rope_num_pairs)
+from oaaformer.modules.fine.rope import absolute_position_embedding, apply_rope, rope_cos_sin, rope_num_pairs
 
 
 def _np_rotation_blocks(point, head_dim, scale, origin):

@@ -5,9 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from oaaformer.modules.matching.point_matching import (PAD_COORDINATE, PatchBatch,
-                                                       extract_correspondences, gather_patches,
-                                                       patch_similarity, scatter_region_features)
+from oaaformer.modules.matching.point_matching import (
+    PAD_COORDINATE,
+    PatchBatch,
+    extract_correspondences,
+    gather_patches,
+    patch_similarity,
+    scatter_region_features,
+)
 from oaaformer.modules.matching.sinkhorn import LearnableLogOptimalTransport
 
 
