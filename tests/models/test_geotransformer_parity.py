@@ -13,13 +13,14 @@ name (oaaformer.io.geotransformer_weights) run on the same real input in float64
   transform and the loss terms for the same ground truth.
 
 Tolerances: float64 stages 1e-9 absolute on features of magnitude <= ~100 (measured ~1e-13);
-stages our model runs in float32 by design (normalised coarse features, matching, SPEC §0
-precision policy) 1e-5; the transform 1e-5 (its LGR runs in float32: it allocates float32
+stages our model runs in float32 by design (normalised coarse features, matching; the precision
+policy of docs/design.md, Conventions) 1e-5; the transform 1e-5 (its LGR runs in float32: it allocates float32
 buffers; ours solves in float64). Discrete outputs (indices, matches) exactly equal.
 
 Inputs are cropped (3DMatch, KITTI) to keep the official float64 forward within seconds on two
-cores. Deliberate difference: kernel points (SPEC D2, fixed table vs its random rotation + noise),
-shown in ``test_fixed_kernel_points_are_the_only_backbone_difference``.
+cores. Deliberate difference: kernel points (the fixed table vs its random rotation + noise;
+docs/design.md, Design decisions), shown in
+``test_fixed_kernel_points_are_the_only_backbone_difference``.
 """
 from __future__ import annotations
 
@@ -391,8 +392,9 @@ def test_final_correspondences_transform_and_loss(cases, preset):
 
 
 def test_fixed_kernel_points_are_the_only_backbone_difference(cases):
-    """SPEC D2: with the fixed table the first block differs from the official one; with the
-    official block's kernel points in its buffer it is equal (float64)."""
+    """Kernel points (docs/design.md, Design decisions): with the fixed table the first block
+    differs from the official one; with the official block's kernel points in its buffer it is
+    equal (float64)."""
     c = cases("3dmatch")
     data = c["data"]
     theirs = c["theirs"].backbone.encoder1_1

@@ -1,4 +1,4 @@
-"""Interpolated geometric structure embedding (``cfg.coarse.embedding_table``, SPEC §4.1) against the
+"""Interpolated geometric structure embedding (``cfg.coarse.embedding_table``) against the
 exact path in float64: values within the stated bound, gradients of all four projection
 parameters, the custom backward against autograd of the same interpolation, mode selection."""
 import math

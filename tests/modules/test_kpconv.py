@@ -1,4 +1,4 @@
-"""KPConv backbone (SPEC §3): kernel table, KPConv vs a float64 brute force, blocks, backbone."""
+"""KPConv backbone: kernel table, KPConv vs a float64 brute force, blocks, backbone."""
 import math
 
 import numpy as np
@@ -15,7 +15,7 @@ def test_kernel_table_geometry():
     assert np.all(kp[0] == 0)
     radii = np.linalg.norm(kp[1:], axis=1)
     assert np.all(np.abs(radii - 0.66) < 0.01)
-    # row-major reading: row 4 holds points 12, 13, 14 (SPEC §3.1)
+    # row-major reading: row 4 holds points 12, 13, 14 (GeoTransformer's k_015_center_3D.ply order)
     np.testing.assert_allclose(kp[12], [0.490547, 0.268807, 0.352192])
     np.testing.assert_allclose(kp[14], [0.034154, 0.658583, 0.045140])
     np.testing.assert_allclose(kernel_points(0.5).numpy(), 0.5 * kp, rtol=1e-6)
@@ -24,7 +24,8 @@ def test_kernel_table_geometry():
 
 
 def kpconv_reference(s_feats, q_points, s_points, nbrs, kp, sigma, weights, bias):
-    """Loop-wise float64 KPConv (SPEC §3.1 steps 1-6)."""
+    """Loop-wise float64 KPConv: shadow-row padding, offsets, linear influences, weighted sums,
+    GeoTransformer's neighbour-count normalisation, bias."""
     s_feats, q_points, s_points = (np.asarray(x, np.float64) for x in (s_feats, q_points, s_points))
     kp, weights, bias = (np.asarray(x, np.float64) for x in (kp, weights, bias))
     ns = s_points.shape[0]
@@ -75,7 +76,7 @@ def test_kpconv_init_bounds():
     bound = 1.0 / math.sqrt(32 * 64)
     w, b = conv.weights.detach(), conv.bias.detach()
     assert w.abs().max() <= bound and w.abs().max() > 0.9 * bound
-    assert b.abs().max() <= bound and b.abs().max() > 0.5 * bound  # not zero (SPEC §3.1)
+    assert b.abs().max() <= bound and b.abs().max() > 0.5 * bound  # not zero (GeoTransformer's initialisation)
 
 
 def test_segment_group_norm_equals_groupnorm_per_segment(rng):

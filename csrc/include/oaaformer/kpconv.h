@@ -1,4 +1,4 @@
-// Rigid KPConv neighbour aggregation (SPEC §3.1) for CPU inference: the influence-weighted sums
+// Rigid KPConv neighbour aggregation for CPU inference: the influence-weighted sums
 // of the neighbour features, with the influences computed on the fly (never stored).
 #pragma once
 #include <cstdint>

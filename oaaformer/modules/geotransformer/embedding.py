@@ -1,4 +1,5 @@
-"""Geometric structure embedding (SPEC §4.1), computable for all rows or for a block of rows.
+"""Geometric structure embedding (GeoTransformer's, used by the coarse level of paper Sec. 3.2),
+computable for all rows or for a block of rows.
 
 ``r_ij = W_D e(rho_ij) + max_m W_A e(alpha^m_ij)`` with ``rho_ij = |x_i - x_j| / sigma_d`` and
 ``alpha^m_ij = angle(x_m - x_i, x_j - x_i) * 180 / (pi sigma_a)`` over the k_a nearest neighbours
@@ -8,7 +9,7 @@ sinusoidal code ``[sin(u w_0), cos(u w_0), sin(u w_1), ...]`` with ``w_i = 10000
 The full embedding is ``(n, n, d)``; :class:`GeometricEmbedding` can also produce it one block of
 rows at a time so that large superpoint sets never hold ``(n, n, k, d)`` (or even ``(n, n, d)``).
 
-Table path (speed; paper Sec. 3.1 / SPEC §4.1 give the formula, not this evaluation). Both terms are
+Table path (speed; the formula above is GeoTransformer's, this evaluation is ours). Both terms are
 functions of one scalar: ``f_D(rho) = W_D e(rho) + b_D`` and ``f_A(alpha) = W_A e(alpha) + b_A`` are
 smooth curves in R^d. :class:`EmbeddingTables` evaluates them once per forward on a uniform grid
 (``rho`` in ``[0, rho_max]`` with rho_max the clouds' bounding-box diagonal / sigma_d, ``alpha`` in
@@ -112,7 +113,7 @@ class GeometricStructureEmbedding(nn.Module):
         sigma_d: distance temperature (0.2 m; KITTI 4.8 m).
         sigma_a: angle temperature in degrees (15).
         angle_k: k_a (3).
-        reduction_a: ``max`` (SPEC) or ``mean``.
+        reduction_a: ``max`` (GeoTransformer's) or ``mean``.
         table: ``inference`` (interpolated tables when no gradient is needed), ``always`` or ``off``
             (see the module docstring).
         table_tol: bound on each term's interpolation error (embedding units).

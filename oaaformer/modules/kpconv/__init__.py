@@ -1,4 +1,4 @@
-"""KPConv backbone (SPEC §3): fixed kernel points, rigid KPConv, blocks and the KPConv-FPN."""
+"""KPConv backbone (paper Sec. 3.1, stage S1): fixed kernel points, rigid KPConv, blocks and the KPConv-FPN."""
 from .backbone import KPConvFPN
 from .blocks import (ConvBlock, GroupNorm, LastUnaryBlock, ResidualBlock, UnaryBlock, maxpool,
                      nearest_upsample, segment_group_norm)

@@ -1,4 +1,4 @@
-"""KPConv-FPN encoder-decoder (SPEC §3.3) for L = 3, 4 or 5 levels.
+"""KPConv-FPN encoder-decoder (GeoTransformer's layer lists) for L = 3, 4 or 5 levels.
 
 Level l (1-based) has width ``C_l = init_dim * 2**l`` and radius/sigma ``r * 2**(l-1)``:
 L1 = Conv(in->c0) + Res(c0->2c0); each level l >= 2 = Res-s(C_{l-1}->C_{l-1}, previous radius) +
@@ -27,7 +27,8 @@ class KPConvFPN(nn.Module):
         kernel_size: K (15).
         init_radius, init_sigma: r and sigma of level 1.
         group_norm: GroupNorm groups (32).
-        fine_level: 1-based level of the fine features (D1: 2 for 3DMatch/KITTI, 1 for ModelNet).
+        fine_level: 1-based level of the fine features (2 for 3DMatch/KITTI, 1 for ModelNet;
+            docs/design.md, Design decisions).
     """
 
     def __init__(self, num_stages: int, input_dim: int, init_dim: int, output_dim: int, kernel_size: int,

@@ -1,9 +1,9 @@
-"""KPConv-FPN building blocks (SPEC §3.2): GroupNorm, Unary/LastUnary, Conv and Residual blocks,
+"""KPConv-FPN building blocks (GeoTransformer's): GroupNorm, Unary/LastUnary, Conv and Residual blocks,
 max-pooling and nearest upsampling over padded neighbour lists.
 
 Features are ``(N, C)`` rows of a stacked batch. GroupNorm statistics are taken per *pair*
 (``seg`` gives each row's pair id), so a pair's features do not depend on the other pairs of the
-batch; with one pair this is exactly ``GroupNorm`` over ``(1, C, N)`` (SPEC §3.2).
+batch; with one pair this is exactly ``GroupNorm`` over ``(1, C, N)``.
 """
 from __future__ import annotations
 
@@ -156,7 +156,7 @@ class ConvBlock(nn.Module):
 
 
 class ResidualBlock(nn.Module):
-    """KPConv bottleneck block (SPEC §3.2) with ``mid = out / 4``.
+    """KPConv bottleneck block with ``mid = out / 4``.
 
     ``x = Unary(in->mid)`` (identity if in == mid), ``x = LReLU(GN(KPConv(x)))``,
     ``x = Unary_noact(mid->out)(x)``; shortcut = maxpool over ``neighbors`` if strided, then

@@ -1,10 +1,10 @@
-"""Fixed KPConv kernel disposition (SPEC §3.1, decision D2: no random rotation, no noise)."""
+"""Fixed KPConv kernel disposition: no random rotation, no noise (docs/design.md, Design decisions)."""
 from __future__ import annotations
 
 import torch
 
-# K = 15 "center" disposition at unit radius; point index = 3 * row + column (SPEC §3.1 table,
-# equal to GeoTransformer's k_015_center_3D.ply rounded to 6 decimals).
+# K = 15 "center" disposition at unit radius; point index = 3 * row + column (the
+# table below, equal to GeoTransformer's k_015_center_3D.ply rounded to 6 decimals).
 KERNEL_POINTS_15 = (
     (0.000000, 0.000000, 0.000000), (-0.498206, 0.418268, 0.117367), (-0.241236, -0.342140, -0.511548),
     (-0.282881, -0.586143, 0.115532), (0.290540, -0.100932, -0.585091), (0.428200, 0.399299, -0.306818),

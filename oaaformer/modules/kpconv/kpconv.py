@@ -1,4 +1,4 @@
-"""Rigid KPConv (SPEC §3.1), chunked over queries so that large clouds fit in memory.
+"""Rigid KPConv (Thomas et al., GeoTransformer's variant), chunked over queries so that large clouds fit in memory.
 
 CPU inference (no gradient) runs the neighbour aggregation in the C++ core
 (``oaaformer._ext.kpconv_aggregate``: influences computed inside the neighbour loop, one pass, no
@@ -60,12 +60,13 @@ class KPConv(nn.Module):
 
     def store_kernel_points(self) -> None:
         """Make ``kernel_points`` part of the state dict, so that loading weights also loads their
-        kernel points (GeoTransformer's are randomly rotated per layer; ours are the D2 table)."""
+        kernel points (GeoTransformer's are randomly rotated per layer; ours are the fixed table,
+        docs/design.md, Design decisions)."""
         self._non_persistent_buffers_set.discard("kernel_points")
 
     def reset_parameters(self) -> None:
         # torch's fan-in of a (K, C_in, C_out) tensor is C_in * C_out, so both bounds are
-        # 1/sqrt(C_in * C_out) (SPEC §3.1).
+        # 1/sqrt(C_in * C_out), as GeoTransformer's initialisation.
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
         if self.bias is not None:
             fan_in, _ = nn.init._calculate_fan_in_and_fan_out(self.weights)

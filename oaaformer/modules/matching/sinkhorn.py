@@ -1,4 +1,5 @@
-"""Learnable log-domain optimal transport with a dustbin (SuperGlue / GeoTr, SPEC §5.5 step 3).
+"""Learnable log-domain optimal transport with a dustbin (SuperGlue / GeoTr; the hard matching of
+paper Sec. 3.3).
 
 For each patch pair (batch entry) with ``n_r`` valid rows and ``n_c`` valid columns:
 
@@ -57,7 +58,7 @@ class LearnableLogOptimalTransport(nn.Module):
     def forward(self, scores: Tensor, row_masks: Optional[Tensor] = None,
                 col_masks: Optional[Tensor] = None) -> Tensor:
         """Args:
-            scores: ``(M, K, L)`` float similarity scores (SPEC: ``F^Q F^P^T / sqrt(d)``).
+            scores: ``(M, K, L)`` float similarity scores (``F^Q F^P^T / sqrt(d)``).
             row_masks: ``(M, K)`` bool, valid ref patch points (None: all valid).
             col_masks: ``(M, L)`` bool, valid src patch points (None: all valid).
 

@@ -1,4 +1,4 @@
-"""Learnable log-domain Sinkhorn (SPEC §5.5 step 3) vs a float64 numpy Sinkhorn on the valid block."""
+"""Learnable log-domain Sinkhorn (GeoTransformer's, with dustbins) vs a float64 numpy Sinkhorn on the valid block."""
 import numpy as np
 import pytest
 import torch
@@ -65,7 +65,7 @@ def test_marginals_after_iterations(rng):
     P = np.exp(out)
     for b in range(3):
         nr, nc = rmask[b].sum(), cmask[b].sum()
-        # mu, nu of SPEC §5.5 times (n_r + n_c): valid rows/cols 1, dustbins n_c / n_r, invalid 0
+        # the marginals mu, nu times (n_r + n_c): valid rows/cols 1, dustbins n_c / n_r, invalid 0
         mu = np.r_[rmask[b].astype(float), nc]
         nu = np.r_[cmask[b].astype(float), nr]
         np.testing.assert_allclose(P[b].sum(1), mu, rtol=1e-6, atol=1e-6)
