@@ -26,7 +26,7 @@ import torch
 from oaaformer.config import load_config
 from oaaformer.data import ThreeDMatch, build_dataloader, collate
 
-from _common import data_root
+from sample_data import data_root
 
 PAIRS = {"regtr_redkitchen_0_5": (0, 5), "predator_demo_redkitchen_21_34": (21, 34)}
 SCENE = "7-scenes-redkitchen"

@@ -23,10 +23,14 @@ import time
 
 import torch
 
-from oaaformer.modules.geotransformer.embedding import (GeometricStructureEmbedding, angle_knn,
-                                                        embedding_indices, sinusoidal_embedding)
+from oaaformer.modules.geotransformer.embedding import (
+    GeometricStructureEmbedding,
+    angle_knn,
+    embedding_indices,
+    sinusoidal_embedding,
+)
 
-from _common import cuda_sync, device_label, peak_rss_mib, side_by_side
+from measure import cuda_sync, device_label, peak_rss_mib, side_by_side
 
 CASES = {  # name: (clouds, superpoints per cloud)
     "`synthetic` preset, batch 4 (8 clouds of 150)": (8, 150),

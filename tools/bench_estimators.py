@@ -44,7 +44,8 @@ sys.path.insert(0, str(REPO))
 
 from oaaformer.registration import fpfh_correspondences, fsr, ransac, weighted_svd  # noqa: E402
 
-from _common import cpu_name, data_root, read_real_pair  # noqa: E402
+from measure import cpu_name  # noqa: E402
+from sample_data import data_root, read_real_pair  # noqa: E402
 
 PAIRS = ("regtr_redkitchen_0_5", "teaser_fullres_redkitchen_0_4", "predator_demo_redkitchen_21_34")
 SIZES = (250, 1000, 2500, 5000)

@@ -20,10 +20,11 @@ import time
 
 import torch
 import torch.nn.functional as F
-from _common import cpu_name, cuda_sync
 from torch import nn
 
 from oaaformer.modules.fine.ltm import LinearTransformer
+
+from measure import cpu_name, cuda_sync
 
 
 class SoftmaxLayer(nn.Module):

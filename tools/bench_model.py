@@ -39,13 +39,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import cpu_name, cuda_sync, data_root, read_real_pair
 
 import oaaformer
 from oaaformer.config import available_presets
 from oaaformer.data import collate
 from oaaformer.modules.partition import Partition
 from oaaformer.registration.estimate import ESTIMATORS
+
+from measure import cpu_name, cuda_sync
+from sample_data import data_root, read_real_pair
 
 DEFAULT_PAIR = data_root() / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
 GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo limits

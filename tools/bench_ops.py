@@ -19,49 +19,18 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 
 from oaaformer import ops
+from oaaformer.bench import interleaved_medians, synthetic_scene  # also the core of `oaaformer bench`
 from oaaformer.io import read_points
 
 _DEFAULT_FRAGMENT = (Path(__file__).resolve().parents[1].parent / "shared" / "data" / "3dmatch"
                      / "pairs" / "regtr_redkitchen_0_5" / "cloud_bin_0.pth")
 RADIUS, MAX_NEIGHBORS, K, VOXEL = 0.0625, 40, 16, 0.025
-
-
-def synthetic_scene(n: int = 1_000_000, seed: int = 0) -> np.ndarray:
-    """``(n, 3)`` float32 points on the faces of 60 random boxes in an 8 x 8 x 3 m room."""
-    rng = np.random.default_rng(seed)
-    lo = rng.uniform([0, 0, 0], [7, 7, 2], (60, 3))
-    size = rng.uniform(0.3, 2.0, (60, 3))
-    hi = np.minimum(lo + size, [8, 8, 3])
-    box = rng.integers(0, 60, n)
-    face = rng.integers(0, 6, n)
-    u = rng.random((n, 3))
-    p = lo[box] + u * (hi[box] - lo[box])
-    axis, side = face % 3, face // 3
-    p[np.arange(n), axis] = np.where(side == 1, hi[box, axis], lo[box, axis])
-    p += rng.normal(0, 0.002, p.shape)
-    return p.astype(np.float32)
-
-
-def interleaved_medians(impls: list[tuple[str, callable]], repeats: int) -> list[tuple[str, float]]:
-    """Median wall time (ms) per implementation, timed round-robin (one call of each per round)
-    so that load from other processes on the machine hits every implementation alike."""
-    for _, fn in impls:
-        fn()  # warm-up (allocators, thread pools, lazy imports)
-    times = {name: [] for name, _ in impls}
-    for _ in range(repeats):
-        for name, fn in impls:
-            t0 = time.perf_counter()
-            fn()
-            times[name].append((time.perf_counter() - t0) * 1e3)
-    return [(name, statistics.median(times[name])) for name, _ in impls]
 
 
 def bench_input(name: str, raw: np.ndarray, repeats: int) -> list[tuple[str, str, float]]:

@@ -51,7 +51,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
-from _common import cpu_name, data_root  # noqa: E402
+from measure import cpu_name  # noqa: E402
+from sample_data import data_root  # noqa: E402
 
 REFERENCE = Path(os.environ.get("GEOTRANSFORMER_REFERENCE", REPO.parent / "shared" / "reference" / "geotransformer"))
 GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo neighbour limits

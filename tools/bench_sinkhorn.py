@@ -26,7 +26,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 import oaaformer.modules.matching.sinkhorn as sinkhorn
 
-from _common import cuda_sync, device_label, peak_rss_mib, side_by_side
+from measure import cuda_sync, device_label, peak_rss_mib, side_by_side
 
 CASES = {  # name: (M patch pairs, K points per patch)
     "modelnet preset, batch 4 (4 x 128 patches of 128)": (512, 128),

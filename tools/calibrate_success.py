@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tune_pose, also when imported by the tests
-from tune_pose import cache_key, load_records, registered, save_records, validation_records
-
 from oaaformer.registration.estimate import ESTIMATORS
+
+from tune_pose import cache_key, load_records, registered, save_records, validation_records
 
 THRESHOLDS = (1.5, 1.75, 2.0, 2.25, 2.5, 3.0)
 

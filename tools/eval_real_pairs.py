@@ -23,12 +23,12 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tools"))   # _common, also when imported (tests)
-
-from _common import data_root, real_pairs  # noqa: E402
+sys.path.insert(0, str(REPO / "tools"))   # sample_data, also when imported (tests)
 
 from oaaformer.metrics import info_rmse_squared, inlier_ratio, transform_errors  # noqa: E402
 from oaaformer.registration.estimate import ESTIMATORS  # noqa: E402
+
+from sample_data import data_root, real_pairs  # noqa: E402
 
 RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
 FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
