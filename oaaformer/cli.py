@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import List, Optional
 
-from oaaformer.cli_options import add_device, add_overrides, add_threads, add_weights, apply_threads, check_threads
+from oaaformer.cli_options import add_device, add_overrides, add_threads, add_weights, check_threads, using_threads
 from oaaformer.registration.estimate import ESTIMATORS
 
 TRANSFORM_EXTENSIONS = (".txt", ".npy")
@@ -333,15 +333,10 @@ class _LiveWarnings(warnings.catch_warnings):
         return self
 
 
-def _device_and_threads(args, prog: str):
-    """Resolve ``--device`` and apply ``--threads`` before any work (bad values: UsageError)."""
+def _device(args, prog: str):
+    """Resolve ``--device`` before any work (a bad value: UsageError)."""
     from oaaformer.device import resolve_device
-    message = check_threads(args.threads)
-    if message:
-        raise UsageError(f"{prog}: {message}")
-    device = resolve_device(args.device, prog, UsageError, flag="--device")
-    apply_threads(args.threads)
-    return device
+    return resolve_device(args.device, prog, UsageError, flag="--device")
 
 
 # ------------------------------------------------------------------------------------- register
@@ -354,7 +349,7 @@ def _cmd_register(args) -> int:
     _check_outputs(args, ("out", "save_aligned", "viz"))
     if args.voxel_size is not None and not (args.voxel_size > 0 and np.isfinite(args.voxel_size)):
         raise UsageError(f"oaaformer register: --voxel-size must be a positive number, got {args.voxel_size}")
-    device = _device_and_threads(args, "oaaformer register")
+    device = _device(args, "oaaformer register")
     t0 = time.perf_counter()
     src = read_points(args.src)
     ref = read_points(args.ref)
@@ -389,7 +384,7 @@ def _cmd_register(args) -> int:
 def _cmd_demo(args) -> int:
     from oaaformer.demo import run_demo
     _check_outputs(args, ("viz",))
-    device = _device_and_threads(args, "oaaformer demo")
+    device = _device(args, "oaaformer demo")
     with _LiveWarnings():
         demo = run_demo(seed=args.seed, estimator=args.estimator, device=device)
     res, m = demo["result"], demo["metrics"]
@@ -460,7 +455,7 @@ def _cmd_bench(args) -> int:
     for flag, value, minimum in (("--repeats", args.repeats, 1), ("--points", args.points, 100)):
         if value < minimum:
             raise UsageError(f"oaaformer bench: {flag} must be >= {minimum}, got {value}")
-    device = _device_and_threads(args, "oaaformer bench")
+    device = _device(args, "oaaformer bench")
     with _LiveWarnings():
         result = run_bench(args.sections, repeats=args.repeats, points=args.points, pair=args.pair,
                            weights=args.weights, device=device, estimator=args.estimator)
@@ -492,9 +487,15 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        return {"register": _cmd_register, "demo": _cmd_demo, "info": _cmd_info,
-                "import-weights": _cmd_import_weights, "export-weights": _cmd_export_weights,
-                "bench": _cmd_bench}[args.command](args)
+        command = {"register": _cmd_register, "demo": _cmd_demo, "info": _cmd_info,
+                   "import-weights": _cmd_import_weights, "export-weights": _cmd_export_weights,
+                   "bench": _cmd_bench}[args.command]
+        threads = getattr(args, "threads", None)
+        message = check_threads(threads)
+        if message:
+            raise UsageError(f"oaaformer {args.command}: {message}")
+        with using_threads(threads):  # restored afterwards: main() may run inside a larger program
+            return command(args)
     except KeyboardInterrupt:
         print("oaaformer: interrupted", file=sys.stderr)
         return 130

@@ -7,10 +7,12 @@ with these helpers, so a flag means the same everywhere and is checked in one pl
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Optional
 
-__all__ = ["add_device", "add_weights", "add_threads", "add_overrides", "apply_threads", "check_threads"]
+__all__ = ["add_device", "add_weights", "add_threads", "add_overrides", "apply_threads", "check_threads",
+           "using_threads", "overrides_of"]
 
 DEVICE_HELP = "cpu, cuda or cuda:N (default: cuda when available, else cpu)"
 
@@ -57,6 +59,25 @@ def apply_threads(threads: Optional[int]) -> None:
     from oaaformer.ops import set_num_threads
     torch.set_num_threads(int(threads))
     set_num_threads(int(threads))
+
+
+@contextmanager
+def using_threads(threads: Optional[int]) -> Iterator[None]:
+    """:func:`apply_threads` for the duration of a command, then the previous thread counts again
+    (a command's ``main`` may run inside a larger program, or many times in one test session)."""
+    if threads is None:
+        yield
+        return
+    import torch
+
+    from oaaformer.ops import _threads
+    before_torch, before_ops = torch.get_num_threads(), _threads._requested
+    apply_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before_torch)
+        _threads.set_num_threads(before_ops)
 
 
 def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> list:

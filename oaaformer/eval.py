@@ -25,7 +25,7 @@ import argparse
 import sys
 from typing import List, Optional
 
-from .cli_options import add_device, add_overrides, add_threads, add_weights, apply_threads, check_threads
+from .cli_options import add_device, add_overrides, add_threads, add_weights, check_threads, using_threads
 from .evaluation.benchmarks import BENCHMARKS
 from .evaluation.errors import EvalError
 from .evaluation.pose import SAMPLE_COUNTS
@@ -129,12 +129,12 @@ def main(argv: Optional[List[str]] = None, model_builder=None, prog: str = PROG)
         message = check_threads(args.threads)
         if message:
             raise EvalError(message)
-        apply_threads(args.threads)
         if args.combine:
             print(_combine(args.combine, prog))
             return 0
         opts = parse_options(argv, prog)
-        result = run_evaluation(opts, model_builder=model_builder)
+        with using_threads(args.threads):  # restored afterwards: main() may run inside a larger program
+            result = run_evaluation(opts, model_builder=model_builder)
     except EvalError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -28,7 +28,7 @@ import sys
 from functools import partial
 from pathlib import Path
 
-from .cli_options import add_device, add_overrides, add_threads, apply_threads, check_threads, overrides_of
+from .cli_options import add_device, add_overrides, add_threads, check_threads, overrides_of, using_threads
 
 PROG = "python -m oaaformer.train"
 
@@ -84,8 +84,6 @@ def main(argv=None, prog: str = PROG) -> int:
 
     from .config import apply_overrides, load_config
     from .device import resolve_device
-    from .engine.distributed import cleanup, init_distributed
-    from .engine.trainer import Trainer
 
     try:
         device = str(resolve_device(args.device, None, ValueError, flag="--device"))
@@ -123,7 +121,15 @@ def main(argv=None, prog: str = PROG) -> int:
         cfg = apply_overrides(cfg, overrides)
     except (ValueError, FileNotFoundError) as exc:
         fail(str(exc))
-    apply_threads(args.threads)
+    with using_threads(args.threads):  # restored afterwards: main() may run inside a larger program
+        return _fit(args, cfg, out, device, prog, fail)
+
+
+def _fit(args, cfg, out: Path, device: str, prog: str, fail) -> int:
+    """Build the trainer and run it, with SIGTERM handled like Ctrl-C; the exit code."""
+    from .engine.distributed import cleanup, init_distributed
+    from .engine.trainer import Trainer
+
     # a scheduler's SIGTERM (preemption) is handled like Ctrl-C: checkpoint, then exit
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     info = init_distributed(device)

@@ -145,9 +145,12 @@ def test_bench_help_and_a_short_run(capfd):
     out = help_of(capfd, "bench")
     for flag in ("--sections", "--repeats", "--points", "--pair", "--weights", "--device", "--threads", "--json"):
         assert flag in out, flag
+    from oaaformer.ops import get_num_threads
+    before = (torch.get_num_threads(), get_num_threads())
     code, out, err = run(capfd, "bench", "--repeats", "1", "--points", "3000", "--weights", "untrained",
                          "--threads", "1", "--json")
     assert code == 0, err
+    assert (torch.get_num_threads(), get_num_threads()) == before  # --threads holds for the command only
     doc = json.loads(out)
     ops = [name for name, ms in doc["ops"]["rows"]]
     assert [o.split()[0] for o in ops] == ["grid_subsample", "radius_neighbors", "knn"]
