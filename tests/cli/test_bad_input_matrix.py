@@ -377,6 +377,7 @@ def test_ops_thread_env_var(monkeypatch):
     with pytest.raises(ValueError, match="OAAFORMER_NUM_THREADS must be an int >= 1, got 'zero'"):
         ops.get_num_threads()
     monkeypatch.setenv("OAAFORMER_NUM_THREADS", "100000")
+    monkeypatch.setattr(ops._threads, "_warned_env", None)  # the warning comes once per value and process
     from oaaformer import _ext
     with pytest.warns(ops.ThreadCountWarning, match="using"):
         assert ops.get_num_threads() == _ext.hardware_threads()

@@ -86,6 +86,8 @@ def test_thread_counts_above_the_hardware_are_capped_with_a_warning(monkeypatch)
     from oaaformer import _ext
     hw = _ext.hardware_threads()
     monkeypatch.setenv("OAAFORMER_NUM_THREADS", "100000")
+    # the environment warning comes once per value and process: forget an earlier test's
+    monkeypatch.setattr(ops._threads, "_warned_env", None)
     with pytest.warns(ops.ThreadCountWarning, match=f"OAAFORMER_NUM_THREADS=100000 is more than the {hw} "):
         assert ops.get_num_threads() == hw
     _kernels_run()
