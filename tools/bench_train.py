@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from oaaformer.device import default_device
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 ARM_SWITCHES = {
@@ -45,7 +47,7 @@ def parse_args(argv=None):
     ap.add_argument("--arms", nargs="+", default=["full", "geotr", "official"],
                     choices=["full", "geotr", "official"])
     ap.add_argument("--reference", default=None, help="official GeoTransformer checkout (arm 'official')")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--device", default=default_device())
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--profile-steps", type=int, default=5, help="steps profiled for the GPU busy fraction")
