@@ -28,7 +28,7 @@ import time
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -139,9 +139,9 @@ class RegisterResult:
     device: str
     src_points: np.ndarray
     ref_points: np.ndarray
-    preprocessing: Dict[str, Any] = field(default_factory=dict)
-    timings: Dict[str, float] = field(default_factory=dict)
-    warnings: List[str] = field(default_factory=list)
+    preprocessing: dict[str, Any] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def rotation(self) -> np.ndarray:
@@ -182,7 +182,7 @@ class RegisterResult:
         ]
         return "\n".join(lines)
 
-    def to_dict(self, arrays: bool = False) -> Dict[str, Any]:
+    def to_dict(self, arrays: bool = False) -> dict[str, Any]:
         """JSON-ready dict: the transform and every diagnostic; with ``arrays`` also the
         correspondences and overlap scores."""
         out = {
@@ -223,7 +223,7 @@ _PER_CORRESPONDENCE = ("src_corr_points", "ref_corr_points", "corr_scores", "src
                        "corr_patch")
 
 
-def _support_margin(model, pair: Dict[str, Any], src_c: np.ndarray, ref_c: np.ndarray, T_m: np.ndarray,
+def _support_margin(model, pair: dict[str, Any], src_c: np.ndarray, ref_c: np.ndarray, T_m: np.ndarray,
                     tau: float):
     """The pose's support against the best competing FSR pose (model units)."""
     def solve(keep: np.ndarray):
@@ -235,8 +235,8 @@ def _support_margin(model, pair: Dict[str, Any], src_c: np.ndarray, ref_c: np.nd
     return support_margin(src_c, ref_c, T_m, solve, tau, SUPPORT_EXCLUSION)
 
 
-def _finish_pair(model, pair: Dict[str, Any], p: PreparedPair, estimator: str,
-                 timings: Dict[str, float]) -> RegisterResult:
+def _finish_pair(model, pair: dict[str, Any], p: PreparedPair, estimator: str,
+                 timings: dict[str, float]) -> RegisterResult:
     from scipy.spatial import cKDTree
     cfg, info = model.cfg, model.oaaformer_info
     t0 = time.perf_counter()
@@ -310,7 +310,7 @@ def _warn(messages: Iterable[str]) -> None:
         warnings.warn(msg, OAAFormerWarning, stacklevel=3)
 
 
-def _untrained_note(model) -> List[str]:
+def _untrained_note(model) -> list[str]:
     if model.oaaformer_info.trained:
         return []
     return ["the model is UNTRAINED (random weights): the transform is meaningless; pass "
@@ -328,8 +328,8 @@ def _get_model(model, weights, device):
     return model, time.perf_counter() - t0
 
 
-def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: Optional[float] = None,
-             device=None, *, model: Optional[torch.nn.Module] = None, max_points: Optional[int] = None,
+def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: float | None = None,
+             device=None, *, model: torch.nn.Module | None = None, max_points: int | None = None,
              seed: int = 0, max_superpoints: int = DEFAULT_MAX_SUPERPOINTS) -> RegisterResult:
     """Estimate the rigid transform that maps ``src`` onto ``ref``.
 
@@ -366,9 +366,9 @@ def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: Optiona
 
 
 def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator: str = "fsr",
-                  voxel_size: Optional[float] = None, device=None, *, model: Optional[torch.nn.Module] = None,
-                  max_points: Optional[int] = None, seed: int = 0,
-                  max_superpoints: int = DEFAULT_MAX_SUPERPOINTS, _single: bool = False) -> List[RegisterResult]:
+                  voxel_size: float | None = None, device=None, *, model: torch.nn.Module | None = None,
+                  max_points: int | None = None, seed: int = 0,
+                  max_superpoints: int = DEFAULT_MAX_SUPERPOINTS, _single: bool = False) -> list[RegisterResult]:
     """Register many pairs, ``batch_size`` pairs per network call.
 
     Args:
@@ -395,7 +395,7 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
     if not pairs:
         return []
     clouds = []
-    t_prep: List[float] = []
+    t_prep: list[float] = []
     for i, item in enumerate(pairs):  # inputs first: a bad file is reported before a model loads
         if isinstance(item, dict):
             if "src" not in item or "ref" not in item:
@@ -412,7 +412,7 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
     cfg = model.cfg
     if max_points is None:
         max_points = max(int(cfg.data.point_limit or DEFAULT_MAX_POINTS), 3)
-    prepared: List[PreparedPair] = []
+    prepared: list[PreparedPair] = []
     for i, (s, r) in enumerate(clouds):
         t0 = time.perf_counter()
         prepared.append(prepare_pair(s, r, cfg, voxel_size, max_points, seed, "" if _single else f"[{i}]",
@@ -420,7 +420,7 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
         t_prep[i] += time.perf_counter() - t0
         _warn(prepared[-1].notes)
     _warn(_untrained_note(model))
-    results: List[RegisterResult] = []
+    results: list[RegisterResult] = []
     for start in range(0, len(prepared), batch_size):
         chunk = prepared[start:start + batch_size]
         t0 = time.perf_counter()

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Sequence
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -47,12 +47,12 @@ def synthetic_scene(n: int = 1_000_000, seed: int = 0) -> np.ndarray:
     return p.astype(np.float32)
 
 
-def interleaved_medians(impls: Sequence[Tuple[str, Callable[[], Any]]], repeats: int) -> List[Tuple[str, float]]:
+def interleaved_medians(impls: Sequence[tuple[str, Callable[[], Any]]], repeats: int) -> list[tuple[str, float]]:
     """Median wall time (ms) per implementation, timed round-robin (one call of each per round)
     so that load from other processes on the machine hits every implementation alike."""
     for _, fn in impls:
         fn()  # warm-up (allocators, thread pools, lazy imports)
-    times: Dict[str, List[float]] = {name: [] for name, _ in impls}
+    times: dict[str, list[float]] = {name: [] for name, _ in impls}
     for _ in range(repeats):
         for name, fn in impls:
             t0 = time.perf_counter()
@@ -61,7 +61,7 @@ def interleaved_medians(impls: Sequence[Tuple[str, Callable[[], Any]]], repeats:
     return [(name, statistics.median(times[name])) for name, _ in impls]
 
 
-def bench_ops(points: int = 200_000, repeats: int = 5) -> Dict[str, Any]:
+def bench_ops(points: int = 200_000, repeats: int = 5) -> dict[str, Any]:
     """Median times of the C++ ops on :func:`synthetic_scene` (``points`` points).
 
     Returns:
@@ -81,7 +81,7 @@ def bench_ops(points: int = 200_000, repeats: int = 5) -> Dict[str, Any]:
     return {"rows": rows, "points": int(len(raw)), "subsampled": int(len(pts)), "threads": ops.get_num_threads()}
 
 
-def _pair(name: str) -> Dict[str, np.ndarray]:
+def _pair(name: str) -> dict[str, np.ndarray]:
     if name == "objects":
         from .demo import demo_pair
         return demo_pair(0)
@@ -90,8 +90,8 @@ def _pair(name: str) -> Dict[str, np.ndarray]:
     return {k: np.asarray(item[k], dtype=np.float64) for k in ("src_points", "ref_points", "transform")}
 
 
-def bench_model(pair: str = "objects", weights: Optional[str] = None, device=None, repeats: int = 5,
-                estimator: Optional[str] = None) -> Dict[str, Any]:
+def bench_model(pair: str = "objects", weights: str | None = None, device=None, repeats: int = 5,
+                estimator: str | None = None) -> dict[str, Any]:
     """Median time per stage of the network forward (eval mode, estimate included) on a built-in pair.
 
     Args:
@@ -122,9 +122,9 @@ def bench_model(pair: str = "objects", weights: Optional[str] = None, device=Non
     method = estimator or cfg.pose.method
     data = _pair(pair)
     item = {"src_points": data["src_points"].astype(np.float32), "ref_points": data["ref_points"].astype(np.float32)}
-    times: Dict[str, List[float]] = {s: [] for s in STAGES}
-    totals: List[float] = []
-    out: Dict[str, Any] = {}
+    times: dict[str, list[float]] = {s: [] for s in STAGES}
+    totals: list[float] = []
+    out: dict[str, Any] = {}
     model.profile_stages = True
     try:
         for r in range(repeats + 1):
@@ -157,7 +157,7 @@ def bench_model(pair: str = "objects", weights: Optional[str] = None, device=Non
             "config": cfg.name}
 
 
-def format_table(title: str, rows: Sequence[Tuple[str, float]], unit: str = "ms") -> str:
+def format_table(title: str, rows: Sequence[tuple[str, float]], unit: str = "ms") -> str:
     """A markdown table ``| title | median (unit) |``."""
     width = max(len(title), *(len(name) for name, _ in rows))
     lines = [f"| {title:<{width}} | median ({unit}) |", f"|{'-' * (width + 2)}|---:|"]
@@ -166,7 +166,7 @@ def format_table(title: str, rows: Sequence[Tuple[str, float]], unit: str = "ms"
 
 
 def run_bench(sections: Sequence[str] = SECTIONS, repeats: int = 5, points: int = 200_000, pair: str = "objects",
-              weights: Optional[str] = None, device=None, estimator: Optional[str] = None) -> Dict[str, Any]:
+              weights: str | None = None, device=None, estimator: str | None = None) -> dict[str, Any]:
     """Run the chosen sections; returns ``{"ops": ..., "model": ...}`` (see :func:`bench_ops`,
     :func:`bench_model`) plus ``"report"``, the printable text."""
     import os
@@ -175,7 +175,7 @@ def run_bench(sections: Sequence[str] = SECTIONS, repeats: int = 5, points: int 
     import torch
 
     from . import __version__
-    result: Dict[str, Any] = {}
+    result: dict[str, Any] = {}
     head = (f"oaaformer {__version__} bench: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
             f"torch {torch.__version__} ({torch.get_num_threads()} threads), median of {repeats} runs")
     parts = [head]

@@ -26,7 +26,6 @@ import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional
 
 from oaaformer.cli_options import add_device, add_overrides, add_threads, add_weights, check_threads, using_threads
 from oaaformer.registration.estimate import ESTIMATORS
@@ -308,7 +307,7 @@ def _format_matrix(T) -> str:
     return "\n".join("  " + " ".join(f"{v: .6f}" for v in row) for row in T)
 
 
-def _print_result(res, header: Optional[str] = None) -> None:
+def _print_result(res, header: str | None = None) -> None:
     lines = []
     if header:
         lines.append(header)
@@ -466,7 +465,7 @@ def _cmd_bench(args) -> int:
     return 0
 
 
-def _delegate(command: str, argv: List[str]) -> int:
+def _delegate(command: str, argv: list[str]) -> int:
     """``oaaformer eval|train ARGS``: the module's own ``main`` with ``ARGS`` and this command's name."""
     import importlib
     module = importlib.import_module(DELEGATED[command])
@@ -475,7 +474,7 @@ def _delegate(command: str, argv: List[str]) -> int:
 
 # ----------------------------------------------------------------------------------------- main
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     debug = os.environ.get("OAAFORMER_DEBUG", "") not in ("", "0")
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Optional
 
 __all__ = ["add_device", "add_weights", "add_threads", "add_overrides", "apply_threads", "check_threads",
            "using_threads", "overrides_of"]
@@ -17,7 +16,7 @@ __all__ = ["add_device", "add_weights", "add_threads", "add_overrides", "apply_t
 DEVICE_HELP = "cpu, cuda or cuda:N (default: cuda when available, else cpu)"
 
 
-def add_device(parser: argparse.ArgumentParser, default: Optional[str] = None, help: Optional[str] = None) -> None:
+def add_device(parser: argparse.ArgumentParser, default: str | None = None, help: str | None = None) -> None:
     """``--device DEV``; the value is resolved by :func:`oaaformer.device.resolve_device`."""
     parser.add_argument("--device", default=default, metavar="DEV",
                         help=help or (DEVICE_HELP if default is None else f"cpu, cuda or cuda:N (default: {default})"))
@@ -37,20 +36,20 @@ def add_threads(parser: argparse.ArgumentParser) -> None:
 
 
 def add_overrides(parser: argparse.ArgumentParser, example: str = "coarse_matching.tau=0.03",
-                  help: Optional[str] = None) -> None:
+                  help: str | None = None) -> None:
     """``--set KEY=VALUE [KEY=VALUE ...]``, repeatable, collected in ``args.overrides``."""
     parser.add_argument("--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                         help=help or f"config override, repeatable (e.g. --set {example})")
 
 
-def check_threads(threads: Optional[int]) -> Optional[str]:
+def check_threads(threads: int | None) -> str | None:
     """The error message for a bad ``--threads`` value (without the command's name), else None."""
     if threads is not None and threads < 1:
         return f"--threads must be >= 1, got {threads}"
     return None
 
 
-def apply_threads(threads: Optional[int]) -> None:
+def apply_threads(threads: int | None) -> None:
     """Set torch's and the C++ ops' thread counts (nothing when ``threads`` is None)."""
     if threads is None:
         return
@@ -62,7 +61,7 @@ def apply_threads(threads: Optional[int]) -> None:
 
 
 @contextmanager
-def using_threads(threads: Optional[int]) -> Iterator[None]:
+def using_threads(threads: int | None) -> Iterator[None]:
     """:func:`apply_threads` for the duration of a command, then the previous thread counts again
     (a command's ``main`` may run inside a larger program, or many times in one test session)."""
     if threads is None:

@@ -2,7 +2,7 @@
 estimate with its ground truth (``oaaformer demo``)."""
 from __future__ import annotations
 
-from typing import Any, Dict
+from typing import Any
 
 import numpy as np
 
@@ -12,7 +12,7 @@ from .pretrained import BUNDLED, DEMO_WEIGHTS, UNTRAINED, demo_weights_name, loa
 __all__ = ["demo_pair", "run_demo"]
 
 
-def demo_pair(seed: int = 0) -> Dict[str, Any]:
+def demo_pair(seed: int = 0) -> dict[str, Any]:
     """The built-in synthetic object pair ``seed``: item ``seed`` of the fixed ``synthetic`` test
     benchmark (:func:`oaaformer.data.synthetic.benchmark_dataset`; ModelNet protocol, 70 % partial
     overlap, unit-sphere object units). Returns ``src_points``, ``ref_points`` ``(717, 3)`` and
@@ -25,7 +25,7 @@ def demo_pair(seed: int = 0) -> Dict[str, Any]:
     return {k: np.asarray(item[k], dtype=np.float64) for k in ("src_points", "ref_points", "transform")}
 
 
-def run_demo(seed: int = 0, estimator: str = "fsr", device="cpu", weights=None) -> Dict[str, Any]:
+def run_demo(seed: int = 0, estimator: str = "fsr", device="cpu", weights=None) -> dict[str, Any]:
     """The ``oaaformer demo``: register a built-in pair, compare with its ground truth.
 
     Uses :func:`oaaformer.pretrained.demo_weights_name` (bundled ``'objects'``, else

@@ -6,8 +6,6 @@ accept the same values and refuse a missing GPU with the same message.
 """
 from __future__ import annotations
 
-from typing import Optional, Type
-
 import torch
 
 __all__ = ["resolve_device", "default_device"]
@@ -18,8 +16,8 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def resolve_device(device=None, caller: Optional[str] = "device", error: Type[Exception] = ValueError,
-                   flag: Optional[str] = None) -> torch.device:
+def resolve_device(device=None, caller: str | None = "device", error: type[Exception] = ValueError,
+                   flag: str | None = None) -> torch.device:
     """``device`` (None, ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a ``torch.device``) -> ``torch.device``.
 
     Args:

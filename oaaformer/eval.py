@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import List, Optional
 
 from .cli_options import add_device, add_overrides, add_threads, add_weights, check_threads, using_threads
 from .evaluation.benchmarks import BENCHMARKS
@@ -78,7 +77,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     return p
 
 
-def parse_options(argv: Optional[List[str]] = None, prog: str = PROG) -> EvalOptions:
+def parse_options(argv: list[str] | None = None, prog: str = PROG) -> EvalOptions:
     a = build_parser(prog).parse_args(argv)
     if a.benchmark is None:
         raise EvalError("the following arguments are required: --benchmark")
@@ -89,7 +88,7 @@ def parse_options(argv: Optional[List[str]] = None, prog: str = PROG) -> EvalOpt
                        scenes=_split_scenes(a.scenes), benchmarks_dir=a.benchmarks_dir)
 
 
-def _split_scenes(values: Optional[List[str]]) -> Optional[List[str]]:
+def _split_scenes(values: list[str] | None) -> list[str] | None:
     if not values:
         return None
     names = [n.strip() for v in values for n in v.split(",") if n.strip()]
@@ -98,7 +97,7 @@ def _split_scenes(values: Optional[List[str]]) -> Optional[List[str]]:
     return names
 
 
-def _combine(paths: List[str], prog: str = PROG) -> str:
+def _combine(paths: list[str], prog: str = PROG) -> str:
     import json
 
     from .evaluation.report import format_combined
@@ -116,7 +115,7 @@ def _combine(paths: List[str], prog: str = PROG) -> str:
     return format_combined(results)
 
 
-def main(argv: Optional[List[str]] = None, model_builder=None, prog: str = PROG) -> int:
+def main(argv: list[str] | None = None, model_builder=None, prog: str = PROG) -> int:
     """CLI entry point; returns the exit status (0 ok, 2 bad input, 130 interrupted).
 
     ``prog`` names the command in help and messages (``oaaformer eval`` when run from the

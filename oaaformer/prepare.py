@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -91,7 +91,7 @@ class CloudPrep:
 
 
 def _prepare_cloud(pts_m: np.ndarray, name: str, v: float, scale: float, max_points: int,
-                   rng: np.random.Generator, notes: List[str]) -> Tuple[np.ndarray, CloudPrep]:
+                   rng: np.random.Generator, notes: list[str]) -> tuple[np.ndarray, CloudPrep]:
     """One cloud already centred and scaled to model units -> ``(n, 3) float32`` network input."""
     from .ops import grid_subsample
     spacing_m = median_spacing(pts_m)
@@ -151,7 +151,7 @@ def typical_extent_voxels(cfg) -> float:
     return 330.0 if "kitti" in cfg.data.dataset else 120.0
 
 
-def _units_warnings(name: str, prep: CloudPrep, cfg, scale: float, voxel_size) -> List[str]:
+def _units_warnings(name: str, prep: CloudPrep, cfg, scale: float, voxel_size) -> list[str]:
     """The units/scale check of one cloud: messages naming a concrete fix.
 
     The suggested ``voxel_size`` makes the cloud span as many model voxels as typical training
@@ -184,9 +184,9 @@ class PreparedPair:
     ref_m: np.ndarray
     centre: np.ndarray          # (3,) float64, input units
     scale: float
-    prep: Dict[str, Any]
-    notes: List[str]
-    units_notes: List[str] = field(default_factory=list)  # failed units checks (success False)
+    prep: dict[str, Any]
+    notes: list[str]
+    units_notes: list[str] = field(default_factory=list)  # failed units checks (success False)
 
 
 def check_estimator(estimator: str) -> str:
@@ -196,7 +196,7 @@ def check_estimator(estimator: str) -> str:
     return estimator.lower()
 
 
-def read_pair(src, ref, index: str = "") -> Tuple[np.ndarray, np.ndarray]:
+def read_pair(src, ref, index: str = "") -> tuple[np.ndarray, np.ndarray]:
     """Both clouds as ``(N, 3) float64``, checked before any model is loaded."""
     src_in = as_points(src, f"src{index}")
     ref_in = as_points(ref, f"ref{index}")
@@ -217,7 +217,7 @@ def check_voxel_size(voxel_size) -> None:
             raise RegistrationInputError(f"register: voxel_size must be a positive number, got {voxel_size!r}")
 
 
-def check_count(value, name: str, minimum: int, default=None) -> Optional[int]:
+def check_count(value, name: str, minimum: int, default=None) -> int | None:
     """An int argument >= ``minimum`` (None gives ``default``); RegistrationInputError otherwise."""
     if value is None:
         return default
@@ -241,10 +241,10 @@ def prepare_pair(src_in: np.ndarray, ref_in: np.ndarray, cfg, voxel_size, max_po
                 f"near {float(np.ptp(pts, axis=0).max()) / typical_extent_voxels(cfg):.3g} (the size in your "
                 f"units that matches the model's {v:g} {cfg.data.units})")
     rng = np.random.default_rng(seed)
-    notes: List[str] = []
+    notes: list[str] = []
     src_m, src_prep = _prepare_cloud((src_in - centre) * scale, f"src{index}", v, scale, max_points, rng, notes)
     ref_m, ref_prep = _prepare_cloud((ref_in - centre) * scale, f"ref{index}", v, scale, max_points, rng, notes)
-    units_notes: List[str] = []
+    units_notes: list[str] = []
     for name, p in (("src", src_prep), ("ref", ref_prep)):
         units_notes.extend(_units_warnings(f"{name}{index}", p, cfg, scale, voxel_size))
     notes.extend(units_notes)

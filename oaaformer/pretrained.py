@@ -11,7 +11,6 @@ import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional, Union
 
 import torch
 
@@ -44,15 +43,15 @@ class ModelInfo:
     config_name: str
     voxel_size: float
     units: str
-    step: Optional[int] = None
-    package_version: Optional[str] = None
+    step: int | None = None
+    package_version: str | None = None
 
 
-_MODEL_CACHE: Dict[tuple, torch.nn.Module] = {}
+_MODEL_CACHE: dict[tuple, torch.nn.Module] = {}
 _MODEL_CACHE_SIZE = 3
 
 
-def bundled_weights() -> Dict[str, Path]:
+def bundled_weights() -> dict[str, Path]:
     """Bundled checkpoints present in this installation: ``{name: path}``."""
     if not WEIGHTS_DIR.is_dir():
         return {}
@@ -108,7 +107,7 @@ def resolve_config(config, caller: str = "load_model"):
     raise TypeError(f"{caller}: config must be a preset name, a .yaml path or a Config, got {type(config).__name__}")
 
 
-def load_model(weights: Union[str, os.PathLike, None] = None, config=None, device=None) -> torch.nn.Module:
+def load_model(weights: str | os.PathLike | None = None, config=None, device=None) -> torch.nn.Module:
     """Build the network and load its weights, in eval mode on ``device``.
 
     Args:

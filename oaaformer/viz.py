@@ -14,19 +14,19 @@ into the screen), so scans and objects are seen face-on whatever their coordinat
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence, Union
 
 import numpy as np
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 SRC_COLOR = "#f2a900"   # source: amber (GeoTransformer figures use yellow/blue)
 REF_COLOR = "#1f77b4"   # reference: blue
 INLIER_COLOR = "#2ca02c"
 OUTLIER_COLOR = "#d62728"
 
 
-def _np(x) -> Optional[np.ndarray]:
+def _np(x) -> np.ndarray | None:
     if x is None:
         return None
     if hasattr(x, "detach"):
@@ -129,7 +129,7 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
                         src_corr=None, ref_corr=None, corr_scores=None,
                         src_overlap_points=None, src_overlap=None,
                         ref_overlap_points=None, ref_overlap=None,
-                        inlier_radius: Optional[float] = None, title: Optional[str] = None,
+                        inlier_radius: float | None = None, title: str | None = None,
                         view: str = "3d", max_points: int = 3000, max_lines: int = 150,
                         seed: int = 0, dpi: int = 110, overwrite: bool = True) -> Path:
     """Write a 4-panel PNG of one registration.

@@ -44,7 +44,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -133,7 +132,7 @@ def load_official(build_dir: Path):
     return exp, model, cpu_only
 
 
-def official_runner(src: Optional[Path], ref: Optional[Path], build_dir: Path, points=None):
+def official_runner(src: Path | None, ref: Path | None, build_dir: Path, points=None):
     import torch
     exp, model, cpu_only = load_official(build_dir)
     from geotransformer.utils.data import registration_collate_fn_stack_mode
@@ -190,6 +189,7 @@ def official_runner(src: Optional[Path], ref: Optional[Path], build_dir: Path, p
 def tiled_pair(scene: str, src: int, ref: int, target: int, voxel: float = 0.025):
     """Copies of the pair 30 m apart (x) until each cloud holds ``target`` points after the grid."""
     import torch
+
     from oaaformer.ops import grid_subsample
     s = torch.load(fragment(scene, src), weights_only=False)
     r = torch.load(fragment(scene, ref), weights_only=False)
@@ -273,6 +273,7 @@ def main(argv=None) -> int:
         return 0
 
     import torch
+
     import oaaformer
     torch.set_num_threads(args.threads)
     src, ref = fragment(args.scene, args.src), fragment(args.scene, args.ref)

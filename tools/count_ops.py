@@ -15,7 +15,6 @@ import argparse
 import collections
 import tempfile
 
-import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 

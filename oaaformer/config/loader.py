@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import types
 import typing
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Dict, List, Union
+from typing import Any, Union
 
 import yaml
 
@@ -21,7 +22,7 @@ def available_presets() -> list:
     return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 
-def _read_yaml(path: Path) -> Dict[str, Any]:
+def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
@@ -31,7 +32,7 @@ def _read_yaml(path: Path) -> Dict[str, Any]:
     return data
 
 
-def _resolve_preset(name: Union[str, Path]) -> Dict[str, Any]:
+def _resolve_preset(name: str | Path) -> dict[str, Any]:
     path = Path(name)
     if path.suffix in (".yaml", ".yml"):
         if not path.is_file():
@@ -51,7 +52,7 @@ def _resolve_preset(name: Union[str, Path]) -> Dict[str, Any]:
     return data
 
 
-def _deep_merge(dst: Dict[str, Any], src: Mapping[str, Any]) -> None:
+def _deep_merge(dst: dict[str, Any], src: Mapping[str, Any]) -> None:
     for key, value in src.items():
         if isinstance(value, Mapping) and isinstance(dst.get(key), dict):
             _deep_merge(dst[key], value)
@@ -63,12 +64,12 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     """Check/convert ``value`` against a dataclass field type hint."""
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
-    if origin is Union:  # Optional[X]
+    if origin is Union or origin is types.UnionType:  # Optional[X] or X | None
         if value is None:
             return None
         inner = [a for a in args if a is not type(None)]
         return _coerce(value, inner[0], where)
-    if origin in (list, List):
+    if origin is list:
         if not isinstance(value, (list, tuple)):
             raise ValueError(f"load_config: {where} expects a list, got {value!r}")
         return [_coerce(v, args[0], where) for v in value] if args else list(value)
@@ -124,7 +125,7 @@ def _build(cls, data: Mapping[str, Any], where: str):
     return out
 
 
-def _parse_override(text: str) -> Dict[str, Any]:
+def _parse_override(text: str) -> dict[str, Any]:
     if "=" not in text:
         raise ValueError(f"load_config: override {text!r} must look like key=value (e.g. backbone.num_stages=3)")
     key, raw = text.split("=", 1)
@@ -132,11 +133,11 @@ def _parse_override(text: str) -> Dict[str, Any]:
     return _nest(key.strip(), value)
 
 
-def _nest(dotted: str, value: Any) -> Dict[str, Any]:
+def _nest(dotted: str, value: Any) -> dict[str, Any]:
     parts = dotted.split(".")
     if len(parts) == 1 and parts[0] in _SWITCHES:
         parts = ["model", parts[0]]  # ablation switches are accepted at top level
-    out: Dict[str, Any] = {}
+    out: dict[str, Any] = {}
     cur = out
     for p in parts[:-1]:
         cur = cur.setdefault(p, {})
@@ -151,11 +152,11 @@ def config_from_dict(data: Mapping[str, Any]) -> Config:
     return _build(Config, base, "")
 
 
-def config_to_dict(cfg: Config) -> Dict[str, Any]:
+def config_to_dict(cfg: Config) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def load_config(name: Union[str, Path] = "3dmatch", *overrides: str, **kwargs: Any) -> Config:
+def load_config(name: str | Path = "3dmatch", *overrides: str, **kwargs: Any) -> Config:
     """Load a preset and apply overrides.
 
     Args:

@@ -4,18 +4,17 @@ value open, the default is the one of docs/design.md, Design decisions. Importin
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional
 
 
 @dataclass
 class DataConfig:
     dataset: str = "3dmatch"          # 3dmatch | kitti | modelnet | synthetic | synthetic-scenes
-    root: Optional[str] = None
-    point_limit: Optional[int] = 30000  # random subset per cloud at train time (None: no limit)
+    root: str | None = None
+    point_limit: int | None = 30000  # random subset per cloud at train time (None: no limit)
     matching_radius: float = 0.05     # r_m: superpoint-overlap / fine GT radius
     augment_noise: float = 0.005      # uniform noise amplitude (3DMatch: (U-0.5)*0.005)
     augment_rotation: str = "full"    # full | none | modelnet (protocol-specific)
-    augment_scale: Optional[List[float]] = None  # KITTI: [0.8, 1.2]
+    augment_scale: list[float] | None = None  # KITTI: [0.8, 1.2]
     augment_shift: float = 0.0        # KITTI: 2.0
     units: str = "m"
     # dataset selection (oaaformer.data.build_dataset)
@@ -24,23 +23,23 @@ class DataConfig:
     overlap: str = "normal"           # ModelNet / synthetic: normal | lo (ModelLoNet)
     # synthetic training pairs: normal | lo | all (both ranges); None: objects normal (p_keep
     # 0.7: one model serves both settings), scenes all
-    train_overlap: Optional[str] = None
-    data_dir: Optional[str] = None    # fragments elsewhere than <root>/data (e.g. Predator layout)
-    metadata_dir: Optional[str] = None  # metadata elsewhere than <root>/metadata
+    train_overlap: str | None = None
+    data_dir: str | None = None    # fragments elsewhere than <root>/data (e.g. Predator layout)
+    metadata_dir: str | None = None  # metadata elsewhere than <root>/metadata
     seed: int = 0                     # base seed of the data augmentation / rotated benchmark
     # synthetic-scenes training only: a folder of real fragments (or a 3dmatch/pairs-style tree)
     # whose overlapping crops replace this fraction of the generated pairs (data.fragment_crops)
-    fragment_crops: Optional[str] = None
+    fragment_crops: str | None = None
     fragment_crops_fraction: float = 0.25
     # 3dmatch train/val pairs from fragment poses (oaaformer.data.threedmatch_pairs) instead of the
     # pkl: every pair i < j of these scenes whose overlap exceeds min_overlap. split_file /
     # val_split_file: text files of scene names (one per line) in place of the lists.
-    train_scenes: Optional[List[str]] = None
-    val_scenes: Optional[List[str]] = None
-    split_file: Optional[str] = None
-    val_split_file: Optional[str] = None
+    train_scenes: list[str] | None = None
+    val_scenes: list[str] | None = None
+    split_file: str | None = None
+    val_split_file: str | None = None
     min_overlap: float = 0.1          # 3DLoMatch's lower edge (gt_overlap.log definition)
-    pair_cache_dir: Optional[str] = None  # per-scene pair overlaps (default ~/.cache/oaaformer/3dmatch_pairs)
+    pair_cache_dir: str | None = None  # per-scene pair overlaps (default ~/.cache/oaaformer/3dmatch_pairs)
     # 3dmatch training: this fraction of the training stream are generated synthetic-scenes pairs
     synthetic_fraction: float = 0.0
 
@@ -56,7 +55,7 @@ class BackboneConfig:
     init_dim: int = 64
     output_dim: int = 256
     group_norm: int = 32
-    neighbor_limits: Optional[List[int]] = None  # None: calibrate once per dataset
+    neighbor_limits: list[int] | None = None  # None: calibrate once per dataset
     subsample_first_level: bool = False  # level 1 uses the input points as they are
     # fixed: the fixed kernel table x radius (not saved with the weights); stored: each KPConv's own kernel
     # points are part of the state dict (imported GeoTransformer weights: oaaformer.io.geotransformer_weights)
@@ -70,7 +69,7 @@ class CoarseConfig:
     hidden_dim: int = 256             # d_h
     output_dim: int = 256
     num_heads: int = 4
-    blocks: List[str] = field(default_factory=lambda: ["self", "cross"] * 3)
+    blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
     sigma_d: float = 0.2
     sigma_a: float = 15.0
     angle_k: int = 3
@@ -90,7 +89,7 @@ class CoarseConfig:
 class OverlapConfig:
     """Overlap region detection module (paper Section 3.2, Eqs. 1-4)."""
     theta_o: float = 0.5              # theta_o: a superpoint overlaps when O > theta_o
-    logit_scale: Optional[float] = None  # s of the weight map: None means 1/sqrt(d); 1.0 is the paper's literal form
+    logit_scale: float | None = None  # s of the weight map: None means 1/sqrt(d); 1.0 is the paper's literal form
     label_overlap: float = 0.0        # o-bar = 1 for the nodes of pairs of A with overlap > this
 
 
@@ -113,12 +112,12 @@ class FineConfig:
     fine_level: int = 2               # 1-based level index of the fine features (ModelNet: 1)
     hidden_dim: int = 256
     num_heads: int = 4
-    blocks: List[str] = field(default_factory=lambda: ["self", "cross"] * 3)
-    pe_scale: Optional[float] = None  # s_pe: None means the fine level's voxel size
+    blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
+    pe_scale: float | None = None  # s_pe: None means the fine level's voxel size
     rope_in_cross: bool = False       # RoPE in cross layers too
     region_source: str = "union"      # union | gt | pred
     region_guard_ratio: float = 0.1   # guard: top fraction of superpoints by O if empty
-    abs_pe_num_frequencies: Optional[int] = None  # absolute-PE ablation; None: RoPE's d_h // 6
+    abs_pe_num_frequencies: int | None = None  # absolute-PE ablation; None: RoPE's d_h // 6
     attention_eps: float = 1e-6       # linear-attention denominator epsilon
 
 
@@ -136,13 +135,13 @@ class FSRConfig:
     """FSR options (paper Section 3.4); names match oaaformer.registration.fsr keyword arguments."""
     max_corr: int = 5000
     seed_ratio: float = 0.3           # N_s = 30% of |C|
-    nms_radius: Optional[float] = None  # R: None means acceptance_radius
+    nms_radius: float | None = None  # R: None means acceptance_radius
     k: int = 20
     sigma_s: float = 10.0
     refine_steps: int = 5             # LGR-style steps on the winner's inliers (0: the paper's form)
     seed_score: str = "eig_conf"      # eig_conf (v * z) | eig | conf
     knn_space: str = "compat"         # compat | xyz | score
-    compat_radius: Optional[float] = None  # d_c of M: None means acceptance_radius
+    compat_radius: float | None = None  # d_c of M: None means acceptance_radius
     spectral_max: int = 1000          # exact spectral step up to this N, anchors beyond (0: exact)
     cm_length: bool = True            # CM = feature term x length term (False: the feature term alone)
     cm_zero_diag: bool = False
@@ -152,7 +151,7 @@ class FSRConfig:
 class PoseConfig:
     method: str = "lgr"               # lgr | fsr | svd | ransac
     acceptance_radius: float = 0.1    # tau_a: FSR, SVD inliers; also tau_lgr unless set below
-    lgr_acceptance_radius: Optional[float] = None  # tau_lgr; None means acceptance_radius
+    lgr_acceptance_radius: float | None = None  # tau_lgr; None means acceptance_radius
     lgr_refine_steps: int = 5
     lgr_min_local_correspondences: int = 3
     svd_top_n: int = 250
@@ -179,14 +178,14 @@ class LossConfig:
     weight_coarse: float = 1.0
     weight_fine: float = 1.0
     weight_overlap: float = 0.5
-    overlap_pos_weight: Optional[float] = None
+    overlap_pos_weight: float | None = None
 
 
 @dataclass
 class TrainConfig:
     epochs: int = 40
-    max_iterations: Optional[int] = None   # ModelNet: 400k iterations
-    iterations_per_epoch: Optional[int] = None
+    max_iterations: int | None = None   # ModelNet: 400k iterations
+    iterations_per_epoch: int | None = None
     batch_size: int = 1
     lr: float = 1e-4
     weight_decay: float = 1e-6
@@ -196,14 +195,14 @@ class TrainConfig:
     warmup_steps: int = 0
     warmup_factor: float = 0.1
     min_lr_factor: float = 0.1
-    grad_clip: Optional[float] = None
+    grad_clip: float | None = None
     amp: bool = True                  # bf16 autocast on CUDA only
     seed: int = 7351
     # bitwise-reproducible kernels (torch.use_deterministic_algorithms); None: on for CPU runs,
     # off on CUDA (speed); true forces it on CUDA too (warn-only for ops without such a kernel)
-    deterministic: Optional[bool] = None
+    deterministic: bool | None = None
     num_workers: int = 2
-    val_max_pairs: Optional[int] = None
+    val_max_pairs: int | None = None
 
 
 @dataclass

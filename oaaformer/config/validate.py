@@ -6,7 +6,8 @@ in one line naming the key, before any model is built or data is read."""
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 __all__ = ["validate_config"]
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Optional, Tuple
 
 import numpy as np
 
@@ -23,7 +22,7 @@ __all__ = [
 _counter = 0
 
 
-def item_rng(seed: int, index: int, epoch: Optional[int] = None) -> np.random.Generator:
+def item_rng(seed: int, index: int, epoch: int | None = None) -> np.random.Generator:
     """A fresh generator for one training item.
 
     With ``epoch`` (set by the trainer through the datasets' ``set_epoch``) it depends only on
@@ -45,7 +44,7 @@ def item_rng(seed: int, index: int, epoch: Optional[int] = None) -> np.random.Ge
     return np.random.default_rng([int(seed) % (2 ** 63), worker_seed, int(index), _counter])
 
 
-def rigid(R: np.ndarray, t: Optional[np.ndarray] = None) -> np.ndarray:
+def rigid(R: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
     """``(4,4) float64`` from ``R (3,3)`` and ``t (3,)``."""
     T = np.eye(4)
     T[:3, :3] = R
@@ -102,7 +101,7 @@ def random_euler_rotation(rng, rotation_factor: float = 1.0) -> np.ndarray:
     return euler_zyx_rotation(rng.random(3) * 2.0 * np.pi / rotation_factor)
 
 
-def random_subset(points: np.ndarray, limit: Optional[int], rng) -> np.ndarray:
+def random_subset(points: np.ndarray, limit: int | None, rng) -> np.ndarray:
     """A random subset of ``limit`` points when the cloud is larger (order permuted), else as is."""
     if limit is None or len(points) <= limit:
         return points
@@ -124,7 +123,7 @@ def _rotate_one(ref, src, T, rng, rotation_factor):
 
 
 def augment_3dmatch(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: float = 0.005,
-                    rotation: bool = True, rotation_factor: float = 1.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    rotation: bool = True, rotation_factor: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """3DMatch training augmentation (GeoTr's): a random ZYX rotation of ref (p = 0.5)
     or src, then uniform noise ``(U[0,1) - 0.5) * noise`` on every coordinate of both clouds.
 
@@ -139,8 +138,8 @@ def augment_3dmatch(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise:
 
 def augment_kitti(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: float = 0.01,
                   rotation: bool = True, rotation_factor: float = 1.0,
-                  scale: Optional[Sequence[float]] = (0.8, 1.2),
-                  shift: float = 2.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  scale: Sequence[float] | None = (0.8, 1.2),
+                  shift: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """KITTI training augmentation (GeoTr's, in its order): noise ``(U - 0.5) * noise``; a
     random ZYX rotation of one cloud (p = 0.5); a common scale from U[scale]; independent shifts
     U[-shift, shift]^3 per cloud. ``T`` is updated throughout (src -> ref)."""

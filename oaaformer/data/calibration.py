@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import List, Optional, Union
 
 import numpy as np
 
@@ -21,7 +20,7 @@ __all__ = ["calibrate_neighbor_limits", "ensure_neighbor_limits", "limits_from_h
            "neighbor_histogram", "calibration_key"]
 
 
-def limits_from_histogram(hist: np.ndarray, keep_ratio: float = 0.8) -> List[int]:
+def limits_from_histogram(hist: np.ndarray, keep_ratio: float = 0.8) -> list[int]:
     """``hist (L, h)`` counts -> L limits: bins whose cumulative count is < keep_ratio * total."""
     hist = np.asarray(hist)
     cum = np.cumsum(hist, axis=1)
@@ -65,8 +64,8 @@ def _read_cache(path: Path) -> dict:
 
 
 def calibrate_neighbor_limits(dataset, cfg, keep_ratio: float = 0.8, sample_threshold: int = 2000,
-                              cache_path: Optional[Union[str, Path]] = None, max_items: Optional[int] = None,
-                              verbose: bool = False) -> List[int]:
+                              cache_path: str | Path | None = None, max_items: int | None = None,
+                              verbose: bool = False) -> list[int]:
     """Neighbour limits for ``cfg.backbone`` calibrated on ``dataset`` (items in index order).
 
     Args:
@@ -119,7 +118,7 @@ def calibrate_neighbor_limits(dataset, cfg, keep_ratio: float = 0.8, sample_thre
     return limits
 
 
-def ensure_neighbor_limits(cfg, dataset, cache_path: Optional[Union[str, Path]] = None, **kwargs) -> List[int]:
+def ensure_neighbor_limits(cfg, dataset, cache_path: str | Path | None = None, **kwargs) -> list[int]:
     """Set ``cfg.backbone.neighbor_limits`` by calibration on ``dataset`` when it is None; return it."""
     if cfg.backbone.neighbor_limits is None:
         cfg.backbone.neighbor_limits = calibrate_neighbor_limits(dataset, cfg, cache_path=cache_path, **kwargs)

@@ -7,7 +7,7 @@ inside its own cloud.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,7 +19,7 @@ __all__ = ["collate", "Collate", "resolve_neighbor_limits", "worker_init_fn", "b
 _POINT_KEYS = ("src_points", "ref_points")
 
 
-def resolve_neighbor_limits(cfg) -> List[int]:
+def resolve_neighbor_limits(cfg) -> list[int]:
     """``cfg.backbone.neighbor_limits`` (one int per level), or, when None (not calibrated yet),
     the histogram bound per level (:func:`oaaformer.data.pyramid.default_neighbor_limits`).
     Calibrate with :func:`oaaformer.data.calibration.calibrate_neighbor_limits`."""
@@ -62,7 +62,7 @@ def _transform(func: str, item: dict, k: int) -> np.ndarray:
     return T
 
 
-def collate(items: Sequence[Dict[str, Any]], cfg) -> Dict[str, Any]:
+def collate(items: Sequence[dict[str, Any]], cfg) -> dict[str, Any]:
     """Collate B >= 1 pair items into the model batch.
 
     Args:
@@ -95,7 +95,7 @@ def collate(items: Sequence[Dict[str, Any]], cfg) -> Dict[str, Any]:
     def _t(arrays):
         return [torch.from_numpy(np.ascontiguousarray(a)) for a in arrays]
 
-    batch: Dict[str, Any] = {key: _t(pyr[key]) for key in ("points", "lengths", "neighbors", "subsampling",
+    batch: dict[str, Any] = {key: _t(pyr[key]) for key in ("points", "lengths", "neighbors", "subsampling",
                                                           "upsampling")}
     batch["features"] = torch.ones((len(pyr["points"][0]), 1), dtype=torch.float32)
     if all("transform" in it and it["transform"] is not None for it in items):
@@ -127,8 +127,8 @@ def worker_init_fn(worker_id: int) -> None:
         pass
 
 
-def build_dataloader(dataset, cfg, batch_size: Optional[int] = None, shuffle: bool = False,
-                     num_workers: Optional[int] = None, **kwargs) -> torch.utils.data.DataLoader:
+def build_dataloader(dataset, cfg, batch_size: int | None = None, shuffle: bool = False,
+                     num_workers: int | None = None, **kwargs) -> torch.utils.data.DataLoader:
     """A ``DataLoader`` yielding collated batches (``batch_size``/``num_workers`` default to
     ``cfg.train``); extra keyword arguments go to the ``DataLoader``."""
     batch_size = cfg.train.batch_size if batch_size is None else batch_size

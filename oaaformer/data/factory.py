@@ -1,14 +1,12 @@
 """``build_dataset(cfg, split, root=None)``: the dataset named by ``cfg.data.dataset``."""
 from __future__ import annotations
 
-from typing import List, Optional
-
 __all__ = ["build_dataset", "DATASETS", "threedmatch_scenes"]
 
 DATASETS = ("3dmatch", "kitti", "modelnet", "synthetic", "synthetic-scenes")
 
 
-def build_dataset(cfg, split: str, root: Optional[str] = None, world_size: int = 1):
+def build_dataset(cfg, split: str, root: str | None = None, world_size: int = 1):
     """Dataset for ``split`` ("train" | "val" | "test") from ``cfg.data``.
 
     ``root`` overrides ``cfg.data.root``. Real datasets take their options from ``cfg.data``
@@ -54,7 +52,7 @@ def build_dataset(cfg, split: str, root: Optional[str] = None, world_size: int =
     return cls.from_config(cfg, split, world_size=world_size)
 
 
-def threedmatch_scenes(cfg, split: str) -> Optional[List[str]]:
+def threedmatch_scenes(cfg, split: str) -> list[str] | None:
     """The scenes of the pose-derived 3dmatch ``split`` ("train" | "val"), or None when the config
     names none (``data.train_scenes`` / ``data.split_file``, ``data.val_scenes`` /
     ``data.val_split_file``): the pkl pair lists are used then. The test split is the benchmark's."""

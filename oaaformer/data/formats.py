@@ -16,11 +16,11 @@ from __future__ import annotations
 import pickle
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Union
+from typing import NamedTuple
 
 import numpy as np
 
-PathLike = Union[str, Path]
+PathLike = str | Path
 
 __all__ = [
     "PairMatrices", "read_gt_log", "write_gt_log", "read_gt_info", "write_gt_info",
@@ -40,7 +40,7 @@ class PairMatrices(NamedTuple):
     num_fragments: np.ndarray
     matrices: np.ndarray
 
-    def lookup(self) -> Dict[tuple, int]:
+    def lookup(self) -> dict[tuple, int]:
         """``{(id0, id1): entry index}``."""
         return {(int(a), int(b)): k for k, (a, b) in enumerate(self.pairs)}
 
@@ -52,7 +52,7 @@ def _require_file(func: str, path: PathLike, what: str) -> Path:
     return path
 
 
-def _numbered_lines(func: str, path: Path) -> List[tuple]:
+def _numbered_lines(func: str, path: Path) -> list[tuple]:
     """Non-blank lines of a text file as ``(1-based line number, stripped text)``."""
     try:
         text = path.read_text()
@@ -61,7 +61,7 @@ def _numbered_lines(func: str, path: Path) -> List[tuple]:
     return [(i + 1, ln.strip()) for i, ln in enumerate(text.splitlines()) if ln.strip()]
 
 
-def _parse_floats(func: str, path: Path, lineno: int, text: str, count: int, what: str) -> List[float]:
+def _parse_floats(func: str, path: Path, lineno: int, text: str, count: int, what: str) -> list[float]:
     fields = text.replace(",", " ").split()
     try:
         values = [float(f) for f in fields]
@@ -72,7 +72,7 @@ def _parse_floats(func: str, path: Path, lineno: int, text: str, count: int, wha
     return values
 
 
-def _parse_header(func: str, path: Path, lineno: int, text: str, block: int) -> List[int]:
+def _parse_header(func: str, path: Path, lineno: int, text: str, block: int) -> list[int]:
     fields = text.split()
     try:
         ids = [int(f) for f in fields]
@@ -213,7 +213,7 @@ def _scene_and_frame(func: str, path: Path, k: int, rel: str) -> tuple:
     return parts[-2], frame
 
 
-def read_geotr_3dmatch_pkl(path: PathLike) -> List[dict]:
+def read_geotr_3dmatch_pkl(path: PathLike) -> list[dict]:
     """GeoTransformer 3DMatch metadata (list of dicts with scene_name, frag_id0, frag_id1, pcd0,
     pcd1, rotation, translation, overlap; pcd1 -> pcd0) as normalised records:
     ``{scene, ref_frame, src_frame, ref_path, src_path, transform (4,4) f64, overlap}``."""
@@ -234,7 +234,7 @@ def _checked_dicts(func: str, path: Path, data, keys: Sequence[str]) -> Iterator
         yield d
 
 
-def _geotr_3dmatch_records(func: str, path: Path, data) -> List[dict]:
+def _geotr_3dmatch_records(func: str, path: Path, data) -> list[dict]:
     keys = ("scene_name", "frag_id0", "frag_id1", "pcd0", "pcd1", "rotation", "translation")
     out = []
     for k, d in enumerate(_checked_dicts(func, path, data, keys)):
@@ -245,7 +245,7 @@ def _geotr_3dmatch_records(func: str, path: Path, data) -> List[dict]:
     return out
 
 
-def read_predator_3dmatch_pkl(path: PathLike) -> List[dict]:
+def read_predator_3dmatch_pkl(path: PathLike) -> list[dict]:
     """Predator 3DMatch metadata (dict of parallel lists src, tgt, rot, trans, overlap; src -> tgt)
     as the same records as :func:`read_geotr_3dmatch_pkl` (ref = tgt, src = src)."""
     func = "read_predator_3dmatch_pkl"
@@ -254,7 +254,7 @@ def read_predator_3dmatch_pkl(path: PathLike) -> List[dict]:
     return _predator_3dmatch_records(func, path, data)
 
 
-def _predator_3dmatch_records(func: str, path: Path, data) -> List[dict]:
+def _predator_3dmatch_records(func: str, path: Path, data) -> list[dict]:
     keys = ("src", "tgt", "rot", "trans")
     if not isinstance(data, dict) or any(k not in data for k in keys):
         got = sorted(data) if isinstance(data, dict) else type(data).__name__
@@ -274,7 +274,7 @@ def _predator_3dmatch_records(func: str, path: Path, data) -> List[dict]:
     return out
 
 
-def read_3dmatch_metadata(path: PathLike) -> List[dict]:
+def read_3dmatch_metadata(path: PathLike) -> list[dict]:
     """Either pkl format (detected from the content) as normalised records."""
     func = "read_3dmatch_metadata"
     path = Path(path)
@@ -284,7 +284,7 @@ def read_3dmatch_metadata(path: PathLike) -> List[dict]:
     return _geotr_3dmatch_records(func, path, data)
 
 
-def read_geotr_kitti_pkl(path: PathLike) -> List[dict]:
+def read_geotr_kitti_pkl(path: PathLike) -> list[dict]:
     """GeoTransformer KITTI metadata (list of dicts seq_id, frame0 = ref (later), frame1 = src,
     transform (4,4) src -> ref, pcd0, pcd1) as records
     ``{seq, ref_frame, src_frame, transform (4,4) f64, ref_path, src_path}``."""
@@ -402,7 +402,7 @@ def read_kitti_poses(path: PathLike) -> np.ndarray:
     return poses
 
 
-def read_kitti_calib(path: PathLike) -> Dict[str, np.ndarray]:
+def read_kitti_calib(path: PathLike) -> dict[str, np.ndarray]:
     """``calib.txt`` (``KEY: 12 floats`` lines) -> ``{key: (4,4) float64}`` (P0..P3, Tr)."""
     func = "read_kitti_calib"
     path = _require_file(func, path, "a KITTI calib.txt file")

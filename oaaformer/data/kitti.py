@@ -19,7 +19,6 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -54,7 +53,7 @@ def relative_velodyne_pose(pose_src: np.ndarray, pose_ref: np.ndarray, tr: np.nd
 
 
 def kitti_pair_walk(positions: np.ndarray, frame_ids: Iterable[int], min_distance: float = 10.0,
-                    window: int = 100) -> List[Tuple[int, int]]:
+                    window: int = 100) -> list[tuple[int, int]]:
     """D3Feat/Predator pair selection on one sequence.
 
     From frame ``c`` (the first available frame): find the first frame in ``[c, c + window)`` whose
@@ -114,11 +113,11 @@ class KittiOdometry(PairDataset):
     ``seq_id``, ``ref_frame``, ``src_frame``, ``index``.
     """
 
-    def __init__(self, root: Union[str, Path], split: str = "train", sequences: Optional[Sequence[int]] = None,
-                 metadata_dir: Optional[Union[str, Path]] = None, use_metadata: bool = True, refine: str = "icp",
-                 cache_path: Optional[Union[str, Path]] = None, calibration: str = "fixed", voxel_size: float = 0.3,
-                 point_limit: Optional[int] = -1, augment: Optional[bool] = None, augment_noise: float = 0.01,
-                 augment_rotation: bool = True, augment_scale: Optional[Sequence[float]] = (0.8, 1.2),
+    def __init__(self, root: str | Path, split: str = "train", sequences: Sequence[int] | None = None,
+                 metadata_dir: str | Path | None = None, use_metadata: bool = True, refine: str = "icp",
+                 cache_path: str | Path | None = None, calibration: str = "fixed", voxel_size: float = 0.3,
+                 point_limit: int | None = -1, augment: bool | None = None, augment_noise: float = 0.01,
+                 augment_rotation: bool = True, augment_scale: Sequence[float] | None = (0.8, 1.2),
                  augment_shift: float = 2.0, seed: int = 0, icp_threshold: float = 0.2, icp_iterations: int = 200,
                  min_distance: float = 10.0, verbose: bool = False):
         func = "KittiOdometry"
@@ -161,7 +160,7 @@ class KittiOdometry(PairDataset):
                 self.pairs = walked
 
     # ------------------------------------------------------------------ raw layout
-    def _frames(self, seq: int) -> List[int]:
+    def _frames(self, seq: int) -> list[int]:
         vdir = self.seq_dir / f"{seq:02d}" / "velodyne"
         if not vdir.is_dir():
             raise FileNotFoundError(f"KittiOdometry: expected the scans of sequence {seq:02d} in {vdir} "
@@ -188,7 +187,7 @@ class KittiOdometry(PairDataset):
                              f"{sorted(calib)}")
         return calib["Tr"]
 
-    def _walk(self, min_distance: float) -> List[dict]:
+    def _walk(self, min_distance: float) -> list[dict]:
         out = []
         for seq in self.sequences:
             frames = self._frames(seq)
@@ -205,7 +204,7 @@ class KittiOdometry(PairDataset):
                                 ref_path="", src_path=""))
         return out
 
-    def _refined(self, walked: List[dict], cache: Path) -> List[dict]:
+    def _refined(self, walked: list[dict], cache: Path) -> list[dict]:
         """ICP-refine the walked pairs once; reuse (and extend) the cache file."""
         stored = {}
         if cache.is_file():

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Union
 
 import numpy as np
 
@@ -29,7 +28,7 @@ __all__ = ["ModelNet", "modelnet_sample", "P_KEEP"]
 P_KEEP = {"normal": 0.7, "lo": 0.5}
 
 
-def modelnet_sample(raw: np.ndarray, p_keep: float, index: Optional[int] = None, rs=None,
+def modelnet_sample(raw: np.ndarray, p_keep: float, index: int | None = None, rs=None,
                     num_points: int = 717, rot_mag: float = 45.0, trans_mag: float = 0.5,
                     noise: bool = True) -> dict:
     """One pair from one raw model ``raw (n,3) float32`` by the protocol above.
@@ -74,7 +73,7 @@ def modelnet_sample(raw: np.ndarray, p_keep: float, index: Optional[int] = None,
                 transform=T, overlap=overlap, raw_points=raw)
 
 
-def _read_list(func: str, path: Path, what: str) -> List[str]:
+def _read_list(func: str, path: Path, what: str) -> list[str]:
     if not path.is_file():
         raise FileNotFoundError(f"{func}: expected {what} at {path}, but it does not exist")
     return [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
@@ -121,9 +120,9 @@ class ModelNet(PairDataset):
     ``label``, ``category``, ``overlap``, ``index``.
     """
 
-    def __init__(self, root: Union[str, Path], split: str = "train", overlap: str = "normal",
-                 categories: Optional[Sequence[str]] = None, deterministic: Optional[bool] = None,
-                 p_keep: Optional[float] = None, num_points: int = 717, rot_mag: float = 45.0,
+    def __init__(self, root: str | Path, split: str = "train", overlap: str = "normal",
+                 categories: Sequence[str] | None = None, deterministic: bool | None = None,
+                 p_keep: float | None = None, num_points: int = 717, rot_mag: float = 45.0,
                  trans_mag: float = 0.5, noise: bool = True, seed: int = 0):
         func = "ModelNet"
         if split not in ("train", "val", "test"):

@@ -1,15 +1,13 @@
 """Plumbing shared by the real-data pair datasets (3DMatch, KITTI, ModelNet)."""
 from __future__ import annotations
 
-from typing import Optional
-
 from torch.utils.data import Dataset
 
 
 class PairDataset(Dataset):
     """A map-style dataset of pairs whose training augmentation is seeded by ``(seed, epoch, index)``."""
 
-    epoch: Optional[int] = None  # None until set_epoch: the draws then depend on (seed, index) only
+    epoch: int | None = None  # None until set_epoch: the draws then depend on (seed, index) only
 
     def set_epoch(self, epoch: int) -> None:
         """Training augmentation of epoch ``epoch`` (reproducible per (seed, epoch, index));

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Dict, List, Optional
 
 import numpy as np
 
@@ -27,7 +26,7 @@ def histogram_bound(voxel_size: float, radius: float) -> int:
     return int(math.ceil(4.0 / 3.0 * math.pi * (radius / voxel_size + 1.0) ** 3))
 
 
-def default_neighbor_limits(num_stages: int, voxel_size: float, radius: float) -> List[int]:
+def default_neighbor_limits(num_stages: int, voxel_size: float, radius: float) -> list[int]:
     """Limits used when none are configured or calibrated: the histogram bound at every level,
     i.e. no truncation of any neighbourhood a grid-subsampled cloud can have."""
     return [histogram_bound(voxel_size, radius)] * int(num_stages)
@@ -44,8 +43,8 @@ def _check_positive(name: str, value) -> float:
 
 
 def build_pyramid(points: np.ndarray, lengths: np.ndarray, num_stages: int, voxel_size: float,
-                  radius: float, neighbor_limits: Optional[Sequence[int]] = None,
-                  subsample_first_level: bool = False) -> Dict[str, List[np.ndarray]]:
+                  radius: float, neighbor_limits: Sequence[int] | None = None,
+                  subsample_first_level: bool = False) -> dict[str, list[np.ndarray]]:
     """Subsampling pyramid and neighbour indices for a stacked batch.
 
     Args:

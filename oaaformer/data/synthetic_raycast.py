@@ -174,7 +174,7 @@ def _ellipsoids_hit(origin: np.ndarray, dirs: np.ndarray, ell: np.ndarray) -> np
     return np.where((disc >= 0) & (t > _EPS), t, np.inf).min(axis=0)
 
 
-def _frustum_keep(centres: np.ndarray, radii: np.ndarray, pose: np.ndarray, camera: "Camera") -> np.ndarray:
+def _frustum_keep(centres: np.ndarray, radii: np.ndarray, pose: np.ndarray, camera: Camera) -> np.ndarray:
     """Bounding spheres ``(P, 3), (P,)`` that may be seen: in front of the camera, within the
     maximum depth (a hit deeper than that is invalid whatever lies behind it) and not fully
     outside a side plane of the view frustum."""
@@ -188,7 +188,7 @@ def _frustum_keep(centres: np.ndarray, radii: np.ndarray, pose: np.ndarray, came
     return keep
 
 
-def cast(room: Room, pose: np.ndarray, camera: "Camera", dirs_cam: np.ndarray | None = None) -> np.ndarray:
+def cast(room: Room, pose: np.ndarray, camera: Camera, dirs_cam: np.ndarray | None = None) -> np.ndarray:
     """Depth (ray parameter along the z=1 camera rays) of the first hit for each of the camera's
     rays, ``(R,)``; inf where nothing is hit. ``pose``: world <- camera ``(4, 4)``."""
     if dirs_cam is None:

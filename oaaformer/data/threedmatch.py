@@ -20,7 +20,6 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Union
 
 import numpy as np
 
@@ -78,15 +77,15 @@ class ThreeDMatch(PairDataset):
     ``src_rotation (3,3) float64`` and ``transform_benchmark (4,4)`` (the GT before rotation).
     """
 
-    coverage: Optional[dict] = None  # test split / scenes: scene -> (pairs kept, pairs listed or None)
+    coverage: dict | None = None  # test split / scenes: scene -> (pairs kept, pairs listed or None)
 
-    def __init__(self, root: Optional[Union[str, Path]], split: str = "train", benchmark: str = "3DMatch",
-                 rotated: bool = False, data_dir: Optional[Union[str, Path]] = None,
-                 metadata_dir: Optional[Union[str, Path]] = None, point_limit: Optional[int] = -1,
-                 augment: Optional[bool] = None, augment_noise: float = 0.005, augment_rotation: bool = True,
-                 min_overlap: Optional[float] = None, seed: int = 0, rotation_seed: int = 0,
-                 scenes: Optional[Sequence[str]] = None, pair_cache_dir: Optional[Union[str, Path]] = None,
-                 benchmarks_dir: Optional[Union[str, Path]] = None, skip_missing: bool = False):
+    def __init__(self, root: str | Path | None, split: str = "train", benchmark: str = "3DMatch",
+                 rotated: bool = False, data_dir: str | Path | None = None,
+                 metadata_dir: str | Path | None = None, point_limit: int | None = -1,
+                 augment: bool | None = None, augment_noise: float = 0.005, augment_rotation: bool = True,
+                 min_overlap: float | None = None, seed: int = 0, rotation_seed: int = 0,
+                 scenes: Sequence[str] | None = None, pair_cache_dir: str | Path | None = None,
+                 benchmarks_dir: str | Path | None = None, skip_missing: bool = False):
         func = "ThreeDMatch"
         if split not in _SPLITS:
             raise ValueError(f"{func}: split expected one of {_SPLITS}, got {split!r}")
@@ -146,7 +145,7 @@ class ThreeDMatch(PairDataset):
         return self.root / "data"
 
     # ------------------------------------------------------------------ metadata
-    def _read_pose_pairs(self, min_overlap) -> List[dict]:
+    def _read_pose_pairs(self, min_overlap) -> list[dict]:
         from .threedmatch_pairs import find_scene_dir, scene_pairs
         records = []
         self.scene_dirs = {}
@@ -163,7 +162,7 @@ class ThreeDMatch(PairDataset):
         self.metadata_file = None
         return records
 
-    def _read_pkl(self, min_overlap) -> List[dict]:
+    def _read_pkl(self, min_overlap) -> list[dict]:
         candidates = [self.metadata_dir / f"{self.split}.pkl", self.metadata_dir / f"{self.split}_info.pkl"]
         path = next((p for p in candidates if p.is_file()), None)
         if path is None:
@@ -206,7 +205,7 @@ class ThreeDMatch(PairDataset):
         variant = bdir.parent.parent / "benchmarks_geotransformer_variant" / bdir.name / scene / name
         return variant if variant.is_file() else bdir / scene / name
 
-    def _read_benchmark(self) -> List[dict]:
+    def _read_benchmark(self) -> list[dict]:
         bdir = self._benchmark_dir()
         self.metadata_file = bdir
         scenes = sorted(p.name for p in bdir.iterdir() if p.is_dir() and (p / "gt.log").is_file())

@@ -22,15 +22,15 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
 __all__ = ["OVERLAP_RADIUS", "read_fragment_pose", "scene_fragments", "pair_overlap", "scene_pairs",
            "default_cache_dir", "read_scene_list", "find_scene_dir"]
 
-PathLike = Union[str, Path]
+PathLike = str | Path
 
 OVERLAP_RADIUS = 0.035   # metres, on the 2.5 cm fragments (see the module docstring)
 _CACHE_VERSION = 1
@@ -59,7 +59,7 @@ def read_fragment_pose(path: PathLike) -> np.ndarray:
     return np.asarray(rows, np.float64)
 
 
-def scene_fragments(scene_dir: PathLike) -> Dict[int, Path]:
+def scene_fragments(scene_dir: PathLike) -> dict[int, Path]:
     """``{fragment id: cloud_bin_<id>.pth}`` of a scene folder (fragments with a ``.info.txt``)."""
     scene_dir = Path(scene_dir)
     out = {}
@@ -108,7 +108,7 @@ def default_cache_dir() -> Path:
     return Path(xdg) / "oaaformer" / "3dmatch_pairs"
 
 
-def _scene_key(scene_dir: Path, fragments: Dict[int, Path], radius: float) -> str:
+def _scene_key(scene_dir: Path, fragments: dict[int, Path], radius: float) -> str:
     h = hashlib.sha256()
     h.update(f"v{_CACHE_VERSION} r{radius!r} {scene_dir.resolve()}".encode())
     for k, p in fragments.items():
@@ -118,8 +118,8 @@ def _scene_key(scene_dir: Path, fragments: Dict[int, Path], radius: float) -> st
     return h.hexdigest()[:20]
 
 
-def scene_pairs(scene_dir: PathLike, radius: float = OVERLAP_RADIUS, cache_dir: Optional[PathLike] = None,
-                use_cache: bool = True, overlaps: bool = True) -> List[dict]:
+def scene_pairs(scene_dir: PathLike, radius: float = OVERLAP_RADIUS, cache_dir: PathLike | None = None,
+                use_cache: bool = True, overlaps: bool = True) -> list[dict]:
     """Every pair ``i < j`` of the scene's fragments as ``{ref_frame: i, src_frame: j, overlap,
     transform (4,4) float64 = inv(P_i) @ P_j}``, sorted by ``(i, j)``.
 
@@ -180,7 +180,7 @@ def _write_cache(cache_file: Path, scene_dir: Path, radius: float, overlaps: dic
         pass  # read-only or missing cache location: the pairs are simply recomputed next time
 
 
-def read_scene_list(path: PathLike, what: str = "data.split_file") -> List[str]:
+def read_scene_list(path: PathLike, what: str = "data.split_file") -> list[str]:
     """Scene names, one per line (blank lines and ``#`` comments ignored), e.g. GeoTransformer's
     ``split/train_3dmatch.txt``."""
     path = Path(path)

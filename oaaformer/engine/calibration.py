@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 from ..config import Config, config_from_dict, config_to_dict
 from .distributed import DistInfo, barrier
 
 
-def calibrated_config(cfg: Config, data_root: Optional[str], run_dir: Path, dist_info: DistInfo) -> Config:
+def calibrated_config(cfg: Config, data_root: str | None, run_dir: Path, dist_info: DistInfo) -> Config:
     """Return ``cfg`` with ``backbone.neighbor_limits`` calibrated once on the training set.
 
     The main rank calibrates and stores the limits in ``<run>/neighbor_limits.json``; other ranks

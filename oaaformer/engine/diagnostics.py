@@ -10,7 +10,7 @@ coarse-feature collapse").
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Optional
+from typing import Any
 
 import torch
 
@@ -20,7 +20,7 @@ COLLAPSE_SPREAD = 1e-3  # below this per-dimension spread the coarse features ca
 
 
 @torch.no_grad()
-def coarse_feature_spread(out: Dict[str, Any]) -> Optional[torch.Tensor]:
+def coarse_feature_spread(out: dict[str, Any]) -> torch.Tensor | None:
     """Mean over the batch's clouds of the per-dimension std of their coarse features
     (``ref_feats_c`` / ``src_feats_c``, ``(a, d)`` L2-normalised); 0-d float tensor, or None when
     no cloud has two superpoints."""
@@ -30,7 +30,7 @@ def coarse_feature_spread(out: Dict[str, Any]) -> Optional[torch.Tensor]:
     return torch.stack(spreads).mean() if spreads else None
 
 
-def collapse_message(spread: float, lr: float, warmup_steps: int = 0) -> Optional[str]:
+def collapse_message(spread: float, lr: float, warmup_steps: int = 0) -> str | None:
     """A warning when ``spread`` says the coarse features have collapsed, else None. The fix it
     names: a warm-up first (a 100-step warm-up keeps a 4x lr alive), else a lower lr."""
     if spread >= COLLAPSE_SPREAD:

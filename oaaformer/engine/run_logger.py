@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Dict, Optional
 
 
 class RunLogger:
@@ -52,7 +51,7 @@ class RunLogger:
     def info(self, message: str) -> None:
         self._text.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
 
-    def scalars(self, tag: str, values: Dict[str, float], step: int, extra: Optional[dict] = None) -> None:
+    def scalars(self, tag: str, values: dict[str, float], step: int, extra: dict | None = None) -> None:
         record = {"tag": tag, "step": int(step), **{k: float(v) for k, v in values.items()}}
         if extra:
             record.update(extra)

@@ -2,7 +2,7 @@
 run continues with exactly the indices an uninterrupted run would have used."""
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import torch
 from torch.utils.data import Sampler

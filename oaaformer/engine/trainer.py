@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -118,10 +118,10 @@ class TrainState:
     step_in_epoch: int = 0
     global_step: int = 0
     best_metric: float = -math.inf
-    history: List[Dict[str, float]] = field(default_factory=list)
+    history: list[dict[str, float]] = field(default_factory=list)
 
 
-def remove_stale_temp_files(run_dir: Path) -> List[Path]:
+def remove_stale_temp_files(run_dir: Path) -> list[Path]:
     """Delete the temporary checkpoint files a killed run left in ``run_dir`` (only names of
     the form ``.last.pth.XXXXXXXX.tmp``; any other file is left alone). Returns those removed."""
     removed = []
@@ -148,11 +148,11 @@ class Trainer:
     once without saving that step (``last.pth`` then keeps the previous save).
     """
 
-    def __init__(self, cfg: Config, run_dir: Path, device: str = "cpu", data_root: Optional[str] = None,
-                 resume: bool = False, dist_info: DistInfo = DistInfo(), max_steps: Optional[int] = None,
+    def __init__(self, cfg: Config, run_dir: Path, device: str = "cpu", data_root: str | None = None,
+                 resume: bool = False, dist_info: DistInfo = DistInfo(), max_steps: int | None = None,
                  checkpoint_every: int = 200, log_every: int = 10, progress: bool = True,
-                 train_dataset=None, val_dataset=None, time_limit: Optional[float] = None,
-                 init_weights: Optional[str] = None, resume_weights: Optional[str] = None):
+                 train_dataset=None, val_dataset=None, time_limit: float | None = None,
+                 init_weights: str | None = None, resume_weights: str | None = None):
         from ..data import build_dataset
         from ..losses import compute_loss
         from ..models import build_model
@@ -173,7 +173,7 @@ class Trainer:
         seed_everything(cfg.train.seed + dist_info.rank)
         self._set_determinism(cfg)
         # checkpoints and configs are checked before anything is written to the run folder
-        self._notes: List[str] = []
+        self._notes: list[str] = []
         resume_ckpt = None
         if resume:
             resume_ckpt = self._read_resume_checkpoint()
@@ -198,7 +198,7 @@ class Trainer:
         self._in_step = False       # a signal now is held until the step completes
         self._mutating = False      # weights/optimiser partly updated: the step cannot be saved
         self._pending_signal = None
-        self.interrupt_checkpoint: Optional[Path] = None  # what an interrupted fit() saved
+        self.interrupt_checkpoint: Path | None = None  # what an interrupted fit() saved
 
         if cfg.backbone.neighbor_limits is None:
             cfg = calibrated_config(cfg, data_root, self.run_dir, dist_info)
@@ -350,7 +350,7 @@ class Trainer:
             from ..io.rng_state import restore_rng_state
             restore_rng_state(rng, self.device)
 
-    def _load_init_weights(self, source) -> Dict[str, Any]:
+    def _load_init_weights(self, source) -> dict[str, Any]:
         """Fine-tuning: start from another run's model weights (checkpoint, exported fp16 weights or
         a bundled name) with a fresh optimiser, schedule and step count. The architecture must match
         (a readable key listing otherwise); loss, data and training settings may differ."""
@@ -378,7 +378,7 @@ class Trainer:
         interrupted run saves, whatever happened since (a half-run step, data loading, validation)."""
         self._committed = (copy.deepcopy(self.state), self._raw_rng())
 
-    def save(self, name: str, committed: bool = False) -> Optional[Path]:
+    def save(self, name: str, committed: bool = False) -> Path | None:
         """Write ``<run>/<name>.pth``: the current state, or with ``committed`` the position and RNG
         states recorded by the last completed step (the weights and optimiser are those of that
         step whenever no step is half-applied)."""
@@ -413,7 +413,7 @@ class Trainer:
         enabled = self.cfg.train.amp and self.device.type == "cuda"
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
-    def train_step(self, batch, diagnostics: bool = False) -> Dict[str, float]:
+    def train_step(self, batch, diagnostics: bool = False) -> dict[str, float]:
         """One optimiser step; the loss terms, plus ``coarse_spread`` (engine/diagnostics.py)
         with ``diagnostics``."""
         self.ddp_model.train()
@@ -434,7 +434,7 @@ class Trainer:
             values["coarse_spread"] = float(spread)
         return values
 
-    def fit(self, epochs: Optional[int] = None) -> TrainState:
+    def fit(self, epochs: int | None = None) -> TrainState:
         """Train until ``epochs`` (default cfg.train.epochs), ``cfg.train.max_iterations``
         (ModelNet runs 400k iterations, where its cosine schedule ends) or ``max_steps``
         global steps, whichever comes first."""
@@ -602,7 +602,7 @@ class Trainer:
             (self.run_dir / "rank_digests.json").write_text(json.dumps(
                 {"world_size": self.dist.world_size, "global_step": self.state.global_step, "digests": digests}))
 
-    def _end_of_epoch(self, metrics: Dict[str, float]) -> None:
+    def _end_of_epoch(self, metrics: dict[str, float]) -> None:
         self.state.history.append({"epoch": self.state.epoch - 1, **metrics})
         key = metrics.get("RR", 0.0) - 1e-3 * metrics.get("loss", 0.0)
         # best.pth before last.pth: a run killed in between resumes before this epoch's end,
@@ -617,7 +617,7 @@ class Trainer:
                              + " ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
 
     @torch.no_grad()
-    def validate(self) -> Dict[str, float]:
+    def validate(self) -> dict[str, float]:
         """Loss terms and registration metrics (IR, FMR, RR, RRE, RTE) on the validation split."""
         from .validation import pair_metrics, summarize
 

@@ -1,18 +1,16 @@
 """Per-pair validation metrics during training (IR, FMR, RRE, RTE, RR) from model outputs."""
 from __future__ import annotations
 
-from typing import Dict, List
-
 import numpy as np
 
 from ..metrics import feature_matching_recall, inlier_ratio, transform_errors
 
 
-def _pairs(out: dict) -> List[dict]:
+def _pairs(out: dict) -> list[dict]:
     return out["pairs"] if "pairs" in out else [out]
 
 
-def pair_metrics(out: dict, batch: dict, cfg) -> Dict[str, float]:
+def pair_metrics(out: dict, batch: dict, cfg) -> dict[str, float]:
     """Metrics of the first pair of a validation batch (validation batches hold one pair).
 
     RR here is the generic RRE/RTE criterion of ``cfg.eval`` (the info-matrix protocol needs
@@ -30,7 +28,7 @@ def pair_metrics(out: dict, batch: dict, cfg) -> Dict[str, float]:
             "num_corr": float(len(src))}
 
 
-def summarize(records: List[Dict[str, float]]) -> Dict[str, float]:
+def summarize(records: list[dict[str, float]]) -> dict[str, float]:
     if not records:
         return {}
     keys = sorted(set().union(*records))

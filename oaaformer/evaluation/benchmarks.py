@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Dict, Optional
 
 __all__ = ["BenchmarkSpec", "BENCHMARKS", "get_benchmark", "build_dataset"]
 
@@ -29,7 +28,7 @@ class BenchmarkSpec:
     rotatable: bool = False    # --rotated allowed
 
 
-BENCHMARKS: Dict[str, BenchmarkSpec] = {s.name: s for s in [
+BENCHMARKS: dict[str, BenchmarkSpec] = {s.name: s for s in [
     BenchmarkSpec("3dmatch", "3dmatch", "3dmatch", "3DMatch", True, "normal", True),
     BenchmarkSpec("3dlomatch", "3dmatch", "3dmatch", "3DLoMatch", True, "lo", True),
     BenchmarkSpec("kitti", "kitti", "kitti", "KITTI", True),
@@ -50,8 +49,8 @@ def get_benchmark(name: str) -> BenchmarkSpec:
     return BENCHMARKS[name]
 
 
-def build_dataset(spec: BenchmarkSpec, data_root: Optional[str], rotated: bool = False, data_cfg=None,
-                  scenes: Optional[Sequence[str]] = None, benchmarks_dir: Optional[str] = None):
+def build_dataset(spec: BenchmarkSpec, data_root: str | None, rotated: bool = False, data_cfg=None,
+                  scenes: Sequence[str] | None = None, benchmarks_dir: str | None = None):
     """The benchmark's fixed test set (a map-style dataset of pair dicts, deterministic order).
 
     Real benchmarks read ``data_root`` in the layouts of :mod:`oaaformer.data` (``data_cfg``:

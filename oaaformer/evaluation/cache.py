@@ -16,7 +16,7 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Dict, Optional, Tuple
+from typing import Any
 
 import numpy as np
 
@@ -124,7 +124,7 @@ class OutputCache:
     def has(self, index: int) -> bool:
         return self.enabled and self._path(index).is_file()
 
-    def load(self, index: int) -> Optional[Tuple[Dict[str, np.ndarray], Dict[str, Any]]]:
+    def load(self, index: int) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
         """``(arrays, meta)`` of a cached pair, or None (miss, or an unreadable entry)."""
         if not self.enabled:
             return None
@@ -158,7 +158,7 @@ class OutputCache:
             np.savez(fh, **payload)
         self.writes += 1
 
-    def stats(self) -> Dict[str, Any]:
+    def stats(self) -> dict[str, Any]:
         return {"dir": str(self.dir), "key": self.key, "enabled": self.enabled, "hits": self.hits,
                 "misses": self.misses, "writes": self.writes}
 

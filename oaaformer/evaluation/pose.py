@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Dict, Optional
+from typing import Any
 
 import numpy as np
 
@@ -14,7 +14,7 @@ SAMPLE_COUNTS = (5000, 2500, 1000, 500, 250)
 _PER_CORR = ("src_corr_points", "ref_corr_points", "corr_scores", "corr_patch", "corr_feat_sqdist")
 
 
-def select_top(arrays: Mapping[str, np.ndarray], num_samples: int) -> Dict[str, np.ndarray]:
+def select_top(arrays: Mapping[str, np.ndarray], num_samples: int) -> dict[str, np.ndarray]:
     """Keep the top-``num_samples`` correspondences by ``corr_scores`` (all of them if fewer).
 
     Ties keep the original order (stable sort), so the selection is deterministic.
@@ -67,7 +67,7 @@ def estimate(method: str, sel: Mapping[str, np.ndarray], pose_cfg, use_scores: b
     ref = np.ascontiguousarray(sel["ref_corr_points"], dtype=np.float64)
     if len(src) < 3:
         return np.eye(4)
-    scores: Optional[np.ndarray] = (np.ascontiguousarray(sel["corr_scores"], dtype=np.float64)
+    scores: np.ndarray | None = (np.ascontiguousarray(sel["corr_scores"], dtype=np.float64)
                                     if use_scores else None)
     src_f = ref_f = None
     if "corr_feat_sqdist" in sel:

@@ -20,7 +20,7 @@ metrics need), ``meta`` JSON-able values (pair identity, GT, timings). Stored pe
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Dict, Optional, Tuple
+from typing import Any
 
 import numpy as np
 
@@ -74,11 +74,11 @@ def _req(out: Mapping[str, Any], key: str, func: str) -> Any:
     return out[key]
 
 
-def model_record(out: Mapping[str, Any]) -> Dict[str, np.ndarray]:
+def model_record(out: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """Arrays of one pair's model output (see the module docstring)."""
     f = "model_record"
     out = unwrap_pair_output(out)
-    rec: Dict[str, np.ndarray] = {
+    rec: dict[str, np.ndarray] = {
         "src_corr_points": to_numpy(_req(out, "src_corr_points", f)).astype(np.float32).reshape(-1, 3),
         "ref_corr_points": to_numpy(_req(out, "ref_corr_points", f)).astype(np.float32).reshape(-1, 3),
         "corr_scores": to_numpy(_req(out, "corr_scores", f)).astype(np.float32).reshape(-1),
@@ -113,7 +113,7 @@ def model_record(out: Mapping[str, Any]) -> Dict[str, np.ndarray]:
     return rec
 
 
-def fpfh_record(src_corr, ref_corr, src_feats, ref_feats) -> Dict[str, np.ndarray]:
+def fpfh_record(src_corr, ref_corr, src_feats, ref_feats) -> dict[str, np.ndarray]:
     """Arrays of an FPFH baseline pair. FPFH has no confidence: the #samples protocol ranks the
     correspondences by feature distance (``corr_scores = 1 / (1 + ||f^P - f^Q||)``) and the
     estimators get no scores (``has_scores`` false in the meta)."""
@@ -126,19 +126,19 @@ def fpfh_record(src_corr, ref_corr, src_feats, ref_feats) -> Dict[str, np.ndarra
     }
 
 
-def _first(item: Mapping[str, Any], keys) -> Optional[Any]:
+def _first(item: Mapping[str, Any], keys) -> Any | None:
     for k in keys:
         if k in item and item[k] is not None:
             return item[k]
     return None
 
 
-def item_record(item: Mapping[str, Any], keep_clouds: bool) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
+def item_record(item: Mapping[str, Any], keep_clouds: bool) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """GT arrays and identity meta of a dataset item (see the module docstring)."""
     f = "item_record"
     if "transform" not in item or item["transform"] is None:
         raise ValueError(f"{f}: the benchmark item has no ground-truth 'transform'; got keys {sorted(item)}")
-    arrays: Dict[str, np.ndarray] = {"transform_gt": to_numpy(item["transform"]).astype(np.float64).reshape(4, 4)}
+    arrays: dict[str, np.ndarray] = {"transform_gt": to_numpy(item["transform"]).astype(np.float64).reshape(4, 4)}
     if item.get("info") is not None:
         arrays["info"] = to_numpy(item["info"]).astype(np.float64).reshape(6, 6)
     rq, rp = _first(item, _ROT_REF_KEYS), _first(item, _ROT_SRC_KEYS)
@@ -154,7 +154,7 @@ def item_record(item: Mapping[str, Any], keep_clouds: bool) -> Tuple[Dict[str, n
         raw = _first(item, _RAW_KEYS)
         if raw is not None:
             arrays["raw_points"] = to_numpy(raw).astype(np.float32).reshape(-1, 3)
-    meta: Dict[str, Any] = {}
+    meta: dict[str, Any] = {}
     for k in META_KEYS:
         if k in item and item[k] is not None:
             v = item[k]

@@ -7,7 +7,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Tuple
+from typing import Any
 
 from oaaformer.io.atomic import atomic_write
 
@@ -24,7 +24,7 @@ def _num(v, fmt: str) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
-def _columns(protocol: str, s: Mapping[str, Any]) -> List[Tuple[str, str]]:
+def _columns(protocol: str, s: Mapping[str, Any]) -> list[tuple[str, str]]:
     """(header, formatted value) pairs, in the paper's column order for the protocol."""
     if protocol == "kitti":
         return [("RTE (cm)", _num(s.get("rte_cm"), ".1f")), ("RRE (deg)", _num(s.get("rre"), ".2f")),
@@ -43,7 +43,7 @@ def _columns(protocol: str, s: Mapping[str, Any]) -> List[Tuple[str, str]]:
     return cols + [("FMR (%)", _pct(s.get("fmr"))), ("IR (%)", _pct(s.get("ir"))), ("RR (%)", _pct(s.get("rr")))]
 
 
-def _grid(header: Sequence[str], rows: Sequence[Sequence[str]]) -> List[str]:
+def _grid(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
     fmt = lambda cells: "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w)
                                   for i, (c, w) in enumerate(zip(cells, widths)))
@@ -55,7 +55,7 @@ def format_table(result: Mapping[str, Any]) -> str:
     """The human-readable report of one run (the paper's layout for its protocol)."""
     s = result["summary"]
     protocol = result["protocol"]
-    lines: List[str] = []
+    lines: list[str] = []
     if result.get("untrained"):
         lines.append(f"*** {UNTRAINED_LABEL}: freshly initialised model, numbers are meaningless ***")
     lines.append(f"{result['method_label']}  |  {result['benchmark_title']}  |  estimator {result['estimator']}"
@@ -93,11 +93,11 @@ def format_table(result: Mapping[str, Any]) -> str:
         _num(t.get("data_s"), ".3f"), stage, _num(t.get("model_s"), ".3f"), _num(t.get("pose_s"), ".4f"), stage,
         result["cache"]["hits"], result["cache"]["model_runs"]))
     if t.get("cached_model_s") is not None and result["cache"]["hits"]:
-        lines.append("  (%s time of the run that filled the cache: %s s/pair)" % (stage, _num(t["cached_model_s"], ".3f")))
+        lines.append("  ({} time of the run that filled the cache: {} s/pair)".format(stage, _num(t["cached_model_s"], ".3f")))
     return "\n".join(lines)
 
 
-def coverage_lines(coverage: Sequence[Mapping[str, Any]]) -> List[str]:
+def coverage_lines(coverage: Sequence[Mapping[str, Any]]) -> list[str]:
     """``<scene>: <evaluated> of <listed> pairs`` per scene (pairs whose fragments were absent, or
     beyond --max-pairs, were not evaluated)."""
     out = ["Pairs evaluated per scene (of the benchmark's):"]
@@ -143,14 +143,14 @@ def write_json(path: os.PathLike, result: Mapping[str, Any]) -> Path:
     return path
 
 
-def csv_paths(json_path: os.PathLike) -> Tuple[Path, Path, Path]:
+def csv_paths(json_path: os.PathLike) -> tuple[Path, Path, Path]:
     """``(summary, per-pair, per-scene)`` CSVs next to the JSON: ``<stem>.csv``,
     ``<stem>_pairs.csv`` and ``<stem>_scenes.csv``."""
     p = Path(json_path)
     return p.with_suffix(".csv"), p.with_name(p.stem + "_pairs.csv"), p.with_name(p.stem + "_scenes.csv")
 
 
-def _csv_text(header: List[str], rows: List[Mapping[str, Any]]) -> str:
+def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
     import io
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=header, extrasaction="ignore", lineterminator="\n")
@@ -160,7 +160,7 @@ def _csv_text(header: List[str], rows: List[Mapping[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def write_csv(json_path: os.PathLike, result: Mapping[str, Any]) -> Tuple[Path, Path, Path]:
+def write_csv(json_path: os.PathLike, result: Mapping[str, Any]) -> tuple[Path, Path, Path]:
     """Summary CSV (one row: run identity + every summary metric), per-pair CSV (every per-pair
     metric and the estimate) and per-scene CSV (the per-scene values the means are taken over)."""
     summary_path, pairs_path, scenes_path = csv_paths(json_path)
@@ -171,7 +171,7 @@ def write_csv(json_path: os.PathLike, result: Mapping[str, Any]) -> Tuple[Path, 
     row = {**ident, **s, **t}
     _atomic_write(summary_path, _csv_text(list(row), [row]))
     pairs = result.get("pairs", [])
-    header: List[str] = []
+    header: list[str] = []
     for r in pairs:
         for k in r:
             if k not in header:
@@ -193,10 +193,10 @@ def format_combined(results: Sequence[Mapping[str, Any]]) -> str:
     per run (metric rows), KITTI / ModelNet one row per run."""
     if not results:
         raise ValueError("format_combined: results expected at least one result, got none")
-    groups: Dict[str, List[Mapping[str, Any]]] = {}
+    groups: dict[str, list[Mapping[str, Any]]] = {}
     for r in results:
         groups.setdefault(r["protocol"], []).append(r)
-    blocks: List[str] = []
+    blocks: list[str] = []
     for protocol, rs in groups.items():
         def vary(key):
             return len({str(r.get(key)) for r in rs}) > 1
@@ -211,7 +211,7 @@ def format_combined(results: Sequence[Mapping[str, Any]]) -> str:
                 parts.append(str(r["samples"]))
             return " / ".join(parts)
 
-        lines: List[str] = []
+        lines: list[str] = []
         if any(r.get("untrained") for r in rs):
             lines.append(f"*** includes {UNTRAINED_LABEL} runs: their numbers are meaningless ***")
         if protocol in ("3dmatch", "synthetic-scenes"):

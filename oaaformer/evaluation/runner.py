@@ -4,10 +4,10 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 
@@ -44,23 +44,23 @@ def estimator_label(estimator: str, pose_cfg) -> str:
 class EvalOptions:
     """Everything ``python -m oaaformer.eval`` accepts (see its ``--help``)."""
     benchmark: str
-    estimator: Optional[str] = None          # None: cfg.pose.method
+    estimator: str | None = None          # None: cfg.pose.method
     samples: int = 5000
     rotated: bool = False
-    data_root: Optional[str] = None
-    weights: Optional[str] = None
-    device: Optional[str] = None             # None: cuda when available, else cpu
-    max_pairs: Optional[int] = None
-    out: Optional[str] = None
-    cache_dir: Optional[str] = None
+    data_root: str | None = None
+    weights: str | None = None
+    device: str | None = None             # None: cuda when available, else cpu
+    max_pairs: int | None = None
+    out: str | None = None
+    cache_dir: str | None = None
     use_cache: bool = True
     method: str = "oaaformer"
-    config: Optional[str] = None             # preset name or YAML path; None: the benchmark's preset
+    config: str | None = None             # preset name or YAML path; None: the benchmark's preset
     overrides: Sequence[str] = field(default_factory=tuple)
     progress: bool = True
     write_files: bool = True
-    scenes: Optional[Sequence[str]] = None   # 3dmatch / 3dlomatch: evaluate these scenes only
-    benchmarks_dir: Optional[str] = None     # 3dmatch / 3dlomatch: folder holding 3DMatch/ and 3DLoMatch/
+    scenes: Sequence[str] | None = None   # 3dmatch / 3dlomatch: evaluate these scenes only
+    benchmarks_dir: str | None = None     # 3dmatch / 3dlomatch: folder holding 3DMatch/ and 3DLoMatch/
 
 
 def default_out_path(opts: EvalOptions, estimator: str) -> Path:
@@ -123,7 +123,7 @@ def _progress(total: int, desc: str, enabled: bool):
                 smoothing=0.1)
 
 
-def _git_sha() -> Optional[str]:
+def _git_sha() -> str | None:
     try:
         from oaaformer.io.checkpoint import git_sha
         return git_sha()
@@ -134,12 +134,12 @@ def _git_sha() -> Optional[str]:
 class _ModelStage:
     """Builds the network only at the first cache miss (a fully cached re-run builds nothing)."""
 
-    def __init__(self, choice, device: str, cfg, builder: Optional[Callable] = None):
+    def __init__(self, choice, device: str, cfg, builder: Callable | None = None):
         self.choice, self.device, self.cfg = choice, device, cfg
         self.builder = builder
         self.model = None
         self.runs = 0
-        self.build_s: Optional[float] = None
+        self.build_s: float | None = None
 
     def ensure_model(self) -> float:
         """Build the model if needed; returns the seconds it took (0 when already built)."""
@@ -151,7 +151,7 @@ class _ModelStage:
         self.build_s = time.perf_counter() - t0
         return self.build_s
 
-    def __call__(self, item) -> Dict[str, np.ndarray]:
+    def __call__(self, item) -> dict[str, np.ndarray]:
         import torch
 
         from oaaformer.data import collate
@@ -168,19 +168,19 @@ class _ModelStage:
         return model_record(out)
 
 
-def _empty_record() -> Dict[str, np.ndarray]:
+def _empty_record() -> dict[str, np.ndarray]:
     return {"src_corr_points": np.zeros((0, 3), np.float32), "ref_corr_points": np.zeros((0, 3), np.float32),
             "corr_scores": np.zeros((0,), np.float32)}
 
 
-def _fpfh_stage(item, cfg) -> Dict[str, np.ndarray]:
+def _fpfh_stage(item, cfg) -> dict[str, np.ndarray]:
     from oaaformer.registration import fpfh_correspondences
     out = fpfh_correspondences(item["src_points"], item["ref_points"], cfg.backbone.init_voxel_size)
     src_corr, ref_corr, src_feats, ref_feats = out[:4]
     return fpfh_record(src_corr, ref_corr, src_feats, ref_feats)
 
 
-def _pair_list_key(dataset) -> Optional[str]:
+def _pair_list_key(dataset) -> str | None:
     """A hash of the dataset's pair list (scene, ref, src), so that cached entries (stored by
     index) are never reused for another selection of pairs (--scenes, fragments added)."""
     pairs = getattr(dataset, "pairs", None)
@@ -191,7 +191,7 @@ def _pair_list_key(dataset) -> Optional[str]:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _extra_data_dirs(opts: EvalOptions, cfg, spec: BenchmarkSpec) -> Optional[Dict[str, str]]:
+def _extra_data_dirs(opts: EvalOptions, cfg, spec: BenchmarkSpec) -> dict[str, str] | None:
     """Fingerprints of the data folders given outside --data-root (data.data_dir, data.metadata_dir,
     --benchmarks-dir): their files enter the cache key like the root's."""
     if not spec.needs_data:
@@ -201,9 +201,9 @@ def _extra_data_dirs(opts: EvalOptions, cfg, spec: BenchmarkSpec) -> Optional[Di
     return out or None
 
 
-def _coverage_rows(coverage: Dict[str, tuple], rows: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
+def _coverage_rows(coverage: dict[str, tuple], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per scene: the benchmark's pairs, those whose fragments exist, and those evaluated (--max-pairs)."""
-    done: Dict[str, int] = {}
+    done: dict[str, int] = {}
     for r in rows:
         done[r["scene"]] = done.get(r["scene"], 0) + 1
     return [{"scene": sc, "listed": listed, "available": kept, "evaluated": done.get(sc, 0)}
@@ -224,7 +224,7 @@ def _check_output_locations(opts: EvalOptions, out_path: Path, cache_root: Path)
         raise EvalError(str(exc)) from None
 
 
-def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) -> Dict[str, Any]:
+def run_evaluation(opts: EvalOptions, model_builder: Callable | None = None) -> dict[str, Any]:
     """Evaluate one (benchmark, method, estimator, #samples) setting.
 
     Args:
@@ -298,12 +298,12 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     keep_clouds = spec.protocol in ("modelnet", "synthetic-objects")
     use_scores = opts.method == "oaaformer"
 
-    rows: List[Dict[str, Any]] = []
-    t_data: List[float] = []
-    t_model: List[float] = []
-    t_pose: List[float] = []
-    cached_model_times: List[float] = []
-    errors: List[tuple] = []
+    rows: list[dict[str, Any]] = []
+    t_data: list[float] = []
+    t_model: list[float] = []
+    t_pose: list[float] = []
+    cached_model_times: list[float] = []
+    errors: list[tuple] = []
     bar = _progress(n, f"{opts.benchmark}{'-rot' if opts.rotated else ''} {opts.method}/{estimator}", opts.progress)
     try:
         for i in range(n):
@@ -383,7 +383,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
         label = f"{family} ({model_cfg.name}), {estimator_label(estimator, model_cfg.pose)}"
         if untrained:
             label += " [UNTRAINED (smoke mode)]"
-    result: Dict[str, Any] = {
+    result: dict[str, Any] = {
         "benchmark": opts.benchmark, "benchmark_title": spec.title + ("-rot" if opts.rotated else ""),
         "protocol": spec.protocol, "rotated": opts.rotated, "method": opts.method, "method_label": label,
         "estimator": estimator, "samples": opts.samples, "device": device,

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, Dict, List
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +46,7 @@ def pair_key3(meta: Mapping[str, Any], index: int, protocol: str = "3dmatch"):
 
 
 def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: Mapping[str, np.ndarray],
-               T_est: np.ndarray, protocol: str, cfg) -> Dict[str, Any]:
+               T_est: np.ndarray, protocol: str, cfg) -> dict[str, Any]:
     """Every metric of one pair that its record supports.
 
     Args:
@@ -60,7 +60,7 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
     """
     ev = cfg.eval
     T_gt = arrays["transform_gt"]
-    row: Dict[str, Any] = {"num_corr": int(len(sel["corr_scores"]))}
+    row: dict[str, Any] = {"num_corr": int(len(sel["corr_scores"]))}
     ir = M.inlier_ratio(sel["src_corr_points"], sel["ref_corr_points"], T_gt, ev.inlier_radius)
     row["ir"] = ir
     row["fmr"] = float(M.feature_match_success(ir, ev.fmr_threshold))
@@ -99,12 +99,12 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
     return row
 
 
-def _mean(values: List[float]) -> float:
+def _mean(values: list[float]) -> float:
     v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
     return float(np.mean(v)) if v else float("nan")
 
 
-def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
+def summarize(rows: list[dict[str, Any]], protocol: str, cfg) -> dict[str, Any]:
     """Benchmark summary from the per-pair rows (each row carries ``scene`` and ``key3``).
 
     3DMatch-type protocols average per scene, then over scenes (FMR / IR on every pair, RR only on
@@ -113,14 +113,14 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
     ``rr_by_overlap`` gives RR per overlap band (pooled, not per scene). Fractions are in [0, 1]
     here (the printed table shows percentages).
     """
-    out: Dict[str, Any] = {"num_pairs": len(rows)}
+    out: dict[str, Any] = {"num_pairs": len(rows)}
     if not rows:
         return out
     scenes = [r["scene"] for r in rows]
     ir = M.per_scene_mean([r["ir"] for r in rows], scenes)
     fmr = M.per_scene_mean([r["fmr"] for r in rows], scenes)
     out["ir"], out["fmr"] = ir["mean"], fmr["mean"]
-    per_scene: Dict[str, Dict[str, float]] = {s: {"ir": ir["per_scene"][s], "fmr": fmr["per_scene"][s]}
+    per_scene: dict[str, dict[str, float]] = {s: {"ir": ir["per_scene"][s], "fmr": fmr["per_scene"][s]}
                                                for s in ir["per_scene"]}
     for key in ("pir", "pop"):
         if any(key in r for r in rows):
@@ -132,7 +132,7 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
     rr_rows = rows  # the pairs RR is computed on
     if protocol in ("3dmatch", "synthetic-scenes") and has_info:
         evaluated = rr_rows = [r for r in rows if M.is_evaluated_pair(r["key3"][1], r["key3"][2])]
-        hits: Dict[str, List[float]] = {}
+        hits: dict[str, list[float]] = {}
         for r in evaluated:
             hits.setdefault(r["scene"], []).append(r["rr"])
         rr_scene = {s: float(np.mean(v)) for s, v in hits.items()}
@@ -143,7 +143,7 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
         ok = [r for r in evaluated if r["rr"] > 0]
         out["rre_success"] = _mean([r["rre"] for r in ok])
         out["rte_success"] = _mean([r["rte"] for r in ok])
-        out["rr_protocol"] = "info-matrix RMSE < %.2f (id1 > id0 + 1)" % cfg.eval.rmse_threshold
+        out["rr_protocol"] = f"info-matrix RMSE < {cfg.eval.rmse_threshold:.2f} (id1 > id0 + 1)"
     elif protocol == "kitti":
         k = M.kitti_metrics([r["rre"] for r in rows], [r["rte"] for r in rows], cfg.eval.rre_threshold,
                             cfg.eval.rte_threshold)

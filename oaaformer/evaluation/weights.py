@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any
 
 from .errors import EvalError
 
@@ -33,10 +33,10 @@ _PATH_SUFFIXES = (".pth", ".pt", ".ckpt", ".tar", ".bin")
 @dataclass
 class WeightsChoice:
     """``path`` None means untrained; ``checkpoint`` is the loaded dict (None when untrained)."""
-    path: Optional[Path]
+    path: Path | None
     source: str                      # "argument" | "bundled" | "untrained"
-    sha256: Optional[str]
-    checkpoint: Optional[Dict[str, Any]]
+    sha256: str | None
+    checkpoint: dict[str, Any] | None
     model_cfg: Any                   # the Config the model is built from
 
     @property
@@ -80,11 +80,11 @@ def resolve_weights_argument(weights: str) -> tuple:
                     f"or a bundled name ({', '.join(_bundled_names()) or 'none'})")
 
 
-def _scale(cfg_dict: Dict[str, Any]) -> tuple:
+def _scale(cfg_dict: dict[str, Any]) -> tuple:
     return (float(cfg_dict["backbone"]["init_voxel_size"]), str(cfg_dict["data"].get("units", "m")))
 
 
-def _load_checkpoint(path: Path) -> Dict[str, Any]:
+def _load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         from oaaformer.io.checkpoint import load_checkpoint
     except ImportError:  # pragma: no cover - io not available
@@ -102,7 +102,7 @@ def _load_checkpoint(path: Path) -> Dict[str, Any]:
     return obj if isinstance(obj, dict) and "model" in obj else {"model": obj, "config": None}
 
 
-def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained: bool, config_explicit: bool,
+def choose_weights(weights: str | None, cfg, benchmark: str, allow_untrained: bool, config_explicit: bool,
                    overrides=()) -> WeightsChoice:
     """Resolve the weights and the model's Config (see the module docstring).
 
@@ -111,6 +111,7 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
             benchmark that needs them.
     """
     from oaaformer.config import apply_overrides, config_from_dict, with_protocol_of
+
     from .cache import file_sha256
 
     if weights is not None:
@@ -152,6 +153,7 @@ def choose_weights(weights: Optional[str], cfg, benchmark: str, allow_untrained:
 def build_eval_model(choice: WeightsChoice, device: str):
     """The model in eval mode on ``device``, with the chosen weights (or seeded random init)."""
     import torch
+
     from oaaformer.models import build_model
 
     cfg = choice.model_cfg

@@ -4,8 +4,9 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Iterator, Optional, Union
+from typing import IO
 
 __all__ = ["atomic_write"]
 
@@ -17,9 +18,9 @@ def _umask_mode() -> int:
 
 
 @contextlib.contextmanager
-def atomic_write(path: Union[str, os.PathLike], mode: str = "wb", *, prefix: Optional[str] = None,
-                 suffix: str = ".tmp", newline: Optional[str] = None, fsync: bool = False,
-                 chmod: Optional[int] = None) -> Iterator[IO]:
+def atomic_write(path: str | os.PathLike, mode: str = "wb", *, prefix: str | None = None,
+                 suffix: str = ".tmp", newline: str | None = None, fsync: bool = False,
+                 chmod: int | None = None) -> Iterator[IO]:
     """Open a temporary file next to ``path``; a clean exit moves it onto ``path``.
 
     Readers see the old file or the new one, never a partial one (``os.replace`` is atomic on

@@ -25,8 +25,9 @@ import hashlib
 import os
 import subprocess
 from collections import OrderedDict
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence, Union
+from typing import Any
 
 import torch
 
@@ -36,7 +37,7 @@ from .safe_pickle import UnsafeFileError, torch_load
 FORMAT = "oaaformer-checkpoint"
 FORMAT_VERSION = 2
 HASH_KEY = "content_sha256"
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 
 class CheckpointError(ValueError):
@@ -59,7 +60,7 @@ class CheckpointMismatchError(CheckpointError):
 
 
 @functools.lru_cache(maxsize=1)
-def git_sha() -> Optional[str]:
+def git_sha() -> str | None:
     """Commit of the source tree the package runs from, or None (installed wheel, no git)."""
     here = Path(__file__).resolve().parent
     try:
@@ -78,7 +79,7 @@ def _unwrap(model) -> torch.nn.Module:
     return model
 
 
-def _strip_prefix(state: Mapping[str, Any], prefix: str = "module.") -> Dict[str, Any]:
+def _strip_prefix(state: Mapping[str, Any], prefix: str = "module.") -> dict[str, Any]:
     if state and all(k.startswith(prefix) for k in state):
         return {k[len(prefix):]: v for k, v in state.items()}
     return dict(state)
@@ -143,9 +144,9 @@ def _plain(obj, where: str):
                     f"(and numeric numpy arrays, stored as tensors)")
 
 
-def save_checkpoint(path: PathLike, model, cfg, *, step: Optional[int] = None, optimizer=None,
-                    scheduler=None, extra: Optional[Mapping[str, Any]] = None,
-                    neighbor_limits: Optional[Sequence[int]] = None) -> Path:
+def save_checkpoint(path: PathLike, model, cfg, *, step: int | None = None, optimizer=None,
+                    scheduler=None, extra: Mapping[str, Any] | None = None,
+                    neighbor_limits: Sequence[int] | None = None) -> Path:
     """Write a self-describing checkpoint atomically (temporary file in the same folder + rename).
 
     Args:
@@ -225,7 +226,7 @@ def write_checkpoint(path: PathLike, ckpt: Mapping[str, Any]) -> Path:
     return path
 
 
-def load_checkpoint(path: PathLike, map_location: Union[str, torch.device, None] = "cpu") -> Dict[str, Any]:
+def load_checkpoint(path: PathLike, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint`, without running code from the file.
 
     Also accepts a bare state dict or a ``{"model": state_dict}`` dict from other code; the

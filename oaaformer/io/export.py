@@ -19,7 +19,6 @@ import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Union
 
 __all__ = ["ExportError", "INFERENCE_SECTIONS", "with_inference_overrides", "export_weights", "join_parts"]
 
@@ -27,7 +26,7 @@ __all__ = ["ExportError", "INFERENCE_SECTIONS", "with_inference_overrides", "exp
 # after training, e.g. the coarse matcher's tau calibrated on the validation split (tools/tune_pose.py --set)
 INFERENCE_SECTIONS = ("coarse_matching", "point_matching", "pose", "eval")
 
-PathLike = Union[str, Path]
+PathLike = str | Path
 
 
 class ExportError(ValueError):
@@ -45,7 +44,7 @@ def with_inference_overrides(cfg, overrides: Sequence[str]):
     return apply_overrides(cfg, list(overrides))
 
 
-def export_weights(src: PathLike, dest: PathLike, split_mb: Optional[float] = None, protocol: Optional[str] = None,
+def export_weights(src: PathLike, dest: PathLike, split_mb: float | None = None, protocol: str | None = None,
                    overrides: Sequence[str] = ()) -> Path:
     """Write the fp16 inference weights of checkpoint ``src`` to ``dest`` (``.pth`` added if missing).
 

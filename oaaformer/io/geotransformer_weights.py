@@ -37,18 +37,18 @@ import dataclasses
 import math
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any
 
 import torch
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 PRESETS = ("3dmatch", "kitti", "modelnet")
 SOURCE = "qinzheng93/GeoTransformer"
 # globals an official checkpoint may need beyond weights_only's defaults: none (the released files
 # and the official trainer's snapshots hold tensors, ints and dicts only)
-ALLOWED_GLOBALS: Tuple[Any, ...] = ()
+ALLOWED_GLOBALS: tuple[Any, ...] = ()
 
 
 class GeoTransformerWeightsError(ValueError):
@@ -61,7 +61,7 @@ def _decoder(m: re.Match, num_stages: int) -> str:
 
 # (pattern, replacement) applied in order to every official key; a replacement is a string for
 # re.sub or a callable (match, num_stages) -> str. Documented in the module docstring.
-KEY_RULES: List[Tuple[str, Union[str, Callable[[re.Match, int], str]]]] = [
+KEY_RULES: list[tuple[str, str | Callable[[re.Match, int], str]]] = [
     (r"^backbone\.encoder(\d+)_(\d+)\.", lambda m, L: f"backbone.encoder.{int(m.group(1)) - 1}.{int(m.group(2)) - 1}."),
     (r"^backbone\.decoder(\d+)\.", _decoder),
     (r"\.KPConv\.", ".kpconv."),
@@ -75,7 +75,7 @@ KEY_RULES: List[Tuple[str, Union[str, Callable[[re.Match, int], str]]]] = [
 DROPPED = ("transformer.embedding.embedding.div_term",)
 
 
-def map_key(key: str, num_stages: int) -> Optional[str]:
+def map_key(key: str, num_stages: int) -> str | None:
     """Our name for the official state-dict key ``key`` (None: the entry is dropped)."""
     if key in DROPPED:
         return None
@@ -131,8 +131,8 @@ def _check_div_term(value: torch.Tensor, preset: str) -> None:
             f"frequencies 10000^(-2i/d) that the {preset} model computes (d = {d})")
 
 
-def convert_state_dict(state: Mapping[str, Any], preset: Optional[str] = None,
-                       cfg=None) -> Tuple[Dict[str, torch.Tensor], Any]:
+def convert_state_dict(state: Mapping[str, Any], preset: str | None = None,
+                       cfg=None) -> tuple[dict[str, torch.Tensor], Any]:
     """Map an official GeoTransformer state dict onto the all-modules-off OAAFormer model.
 
     Args:
@@ -164,7 +164,7 @@ def convert_state_dict(state: Mapping[str, Any], preset: Optional[str] = None,
             f"preset has {num_stages}; pass the right --preset (detected: {_safe_detect(state)})")
     with torch.random.fork_rng(devices=[]):
         target = build_model(cfg).state_dict()
-    out: Dict[str, torch.Tensor] = {}
+    out: dict[str, torch.Tensor] = {}
     unexpected, mismatched, mismatched_targets = [], [], set()
     for key, value in state.items():
         if key == DROPPED[0]:
@@ -201,7 +201,7 @@ def _safe_detect(state) -> str:
         return "none"
 
 
-def read_official_checkpoint(path: PathLike) -> Dict[str, Any]:
+def read_official_checkpoint(path: PathLike) -> dict[str, Any]:
     """``torch.load(path, weights_only=True)`` of an official checkpoint; returns its ``model``
     state dict (a bare state dict is accepted too)."""
     path = Path(path)
@@ -230,8 +230,8 @@ def read_official_checkpoint(path: PathLike) -> Dict[str, Any]:
                                      f"(got {keys}); expected an official {SOURCE} checkpoint")
 
 
-def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: Optional[str] = None,
-                                  neighbor_limits: Optional[List[int]] = None) -> Path:
+def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: str | None = None,
+                                  neighbor_limits: list[int] | None = None) -> Path:
     """Convert the official checkpoint ``src`` into an OAAFormer checkpoint ``dst`` (the
     all-modules-off config of ``preset``, detected when None), written with
     :func:`oaaformer.io.checkpoint.save_checkpoint`. ``extra["imported_from"]`` records the source
@@ -278,7 +278,7 @@ def init_config(cfg):
     return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kernel_points="stored"))
 
 
-def load_shared_weights(model: torch.nn.Module, ckpt: Mapping[str, Any]) -> List[str]:
+def load_shared_weights(model: torch.nn.Module, ckpt: Mapping[str, Any]) -> list[str]:
     """Load an imported GeoTransformer checkpoint into any OAAFormer model of the same preset
     (built from :func:`init_config`): every shared weight (backbone with its kernel points, coarse
     transformer, Sinkhorn) comes from the checkpoint; the OAAFormer modules (overlap head, linear

@@ -6,7 +6,6 @@ import errno
 import os
 import tempfile
 from pathlib import Path
-from typing import Union
 
 __all__ = ["OutputLocationError", "check_writable_dir"]
 
@@ -15,7 +14,7 @@ class OutputLocationError(OSError):
     """An output folder that cannot be created or written."""
 
 
-def check_writable_dir(folder: Union[str, os.PathLike], what: str, create: bool = False,
+def check_writable_dir(folder: str | os.PathLike, what: str, create: bool = False,
                        may_create: bool = False) -> Path:
     """Make sure files can be created in ``folder``.
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import struct
 from pathlib import Path
-from typing import List, Optional, Tuple
 
 from .points import PointCloudFileError
 
@@ -21,12 +20,12 @@ _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort"
               "double": 8, "float64": 8}
 
 
-def _data_rows(data: bytes) -> List[bytes]:
+def _data_rows(data: bytes) -> list[bytes]:
     """Non-blank lines of a text body."""
     return [line for line in data.splitlines() if line.strip()]
 
 
-def _ply_elements(header: List[str]) -> List[Tuple[str, int, list]]:
+def _ply_elements(header: list[str]) -> list[tuple[str, int, list]]:
     """``[(name, count, [property type or None for list properties, ...]), ...]`` in file order."""
     elements = []
     for line in header:
@@ -94,7 +93,7 @@ def check_ply(path: Path) -> int:
     return declared
 
 
-def _pcd_header(head: bytes) -> Tuple[Optional[dict], int]:
+def _pcd_header(head: bytes) -> tuple[dict | None, int]:
     """``({KEY: [values]}, offset of the data)``; the header ends with its DATA line. ``(None, 0)``
     when there is no DATA line in ``head``."""
     fields, pos = {}, 0
@@ -112,7 +111,7 @@ def _pcd_header(head: bytes) -> Tuple[Optional[dict], int]:
             return fields, pos
 
 
-def _pcd_ints(path: Path, fields: dict, key: str, default=None) -> List[int]:
+def _pcd_ints(path: Path, fields: dict, key: str, default=None) -> list[int]:
     values = fields.get(key, default)
     if values is None:
         raise PointCloudFileError(f"read_points: {str(path)!r} PCD header has no {key} line")
@@ -123,7 +122,7 @@ def _pcd_ints(path: Path, fields: dict, key: str, default=None) -> List[int]:
                                   f"got {' '.join(values)[:60]!r}") from None
 
 
-def check_pcd(path: Path) -> Optional[int]:
+def check_pcd(path: Path) -> int | None:
     """The point count a PCD header declares (``POINTS``, else ``WIDTH * HEIGHT``), after checking
     the file holds that many points: data rows (``DATA ascii``) or bytes (``binary``,
     ``binary_compressed``). None when the file has no PCD header at all (left to Open3D, which

@@ -20,13 +20,12 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Union
 
 import numpy as np
 
 from .safe_pickle import UnsafeFileError
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 READ_EXTENSIONS = (".ply", ".pcd", ".xyz", ".txt", ".csv", ".npy", ".npz", ".pth", ".pt", ".bin")
 WRITE_EXTENSIONS = (".ply", ".npy")

@@ -14,7 +14,8 @@ Layout (everything loads with ``torch.load(weights_only=True)``)::
 from __future__ import annotations
 
 import random
-from typing import Any, Dict, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -22,7 +23,7 @@ import torch
 __all__ = ["capture_rng_state", "restore_rng_state", "plain_rng_state"]
 
 
-def capture_rng_state(device: Optional[torch.device] = None) -> Dict[str, Any]:
+def capture_rng_state(device: torch.device | None = None) -> dict[str, Any]:
     """The python, numpy, torch (and, for a CUDA ``device``, CUDA) generator states as plain data."""
     device = torch.device(device) if device is not None else None
     cuda = torch.cuda.get_rng_state(device) if device is not None and device.type == "cuda" else None
@@ -52,7 +53,7 @@ def _numpy_state(state) -> dict:
             "has_gauss": int(state.get("has_gauss", 0)), "gauss": float(state.get("gauss", 0.0))}
 
 
-def _byte_tensor(value, name: str) -> Optional[torch.Tensor]:
+def _byte_tensor(value, name: str) -> torch.Tensor | None:
     if value is None:
         return None
     if not isinstance(value, torch.Tensor) or value.dtype != torch.uint8:
@@ -61,7 +62,7 @@ def _byte_tensor(value, name: str) -> Optional[torch.Tensor]:
     return value.detach().cpu().clone()
 
 
-def plain_rng_state(state: Mapping[str, Any]) -> Dict[str, Any]:
+def plain_rng_state(state: Mapping[str, Any]) -> dict[str, Any]:
     """Either layout (see the module docstring) as the plain one; None stays None."""
     if state is None:
         return None
@@ -71,7 +72,7 @@ def plain_rng_state(state: Mapping[str, Any]) -> Dict[str, Any]:
             "torch": _byte_tensor(state["torch"], "torch"), "cuda": _byte_tensor(state.get("cuda"), "cuda")}
 
 
-def restore_rng_state(state: Mapping[str, Any], device: Optional[torch.device] = None) -> None:
+def restore_rng_state(state: Mapping[str, Any], device: torch.device | None = None) -> None:
     """Set the python, numpy and torch generators (and CUDA's, for a CUDA ``device`` when the state
     has one) to ``state`` (either layout), so they continue exactly where they were captured."""
     plain = plain_rng_state(state)

@@ -22,11 +22,11 @@ import pickle
 import re
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any
 
 import numpy as np
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 __all__ = ["UnsafeFileError", "UnreadableFileError", "load_pickle", "torch_load", "torch_safe_globals",
            "resolve_arrays",
@@ -265,7 +265,7 @@ def resolve_arrays(obj: Any) -> Any:
 _PLAIN_LEAVES = (str, bytes, int, float, complex, bool, type(None))
 
 
-def check_plain_data(obj: Any) -> Optional[str]:
+def check_plain_data(obj: Any) -> str | None:
     """None when ``obj`` is plain data: lists, tuples and dicts of strings, numbers, numeric numpy
     arrays and scalars and tensors. Otherwise a short description of the first other thing found,
     e.g. ``"a numpy array of dtype object"`` or ``"a Counter"``."""
@@ -300,7 +300,7 @@ _DOTTED_NAME = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
 _TORCH_REFUSALS = ("Can only", "Trying to")
 
 
-def refusal_reason(exc: BaseException) -> Optional[str]:
+def refusal_reason(exc: BaseException) -> str | None:
     """What a restricted load refused, from its exception (``"it holds a pickled reference to
     builtins.exec"``);
     None when ``exc`` reports an unreadable file rather than a refusal."""

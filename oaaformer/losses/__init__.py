@@ -5,7 +5,7 @@ targets (training mode, or ``compute_gt=True``) and the batch (for ``transform``
 """
 from __future__ import annotations
 
-from typing import Any, Dict
+from typing import Any
 
 import torch
 
@@ -18,7 +18,7 @@ __all__ = ["compute_loss", "overlap_aware_circle_loss", "overlap_aware_circle_lo
 _GT_KEYS = ("gt_node_corr_indices", "gt_node_corr_overlaps", "ref_overlap_labels", "src_overlap_labels")
 
 
-def compute_loss(out: Dict[str, Any], batch: Dict[str, Any], cfg) -> Dict[str, torch.Tensor]:
+def compute_loss(out: dict[str, Any], batch: dict[str, Any], cfg) -> dict[str, torch.Tensor]:
     """Total and named losses, averaged over the pairs of the batch.
 
     Args:

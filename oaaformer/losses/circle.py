@@ -2,8 +2,6 @@
 ``H_o`` (docs/design.md, Design decisions)."""
 from __future__ import annotations
 
-from typing import List
-
 import torch
 import torch.nn.functional as F
 
@@ -42,8 +40,8 @@ def overlap_aware_circle_loss(ref_feats: torch.Tensor, src_feats: torch.Tensor, 
                                            positive_overlap, strict_mask)[0]
 
 
-def overlap_aware_circle_loss_pairs(ref_feats: List[torch.Tensor], src_feats: List[torch.Tensor],
-                                    gt_indices: List[torch.Tensor], gt_overlaps: List[torch.Tensor],
+def overlap_aware_circle_loss_pairs(ref_feats: list[torch.Tensor], src_feats: list[torch.Tensor],
+                                    gt_indices: list[torch.Tensor], gt_overlaps: list[torch.Tensor],
                                     positive_margin: float = 0.1, negative_margin: float = 1.4,
                                     positive_optimal: float = 0.1, negative_optimal: float = 1.4,
                                     log_scale: float = 24.0, positive_overlap: float = 0.1,

@@ -1,12 +1,10 @@
 """Overlap BCE (paper Eq. 12, ``L_o``): ``(L_o^P + L_o^Q) / 2`` over superpoints with non-empty patches."""
 from __future__ import annotations
 
-from typing import List, Optional
-
 import torch
 
 
-def _bce_terms(scores: torch.Tensor, labels: torch.Tensor, pos_weight: Optional[float], eps: float) -> torch.Tensor:
+def _bce_terms(scores: torch.Tensor, labels: torch.Tensor, pos_weight: float | None, eps: float) -> torch.Tensor:
     """Per-entry ``-(w y log O + (1 - y) log(1 - O))`` with ``O`` clamped to ``[eps, 1-eps]``."""
     o = torch.clamp(scores, eps, 1.0 - eps)
     y = labels.to(o.dtype)
@@ -14,8 +12,8 @@ def _bce_terms(scores: torch.Tensor, labels: torch.Tensor, pos_weight: Optional[
     return -(w * y * torch.log(o) + (1.0 - y) * torch.log(1.0 - o))
 
 
-def overlap_bce(scores: torch.Tensor, labels: torch.Tensor, mask: Optional[torch.Tensor] = None,
-                pos_weight: Optional[float] = None, eps: float = 1e-7) -> torch.Tensor:
+def overlap_bce(scores: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None,
+                pos_weight: float | None = None, eps: float = 1e-7) -> torch.Tensor:
     """``-mean[w y log O + (1 - y) log(1 - O)]`` over ``mask`` with ``O`` clamped to ``[eps, 1-eps]``.
 
     Args:
@@ -36,17 +34,17 @@ def overlap_bce(scores: torch.Tensor, labels: torch.Tensor, mask: Optional[torch
 
 
 def overlap_loss(ref_scores: torch.Tensor, src_scores: torch.Tensor, ref_labels: torch.Tensor,
-                 src_labels: torch.Tensor, ref_mask: Optional[torch.Tensor] = None,
-                 src_mask: Optional[torch.Tensor] = None, pos_weight: Optional[float] = None) -> torch.Tensor:
+                 src_labels: torch.Tensor, ref_mask: torch.Tensor | None = None,
+                 src_mask: torch.Tensor | None = None, pos_weight: float | None = None) -> torch.Tensor:
     """``L_o = (L_o^P + L_o^Q) / 2`` (``(a,)`` ref and ``(b,)`` src scores / labels / masks)."""
     return 0.5 * (overlap_bce(src_scores, src_labels, src_mask, pos_weight)
                   + overlap_bce(ref_scores, ref_labels, ref_mask, pos_weight))
 
 
-def overlap_loss_pairs(ref_scores: List[torch.Tensor], src_scores: List[torch.Tensor],
-                       ref_labels: List[torch.Tensor], src_labels: List[torch.Tensor],
-                       ref_masks: List[torch.Tensor], src_masks: List[torch.Tensor],
-                       pos_weight: Optional[float] = None, eps: float = 1e-7) -> torch.Tensor:
+def overlap_loss_pairs(ref_scores: list[torch.Tensor], src_scores: list[torch.Tensor],
+                       ref_labels: list[torch.Tensor], src_labels: list[torch.Tensor],
+                       ref_masks: list[torch.Tensor], src_masks: list[torch.Tensor],
+                       pos_weight: float | None = None, eps: float = 1e-7) -> torch.Tensor:
     """:func:`overlap_loss` of B pairs at once (lists of the per-pair arguments; masks required)
     -> ``(B,)``: all 2B clouds' superpoints in one pass, per-cloud masked means by segment sums
     (no boolean indexing, so no host synchronisation)."""

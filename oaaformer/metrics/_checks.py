@@ -1,12 +1,12 @@
 """Input validation shared by the metric functions (float64 numpy views of arrays or tensors)."""
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any
 
 import numpy as np
 
 
-def _check_shape(arr: np.ndarray, func: str, arg: str, shape: Tuple) -> None:
+def _check_shape(arr: np.ndarray, func: str, arg: str, shape: tuple) -> None:
     """ValueError unless ``arr`` has ``shape`` (``None`` entries match any size; ``()`` = any)."""
     if shape:
         ok = arr.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, arr.shape))
@@ -15,7 +15,7 @@ def _check_shape(arr: np.ndarray, func: str, arg: str, shape: Tuple) -> None:
             raise ValueError(f"{func}: {arg} expected shape {want}, got {tuple(arr.shape)}")
 
 
-def as_f64(x: Any, func: str, arg: str, shape: Tuple = ()) -> np.ndarray:
+def as_f64(x: Any, func: str, arg: str, shape: tuple = ()) -> np.ndarray:
     """``x`` as a float64 numpy array; ``shape`` entries of ``None`` match any size.
 
     Accepts numpy arrays, CPU/GPU torch tensors and nested lists.
@@ -30,7 +30,7 @@ def as_f64(x: Any, func: str, arg: str, shape: Tuple = ()) -> np.ndarray:
     return arr
 
 
-def as_index(x: Any, func: str, arg: str, shape: Tuple = ()) -> np.ndarray:
+def as_index(x: Any, func: str, arg: str, shape: tuple = ()) -> np.ndarray:
     """``x`` as an int64 numpy array of the given shape."""
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()

@@ -3,12 +3,11 @@ ground-truth overlap."""
 from __future__ import annotations
 
 from collections.abc import Hashable, Sequence
-from typing import Dict, List
 
 import numpy as np
 
 
-def per_scene_mean(values: Sequence[float], scenes: Sequence[Hashable]) -> Dict[str, object]:
+def per_scene_mean(values: Sequence[float], scenes: Sequence[Hashable]) -> dict[str, object]:
     """Mean of ``values`` within each scene, then the mean over scenes.
 
     NaN values are ignored inside a scene (a scene whose values are all NaN is NaN and is left
@@ -23,7 +22,7 @@ def per_scene_mean(values: Sequence[float], scenes: Sequence[Hashable]) -> Dict[
     if len(scenes) != len(vals):
         raise ValueError(f"per_scene_mean: values and scenes expected the same length, "
                          f"got {len(vals)} and {len(scenes)}")
-    per: Dict = {}
+    per: dict = {}
     for s in dict.fromkeys(scenes):  # first-appearance order
         v = vals[[i for i, x in enumerate(scenes) if x == s]]
         v = v[~np.isnan(v)]
@@ -39,7 +38,7 @@ OVERLAP_BANDS = (0.0, 0.1, 0.2, 0.3, 0.5, 1.0)
 
 
 def recall_by_overlap(overlaps: Sequence[float], successes: Sequence[float],
-                      edges: Sequence[float] = OVERLAP_BANDS) -> List[Dict[str, float]]:
+                      edges: Sequence[float] = OVERLAP_BANDS) -> list[dict[str, float]]:
     """Registration recall per band of ground-truth overlap.
 
     Args:

@@ -3,7 +3,6 @@ averaged over the successful pairs only; RTE reported in centimetres."""
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Dict
 
 import numpy as np
 
@@ -15,7 +14,7 @@ def kitti_success(rre_deg: float, rte_m: float, rre_threshold: float = 5.0,
 
 
 def kitti_metrics(rre_deg: Iterable[float], rte_m: Iterable[float], rre_threshold: float = 5.0,
-                  rte_threshold: float = 2.0) -> Dict[str, float]:
+                  rte_threshold: float = 2.0) -> dict[str, float]:
     """KITTI table row from per-pair errors.
 
     Args:

@@ -4,8 +4,6 @@ All inputs are float64 (converted); transforms map source onto reference (docs/d
 """
 from __future__ import annotations
 
-from typing import Tuple
-
 import numpy as np
 
 from ._checks import as_f64, as_transform
@@ -58,7 +56,7 @@ def relative_translation_error(t_est, t_gt) -> float:
     return float(np.linalg.norm(a - b))
 
 
-def transform_errors(T_est, T_gt) -> Tuple[float, float]:
+def transform_errors(T_est, T_gt) -> tuple[float, float]:
     """``(RRE degrees, RTE)`` of two ``(4, 4)`` transforms (3DMatch / KITTI definitions)."""
     a = as_transform(T_est, "transform_errors", "T_est")
     b = as_transform(T_gt, "transform_errors", "T_gt")
@@ -66,7 +64,7 @@ def transform_errors(T_est, T_gt) -> Tuple[float, float]:
             relative_translation_error(a[:3, 3], b[:3, 3]))
 
 
-def isotropic_errors(T_est, T_gt) -> Tuple[float, float]:
+def isotropic_errors(T_est, T_gt) -> tuple[float, float]:
     """RPM-Net isotropic ``(RRE degrees, RTE)`` from ``D = T_gt^{-1} T_est`` (ModelNet).
 
     RRE is the angle of ``D``'s rotation, RTE the norm of ``D``'s translation

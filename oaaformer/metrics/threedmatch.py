@@ -7,7 +7,6 @@ estimate ``T_est`` has the same direction. ``info`` is the 6x6 gt.info matrix Σ
 from __future__ import annotations
 
 from collections.abc import Hashable, Mapping
-from typing import Dict, Optional, Tuple
 
 import numpy as np
 
@@ -80,10 +79,10 @@ def info_registration_success(T_est, T_gt, info, rmse_threshold: float = 0.2) ->
 
 
 def registration_recall_3dmatch(
-    gt: Mapping[Tuple[Hashable, int, int], Tuple[np.ndarray, np.ndarray]],
-    estimates: Mapping[Tuple[Hashable, int, int], Optional[np.ndarray]],
+    gt: Mapping[tuple[Hashable, int, int], tuple[np.ndarray, np.ndarray]],
+    estimates: Mapping[tuple[Hashable, int, int], np.ndarray | None],
     rmse_threshold: float = 0.2,
-) -> Dict[str, object]:
+) -> dict[str, object]:
     """3DMatch RR: per-scene recall over the evaluated GT pairs, then the mean over scenes.
 
     Args:
@@ -98,10 +97,10 @@ def registration_recall_3dmatch(
     """
     if not rmse_threshold > 0:
         raise ValueError(f"registration_recall_3dmatch: rmse_threshold expected > 0, got {rmse_threshold}")
-    success: Dict = {}
-    rmse2: Dict = {}
-    per_scene_hits: Dict = {}
-    per_scene_n: Dict = {}
+    success: dict = {}
+    rmse2: dict = {}
+    per_scene_hits: dict = {}
+    per_scene_n: dict = {}
     for key, (T_gt, info) in gt.items():
         if len(key) != 3:
             raise ValueError(f"registration_recall_3dmatch: gt keys expected (scene, id0, id1), got {key!r}")

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -86,7 +86,7 @@ class OAAFormer(nn.Module):
         # coarse, fine, estimator), the wall and process CPU time (s, summed over pairs), the (start, end)
         # perf_counter intervals and on CUDA the peak allocated bytes during that stage.
         self.profile_stages = False
-        self.stage_stats: Dict[str, Dict[str, float]] = {}
+        self.stage_stats: dict[str, dict[str, float]] = {}
 
     @contextlib.contextmanager
     def _stage(self, name: str):
@@ -114,7 +114,7 @@ class OAAFormer(nn.Module):
     def _device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def _to_device(self, batch: Dict[str, Any]) -> Dict[str, Any]:
+    def _to_device(self, batch: dict[str, Any]) -> dict[str, Any]:
         dev = self._device()
         out = dict(batch)
         for key in _BATCH_LISTS:
@@ -128,14 +128,14 @@ class OAAFormer(nn.Module):
         return out
 
     @staticmethod
-    def _segments(lengths: torch.Tensor, num_pairs: int) -> Optional[torch.Tensor]:
+    def _segments(lengths: torch.Tensor, num_pairs: int) -> torch.Tensor | None:
         if num_pairs == 1:
             return None
         ids = torch.arange(lengths.numel(), device=lengths.device) % num_pairs
         return torch.repeat_interleave(ids, lengths)
 
-    def forward(self, batch: Dict[str, Any], compute_gt: Optional[bool] = None,
-                estimate: Optional[bool] = None, method: Optional[str] = None) -> Dict[str, Any]:
+    def forward(self, batch: dict[str, Any], compute_gt: bool | None = None,
+                estimate: bool | None = None, method: str | None = None) -> dict[str, Any]:
         """Run the network on a collated batch.
 
         Args:
@@ -210,11 +210,11 @@ class OAAFormer(nn.Module):
 
     # ------------------------------------------------------------------ one pair
     def _pair_until_regions(self, ref_points_c, src_points_c, coarse_feats, ref_points_f,
-                            src_points_f, ref_feats_f, src_feats_f, transform: Optional[torch.Tensor]):
+                            src_points_f, ref_feats_f, src_feats_f, transform: torch.Tensor | None):
         """Partition to fine regions of one pair, given its coarse transformer output ``coarse_feats = (H^Q, H^P)``:
         ``(out, ctx)``; ``ctx`` carries what the fine level needs (partitions, GT, overlap scores,
         fine features, the fine matches and, with the LTM, the region point indices)."""
-        out: Dict[str, Any] = {"ref_points_c": ref_points_c, "src_points_c": src_points_c,
+        out: dict[str, Any] = {"ref_points_c": ref_points_c, "src_points_c": src_points_c,
                                "ref_points_f": ref_points_f, "src_points_f": src_points_f}
         with self._stage("coarse"):
             ref_part, src_part, gt, ref_o, src_o = self._coarse_stage(out, None, None, transform,
@@ -235,7 +235,7 @@ class OAAFormer(nn.Module):
         for c, (ref_region_feats, src_region_feats) in zip(ctxs, feats):
             c.update(ref_region_feats=ref_region_feats, src_region_feats=src_region_feats)
 
-    def _batched_transport(self, fronts) -> List[torch.Tensor]:
+    def _batched_transport(self, fronts) -> list[torch.Tensor]:
         """The Sinkhorn for every pair of the batch in one call: patch pairs are independent, so
         stacking them along the patch axis (padded to the batch's largest patch width, pads
         masked: they carry no mass) gives each pair's result unchanged while a batch of B pairs
@@ -256,7 +256,7 @@ class OAAFormer(nn.Module):
                 for part, s in zip(torch.split(scores, [s.shape[0] for s in sims]), sims)]
 
     def _pair_after_transport(self, front, matching_scores: torch.Tensor, estimate: bool,
-                              method: Optional[str] = None) -> Dict[str, Any]:
+                              method: str | None = None) -> dict[str, Any]:
         out, pending = front
         with self._stage("fine"):
             self._hard_matching(out, pending, matching_scores)
@@ -335,7 +335,7 @@ class OAAFormer(nn.Module):
         self._batched_ltm([(out, ctx)])
         return self._fine_patches(out, ctx)
 
-    def _fine_regions(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f) -> Dict[str, Any]:
+    def _fine_regions(self, out, ref_part, src_part, gt, ref_o, src_o, ref_feats_f, src_feats_f) -> dict[str, Any]:
         """The fine stage's node matches (training: sampled GT matches) and,
         with the LTM, the overlap-region point indices; returns the pair's fine-level context."""
         cfg = self.cfg
@@ -347,7 +347,7 @@ class OAAFormer(nn.Module):
         else:
             fine_matches = out["coarse_matches"]
         out["fine_matches"] = fine_matches
-        ctx: Dict[str, Any] = {"ref_part": ref_part, "src_part": src_part, "fine_matches": fine_matches,
+        ctx: dict[str, Any] = {"ref_part": ref_part, "src_part": src_part, "fine_matches": fine_matches,
                                "ref_feats_f": ref_feats_f, "src_feats_f": src_feats_f,
                                "ref_region": None, "src_region": None,
                                "ref_region_feats": None, "src_region_feats": None}
@@ -367,7 +367,7 @@ class OAAFormer(nn.Module):
                        region_guard=bool(ref_sel.guard_used or src_sel.guard_used))
         return ctx
 
-    def _fine_patches(self, out, ctx) -> Dict[str, Any]:
+    def _fine_patches(self, out, ctx) -> dict[str, Any]:
         """The patches of one pair (the optimal transport runs batched over the pairs:
         _batched_transport); returns the context with its ``patches`` (what the hard matching needs)."""
         from ..modules.matching import gather_patches
@@ -404,7 +404,7 @@ class OAAFormer(nn.Module):
                    ref_corr_feats=ref_corr_feats, src_corr_feats=src_corr_feats)
 
     @torch.no_grad()
-    def estimate(self, pair: Dict[str, Any], method: Optional[str] = None):
+    def estimate(self, pair: dict[str, Any], method: str | None = None):
         """Pose of one pair's output dict with ``method`` (default ``cfg.pose.method``:
         lgr | fsr | svd | ransac). Returns the :class:`oaaformer.registration.RegistrationResult`
         (``.transform (4, 4) float64``, inliers, status, time)."""

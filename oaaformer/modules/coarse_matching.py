@@ -7,7 +7,7 @@ L2-normalised features. Only superpoints with non-empty patches take part.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 
@@ -35,8 +35,8 @@ def feature_sqdist(ref_feats: torch.Tensor, src_feats: torch.Tensor) -> torch.Te
 
 @torch.no_grad()
 def dual_topk_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_masks: torch.Tensor,
-                       src_masks: torch.Tensor, k: int, ref_overlap: Optional[torch.Tensor] = None,
-                       src_overlap: Optional[torch.Tensor] = None, theta_o: float = 0.5) -> CoarseMatches:
+                       src_masks: torch.Tensor, k: int, ref_overlap: torch.Tensor | None = None,
+                       src_overlap: torch.Tensor | None = None, theta_o: float = 0.5) -> CoarseMatches:
     """GeoTr matching: ``S = exp(-D2)``, ``S~ = (S / sum_src S) * (S / sum_ref S)``, global top-k.
 
     With overlap scores given, pairs where either ``O <= theta_o`` are excluded before the top-k
@@ -74,7 +74,7 @@ def dual_topk_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_mas
 @torch.no_grad()
 def soft_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_points: torch.Tensor,
                   src_points: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
-                  ref_overlap: Optional[torch.Tensor] = None, src_overlap: Optional[torch.Tensor] = None, *,
+                  ref_overlap: torch.Tensor | None = None, src_overlap: torch.Tensor | None = None, *,
                   tau: float = 0.1, theta_m: float = 0.05, k_s: int = 3, theta_o: float = 0.5,
                   max_coarse: int = 1024, fallback_k: int = 256) -> CoarseMatches:
     """Soft matching module (paper Section 3.2, Eqs. 5-6).

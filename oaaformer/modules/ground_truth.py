@@ -3,7 +3,7 @@ labels and the GT coarse matches sampled for the fine stage. Everything is gradi
 pairwise only over superpoints (patch-pair distances are chunked)."""
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 
@@ -88,7 +88,7 @@ def overlap_labels(corr: NodeCorrespondences, num_ref: int, num_src: int, label_
 
 @torch.no_grad()
 def sample_gt_matches(corr: NodeCorrespondences, num_targets: int, overlap_threshold: float,
-                      generator: Optional[torch.Generator] = None) -> NodeCorrespondences:
+                      generator: torch.Generator | None = None) -> NodeCorrespondences:
     """Coarse targets of the fine stage: the pairs of A with overlap > ``overlap_threshold``; at most ``num_targets``
     of them drawn at random without replacement (``generator``: a CPU torch.Generator or None for
     the global RNG)."""

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import List, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -34,7 +33,7 @@ class OverlapRegionDetection(nn.Module):
             (docs/design.md, Design decisions).
     """
 
-    def __init__(self, d_model: int, num_heads: int, logit_scale: Optional[float] = None):
+    def __init__(self, d_model: int, num_heads: int, logit_scale: float | None = None):
         super().__init__()
         self.token_layer = TransformerLayer(d_model, num_heads)
         self.feature_layer = TransformerLayer(d_model, num_heads)
@@ -42,7 +41,7 @@ class OverlapRegionDetection(nn.Module):
         self.logit_scale = float(logit_scale) if logit_scale is not None else 1.0 / math.sqrt(d_model)
 
     def forward(self, ref_feats: torch.Tensor, src_feats: torch.Tensor
-                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Args:
             ref_feats: ``H^Q (a, d)``; src_feats: ``H^P (b, d)``.
 
@@ -55,7 +54,7 @@ class OverlapRegionDetection(nn.Module):
         src_o = self.feature_layer(src_feats, ref_token)                                 # H_o^P
         return ref_o, src_o, self._scores(ref_o, ref_token), self._scores(src_o, src_token)
 
-    def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> List[Tuple]:
+    def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> list[tuple]:
         """:meth:`forward` of B pairs (lists) -> ``[(H_o^Q, H_o^P, O^Q, O^P)] * B``: the 2B clouds
         run as one zero-padded batch (one kernel launch per op instead of 2B); equal results."""
         num_pairs = len(ref_feats)
@@ -97,7 +96,7 @@ class OverlapMLPHead(nn.Module):
         self.out = nn.Linear(d_model, 1)
 
     def forward(self, ref_feats: torch.Tensor, src_feats: torch.Tensor
-                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Same signature as :class:`OverlapRegionDetection`."""
         def score(h):
             hidden = F.relu(self.hidden(h))
@@ -105,7 +104,7 @@ class OverlapMLPHead(nn.Module):
                 return torch.sigmoid(self.out(at_least_float32(hidden))).squeeze(-1)
         return ref_feats, src_feats, score(ref_feats), score(src_feats)
 
-    def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> List[Tuple]:
+    def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> list[tuple]:
         """:meth:`forward` of B pairs at once (row-wise, so all rows go through together)."""
         num_pairs = len(ref_feats)
         if len(src_feats) != num_pairs:
@@ -117,7 +116,7 @@ class OverlapMLPHead(nn.Module):
         return [(ref_feats[b], src_feats[b], o[b], o[num_pairs + b]) for b in range(num_pairs)]
 
 
-def build_overlap_head(head: str, d_model: int, num_heads: int, logit_scale: Optional[float] = None) -> nn.Module:
+def build_overlap_head(head: str, d_model: int, num_heads: int, logit_scale: float | None = None) -> nn.Module:
     """``head``: ``odm`` or ``mlp``."""
     if head == "odm":
         return OverlapRegionDetection(d_model, num_heads, logit_scale)

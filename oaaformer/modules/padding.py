@@ -2,7 +2,7 @@
 so that a layer runs once per batch instead of once per cloud."""
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

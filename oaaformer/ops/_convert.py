@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import numbers
 import sys
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -58,13 +59,13 @@ def _to_numpy(x: Any, func: str, arg: str) -> np.ndarray:
     return x
 
 
-def _shape_str(shape: Sequence[Optional[int]]) -> str:
+def _shape_str(shape: Sequence[int | None]) -> str:
     names = iter("NMKLPQ")
     return "(" + ", ".join(next(names) if s is None else str(s) for s in shape) + \
         ("," if len(shape) == 1 else "") + ")"
 
 
-def as_float_array(x: Any, func: str, arg: str, shape: Sequence[Optional[int]] = (None, 3),
+def as_float_array(x: Any, func: str, arg: str, shape: Sequence[int | None] = (None, 3),
                    check_finite: bool = False, dtype: Any = np.float32) -> np.ndarray:
     """Contiguous ``dtype`` (float32 unless given, e.g. float64 for the pose estimators)
     copy-or-view of ``x`` with the given shape (None = any size).
@@ -89,7 +90,7 @@ def as_points(x: Any, func: str, arg: str = "points") -> np.ndarray:
     return as_float_array(x, func, arg, shape=(None, 3))
 
 
-def as_lengths(x: Any, func: str, arg: str, total: Optional[int] = None) -> np.ndarray:
+def as_lengths(x: Any, func: str, arg: str, total: int | None = None) -> np.ndarray:
     """``(B,)`` int64 cloud sizes, entries >= 0, summing to ``total`` when given.
 
     Accepts integer numpy arrays, CPU tensors, or lists/tuples of ints.
@@ -129,7 +130,7 @@ def as_real(x: Any, func: str, arg: str, positive: bool = True) -> float:
     return v
 
 
-def as_int(x: Any, func: str, arg: str, minimum: Optional[int] = None) -> int:
+def as_int(x: Any, func: str, arg: str, minimum: int | None = None) -> int:
     """A Python int (>= ``minimum`` when given); TypeError for floats and bools."""
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Integral):
         raise TypeError(f"{func}: {arg} must be an int, got {type(x).__name__}")

@@ -9,13 +9,12 @@ from __future__ import annotations
 import os
 import sys
 import warnings
-from typing import Optional
 
 from ._convert import as_int
 
 ENV_VAR = "OAAFORMER_NUM_THREADS"
-_requested: Optional[int] = None
-_warned_env: Optional[str] = None
+_requested: int | None = None
+_warned_env: str | None = None
 
 
 class ThreadCountWarning(UserWarning):
@@ -46,7 +45,7 @@ def cap_threads(n: int, what: str) -> int:
     return n
 
 
-def set_num_threads(n: Optional[int]) -> None:
+def set_num_threads(n: int | None) -> None:
     """Use ``n >= 1`` threads in every op (capped at the hardware's count, with a warning);
     ``None`` restores the default (env var, else all)."""
     global _requested

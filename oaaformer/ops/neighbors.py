@@ -2,7 +2,7 @@
 with the nanoflann kd-tree where the grid does not suit or cannot prove a kNN answer exact)."""
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -57,8 +57,8 @@ def radius_neighbors(queries: Any, supports: Any, query_lengths: Any, support_le
     return to_kind(out, kind)
 
 
-def knn(queries: Any, supports: Any, k: int, query_lengths: Optional[Any] = None,
-        support_lengths: Optional[Any] = None) -> KnnResult:
+def knn(queries: Any, supports: Any, k: int, query_lengths: Any | None = None,
+        support_lengths: Any | None = None) -> KnnResult:
     """The ``k`` nearest supports of each query (same cloud only when lengths are given).
 
     Exact search; rows sorted by increasing float32 ``d2 = (dx*dx + dy*dy) + dz*dz``, ties to

@@ -6,7 +6,8 @@ outputs) and copies them to the CPU.
 """
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -16,16 +17,16 @@ __all__ = ["array_kind", "as_float_array", "as_int", "as_real", "f64", "f32_opt"
            "to_host", "is_torch", "num_threads_arg"]
 
 
-def f64(x: Any, func: str, arg: str, shape: Sequence[Optional[int]]) -> np.ndarray:
+def f64(x: Any, func: str, arg: str, shape: Sequence[int | None]) -> np.ndarray:
     """C-contiguous float64 array with ``shape`` (None = any size)."""
     return as_float_array(x, func, arg, shape=shape, dtype=np.float64)
 
 
-def f64_opt(x: Any, func: str, arg: str, shape: Sequence[Optional[int]]) -> Optional[np.ndarray]:
+def f64_opt(x: Any, func: str, arg: str, shape: Sequence[int | None]) -> np.ndarray | None:
     return None if x is None else f64(x, func, arg, shape)
 
 
-def f32_opt(x: Any, func: str, arg: str, shape: Sequence[Optional[int]]) -> Optional[np.ndarray]:
+def f32_opt(x: Any, func: str, arg: str, shape: Sequence[int | None]) -> np.ndarray | None:
     return None if x is None else as_float_array(x, func, arg, shape=shape, dtype=np.float32)
 
 
@@ -36,7 +37,7 @@ def to_host(x: Any) -> Any:
     return x
 
 
-def num_threads_arg(n: Optional[int], func: str) -> int:
+def num_threads_arg(n: int | None, func: str) -> int:
     """``None`` -> ``oaaformer.ops.get_num_threads()``; else an int >= 1, capped at the
     hardware thread count (with a warning)."""
     if n is None:

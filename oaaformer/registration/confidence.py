@@ -10,8 +10,8 @@ success flag uses (docs/benchmarks.md, "A success signal"): the inlier ratio alo
 separate successes from failures, because it depends on how many correspondences a cloud's
 density yields.
 """
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
 
 import numpy as np
 
@@ -43,7 +43,7 @@ def residuals(src: np.ndarray, ref: np.ndarray, transform: np.ndarray) -> np.nda
 
 
 def support_margin(src: np.ndarray, ref: np.ndarray, transform: np.ndarray,
-                   solve: Callable[[np.ndarray], Optional[np.ndarray]], radius: float,
+                   solve: Callable[[np.ndarray], np.ndarray | None], radius: float,
                    exclusion: float = 2.0) -> SupportMargin:
     """Support of ``transform`` against the best competing pose.
 
@@ -80,7 +80,7 @@ def support_margin(src: np.ndarray, ref: np.ndarray, transform: np.ndarray,
     return SupportMargin(num_inliers, num_competing, num_inliers / max(1, num_competing))
 
 
-def success_signal(num_inliers: int, margin: float, overlap: float) -> Tuple[bool, float, str]:
+def success_signal(num_inliers: int, margin: float, overlap: float) -> tuple[bool, float, str]:
     """The register API's failure signal from a pose's inliers, support margin and estimated overlap.
 
     Success needs at least :data:`MIN_INLIERS` inliers, a support margin of at least

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -82,7 +82,7 @@ def _lgr(src_corr, ref_corr, scores, corr_patch, cfg) -> RegistrationResult:
         raise ValueError("estimate_transform: method 'lgr' needs corr_patch (the coarse match "
                          "of each correspondence)")
 
-    def tensor(x: Any, dtype: Optional[torch.dtype] = None):
+    def tensor(x: Any, dtype: torch.dtype | None = None):
         t = x.detach() if is_torch(x) else torch.as_tensor(np.asarray(x))
         return t if dtype is None else t.to(dtype)
 

@@ -2,8 +2,6 @@
 space, so FSR / RANSAC can run with no learned model. Open3D is imported lazily."""
 from __future__ import annotations
 
-from typing import Tuple
-
 import numpy as np
 
 from ._inputs import as_real, f64
@@ -12,7 +10,7 @@ __all__ = ["fpfh_correspondences", "fpfh_features"]
 
 
 def fpfh_features(points, voxel_size: float, normal_radius_factor: float = 2.0,
-                  feature_radius_factor: float = 5.0) -> Tuple[np.ndarray, np.ndarray]:
+                  feature_radius_factor: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
     """Voxel-downsample ``points (N, 3)`` at ``voxel_size`` and compute FPFH (Open3D's
     registration-tutorial settings: normals within 2 v (30 nn), FPFH within 5 v (100 nn)).
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Optional
+from typing import Any
 
 from ._inputs import as_int, as_real, f32_opt, f64, f64_opt, num_threads_arg
 from .result import STATUS_FAILED, RegistrationResult
@@ -60,13 +60,13 @@ def _choice(value: Any, options, arg: str) -> str:
 
 
 def fsr(src_corr, ref_corr, scores=None, src_feats=None, ref_feats=None, *,
-        acceptance_radius: float = 0.1, compat_radius: Optional[float] = None,
-        max_corr: Optional[int] = 5000, seed_ratio: float = 0.3,
-        nms_radius: Optional[float] = None, k: int = 20, sigma_s: float = 10.0,
+        acceptance_radius: float = 0.1, compat_radius: float | None = None,
+        max_corr: int | None = 5000, seed_ratio: float = 0.3,
+        nms_radius: float | None = None, k: int = 20, sigma_s: float = 10.0,
         refine_steps: int = 5, seed_score: str = "eig_conf", knn_space: str = "compat",
         spectral_max: int = 1000, cm_length: bool = True, cm_zero_diag: bool = False,
         power_iterations: int = 10, power_tol: float = 1e-6, svd_eps: float = 1e-5,
-        num_threads: Optional[int] = None, return_hypotheses: bool = False
+        num_threads: int | None = None, return_hypotheses: bool = False
         ) -> RegistrationResult:
     """Robust rigid transform from putative correspondences with FSR.
 

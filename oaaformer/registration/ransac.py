@@ -3,7 +3,6 @@ Open3D is imported lazily."""
 from __future__ import annotations
 
 import time
-from typing import Optional
 
 import numpy as np
 
@@ -16,7 +15,7 @@ __all__ = ["ransac"]
 
 
 def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50000,
-           confidence: float = 0.999, seed: Optional[int] = None, *, ransac_n: int = 3,
+           confidence: float = 0.999, seed: int | None = None, *, ransac_n: int = 3,
            checkers: bool = False, edge_length: float = 0.9) -> RegistrationResult:
     """Open3D RANSAC on given correspondences ``(i, i)``.
 

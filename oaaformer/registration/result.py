@@ -1,8 +1,9 @@
 """``RegistrationResult``: what every pose estimator of ``oaaformer.registration`` returns."""
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

@@ -9,7 +9,7 @@ and ``H = sum w (p - p̄)(q - q̄)^T = U S V^T``; ``R = V diag(1, 1, s) U^T`` wi
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -19,7 +19,7 @@ __all__ = ["weighted_svd", "weighted_svd_torch"]
 
 
 def weighted_svd(src: Any, ref: Any, weights: Any = None, *, eps: float = 1e-5,
-                 return_ok: bool = False, num_threads: Optional[int] = None):
+                 return_ok: bool = False, num_threads: int | None = None):
     """Weighted least-squares rigid transform mapping ``src`` onto ``ref`` (float64, C++).
 
     Args:

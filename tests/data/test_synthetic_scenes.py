@@ -9,12 +9,16 @@ from scipy.spatial import cKDTree
 
 from oaaformer.data import synthetic_raycast as rc
 from oaaformer.data.synthetic import SCENE_OVERLAP_RANGE, SyntheticPairs
-from oaaformer.data.synthetic_geometry import (apply_transform, axis_angle_to_matrix, invert_transform,
-                                               overlap_ratio, voxel_barycentres)
+from oaaformer.data.synthetic_geometry import (
+    apply_transform,
+    axis_angle_to_matrix,
+    invert_transform,
+    overlap_ratio,
+    voxel_barycentres,
+)
 from oaaformer.data.synthetic_scenes import OVERLAP_RADIUS, generate_scene_pair, random_room
 
 from ._helpers import assert_proper_rigid as _proper_rigid
-
 
 # ------------------------------------------------------------------------------ ray casting
 

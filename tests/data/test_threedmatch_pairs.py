@@ -6,8 +6,13 @@ from scipy.spatial import cKDTree
 from oaaformer.config import load_config
 from oaaformer.data import ThreeDMatch, build_dataset
 from oaaformer.data.formats import load_fragment, read_gt_log, read_gt_overlap
-from oaaformer.data.threedmatch_pairs import (OVERLAP_RADIUS, read_fragment_pose, read_scene_list, scene_fragments,
-                                              scene_pairs)
+from oaaformer.data.threedmatch_pairs import (
+    OVERLAP_RADIUS,
+    read_fragment_pose,
+    read_scene_list,
+    scene_fragments,
+    scene_pairs,
+)
 
 LAB = "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika"   # 38 fragments: the cheapest scene
 KITCHEN = "7-scenes-redkitchen"

@@ -2,9 +2,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from oaaformer.metrics import (kitti_metrics, modified_chamfer_distance, overlap_labels_from_corr,
-                               patch_inlier_ratio, patch_overlap_precision, per_scene_mean,
-                               recall_by_overlap)
+from oaaformer.metrics import (
+    kitti_metrics,
+    modified_chamfer_distance,
+    overlap_labels_from_corr,
+    patch_inlier_ratio,
+    patch_overlap_precision,
+    per_scene_mean,
+    recall_by_overlap,
+)
 
 from ._helpers import make_T, rot_axis
 

@@ -2,8 +2,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from oaaformer.metrics import (isotropic_errors, mat2quat, relative_rotation_error,
-                               relative_translation_error, transform_errors)
+from oaaformer.metrics import (
+    isotropic_errors,
+    mat2quat,
+    relative_rotation_error,
+    relative_translation_error,
+    transform_errors,
+)
 
 from ._helpers import make_T, rot_axis
 

@@ -2,8 +2,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from oaaformer.metrics import (info_registration_success, info_rmse_squared, is_evaluated_pair,
-                               registration_recall_3dmatch)
+from oaaformer.metrics import (
+    info_registration_success,
+    info_rmse_squared,
+    is_evaluated_pair,
+    registration_recall_3dmatch,
+)
 
 from ._helpers import make_T, read_blocks, rot_axis
 

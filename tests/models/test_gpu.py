@@ -50,7 +50,6 @@ def test_cpu_and_cuda_forward_agree(make_batch, overrides):
 @pytest.mark.parametrize("method", ["lgr", "fsr", "svd"])
 def test_cuda_inference_with_each_estimator_matches_cpu(method):
     """Trained weights, eval forward + estimator on CUDA vs CPU: the same pose to float noise."""
-    import numpy as np
 
     from oaaformer.data import SyntheticPairs, collate
     from oaaformer.metrics import transform_errors

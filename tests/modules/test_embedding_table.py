@@ -7,8 +7,13 @@ import pytest
 import torch
 
 from oaaformer.modules.geotransformer import GeometricStructureEmbedding, GeometricTransformer
-from oaaformer.modules.geotransformer.embedding import (EmbeddingTables, _frequencies, angle_knn,
-                                                        embedding_indices, table_step)
+from oaaformer.modules.geotransformer.embedding import (
+    EmbeddingTables,
+    _frequencies,
+    angle_knn,
+    embedding_indices,
+    table_step,
+)
 
 
 def gse(reduction="max", tol=1e-5, d=64, seed=0):

@@ -5,8 +5,16 @@ import numpy as np
 import pytest
 import torch
 
-from oaaformer.modules.kpconv import (KERNEL_POINTS_15, KPConv, KPConvFPN, ResidualBlock, kernel_points, maxpool,
-                                      nearest_upsample, segment_group_norm)
+from oaaformer.modules.kpconv import (
+    KERNEL_POINTS_15,
+    KPConv,
+    KPConvFPN,
+    ResidualBlock,
+    kernel_points,
+    maxpool,
+    nearest_upsample,
+    segment_group_norm,
+)
 
 
 def test_kernel_table_geometry():

@@ -90,8 +90,8 @@ def test_maxpool_fused_equals_torch_bitwise(dtype):
 
 def test_backbone_inference_equals_training_formulation():
     """The whole FPN (eval mode) under no_grad (C++ paths) vs with gradients (torch paths), float64."""
-    from oaaformer.data import collate
     from oaaformer.config import load_config
+    from oaaformer.data import collate
     cfg = load_config("3dmatch")
     g = torch.Generator().manual_seed(0)
     pts = [(torch.rand(900, 3, generator=g) * 0.8).numpy() for _ in range(2)]

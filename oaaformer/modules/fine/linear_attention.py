@@ -19,8 +19,6 @@ Low-precision inputs (fp16/bf16, or autocast) are computed in float32 and cast b
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -29,7 +27,7 @@ from .rope import apply_rope
 
 __all__ = ["elu_feature_map", "linear_attention", "kernel_scores", "MultiHeadLinearAttention"]
 
-RopeCode = Tuple[Tensor, Tensor]  # (cos, sin), each (N, P) from rope_cos_sin
+RopeCode = tuple[Tensor, Tensor]  # (cos, sin), each (N, P) from rope_cos_sin
 
 
 def elu_feature_map(x: Tensor) -> Tensor:
@@ -37,9 +35,9 @@ def elu_feature_map(x: Tensor) -> Tensor:
     return F.elu(x) + 1.0
 
 
-def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: Optional[RopeCode] = None,
-                     k_rope: Optional[RopeCode] = None, eps: float = 1e-6,
-                     key_mask: Optional[Tensor] = None) -> Tensor:
+def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: RopeCode | None = None,
+                     k_rope: RopeCode | None = None, eps: float = 1e-6,
+                     key_mask: Tensor | None = None) -> Tensor:
     """Multi-head linear attention on pre-projected heads (``phi`` applied inside).
 
     Args:
@@ -114,9 +112,9 @@ class MultiHeadLinearAttention(nn.Module):
         self.v_proj = nn.Linear(d_model, d_model, bias=False)
         self.merge = nn.Linear(d_model, d_model, bias=False)
 
-    def forward(self, x: Tensor, m: Tensor, x_rope: Optional[RopeCode] = None,
-                m_rope: Optional[RopeCode] = None, x_pe: Optional[Tensor] = None,
-                m_pe: Optional[Tensor] = None) -> Tensor:
+    def forward(self, x: Tensor, m: Tensor, x_rope: RopeCode | None = None,
+                m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
+                m_pe: Tensor | None = None) -> Tensor:
         """Args: ``x (L, d)`` queries, ``m (S, d)`` keys/values (``m is x`` for self-attention),
         ``x_rope``/``m_rope`` ``(cos, sin)`` each ``(L, P)``/``(S, P)`` or None,
         ``x_pe (L, d)``/``m_pe (S, d)`` or None. Returns the message ``(L, d)``."""
@@ -130,9 +128,9 @@ class MultiHeadLinearAttention(nn.Module):
         out = linear_attention(q, k, v, x_rope, m_rope, eps=self.eps)  # (L, h, dh)
         return self.merge(out.reshape(x.shape[0], self.d_model))
 
-    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: Optional[RopeCode] = None,
-                       m_rope: Optional[RopeCode] = None, x_pe: Optional[Tensor] = None,
-                       m_pe: Optional[Tensor] = None) -> Tensor:
+    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: RopeCode | None = None,
+                       m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
+                       m_pe: Tensor | None = None) -> Tensor:
         """Zero-padded batch: ``x (B, L, d)``, ``m (B, S, d)``, ``key_mask (B, S)`` bool, RoPE
         ``(B, L, P)``/``(B, S, P)``, codes ``(B, L, d)``/``(B, S, d)``. Returns ``(B, L, d)``;
         every real row equals :meth:`forward` of its own sequence."""
@@ -147,8 +145,8 @@ class MultiHeadLinearAttention(nn.Module):
         return f"d_model={self.d_model}, num_heads={self.num_heads}, eps={self.eps}"
 
 
-def kernel_scores(q: Tensor, k: Tensor, q_rope: Optional[RopeCode] = None,
-                  k_rope: Optional[RopeCode] = None) -> Tensor:
+def kernel_scores(q: Tensor, k: Tensor, q_rope: RopeCode | None = None,
+                  k_rope: RopeCode | None = None) -> Tensor:
     """Unnormalised numerator scores ``(R_i phi(q_i)) . (R_j phi(k_j))`` as ``(H, L, S)``.
 
     O(L S) memory: for tests and diagnostics on small inputs only (``q (L,H,D)``, ``k (S,H,D)``).

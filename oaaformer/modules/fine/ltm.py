@@ -29,7 +29,6 @@ Usage::
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -63,16 +62,16 @@ class LinearTransformerLayer(nn.Module):
         )
         self.norm2 = nn.LayerNorm(d_model)
 
-    def forward(self, x: Tensor, m: Tensor, x_rope: Optional[RopeCode] = None,
-                m_rope: Optional[RopeCode] = None, x_pe: Optional[Tensor] = None,
-                m_pe: Optional[Tensor] = None) -> Tensor:
+    def forward(self, x: Tensor, m: Tensor, x_rope: RopeCode | None = None,
+                m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
+                m_pe: Tensor | None = None) -> Tensor:
         """``x (L, d)`` queries, ``m (S, d)`` keys/values; optional RoPE ``(cos, sin)`` each
         ``(L, P)``/``(S, P)`` and absolute codes ``(L, d)``/``(S, d)``. Returns ``(L, d)``."""
         return self._update(x, self.attention(x, m, x_rope, m_rope, x_pe, m_pe))
 
-    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: Optional[RopeCode] = None,
-                       m_rope: Optional[RopeCode] = None, x_pe: Optional[Tensor] = None,
-                       m_pe: Optional[Tensor] = None) -> Tensor:
+    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: RopeCode | None = None,
+                       m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
+                       m_pe: Tensor | None = None) -> Tensor:
         """Zero-padded batch ``x (B, L, d)``, ``m (B, S, d)``, ``key_mask (B, S)`` -> ``(B, L, d)``
         (see :meth:`MultiHeadLinearAttention.forward_padded`)."""
         return self._update(x, self.attention.forward_padded(x, m, key_mask, x_rope, m_rope, x_pe, m_pe))
@@ -101,7 +100,7 @@ class LinearTransformer(nn.Module):
     def __init__(self, d: int = 256, num_heads: int = 4,
                  blocks: Sequence[str] = ("self", "cross") * 3, pe: str = "rope",
                  pe_scale: float = 0.05, rope_in_cross: bool = False,
-                 abs_pe_num_frequencies: Optional[int] = None, eps: float = 1e-6):
+                 abs_pe_num_frequencies: int | None = None, eps: float = 1e-6):
         super().__init__()
         blocks = list(blocks)
         bad = [b for b in blocks if b not in ("self", "cross")]
@@ -151,7 +150,7 @@ class LinearTransformer(nn.Module):
                              f"got {tuple(points.shape)}")
 
     def forward(self, ref_feats: Tensor, src_feats: Tensor, ref_points: Tensor,
-                src_points: Tensor) -> Tuple[Tensor, Tensor]:
+                src_points: Tensor) -> tuple[Tensor, Tensor]:
         """Update the region features of one pair.
 
         Args:
@@ -189,7 +188,7 @@ class LinearTransformer(nn.Module):
         return ref_feats, src_feats
 
     def forward_pairs(self, ref_feats: Sequence[Tensor], src_feats: Sequence[Tensor],
-                      ref_points: Sequence[Tensor], src_points: Sequence[Tensor]) -> List[Tuple[Tensor, Tensor]]:
+                      ref_points: Sequence[Tensor], src_points: Sequence[Tensor]) -> list[tuple[Tensor, Tensor]]:
         """:meth:`forward` of B pairs (lists of per-pair region tensors) -> ``[(ref, src)] * B``.
 
         With B > 1 the 2B regions run as one zero-padded batch with key masks: each layer launches

@@ -24,7 +24,7 @@ Usage::
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -84,9 +84,9 @@ def _membership(nodes: Tensor, a: int, device, name: str) -> Tensor:
     return sel
 
 
-def select_region(patch_idx: Tensor, patch_mask: Tensor, overlap_scores: Optional[Tensor] = None,
-                  theta_o: float = 0.5, gt_nodes: Optional[Tensor] = None,
-                  matched_nodes: Optional[Tensor] = None, source: str = "pred",
+def select_region(patch_idx: Tensor, patch_mask: Tensor, overlap_scores: Tensor | None = None,
+                  theta_o: float = 0.5, gt_nodes: Tensor | None = None,
+                  matched_nodes: Tensor | None = None, source: str = "pred",
                   guard_ratio: float = 0.1) -> RegionSelection:
     """Fine points of one cloud that enter the LTM.
 

@@ -27,8 +27,6 @@ Usage::
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
-
 import torch
 from torch import Tensor
 
@@ -49,7 +47,7 @@ def position_frequencies(num_frequencies: int, device=None, dtype=torch.float32)
     return torch.pow(10000.0, -m / max(num_frequencies, 1)).to(dtype)
 
 
-def _scaled_coordinates(points: Tensor, scale: float, origin: Optional[Tensor], fn: str) -> Tensor:
+def _scaled_coordinates(points: Tensor, scale: float, origin: Tensor | None, fn: str) -> Tensor:
     if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"{fn}: points must be a (N, 3) tensor, got "
                          f"{tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__}")
@@ -68,7 +66,7 @@ def _scaled_coordinates(points: Tensor, scale: float, origin: Optional[Tensor], 
 
 
 def rope_cos_sin(points: Tensor, head_dim: int, scale: float,
-                 origin: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+                 origin: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Rotation angles of the 3D RoPE for each point, as cosines and sines.
 
     Args:
@@ -116,7 +114,7 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
 
 
 def absolute_position_embedding(points: Tensor, dim: int, scale: float, num_frequencies: int,
-                                origin: Optional[Tensor] = None) -> Tensor:
+                                origin: Tensor | None = None) -> Tensor:
     """Absolute 3D sinusoidal code (the ``fine.pe = absolute`` ablation).
 
     Args:

@@ -13,8 +13,6 @@ softmax; they are kept so that the parameter set equals GeoTransformer's.
 """
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -47,7 +45,7 @@ class MultiHeadAttention(nn.Module):
         return x.reshape(x.shape[0], self.num_heads, self.head_dim).transpose(0, 1)  # (h, n, c)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor,
-                embedding: Optional[GeometricEmbedding] = None) -> torch.Tensor:
+                embedding: GeometricEmbedding | None = None) -> torch.Tensor:
         """Args:
             x: ``(n, d)`` queries.
             memory: ``(m, d)`` keys/values.
@@ -82,7 +80,7 @@ class MultiHeadAttention(nn.Module):
         return out.transpose(0, 1).reshape(n, self.d_model)
 
     def forward_padded(self, x: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor,
-                       embedding: Optional[torch.Tensor] = None) -> torch.Tensor:
+                       embedding: torch.Tensor | None = None) -> torch.Tensor:
         """Several sequences at once, zero-padded to one length (a batch of pairs in training).
 
         Args:
@@ -150,12 +148,12 @@ class TransformerLayer(nn.Module):
         self.norm_out = nn.LayerNorm(d_model)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor,
-                embedding: Optional[GeometricEmbedding] = None) -> torch.Tensor:
+                embedding: GeometricEmbedding | None = None) -> torch.Tensor:
         """``x (n, d)``, ``memory (m, d)`` -> ``(n, d)``."""
         return self._feed_forward(x, self.attention(x, memory, embedding))
 
     def forward_padded(self, x: torch.Tensor, memory: torch.Tensor, key_mask: torch.Tensor,
-                       embedding: Optional[torch.Tensor] = None) -> torch.Tensor:
+                       embedding: torch.Tensor | None = None) -> torch.Tensor:
         """``x (S, n, d)``, ``memory (S, m, d)``, ``key_mask (S, m)`` -> ``(S, n, d)``
         (see :meth:`MultiHeadAttention.forward_padded`)."""
         return self._feed_forward(x, self.attention.forward_padded(x, memory, key_mask, embedding))

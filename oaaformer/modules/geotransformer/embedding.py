@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
@@ -56,7 +56,7 @@ def sinusoidal_embedding(u: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def angle_knn(points: torch.Tensor, k: int, lengths: Optional[torch.Tensor] = None) -> torch.Tensor:
+def angle_knn(points: torch.Tensor, k: int, lengths: torch.Tensor | None = None) -> torch.Tensor:
     """Indices ``(n, k') int64`` of the k' = min(k, n-1) nearest other points of each point
     (self excluded, ties to the lower index). ``points (S, n, 3)`` gives ``(S, n, k')``; with
     ``lengths (S,)`` only the first ``lengths[s]`` points of cloud s can be neighbours (padding)."""
@@ -80,7 +80,7 @@ def angle_knn(points: torch.Tensor, k: int, lengths: Optional[torch.Tensor] = No
 
 @torch.no_grad()
 def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: int, sigma_d: float,
-                      sigma_a: float) -> Tuple[torch.Tensor, torch.Tensor]:
+                      sigma_a: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance and angle indices of rows ``start:end``.
 
     Args:
@@ -141,7 +141,7 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
 
     def embed(self, rho: torch.Tensor, alpha: torch.Tensor,
-              tables: Optional["EmbeddingTables"] = None) -> torch.Tensor:
+              tables: EmbeddingTables | None = None) -> torch.Tensor:
         """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`;
         with ``tables``, interpolated: :class:`_TableLookup`)."""
         device_type = rho.device.type
@@ -160,7 +160,7 @@ class GeometricStructureEmbedding(nn.Module):
         """``points (n, 3)`` -> full embedding ``(n, n, d_h)``."""
         return self.provider(points, cache=True).full()
 
-    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO) -> "GeometricEmbedding":
+    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO) -> GeometricEmbedding:
         """Row access to ``points``' embedding; ``tables``: from :meth:`tables_for` (shared by the
         clouds of a pair), None for the exact path, default: :meth:`tables_for` of this cloud."""
         return GeometricEmbedding(self, points, cache, tables)
@@ -173,7 +173,7 @@ class GeometricStructureEmbedding(nn.Module):
             return True
         return not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
 
-    def tables_for(self, clouds: Sequence[torch.Tensor]) -> Optional["EmbeddingTables"]:
+    def tables_for(self, clouds: Sequence[torch.Tensor]) -> EmbeddingTables | None:
         """Tables covering every distance within ``clouds`` (a list of ``(n, 3)``), or None where the
         exact path is to be used (mode, or a grid above ``table_max_size``)."""
         if not self.uses_tables() or not clouds:
@@ -186,7 +186,7 @@ class GeometricStructureEmbedding(nn.Module):
             span = max(float((p.amax(0) - p.amin(0)).norm()) if p.shape[0] else 0.0 for p in clouds)
         return EmbeddingTables.build(self, span / self.sigma_d, clouds[0].device)
 
-    def padded(self, clouds: Sequence[torch.Tensor], tables=AUTO) -> Optional[torch.Tensor]:
+    def padded(self, clouds: Sequence[torch.Tensor], tables=AUTO) -> torch.Tensor | None:
         """Full embeddings of S clouds as one zero-padded batch ``(S, n_max, n_max, d_h)``, in one
         pass (a handful of kernels instead of a pass per cloud); None when a cloud has no more
         than ``angle_k`` points (its angle code has fewer neighbours: use :meth:`provider`).
@@ -208,7 +208,7 @@ def _frequencies(d: int, device: torch.device, dtype: torch.dtype) -> torch.Tens
     return torch.exp(torch.arange(0, d, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / d)).to(dtype)
 
 
-def _sinusoid_codes(u: torch.Tensor, d: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+def _sinusoid_codes(u: torch.Tensor, d: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """The sin and cos halves of the interleaved code of ``u (N,)``: two ``(N, d/2)`` in ``dtype``."""
     phase = u.unsqueeze(1) * _frequencies(d, u.device, u.dtype)
     return torch.sin(phase).to(dtype), torch.cos(phase).to(dtype)
@@ -311,8 +311,8 @@ class EmbeddingTables:
         self.t_d, self.t_a, self.inv_d, self.inv_a = t_d, t_a, inv_d, inv_a
 
     @staticmethod
-    def build(module: "GeometricStructureEmbedding", rho_max: float,
-              device: torch.device) -> Optional["EmbeddingTables"]:
+    def build(module: GeometricStructureEmbedding, rho_max: float,
+              device: torch.device) -> EmbeddingTables | None:
         """None when a grid would need more than ``module.table_max_size`` rows."""
         dtype = torch.float64 if module.proj_d.weight.dtype == torch.float64 else torch.float32
         parts = []
@@ -331,11 +331,11 @@ class EmbeddingTables:
         return EmbeddingTables(t_d, t_a, inv_d, inv_a)
 
     @property
-    def sizes(self) -> Tuple[int, int]:
+    def sizes(self) -> tuple[int, int]:
         return self.t_d.shape[0], self.t_a.shape[0]
 
 
-def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """Interpolation rows and weights of ``u (c,)`` on a grid of ``size`` rows: ``(c, 2) int64``
     (left, right) and ``(c, 2)`` (1 - f, f) in ``dtype``."""
     x = (u.to(dtype) * inv).clamp_(0.0, size - 1)
@@ -344,7 +344,7 @@ def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> Tuple[t
     return torch.stack([left, left + 1], 1), torch.stack([1.0 - f, f], 1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lookup_op():
     """``(float32, float64)`` C++ table lookups (``oaaformer._ext.embedding_table_lookup``), or None."""
     try:
@@ -465,7 +465,7 @@ class GeometricEmbedding:
         self.n = points.shape[0]
         self.tables = module.tables_for([self.points]) if tables is AUTO else tables
         self.knn = angle_knn(self.points, module.angle_k)
-        self._full: Optional[torch.Tensor] = None
+        self._full: torch.Tensor | None = None
         if cache:
             self._full = self.rows(0, self.n, use_cache=False)
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import List, Tuple
 
 import torch
 import torch.nn as nn
@@ -51,7 +50,7 @@ class GeometricTransformer(nn.Module):
         self.cache_elements = int(cache_elements)
 
     def forward(self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor,
-                src_feats: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+                src_feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Args:
             ref_points ``(a, 3)``, src_points ``(b, 3)``: superpoints;
             ref_feats ``(a, C_c)``, src_feats ``(b, C_c)``: backbone coarse features.
@@ -79,7 +78,7 @@ class GeometricTransformer(nn.Module):
 
     def forward_pairs(self, ref_points: Sequence[torch.Tensor], src_points: Sequence[torch.Tensor],
                       ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]
-                      ) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+                      ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """:meth:`forward` of B pairs (lists of per-pair tensors) -> ``[(H^Q, H^P)] * B``.
 
         With B > 1 and every cloud's embedding cacheable, all 2B clouds run as one zero-padded

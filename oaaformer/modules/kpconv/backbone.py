@@ -10,7 +10,7 @@ Unary(768->256) and LastUnary(384->256).
 """
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
@@ -67,8 +67,8 @@ class KPConvFPN(nn.Module):
 
     def forward(self, feats: torch.Tensor, points: Sequence[torch.Tensor], neighbors: Sequence[torch.Tensor],
                 subsampling: Sequence[torch.Tensor], upsampling: Sequence[torch.Tensor],
-                segs: Optional[Sequence[Optional[torch.Tensor]]] = None,
-                num_segments: int = 1) -> Tuple[torch.Tensor, torch.Tensor]:
+                segs: Sequence[torch.Tensor | None] | None = None,
+                num_segments: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
         """Args:
             feats: ``(n_0, input_dim)`` input features (ones).
             points, neighbors: per level l = 0..L-1, ``(n_l, 3)`` and ``(n_l, H_l)``.
@@ -84,7 +84,7 @@ class KPConvFPN(nn.Module):
                              f"{num - 1} of subsampling/upsampling, got {len(points)}/{len(neighbors)}/"
                              f"{len(subsampling)}/{len(upsampling)}")
         segs = list(segs) if segs is not None else [None] * num
-        skips: List[torch.Tensor] = []
+        skips: list[torch.Tensor] = []
         x = feats
         for l in range(num):  # 0-based level
             blocks = self.encoder[l]

@@ -7,8 +7,6 @@ batch; with one pair this is exactly ``GroupNorm`` over ``(1, C, N)``.
 """
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -20,7 +18,7 @@ LEAKY_SLOPE = 0.1
 
 
 def segment_group_norm(x: torch.Tensor, num_groups: int, weight: torch.Tensor, bias: torch.Tensor,
-                       seg: Optional[torch.Tensor] = None, num_segments: int = 1,
+                       seg: torch.Tensor | None = None, num_segments: int = 1,
                        eps: float = 1e-5) -> torch.Tensor:
     """GroupNorm of ``x (N, C)`` with statistics per (segment, group).
 
@@ -66,7 +64,7 @@ class GroupNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(num_channels))
         self.bias = nn.Parameter(torch.zeros(num_channels))
 
-    def forward(self, x: torch.Tensor, seg: Optional[torch.Tensor] = None, num_segments: int = 1) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, seg: torch.Tensor | None = None, num_segments: int = 1) -> torch.Tensor:
         return segment_group_norm(x, self.num_groups, self.weight, self.bias, seg, num_segments, self.eps)
 
 
@@ -79,7 +77,7 @@ class UnaryBlock(nn.Module):
         self.norm = GroupNorm(group_norm, out_channels)
         self.has_relu = has_relu
 
-    def forward(self, x: torch.Tensor, seg: Optional[torch.Tensor] = None, num_segments: int = 1) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, seg: torch.Tensor | None = None, num_segments: int = 1) -> torch.Tensor:
         x = self.norm(self.mlp(x), seg, num_segments)
         return F.leaky_relu(x, LEAKY_SLOPE) if self.has_relu else x
 
@@ -91,7 +89,7 @@ class LastUnaryBlock(nn.Module):
         super().__init__()
         self.mlp = nn.Linear(in_channels, out_channels)
 
-    def forward(self, x: torch.Tensor, seg: Optional[torch.Tensor] = None, num_segments: int = 1) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, seg: torch.Tensor | None = None, num_segments: int = 1) -> torch.Tensor:
         return self.mlp(x)
 
 

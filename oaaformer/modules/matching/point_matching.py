@@ -22,7 +22,7 @@ so an unmasked pad cannot match).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -72,8 +72,8 @@ class Correspondences(NamedTuple):
     corr_patch: Tensor
 
 
-def scatter_region_features(feats_f: Tensor, region: Optional[Tensor],
-                            region_feats: Optional[Tensor]) -> Tensor:
+def scatter_region_features(feats_f: Tensor, region: Tensor | None,
+                            region_feats: Tensor | None) -> Tensor:
     """Backbone fine features with the region rows replaced by their LTM features.
 
     Args:
@@ -109,9 +109,9 @@ def _check_patch_tables(idx: Tensor, mask: Tensor, points: Tensor, feats: Tensor
 def gather_patches(coarse_matches: Tensor, ref_patch_idx: Tensor, ref_patch_mask: Tensor,
                    src_patch_idx: Tensor, src_patch_mask: Tensor, ref_points_f: Tensor,
                    src_points_f: Tensor, ref_feats_f: Tensor, src_feats_f: Tensor,
-                   ref_region: Optional[Tensor] = None, ref_region_feats: Optional[Tensor] = None,
-                   src_region: Optional[Tensor] = None,
-                   src_region_feats: Optional[Tensor] = None) -> PatchBatch:
+                   ref_region: Tensor | None = None, ref_region_feats: Tensor | None = None,
+                   src_region: Tensor | None = None,
+                   src_region_feats: Tensor | None = None) -> PatchBatch:
     """Gather the patch points, masks, indices and features of each coarse match.
 
     Args:

@@ -28,8 +28,6 @@ Usage::
 """
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import Tensor, nn
 
@@ -55,8 +53,8 @@ class LearnableLogOptimalTransport(nn.Module):
         self.inf = float(inf)
         self.alpha = nn.Parameter(torch.tensor(1.0))
 
-    def forward(self, scores: Tensor, row_masks: Optional[Tensor] = None,
-                col_masks: Optional[Tensor] = None) -> Tensor:
+    def forward(self, scores: Tensor, row_masks: Tensor | None = None,
+                col_masks: Tensor | None = None) -> Tensor:
         """Args:
             scores: ``(M, K, L)`` float similarity scores (``F^Q F^P^T / sqrt(d)``).
             row_masks: ``(M, K)`` bool, valid ref patch points (None: all valid).
@@ -150,7 +148,7 @@ class _SinkhornIterations(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, z: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int,
-                in_place: bool, bad_cols: Optional[Tensor] = None, scaled: bool = False) -> Tensor:
+                in_place: bool, bad_cols: Tensor | None = None, scaled: bool = False) -> Tensor:
         M, R, C = z.shape
         kept = num_iterations if ctx.needs_input_grad[0] else 1
         rows, us = z.new_empty(kept, M, R), z.new_empty(kept, M, R)     # r_t, u_t
