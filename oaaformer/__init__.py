@@ -5,6 +5,7 @@ cloud, ``ref ~= src @ R.T + t`` (metres for the scene presets).
 
 Submodules are imported lazily so that ``import oaaformer`` stays cheap and has no side effects.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -22,8 +23,26 @@ _LAZY = {
     "register_many": "oaaformer.api:register_many",
     "load_model": "oaaformer.pretrained:load_model",
 }
-_SUBMODULES = {"ops", "registration", "data", "modules", "models", "losses", "metrics", "config",
-               "io", "engine", "evaluation", "api", "pretrained", "prepare", "errors", "device", "demo", "viz"}
+_SUBMODULES = {
+    "ops",
+    "registration",
+    "data",
+    "modules",
+    "models",
+    "losses",
+    "metrics",
+    "config",
+    "io",
+    "engine",
+    "evaluation",
+    "api",
+    "pretrained",
+    "prepare",
+    "errors",
+    "device",
+    "demo",
+    "viz",
+}
 
 __all__ = sorted(_LAZY) + ["__version__"]
 

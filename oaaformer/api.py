@@ -22,6 +22,7 @@ the inputs (no ground truth is read).
 This module also re-exports the names of the API's other modules (``load_model``,
 ``bundled_weights``, ``as_points``, ``run_demo``, ...), so that ``oaaformer.api`` stays one import.
 """
+
 from __future__ import annotations
 
 import time
@@ -107,6 +108,7 @@ class RegisterResult:
             ``diagnostics``, ``total``).
         src_points, ref_points: the clouds as the network saw them (after downsampling).
     """
+
     transform: np.ndarray
     src_corr_points: np.ndarray
     ref_corr_points: np.ndarray
@@ -186,46 +188,74 @@ class RegisterResult:
         """JSON-ready dict: the transform and every diagnostic; with ``arrays`` also the
         correspondences and overlap scores."""
         out = {
-            "transform": self.transform.tolist(), "success": bool(self.success),
-            "confidence": float(self.confidence), "status": self.status,
-            "num_correspondences": self.num_correspondences, "num_inliers": int(self.num_inliers),
-            "inlier_ratio": float(self.inlier_ratio), "num_competing_inliers": int(self.num_competing_inliers),
-            "support_margin": float(self.support_margin), "estimated_overlap": float(self.estimated_overlap),
+            "transform": self.transform.tolist(),
+            "success": bool(self.success),
+            "confidence": float(self.confidence),
+            "status": self.status,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": int(self.num_inliers),
+            "inlier_ratio": float(self.inlier_ratio),
+            "num_competing_inliers": int(self.num_competing_inliers),
+            "support_margin": float(self.support_margin),
+            "estimated_overlap": float(self.estimated_overlap),
             "estimated_overlap_ref": float(self.estimated_overlap_ref),
             "predicted_overlap_src": float(self.predicted_overlap_src),
             "predicted_overlap_ref": float(self.predicted_overlap_ref),
-            "inlier_radius": float(self.inlier_radius), "overlap_radius": float(self.overlap_radius),
-            "estimator": self.estimator, "estimator_status": self.estimator_status,
-            "weights": self.weights, "trained": bool(self.trained),
-            "config": self.config_name, "model_voxel_size": self.model_voxel_size, "scale": self.scale,
-            "device": self.device, "preprocessing": self.preprocessing,
-            "timings": {k: float(v) for k, v in self.timings.items()}, "warnings": list(self.warnings),
+            "inlier_radius": float(self.inlier_radius),
+            "overlap_radius": float(self.overlap_radius),
+            "estimator": self.estimator,
+            "estimator_status": self.estimator_status,
+            "weights": self.weights,
+            "trained": bool(self.trained),
+            "config": self.config_name,
+            "model_voxel_size": self.model_voxel_size,
+            "scale": self.scale,
+            "device": self.device,
+            "preprocessing": self.preprocessing,
+            "timings": {k: float(v) for k, v in self.timings.items()},
+            "warnings": list(self.warnings),
         }
         if arrays:
-            for k in ("src_corr_points", "ref_corr_points", "corr_scores", "corr_inliers", "src_overlap_points",
-                      "src_overlap", "ref_overlap_points", "ref_overlap"):
+            for k in (
+                "src_corr_points",
+                "ref_corr_points",
+                "corr_scores",
+                "corr_inliers",
+                "src_overlap_points",
+                "src_overlap",
+                "ref_overlap_points",
+                "ref_overlap",
+            ):
                 out[k] = np.asarray(getattr(self, k)).tolist()
         return out
 
     def __repr__(self) -> str:
         rows = np.array2string(self.transform, precision=4, suppress_small=True, separator=", ")
-        return (f"RegisterResult(status={self.status!r}, confidence={self.confidence:.2f}, "
-                f"inliers={self.num_inliers}/{self.num_correspondences}, "
-                f"estimated_overlap={self.estimated_overlap:.2f}, trained={self.trained},\n"
-                f"  transform={rows})")
+        return (
+            f"RegisterResult(status={self.status!r}, confidence={self.confidence:.2f}, "
+            f"inliers={self.num_inliers}/{self.num_correspondences}, "
+            f"estimated_overlap={self.estimated_overlap:.2f}, trained={self.trained},\n"
+            f"  transform={rows})"
+        )
 
 
 def _np(t) -> np.ndarray:
     return t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
 
 
-_PER_CORRESPONDENCE = ("src_corr_points", "ref_corr_points", "corr_scores", "src_corr_feats", "ref_corr_feats",
-                       "corr_patch")
+_PER_CORRESPONDENCE = (
+    "src_corr_points",
+    "ref_corr_points",
+    "corr_scores",
+    "src_corr_feats",
+    "ref_corr_feats",
+    "corr_patch",
+)
 
 
-def _support_margin(model, pair: dict[str, Any], src_c: np.ndarray, ref_c: np.ndarray, T_m: np.ndarray,
-                    tau: float):
+def _support_margin(model, pair: dict[str, Any], src_c: np.ndarray, ref_c: np.ndarray, T_m: np.ndarray, tau: float):
     """The pose's support against the best competing FSR pose (model units)."""
+
     def solve(keep: np.ndarray):
         idx = torch.as_tensor(np.flatnonzero(keep), device=pair["src_corr_points"].device)
         rest = {k: pair[k][idx] for k in _PER_CORRESPONDENCE if pair.get(k) is not None}
@@ -235,9 +265,11 @@ def _support_margin(model, pair: dict[str, Any], src_c: np.ndarray, ref_c: np.nd
     return support_margin(src_c, ref_c, T_m, solve, tau, SUPPORT_EXCLUSION)
 
 
-def _finish_pair(model, pair: dict[str, Any], p: PreparedPair, estimator: str,
-                 timings: dict[str, float]) -> RegisterResult:
+def _finish_pair(
+    model, pair: dict[str, Any], p: PreparedPair, estimator: str, timings: dict[str, float]
+) -> RegisterResult:
     from scipy.spatial import cKDTree
+
     cfg, info = model.cfg, model.oaaformer_info
     t0 = time.perf_counter()
     est = model.estimate(pair, method=estimator)  # a registration.RegistrationResult
@@ -245,8 +277,9 @@ def _finish_pair(model, pair: dict[str, Any], p: PreparedPair, estimator: str,
     timings["pose"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if T_m.shape != (4, 4) or not np.isfinite(T_m).all():
-        raise RuntimeError(f"register: the {estimator} estimator returned a non-finite or mis-shaped "
-                           f"transform {T_m.shape}")
+        raise RuntimeError(
+            f"register: the {estimator} estimator returned a non-finite or mis-shaped transform {T_m.shape}"
+        )
     R, t_m = T_m[:3, :3], T_m[:3, 3]
     # back to input units/frames: ref = R src + (t_m / k + c - R c)
     T = np.eye(4)
@@ -270,13 +303,19 @@ def _finish_pair(model, pair: dict[str, Any], p: PreparedPair, estimator: str,
     src_o, ref_o = _np(pair["src_overlap"]).astype(np.float64), _np(pair["ref_overlap"]).astype(np.float64)
     sm = _support_margin(model, pair, src_c, ref_c, T_m, tau)
     success, confidence, status = success_signal(n_inl, sm.margin, ov_src)
-    tiny = [f"{name} spans {extent * p.scale:.3g} model units" for name, extent in
-            (("src", p.prep["src"]["extent"]), ("ref", p.prep["ref"]["extent"])) if extent * p.scale <= tau]
+    tiny = [
+        f"{name} spans {extent * p.scale:.3g} model units"
+        for name, extent in (("src", p.prep["src"]["extent"]), ("ref", p.prep["ref"]["extent"]))
+        if extent * p.scale <= tau
+    ]
     if p.units_notes or tiny:
         # wrong units make every check meaningless (e.g. a cloud within the inlier radius gives
         # "inliers" for any pose): never call such a pair a success
-        why = (f"{' and '.join(tiny)}, within the inlier radius {tau:g}: any pose looks consistent"
-               if tiny else "the inputs fail the units check (see the warnings)")
+        why = (
+            f"{' and '.join(tiny)}, within the inlier radius {tau:g}: any pose looks consistent"
+            if tiny
+            else "the inputs fail the units check (see the warnings)"
+        )
         rest = "" if success else "; " + status.split(": ", 1)[-1]
         success, confidence, status = False, 0.0, f"likely failure: {why}{rest}"
     if not est.success:
@@ -289,20 +328,42 @@ def _finish_pair(model, pair: dict[str, Any], p: PreparedPair, estimator: str,
         status = f"untrained model (checks: {status})"
     timings["diagnostics"] = time.perf_counter() - t0
     return RegisterResult(
-        transform=T, src_corr_points=to_user(src_c, p), ref_corr_points=to_user(ref_c, p), corr_scores=scores,
-        corr_inliers=inl, src_overlap_points=to_user(_np(pair["src_points_c"]), p), src_overlap=src_o,
-        ref_overlap_points=to_user(_np(pair["ref_points_c"]), p), ref_overlap=ref_o,
-        num_inliers=n_inl, inlier_ratio=ratio, num_competing_inliers=sm.num_competing,
-        support_margin=sm.margin, estimated_overlap=ov_src, estimated_overlap_ref=ov_ref,
+        transform=T,
+        src_corr_points=to_user(src_c, p),
+        ref_corr_points=to_user(ref_c, p),
+        corr_scores=scores,
+        corr_inliers=inl,
+        src_overlap_points=to_user(_np(pair["src_points_c"]), p),
+        src_overlap=src_o,
+        ref_overlap_points=to_user(_np(pair["ref_points_c"]), p),
+        ref_overlap=ref_o,
+        num_inliers=n_inl,
+        inlier_ratio=ratio,
+        num_competing_inliers=sm.num_competing,
+        support_margin=sm.margin,
+        estimated_overlap=ov_src,
+        estimated_overlap_ref=ov_ref,
         predicted_overlap_src=float(np.mean(src_o > theta_o)) if len(src_o) else 0.0,
         predicted_overlap_ref=float(np.mean(ref_o > theta_o)) if len(ref_o) else 0.0,
-        success=success, confidence=confidence, status=status, estimator=estimator,
-        estimator_status=est.status_name, weights=info.weights,
-        trained=info.trained, config_name=info.config_name, model_voxel_size=info.voxel_size, scale=p.scale,
-        inlier_radius=tau / p.scale, overlap_radius=r_ov / p.scale,
+        success=success,
+        confidence=confidence,
+        status=status,
+        estimator=estimator,
+        estimator_status=est.status_name,
+        weights=info.weights,
+        trained=info.trained,
+        config_name=info.config_name,
+        model_voxel_size=info.voxel_size,
+        scale=p.scale,
+        inlier_radius=tau / p.scale,
+        overlap_radius=r_ov / p.scale,
         device=str(next(model.parameters()).device),
-        src_points=to_user(p.src_m, p), ref_points=to_user(p.ref_m, p), preprocessing=p.prep,
-        timings=timings, warnings=list(p.notes))
+        src_points=to_user(p.src_m, p),
+        ref_points=to_user(p.ref_m, p),
+        preprocessing=p.prep,
+        timings=timings,
+        warnings=list(p.notes),
+    )
 
 
 def _warn(messages: Iterable[str]) -> None:
@@ -313,8 +374,10 @@ def _warn(messages: Iterable[str]) -> None:
 def _untrained_note(model) -> list[str]:
     if model.oaaformer_info.trained:
         return []
-    return ["the model is UNTRAINED (random weights): the transform is meaningless; pass "
-            "weights=<checkpoint.pth> for real results"]
+    return [
+        "the model is UNTRAINED (random weights): the transform is meaningless; pass "
+        "weights=<checkpoint.pth> for real results"
+    ]
 
 
 def _get_model(model, weights, device):
@@ -328,9 +391,19 @@ def _get_model(model, weights, device):
     return model, time.perf_counter() - t0
 
 
-def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: float | None = None,
-             device=None, *, model: torch.nn.Module | None = None, max_points: int | None = None,
-             seed: int = 0, max_superpoints: int = DEFAULT_MAX_SUPERPOINTS) -> RegisterResult:
+def register(
+    src,
+    ref,
+    weights=None,
+    estimator: str = "fsr",
+    voxel_size: float | None = None,
+    device=None,
+    *,
+    model: torch.nn.Module | None = None,
+    max_points: int | None = None,
+    seed: int = 0,
+    max_superpoints: int = DEFAULT_MAX_SUPERPOINTS,
+) -> RegisterResult:
     """Estimate the rigid transform that maps ``src`` onto ``ref``.
 
     Args:
@@ -360,15 +433,35 @@ def register(src, ref, weights=None, estimator: str = "fsr", voxel_size: float |
         PointCloudError / PointCloudFileError / FileNotFoundError: unreadable or invalid input.
         WeightsNotAvailableError, CheckpointError: the weights cannot be used.
     """
-    return register_many([(src, ref)], batch_size=1, weights=weights, estimator=estimator, voxel_size=voxel_size,
-                         device=device, model=model, max_points=max_points, seed=seed,
-                         max_superpoints=max_superpoints, _single=True)[0]
+    return register_many(
+        [(src, ref)],
+        batch_size=1,
+        weights=weights,
+        estimator=estimator,
+        voxel_size=voxel_size,
+        device=device,
+        model=model,
+        max_points=max_points,
+        seed=seed,
+        max_superpoints=max_superpoints,
+        _single=True,
+    )[0]
 
 
-def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator: str = "fsr",
-                  voxel_size: float | None = None, device=None, *, model: torch.nn.Module | None = None,
-                  max_points: int | None = None, seed: int = 0,
-                  max_superpoints: int = DEFAULT_MAX_SUPERPOINTS, _single: bool = False) -> list[RegisterResult]:
+def register_many(
+    pairs: Sequence,
+    batch_size: int = 4,
+    weights=None,
+    estimator: str = "fsr",
+    voxel_size: float | None = None,
+    device=None,
+    *,
+    model: torch.nn.Module | None = None,
+    max_points: int | None = None,
+    seed: int = 0,
+    max_superpoints: int = DEFAULT_MAX_SUPERPOINTS,
+    _single: bool = False,
+) -> list[RegisterResult]:
     """Register many pairs, ``batch_size`` pairs per network call.
 
     Args:
@@ -383,6 +476,7 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
         time divided by its size (``network_batch`` the whole call).
     """
     from .data import collate
+
     estimator = check_estimator(estimator)
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise RegistrationInputError(f"register_many: batch_size must be an int >= 1, got {batch_size!r}")
@@ -415,14 +509,15 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
     prepared: list[PreparedPair] = []
     for i, (s, r) in enumerate(clouds):
         t0 = time.perf_counter()
-        prepared.append(prepare_pair(s, r, cfg, voxel_size, max_points, seed, "" if _single else f"[{i}]",
-                                      max_superpoints))
+        prepared.append(
+            prepare_pair(s, r, cfg, voxel_size, max_points, seed, "" if _single else f"[{i}]", max_superpoints)
+        )
         t_prep[i] += time.perf_counter() - t0
         _warn(prepared[-1].notes)
     _warn(_untrained_note(model))
     results: list[RegisterResult] = []
     for start in range(0, len(prepared), batch_size):
-        chunk = prepared[start:start + batch_size]
+        chunk = prepared[start : start + batch_size]
         t0 = time.perf_counter()
         batch = collate([{"src_points": p.src_m, "ref_points": p.ref_m} for p in chunk], cfg)
         t_collate = time.perf_counter() - t0
@@ -432,24 +527,58 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
         t_net = time.perf_counter() - t0
         outs = [out] if len(chunk) == 1 else out["pairs"]
         for j, (p, pair) in enumerate(zip(chunk, outs)):
-            timings = {"model": t_model if start + j == 0 else 0.0, "preprocess": t_prep[start + j],
-                       "collate": t_collate / len(chunk), "network": t_net / len(chunk)}
+            timings = {
+                "model": t_model if start + j == 0 else 0.0,
+                "preprocess": t_prep[start + j],
+                "collate": t_collate / len(chunk),
+                "network": t_net / len(chunk),
+            }
             if len(chunk) > 1:
                 timings["network_batch"] = t_net
             with torch.inference_mode():
                 res = _finish_pair(model, pair, p, estimator, timings)
             res.warnings.extend(_untrained_note(model))
-            res.timings["total"] = (time.perf_counter() - t_start) if _single else sum(
-                v for k, v in res.timings.items() if k != "network_batch")
+            res.timings["total"] = (
+                (time.perf_counter() - t_start)
+                if _single
+                else sum(v for k, v in res.timings.items() if k != "network_batch")
+            )
             results.append(res)
     return results
 
 
-__all__ = ["register", "register_many", "RegisterResult",
-           # re-exported from oaaformer.pretrained, .prepare, .errors, .demo and .registration
-           "load_model", "ModelInfo", "bundled_weights", "weights_path", "demo_weights_name", "WEIGHTS_DIR",
-           "BUNDLED", "DEFAULT_WEIGHTS", "DEMO_WEIGHTS", "DEMO_FALLBACK_WEIGHTS", "UNTRAINED",
-           "WeightsNotAvailableError", "OAAFormerWarning", "RegistrationInputError", "as_points",
-           "median_spacing", "count_superpoints", "typical_extent_voxels", "CloudPrep", "DEFAULT_MAX_POINTS",
-           "DEFAULT_MAX_SUPERPOINTS", "run_demo", "demo_pair", "success_signal", "MIN_INLIERS",
-           "MIN_SUPPORT_MARGIN", "SUPPORT_EXCLUSION", "MIN_EST_OVERLAP", "ESTIMATORS"]
+__all__ = [
+    "register",
+    "register_many",
+    "RegisterResult",
+    # re-exported from oaaformer.pretrained, .prepare, .errors, .demo and .registration
+    "load_model",
+    "ModelInfo",
+    "bundled_weights",
+    "weights_path",
+    "demo_weights_name",
+    "WEIGHTS_DIR",
+    "BUNDLED",
+    "DEFAULT_WEIGHTS",
+    "DEMO_WEIGHTS",
+    "DEMO_FALLBACK_WEIGHTS",
+    "UNTRAINED",
+    "WeightsNotAvailableError",
+    "OAAFormerWarning",
+    "RegistrationInputError",
+    "as_points",
+    "median_spacing",
+    "count_superpoints",
+    "typical_extent_voxels",
+    "CloudPrep",
+    "DEFAULT_MAX_POINTS",
+    "DEFAULT_MAX_SUPERPOINTS",
+    "run_demo",
+    "demo_pair",
+    "success_signal",
+    "MIN_INLIERS",
+    "MIN_SUPPORT_MARGIN",
+    "SUPPORT_EXCLUSION",
+    "MIN_EST_OVERLAP",
+    "ESTIMATORS",
+]

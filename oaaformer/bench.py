@@ -13,6 +13,7 @@ Two sections, each printed as a table of medians over ``repeats`` timed runs aft
 Times are wall-clock milliseconds (CUDA work synchronised). The peers and the real-data
 benchmarks are ``tools/bench_ops.py`` and ``tools/bench_model.py`` (docs/guide/tools.md).
 """
+
 from __future__ import annotations
 
 import statistics
@@ -22,10 +23,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["synthetic_scene", "interleaved_medians", "bench_ops", "bench_model", "format_table", "run_bench",
-           "PAIRS", "SECTIONS"]
+__all__ = [
+    "synthetic_scene",
+    "interleaved_medians",
+    "bench_ops",
+    "bench_model",
+    "format_table",
+    "run_bench",
+    "PAIRS",
+    "SECTIONS",
+]
 
-RADIUS, MAX_NEIGHBORS, K, VOXEL = 0.0625, 40, 16, 0.025   # the 3DMatch preset's first level
+RADIUS, MAX_NEIGHBORS, K, VOXEL = 0.0625, 40, 16, 0.025  # the 3DMatch preset's first level
 PAIRS = ("objects", "scenes")
 SECTIONS = ("ops", "model")
 STAGES = ("input", "backbone", "coarse", "fine", "estimator")
@@ -68,30 +77,39 @@ def bench_ops(points: int = 200_000, repeats: int = 5) -> dict[str, Any]:
         ``{"rows": [(op, ms), ...], "points": n, "subsampled": m, "threads": t}``.
     """
     from . import ops
+
     raw = synthetic_scene(points)
     n_raw = np.array([len(raw)], np.int64)
     pts = np.asarray(ops.grid_subsample(raw, n_raw, VOXEL)[0])
     lens = np.array([len(pts)], np.int64)
-    rows = interleaved_medians([
-        (f"grid_subsample ({len(raw)} points, v={VOXEL})", lambda: ops.grid_subsample(raw, n_raw, VOXEL)),
-        (f"radius_neighbors ({len(pts)} points, r={RADIUS}, max {MAX_NEIGHBORS})",
-         lambda: ops.radius_neighbors(pts, pts, lens, lens, RADIUS, MAX_NEIGHBORS)),
-        (f"knn ({len(pts)} points, k={K})", lambda: ops.knn(pts, pts, K)),
-    ], repeats)
+    rows = interleaved_medians(
+        [
+            (f"grid_subsample ({len(raw)} points, v={VOXEL})", lambda: ops.grid_subsample(raw, n_raw, VOXEL)),
+            (
+                f"radius_neighbors ({len(pts)} points, r={RADIUS}, max {MAX_NEIGHBORS})",
+                lambda: ops.radius_neighbors(pts, pts, lens, lens, RADIUS, MAX_NEIGHBORS),
+            ),
+            (f"knn ({len(pts)} points, k={K})", lambda: ops.knn(pts, pts, K)),
+        ],
+        repeats,
+    )
     return {"rows": rows, "points": int(len(raw)), "subsampled": int(len(pts)), "threads": ops.get_num_threads()}
 
 
 def _pair(name: str) -> dict[str, np.ndarray]:
     if name == "objects":
         from .demo import demo_pair
+
         return demo_pair(0)
     from .data import SyntheticPairs
+
     item = SyntheticPairs(kind="scenes", num_pairs=1, seed=0, split="test")[0]
     return {k: np.asarray(item[k], dtype=np.float64) for k in ("src_points", "ref_points", "transform")}
 
 
-def bench_model(pair: str = "objects", weights: str | None = None, device=None, repeats: int = 5,
-                estimator: str | None = None) -> dict[str, Any]:
+def bench_model(
+    pair: str = "objects", weights: str | None = None, device=None, repeats: int = 5, estimator: str | None = None
+) -> dict[str, Any]:
     """Median time per stage of the network forward (eval mode, estimate included) on a built-in pair.
 
     Args:
@@ -113,8 +131,9 @@ def bench_model(pair: str = "objects", weights: str | None = None, device=None, 
     if pair not in PAIRS:
         raise ValueError(f"bench_model: pair must be one of {', '.join(PAIRS)}, got {pair!r}")
     if weights is None:
-        weights = demo_weights_name() if pair == "objects" else ("scenes" if "scenes" in bundled_weights()
-                                                                 else UNTRAINED)
+        weights = (
+            demo_weights_name() if pair == "objects" else ("scenes" if "scenes" in bundled_weights() else UNTRAINED)
+        )
     config = None if weights != UNTRAINED else (BUNDLED[DEMO_WEIGHTS] if pair == "objects" else "synthetic-scenes")
     model = load_model(weights, config=config, device=device)
     dev = next(model.parameters()).device
@@ -151,10 +170,17 @@ def bench_model(pair: str = "objects", weights: str | None = None, device=None, 
         model.stage_stats = {}
     rows = [(s, statistics.median(times[s])) for s in STAGES]
     rows.append(("forward total (without input)", statistics.median(totals)))
-    return {"rows": rows, "pair": pair, "weights": model.oaaformer_info.weights,
-            "trained": model.oaaformer_info.trained, "points": (len(item["src_points"]), len(item["ref_points"])),
-            "correspondences": int(out["corr_scores"].shape[0]), "device": str(dev), "estimator": method,
-            "config": cfg.name}
+    return {
+        "rows": rows,
+        "pair": pair,
+        "weights": model.oaaformer_info.weights,
+        "trained": model.oaaformer_info.trained,
+        "points": (len(item["src_points"]), len(item["ref_points"])),
+        "correspondences": int(out["corr_scores"].shape[0]),
+        "device": str(dev),
+        "estimator": method,
+        "config": cfg.name,
+    }
 
 
 def format_table(title: str, rows: Sequence[tuple[str, float]], unit: str = "ms") -> str:
@@ -165,8 +191,15 @@ def format_table(title: str, rows: Sequence[tuple[str, float]], unit: str = "ms"
     return "\n".join(lines)
 
 
-def run_bench(sections: Sequence[str] = SECTIONS, repeats: int = 5, points: int = 200_000, pair: str = "objects",
-              weights: str | None = None, device=None, estimator: str | None = None) -> dict[str, Any]:
+def run_bench(
+    sections: Sequence[str] = SECTIONS,
+    repeats: int = 5,
+    points: int = 200_000,
+    pair: str = "objects",
+    weights: str | None = None,
+    device=None,
+    estimator: str | None = None,
+) -> dict[str, Any]:
     """Run the chosen sections; returns ``{"ops": ..., "model": ...}`` (see :func:`bench_ops`,
     :func:`bench_model`) plus ``"report"``, the printable text."""
     import os
@@ -175,21 +208,28 @@ def run_bench(sections: Sequence[str] = SECTIONS, repeats: int = 5, points: int 
     import torch
 
     from . import __version__
+
     result: dict[str, Any] = {}
-    head = (f"oaaformer {__version__} bench: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-            f"torch {torch.__version__} ({torch.get_num_threads()} threads), median of {repeats} runs")
+    head = (
+        f"oaaformer {__version__} bench: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads), median of {repeats} runs"
+    )
     parts = [head]
     if "ops" in sections:
         ops = result["ops"] = bench_ops(points, repeats)
-        parts.append(f"\nC++ ops ({ops['threads']} threads), synthetic scene of {ops['points']} points "
-                     f"({ops['subsampled']} after the {VOXEL} grid):\n")
+        parts.append(
+            f"\nC++ ops ({ops['threads']} threads), synthetic scene of {ops['points']} points "
+            f"({ops['subsampled']} after the {VOXEL} grid):\n"
+        )
         parts.append(format_table("op", ops["rows"]))
     if "model" in sections:
         m = result["model"] = bench_model(pair, weights, device, repeats, estimator)
         label = "" if m["trained"] else " [UNTRAINED: random weights]"
-        parts.append(f"\nnetwork forward on the built-in {m['pair']} pair ({m['points'][0]} + {m['points'][1]} "
-                     f"points), weights {m['weights']}{label} (config {m['config']}), estimator {m['estimator']}, "
-                     f"device {m['device']}; {m['correspondences']} correspondences:\n")
+        parts.append(
+            f"\nnetwork forward on the built-in {m['pair']} pair ({m['points'][0]} + {m['points'][1]} "
+            f"points), weights {m['weights']}{label} (config {m['config']}), estimator {m['estimator']}, "
+            f"device {m['device']}; {m['correspondences']} correspondences:\n"
+        )
         parts.append(format_table("stage", m["rows"]))
     result["report"] = "\n".join(parts)
     return result

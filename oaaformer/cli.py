@@ -15,6 +15,7 @@ Exit codes:
 Output locations (``--out``, ``--save-aligned``, ``--viz``) are checked before any work, and
 warnings are printed as they arise (before the network runs), not after.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,45 +58,83 @@ def _input_error_types() -> tuple:
     from oaaformer.io import CheckpointError, ExportError, PointCloudError
     from oaaformer.io.outputs import OutputLocationError
     from oaaformer.pretrained import WeightsNotAvailableError
-    return (UsageError, PointCloudError, CheckpointError, RegistrationInputError,
-            WeightsNotAvailableError, FileNotFoundError, FileExistsError, IsADirectoryError,
-            PermissionError, OutputLocationError, ExportError)
+
+    return (
+        UsageError,
+        PointCloudError,
+        CheckpointError,
+        RegistrationInputError,
+        WeightsNotAvailableError,
+        FileNotFoundError,
+        FileExistsError,
+        IsADirectoryError,
+        PermissionError,
+        OutputLocationError,
+        ExportError,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     from oaaformer import __version__
     from oaaformer.pretrained import DEFAULT_WEIGHTS
-    p = _Parser(prog="oaaformer", description="OAAFormer point cloud registration: two scans in, a pose out.",
-                epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    p = _Parser(
+        prog="oaaformer",
+        description="OAAFormer point cloud registration: two scans in, a pose out.",
+        epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--version", action="version", version=f"oaaformer {__version__}")
     sub = p.add_subparsers(dest="command", metavar="{" + ",".join(COMMANDS) + "}", parser_class=_Parser)
 
-    r = sub.add_parser("register", help="estimate the rigid transform that maps SRC onto REF",
-                       description="Estimate the 4x4 rigid transform that maps SRC onto REF "
-                                   "(ref ~= R @ src + t). Reads .ply .pcd .xyz .txt .csv .npy .npz .pth "
-                                   "and KITTI .bin; prints the transform and diagnostics.")
+    r = sub.add_parser(
+        "register",
+        help="estimate the rigid transform that maps SRC onto REF",
+        description="Estimate the 4x4 rigid transform that maps SRC onto REF "
+        "(ref ~= R @ src + t). Reads .ply .pcd .xyz .txt .csv .npy .npz .pth "
+        "and KITTI .bin; prints the transform and diagnostics.",
+    )
     r.add_argument("src", help="source point cloud file")
     r.add_argument("ref", help="reference (target) point cloud file")
-    add_weights(r, f"or 'untrained' (random weights, smoke tests only); default: the bundled "
-                   f"'{DEFAULT_WEIGHTS}' weights (any checkpoint's own voxel size is used)")
-    r.add_argument("--estimator", choices=ESTIMATORS, default="fsr",
-                   help="pose estimator on the network's correspondences (default: fsr)")
-    r.add_argument("--voxel-size", type=float, default=None, metavar="V",
-                   help="the size, in the input's units, that should match the model's voxel size "
-                        "(the clouds are rescaled; the transform is returned in input units)")
+    add_weights(
+        r,
+        f"or 'untrained' (random weights, smoke tests only); default: the bundled "
+        f"'{DEFAULT_WEIGHTS}' weights (any checkpoint's own voxel size is used)",
+    )
+    r.add_argument(
+        "--estimator",
+        choices=ESTIMATORS,
+        default="fsr",
+        help="pose estimator on the network's correspondences (default: fsr)",
+    )
+    r.add_argument(
+        "--voxel-size",
+        type=float,
+        default=None,
+        metavar="V",
+        help="the size, in the input's units, that should match the model's voxel size "
+        "(the clouds are rescaled; the transform is returned in input units)",
+    )
     add_device(r)
     add_threads(r)
     r.add_argument("--out", default=None, metavar="T.txt|T.npy", help="write the 4x4 transform")
-    r.add_argument("--save-aligned", default=None, metavar="OUT.ply",
-                   help="write the source moved onto the reference (.ply or .npy)")
+    r.add_argument(
+        "--save-aligned",
+        default=None,
+        metavar="OUT.ply",
+        help="write the source moved onto the reference (.ply or .npy)",
+    )
     r.add_argument("--viz", default=None, metavar="OUT.png", help="write a figure of the registration")
     r.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     r.add_argument("--force", action="store_true", help="overwrite existing output files")
 
-    d = sub.add_parser("demo", help="register a built-in synthetic pair and compare with its ground truth",
-                       description="Register a built-in synthetic object pair with the bundled "
-                                   "weights, print the estimate vs the ground truth (RRE, RTE, RR) "
-                                   "and optionally write a figure. CPU, no data needed.")
+    d = sub.add_parser(
+        "demo",
+        help="register a built-in synthetic pair and compare with its ground truth",
+        description="Register a built-in synthetic object pair with the bundled "
+        "weights, print the estimate vs the ground truth (RRE, RTE, RR) "
+        "and optionally write a figure. CPU, no data needed.",
+    )
     d.add_argument("--viz", default=None, metavar="demo.png", help="write a figure of the demo pair")
     d.add_argument("--estimator", choices=ESTIMATORS, default="fsr", help="pose estimator (default: fsr)")
     d.add_argument("--seed", type=int, default=0, help="which built-in pair (default: 0)")
@@ -104,62 +143,102 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     d.add_argument("--force", action="store_true", help="overwrite an existing figure")
 
-    sub.add_parser("info", help="versions, build flags, threads and devices",
-                   description="Print the package version, C++ build type and flags, thread counts, "
-                               "OpenMP, torch / Open3D / numpy versions, CUDA devices and the "
-                               "bundled weights.")
+    sub.add_parser(
+        "info",
+        help="versions, build flags, threads and devices",
+        description="Print the package version, C++ build type and flags, thread counts, "
+        "OpenMP, torch / Open3D / numpy versions, CUDA devices and the "
+        "bundled weights.",
+    )
     # listed for the help; main() hands their argv to oaaformer.eval / oaaformer.train unchanged
-    sub.add_parser("eval", add_help=False, help="evaluate on a benchmark and print the paper's table "
-                                                "(oaaformer eval --help; same as python -m oaaformer.eval)")
-    sub.add_parser("train", add_help=False, help="train or fine-tune a model "
-                                                 "(oaaformer train --help; same as python -m oaaformer.train)")
+    sub.add_parser(
+        "eval",
+        add_help=False,
+        help="evaluate on a benchmark and print the paper's table "
+        "(oaaformer eval --help; same as python -m oaaformer.eval)",
+    )
+    sub.add_parser(
+        "train",
+        add_help=False,
+        help="train or fine-tune a model (oaaformer train --help; same as python -m oaaformer.train)",
+    )
 
-    w = sub.add_parser("import-weights", help="convert official GeoTransformer weights into an oaaformer checkpoint",
-                       description="Convert an official GeoTransformer checkpoint (qinzheng93/GeoTransformer "
-                                   "releases: geotransformer-{3dmatch,kitti,modelnet}.pth.tar, read with "
-                                   "torch.load(weights_only=True)) into an oaaformer checkpoint of the "
-                                   "all-modules-off configuration (the GeoTransformer baseline) of its preset, "
-                                   "usable with --weights and train --init-weights.")
+    w = sub.add_parser(
+        "import-weights",
+        help="convert official GeoTransformer weights into an oaaformer checkpoint",
+        description="Convert an official GeoTransformer checkpoint (qinzheng93/GeoTransformer "
+        "releases: geotransformer-{3dmatch,kitti,modelnet}.pth.tar, read with "
+        "torch.load(weights_only=True)) into an oaaformer checkpoint of the "
+        "all-modules-off configuration (the GeoTransformer baseline) of its preset, "
+        "usable with --weights and train --init-weights.",
+    )
     w.add_argument("src", help="official checkpoint ({'model': state_dict, ...})")
     w.add_argument("dst", help="oaaformer checkpoint to write (.pth)")
-    w.add_argument("--preset", choices=["3dmatch", "kitti", "modelnet"], default=None,
-                   help="the official experiment; default: detected from the keys and shapes")
+    w.add_argument(
+        "--preset",
+        choices=["3dmatch", "kitti", "modelnet"],
+        default=None,
+        help="the official experiment; default: detected from the keys and shapes",
+    )
     w.add_argument("--force", action="store_true", help="overwrite DST if it exists")
 
-    e = sub.add_parser("export-weights", help="a training checkpoint as compact fp16 inference weights",
-                       description="Write the fp16 inference weights of a checkpoint (no optimiser state; the run's "
-                                   "position travels along, so train --resume-weights can continue it), optionally "
-                                   "split into parts; --join puts the parts together again.",
-                       epilog="examples:\n"
-                              "  oaaformer export-weights runs/objects/last.pth objects.pth\n"
-                              "  oaaformer export-weights runs/objects/last.pth out/objects --split-mb 15\n"
-                              "  oaaformer export-weights --join out/objects objects.pth\n"
-                              "  oaaformer export-weights runs/scenes/best.pth scenes.pth "
-                              "--set coarse_matching.tau=0.03",
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    e = sub.add_parser(
+        "export-weights",
+        help="a training checkpoint as compact fp16 inference weights",
+        description="Write the fp16 inference weights of a checkpoint (no optimiser state; the run's "
+        "position travels along, so train --resume-weights can continue it), optionally "
+        "split into parts; --join puts the parts together again.",
+        epilog="examples:\n"
+        "  oaaformer export-weights runs/objects/last.pth objects.pth\n"
+        "  oaaformer export-weights runs/objects/last.pth out/objects --split-mb 15\n"
+        "  oaaformer export-weights --join out/objects objects.pth\n"
+        "  oaaformer export-weights runs/scenes/best.pth scenes.pth "
+        "--set coarse_matching.tau=0.03",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     e.add_argument("src", help="checkpoint to export (with --join: the prefix of the parts)")
     e.add_argument("dst", help="weights file to write (.pth added if missing; with --split-mb the parts' prefix)")
     e.add_argument("--split-mb", type=float, default=None, metavar="MB", help="split the file into parts of MB MiB")
     e.add_argument("--join", action="store_true", help="join SRC.pth.part* (written by --split-mb) into DST")
-    e.add_argument("--protocol", default=None, metavar="PRESET",
-                   help="store this preset's pose and eval sections instead of the run's")
-    add_overrides(e, help="store these inference settings (sections coarse_matching, point_matching, pose, eval), "
-                          "e.g. --set coarse_matching.tau=0.03")
+    e.add_argument(
+        "--protocol",
+        default=None,
+        metavar="PRESET",
+        help="store this preset's pose and eval sections instead of the run's",
+    )
+    add_overrides(
+        e,
+        help="store these inference settings (sections coarse_matching, point_matching, pose, eval), "
+        "e.g. --set coarse_matching.tau=0.03",
+    )
 
     from oaaformer.bench import PAIRS, SECTIONS
-    b = sub.add_parser("bench", help="a short benchmark of the C++ ops and the network on built-in data",
-                       description="Time the C++ neighbourhood ops on a synthetic scene and the network forward "
-                                   "by stage on a built-in synthetic pair; prints medians in ms. No data needed.")
-    b.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
-                   help="what to run (default: both)")
+
+    b = sub.add_parser(
+        "bench",
+        help="a short benchmark of the C++ ops and the network on built-in data",
+        description="Time the C++ neighbourhood ops on a synthetic scene and the network forward "
+        "by stage on a built-in synthetic pair; prints medians in ms. No data needed.",
+    )
+    b.add_argument(
+        "--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="what to run (default: both)"
+    )
     b.add_argument("--repeats", type=int, default=5, metavar="N", help="timed runs per item (default: 5)")
-    b.add_argument("--points", type=int, default=200_000, metavar="N",
-                   help="points of the synthetic scene for the ops (default: 200000)")
-    b.add_argument("--pair", choices=PAIRS, default="objects",
-                   help="built-in pair for the network: objects (717 points, fast) or scenes (3DMatch scale)")
+    b.add_argument(
+        "--points",
+        type=int,
+        default=200_000,
+        metavar="N",
+        help="points of the synthetic scene for the ops (default: 200000)",
+    )
+    b.add_argument(
+        "--pair",
+        choices=PAIRS,
+        default="objects",
+        help="built-in pair for the network: objects (717 points, fast) or scenes (3DMatch scale)",
+    )
     add_weights(b, "default: the demo's weights for objects, 'scenes' for scenes")
-    b.add_argument("--estimator", choices=ESTIMATORS, default=None,
-                   help="pose estimator (default: the model config's)")
+    b.add_argument("--estimator", choices=ESTIMATORS, default=None, help="pose estimator (default: the model config's)")
     add_device(b, default="cpu")
     add_threads(b)
     b.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -168,22 +247,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ------------------------------------------------------------------------------------------ info
 
+
 def collect_info() -> dict:
     """Everything ``oaaformer info`` reports, as a dict (also used in bug reports)."""
     import numpy as np
     import torch
 
     import oaaformer
-    info = {"oaaformer": oaaformer.__version__, "python": platform.python_version(),
-            "platform": platform.platform(), "package_dir": str(Path(oaaformer.__file__).parent)}
+
+    info = {
+        "oaaformer": oaaformer.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "package_dir": str(Path(oaaformer.__file__).parent),
+    }
     try:
         from oaaformer import _ext
-        info["build"] = {"type": getattr(_ext, "build_type", "unknown"),
-                         "extension_version": getattr(_ext, "__version__", "unknown"),
-                         "openmp": bool(_ext.have_openmp()) if hasattr(_ext, "have_openmp") else None,
-                         "hardware_threads": int(_ext.hardware_threads()) if hasattr(_ext, "hardware_threads") else None}
-        for attr in ("compiler", "cplusplus", "simd", "cxx_flags", "build_flags", "eigen_version",
-                     "nanoflann_version"):
+
+        info["build"] = {
+            "type": getattr(_ext, "build_type", "unknown"),
+            "extension_version": getattr(_ext, "__version__", "unknown"),
+            "openmp": bool(_ext.have_openmp()) if hasattr(_ext, "have_openmp") else None,
+            "hardware_threads": int(_ext.hardware_threads()) if hasattr(_ext, "hardware_threads") else None,
+        }
+        for attr in ("compiler", "cplusplus", "simd", "cxx_flags", "build_flags", "eigen_version", "nanoflann_version"):
             if hasattr(_ext, attr):
                 value = getattr(_ext, attr)
                 value = value() if callable(value) else value
@@ -192,10 +279,14 @@ def collect_info() -> dict:
         info["build"] = {"error": f"C++ extension not importable: {exc}"}
     try:
         from oaaformer.ops import get_num_threads
-        info["threads"] = {"ops": get_num_threads(), "torch": torch.get_num_threads(),
-                           "torch_interop": torch.get_num_interop_threads(),
-                           "OAAFORMER_NUM_THREADS": os.environ.get("OAAFORMER_NUM_THREADS"),
-                           "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")}
+
+        info["threads"] = {
+            "ops": get_num_threads(),
+            "torch": torch.get_num_threads(),
+            "torch_interop": torch.get_num_interop_threads(),
+            "OAAFORMER_NUM_THREADS": os.environ.get("OAAFORMER_NUM_THREADS"),
+            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+        }
     except (ImportError, ValueError) as exc:
         info["threads"] = {"torch": torch.get_num_threads(), "ops": f"unavailable ({exc})"}
     info["torch"] = str(torch.__version__)
@@ -206,17 +297,21 @@ def collect_info() -> dict:
     info["cuda"] = cuda
     try:
         import open3d
+
         info["open3d"] = open3d.__version__
     except ImportError:
         info["open3d"] = None
     try:
         import matplotlib
+
         info["matplotlib"] = matplotlib.__version__
     except ImportError:
         info["matplotlib"] = None
     from oaaformer.pretrained import bundled_weights
+
     info["bundled_weights"] = {name: str(path) for name, path in bundled_weights().items()}
     from oaaformer.config import available_presets
+
     info["presets"] = available_presets()
     return info
 
@@ -225,8 +320,10 @@ def _cmd_info(args) -> int:
     info = collect_info()
     b = info["build"]
     t = info["threads"]
-    lines = [f"oaaformer {info['oaaformer']}  ({info['package_dir']})",
-             f"python     {info['python']} on {info['platform']}"]
+    lines = [
+        f"oaaformer {info['oaaformer']}  ({info['package_dir']})",
+        f"python     {info['python']} on {info['platform']}",
+    ]
     if "error" in b:
         lines.append(f"build      {b['error']}")
     else:
@@ -240,20 +337,34 @@ def _cmd_info(args) -> int:
         if "simd" in b:
             extra += f", compile-time SIMD {'/'.join(b['simd']) or 'baseline only'}"
         extra += "".join(f", {k} {b[k]}" for k in ("cxx_flags", "build_flags") if k in b)
-        lines.append(f"build      {b['type']}, extension {b['extension_version']}, "
-                     f"OpenMP {'yes' if b['openmp'] else 'no'}{extra}")
-    lines.append(f"threads    ops {t.get('ops')}, torch {t.get('torch')} (hardware "
-                 f"{b.get('hardware_threads', '?')}; OAAFORMER_NUM_THREADS={t.get('OAAFORMER_NUM_THREADS')}, "
-                 f"OMP_NUM_THREADS={t.get('OMP_NUM_THREADS')})")
+        lines.append(
+            f"build      {b['type']}, extension {b['extension_version']}, "
+            f"OpenMP {'yes' if b['openmp'] else 'no'}{extra}"
+        )
+    lines.append(
+        f"threads    ops {t.get('ops')}, torch {t.get('torch')} (hardware "
+        f"{b.get('hardware_threads', '?')}; OAAFORMER_NUM_THREADS={t.get('OAAFORMER_NUM_THREADS')}, "
+        f"OMP_NUM_THREADS={t.get('OMP_NUM_THREADS')})"
+    )
     lines.append(f"torch      {info['torch']}")
     cuda = info["cuda"]
-    lines.append("cuda       " + (f"yes: {', '.join(cuda['devices'])} (CUDA {cuda['torch_cuda']})"
-                                  if cuda["available"] else
-                                  f"no (torch built with CUDA {cuda['torch_cuda'] or 'none'})"))
+    lines.append(
+        "cuda       "
+        + (
+            f"yes: {', '.join(cuda['devices'])} (CUDA {cuda['torch_cuda']})"
+            if cuda["available"]
+            else f"no (torch built with CUDA {cuda['torch_cuda'] or 'none'})"
+        )
+    )
     lines.append(f"open3d     {info['open3d'] or 'not installed (needed for .ply/.pcd files)'}")
     lines.append(f"numpy      {info['numpy']}; matplotlib {info['matplotlib'] or 'not installed'}")
-    lines.append("weights    " + (", ".join(f"{k} ({v})" for k, v in info["bundled_weights"].items())
-                                  or "none bundled yet (pass --weights CHECKPOINT.pth)"))
+    lines.append(
+        "weights    "
+        + (
+            ", ".join(f"{k} ({v})" for k, v in info["bundled_weights"].items())
+            or "none bundled yet (pass --weights CHECKPOINT.pth)"
+        )
+    )
     lines.append(f"presets    {', '.join(info['presets'])}")
     print("\n".join(lines))
     return 0
@@ -261,9 +372,11 @@ def _cmd_info(args) -> int:
 
 # -------------------------------------------------------------------------------------- outputs
 
+
 def _check_outputs(args, names: Sequence[str]) -> None:
     """Refuse existing outputs (without --force) and bad extensions before any work is done."""
     from oaaformer.io import WRITE_EXTENSIONS
+
     allowed = {"out": TRANSFORM_EXTENSIONS, "save_aligned": WRITE_EXTENSIONS, "viz": (".png",)}
     flags = {"out": "--out", "save_aligned": "--save-aligned", "viz": "--viz"}
     seen = {}
@@ -281,6 +394,7 @@ def _check_outputs(args, names: Sequence[str]) -> None:
         if not path.parent.exists():
             raise FileNotFoundError(f"oaaformer: {flags[name]} folder {str(path.parent)!r} does not exist")
         from oaaformer.io.outputs import check_writable_dir
+
         check_writable_dir(path.parent, f"oaaformer: {flags[name]} {value!r}")
         key = path.resolve()
         if key in seen:
@@ -290,13 +404,18 @@ def _check_outputs(args, names: Sequence[str]) -> None:
 
 def _write_transform(path: Path, T) -> None:
     import numpy as np
+
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
     try:
         if path.suffix.lower() == ".npy":
             np.save(tmp, np.asarray(T, dtype=np.float64))
         else:
-            np.savetxt(tmp, np.asarray(T, dtype=np.float64), fmt="%.10f",
-                       header="4x4 rigid transform, source -> reference (ref = T @ [src; 1])")
+            np.savetxt(
+                tmp,
+                np.asarray(T, dtype=np.float64),
+                fmt="%.10f",
+                header="4x4 rigid transform, source -> reference (ref = T @ [src; 1])",
+            )
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -324,10 +443,12 @@ class _LiveWarnings(warnings.catch_warnings):
     def __enter__(self):
         super().__enter__()
         from oaaformer.errors import OAAFormerWarning
+
         warnings.simplefilter("always", OAAFormerWarning)
 
         def show(message, category, filename, lineno, file=None, line=None):
             print(f"warning: {message}", file=sys.stderr, flush=True)
+
         warnings.showwarning = show
         return self
 
@@ -335,16 +456,19 @@ class _LiveWarnings(warnings.catch_warnings):
 def _device(args, prog: str):
     """Resolve ``--device`` before any work (a bad value: UsageError)."""
     from oaaformer.device import resolve_device
+
     return resolve_device(args.device, prog, UsageError, flag="--device")
 
 
 # ------------------------------------------------------------------------------------- register
+
 
 def _cmd_register(args) -> int:
     import numpy as np
 
     from oaaformer import api
     from oaaformer.io import read_points, write_points
+
     _check_outputs(args, ("out", "save_aligned", "viz"))
     if args.voxel_size is not None and not (args.voxel_size > 0 and np.isfinite(args.voxel_size)):
         raise UsageError(f"oaaformer register: --voxel-size must be a positive number, got {args.voxel_size}")
@@ -354,8 +478,9 @@ def _cmd_register(args) -> int:
     ref = read_points(args.ref)
     t_load = time.perf_counter() - t0
     with _LiveWarnings():
-        res = api.register(src, ref, weights=args.weights, estimator=args.estimator,
-                           voxel_size=args.voxel_size, device=device)
+        res = api.register(
+            src, ref, weights=args.weights, estimator=args.estimator, voxel_size=args.voxel_size, device=device
+        )
     res.timings = {"load": t_load, **res.timings}
     if args.out:
         _write_transform(Path(args.out), res.transform)
@@ -363,8 +488,13 @@ def _cmd_register(args) -> int:
         write_points(args.save_aligned, res.apply(src), overwrite=args.force)
     if args.viz:
         from oaaformer.viz import render_result
-        render_result(args.viz, res, title=f"{Path(args.src).name} -> {Path(args.ref).name}"
-                      + ("  [UNTRAINED MODEL]" if not res.trained else ""))
+
+        render_result(
+            args.viz,
+            res,
+            title=f"{Path(args.src).name} -> {Path(args.ref).name}"
+            + ("  [UNTRAINED MODEL]" if not res.trained else ""),
+        )
     if args.json:
         out = res.to_dict()
         out["inputs"] = {"src": str(args.src), "ref": str(args.ref)}
@@ -380,8 +510,10 @@ def _cmd_register(args) -> int:
 
 # ----------------------------------------------------------------------------------------- demo
 
+
 def _cmd_demo(args) -> int:
     from oaaformer.demo import run_demo
+
     _check_outputs(args, ("viz",))
     device = _device(args, "oaaformer demo")
     with _LiveWarnings():
@@ -390,24 +522,35 @@ def _cmd_demo(args) -> int:
     label = "" if res.trained else "  [UNTRAINED MODEL: random weights, the estimate is meaningless]"
     if args.viz:
         from oaaformer.viz import render_result
-        render_result(args.viz, res, demo["src"], demo["ref"], gt_transform=demo["gt_transform"],
-                      inlier_radius=demo["inlier_radius"],
-                      title=f"oaaformer demo: built-in synthetic object pair {args.seed}{label}")
+
+        render_result(
+            args.viz,
+            res,
+            demo["src"],
+            demo["ref"],
+            gt_transform=demo["gt_transform"],
+            inlier_radius=demo["inlier_radius"],
+            title=f"oaaformer demo: built-in synthetic object pair {args.seed}{label}",
+        )
     if args.json:
         out = res.to_dict()
         out["demo"] = {"seed": args.seed, "gt_transform": demo["gt_transform"].tolist(), **m}
         out["outputs"] = {"viz": args.viz} if args.viz else {}
         print(json.dumps(out, indent=2))
         return 0
-    header = (f"oaaformer demo: built-in synthetic object pair {args.seed} "
-              f"({len(demo['src'])} source / {len(demo['ref'])} reference points), "
-              f"weights: {res.weights}{label}")
+    header = (
+        f"oaaformer demo: built-in synthetic object pair {args.seed} "
+        f"({len(demo['src'])} source / {len(demo['ref'])} reference points), "
+        f"weights: {res.weights}{label}"
+    )
     _print_result(res, header)
     print("ground truth:")
     print(_format_matrix(demo["gt_transform"]))
-    print(f"vs ground truth: RRE {m['rre']:.3f} deg, RTE {m['rte']:.4f} (object units), "
-          f"registered (RRE < {m['rre_threshold']} deg and RTE < {m['rte_threshold']}): "
-          f"{'yes' if m['registered'] else 'no'}  -> RR {100.0 * m['registered']:.0f}% on 1 pair")
+    print(
+        f"vs ground truth: RRE {m['rre']:.3f} deg, RTE {m['rte']:.4f} (object units), "
+        f"registered (RRE < {m['rre_threshold']} deg and RTE < {m['rte_threshold']}): "
+        f"{'yes' if m['registered'] else 'no'}  -> RR {100.0 * m['registered']:.0f}% on 1 pair"
+    )
     if args.viz:
         print(f"wrote figure: {args.viz}")
     return 0
@@ -415,6 +558,7 @@ def _cmd_demo(args) -> int:
 
 def _cmd_import_weights(args) -> int:
     from oaaformer.io.geotransformer_weights import GeoTransformerWeightsError, import_geotransformer_weights
+
     dst = Path(args.dst)
     if dst.exists() and not args.force:
         raise FileExistsError(f"import-weights: {str(dst)!r} exists (pass --force to overwrite)")
@@ -423,16 +567,20 @@ def _cmd_import_weights(args) -> int:
     except GeoTransformerWeightsError as exc:
         raise UsageError(str(exc)) from None
     from oaaformer.io import load_checkpoint
+
     ckpt = load_checkpoint(path)
     info = ckpt["extra"]["imported_from"]
-    print(f"wrote {path}: GeoTransformer {info['preset']} weights ({len(ckpt['model'])} tensors, "
-          f"source sha256 {info['sha256'][:16]}) as the all-modules-off '{ckpt['config_name']}' config; "
-          f"use --weights {path} (register, eval) or --init-weights {path} (train)")
+    print(
+        f"wrote {path}: GeoTransformer {info['preset']} weights ({len(ckpt['model'])} tensors, "
+        f"source sha256 {info['sha256'][:16]}) as the all-modules-off '{ckpt['config_name']}' config; "
+        f"use --weights {path} (register, eval) or --init-weights {path} (train)"
+    )
     return 0
 
 
 def _cmd_export_weights(args) -> int:
     from oaaformer.io.export import export_weights, join_parts
+
     if args.join:
         if args.split_mb is not None or args.protocol or args.overrides:
             raise UsageError("oaaformer export-weights: --join takes no --split-mb, --protocol or --set")
@@ -451,13 +599,21 @@ def _cmd_export_weights(args) -> int:
 
 def _cmd_bench(args) -> int:
     from oaaformer.bench import run_bench
+
     for flag, value, minimum in (("--repeats", args.repeats, 1), ("--points", args.points, 100)):
         if value < minimum:
             raise UsageError(f"oaaformer bench: {flag} must be >= {minimum}, got {value}")
     device = _device(args, "oaaformer bench")
     with _LiveWarnings():
-        result = run_bench(args.sections, repeats=args.repeats, points=args.points, pair=args.pair,
-                           weights=args.weights, device=device, estimator=args.estimator)
+        result = run_bench(
+            args.sections,
+            repeats=args.repeats,
+            points=args.points,
+            pair=args.pair,
+            weights=args.weights,
+            device=device,
+            estimator=args.estimator,
+        )
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if k != "report"}, indent=2))
     else:
@@ -468,11 +624,13 @@ def _cmd_bench(args) -> int:
 def _delegate(command: str, argv: list[str]) -> int:
     """``oaaformer eval|train ARGS``: the module's own ``main`` with ``ARGS`` and this command's name."""
     import importlib
+
     module = importlib.import_module(DELEGATED[command])
     return module.main(argv, prog=f"oaaformer {command}")
 
 
 # ----------------------------------------------------------------------------------------- main
+
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
@@ -486,9 +644,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        command = {"register": _cmd_register, "demo": _cmd_demo, "info": _cmd_info,
-                   "import-weights": _cmd_import_weights, "export-weights": _cmd_export_weights,
-                   "bench": _cmd_bench}[args.command]
+        command = {
+            "register": _cmd_register,
+            "demo": _cmd_demo,
+            "info": _cmd_info,
+            "import-weights": _cmd_import_weights,
+            "export-weights": _cmd_export_weights,
+            "bench": _cmd_bench,
+        }[args.command]
         threads = getattr(args, "threads", None)
         message = check_threads(threads)
         if message:

@@ -4,6 +4,7 @@
 and the tools all resolve their ``--device`` / ``device=`` through :func:`resolve_device`, so they
 accept the same values and refuse a missing GPU with the same message.
 """
+
 from __future__ import annotations
 
 import torch
@@ -16,8 +17,9 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def resolve_device(device=None, caller: str | None = "device", error: type[Exception] = ValueError,
-                   flag: str | None = None) -> torch.device:
+def resolve_device(
+    device=None, caller: str | None = "device", error: type[Exception] = ValueError, flag: str | None = None
+) -> torch.device:
     """``device`` (None, ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a ``torch.device``) -> ``torch.device``.
 
     Args:
@@ -42,6 +44,8 @@ def resolve_device(device=None, caller: str | None = "device", error: type[Excep
     if dev.type not in ("cpu", "cuda"):
         raise error(f"{prefix}{name} must be cpu, cuda or cuda:N, got {device!r}")
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise error(f"{prefix}{name} {str(dev)!r} requested, but CUDA is not available (torch "
-                    f"{torch.__version__}, CUDA build {torch.version.cuda or 'none'}); use {name} cpu")
+        raise error(
+            f"{prefix}{name} {str(dev)!r} requested, but CUDA is not available (torch "
+            f"{torch.__version__}, CUDA build {torch.version.cuda or 'none'}); use {name} cpu"
+        )
     return dev

@@ -1,4 +1,5 @@
 """The exception and warning types of the user-facing API (``register``, ``load_model``, the CLI)."""
+
 from __future__ import annotations
 
 __all__ = ["OAAFormerWarning", "RegistrationInputError"]

@@ -19,6 +19,7 @@ plus ``<stem>.csv`` (summary), ``<stem>_pairs.csv`` (per pair) and ``<stem>_scen
 scene). Network outputs are cached under ``--cache-dir`` (default ``.eval_cache/`` next to the
 output), so re-running with another estimator or #samples does not re-run the network.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,28 +41,54 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    p = _Parser(prog=prog, description="Evaluate OAAFormer (or the FPFH baseline) on a registration "
-                                       "benchmark and print the paper's table.")
+    p = _Parser(
+        prog=prog,
+        description="Evaluate OAAFormer (or the FPFH baseline) on a registration "
+        "benchmark and print the paper's table.",
+    )
     p.add_argument("--benchmark", metavar="NAME", help="one of: " + ", ".join(BENCHMARKS))
-    p.add_argument("--rotated", action="store_true",
-                   help="rotated 3DMatch / 3DLoMatch: each fragment turned by its own random rotation "
-                        "(seeded), the estimate un-rotated before scoring")
-    p.add_argument("--data-root", metavar="PATH",
-                   help="dataset folder (not needed for synthetic*); 3dmatch: GeoTransformer's layout "
-                        "(data/test/<scene>, metadata/benchmarks) or Predator's (test/<scene> + benchmarks/); "
-                        "pairs whose fragments are absent are skipped and counted per scene")
-    p.add_argument("--scenes", nargs="+", metavar="SCENE",
-                   help="3dmatch / 3dlomatch: evaluate only these scenes (space or comma separated)")
-    p.add_argument("--benchmarks-dir", metavar="PATH",
-                   help="3dmatch / 3dlomatch: the folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/ "
-                        "(default: found under the data root)")
-    add_weights(p, "default: the bundled weights for the benchmark (3dmatch / 3dlomatch: the indoor "
-                   "default), else (synthetic* only) an untrained model (smoke mode)")
-    p.add_argument("--estimator", metavar="NAME", help="one of: " + ", ".join(ESTIMATORS)
-                   + " (default: the config's pose.method; fpfh: ransac)")
-    p.add_argument("--samples", type=int, default=5000, metavar="N",
-                   help="keep the top-N correspondences by score: " + ", ".join(map(str, SAMPLE_COUNTS))
-                        + " (default 5000)")
+    p.add_argument(
+        "--rotated",
+        action="store_true",
+        help="rotated 3DMatch / 3DLoMatch: each fragment turned by its own random rotation "
+        "(seeded), the estimate un-rotated before scoring",
+    )
+    p.add_argument(
+        "--data-root",
+        metavar="PATH",
+        help="dataset folder (not needed for synthetic*); 3dmatch: GeoTransformer's layout "
+        "(data/test/<scene>, metadata/benchmarks) or Predator's (test/<scene> + benchmarks/); "
+        "pairs whose fragments are absent are skipped and counted per scene",
+    )
+    p.add_argument(
+        "--scenes",
+        nargs="+",
+        metavar="SCENE",
+        help="3dmatch / 3dlomatch: evaluate only these scenes (space or comma separated)",
+    )
+    p.add_argument(
+        "--benchmarks-dir",
+        metavar="PATH",
+        help="3dmatch / 3dlomatch: the folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/ "
+        "(default: found under the data root)",
+    )
+    add_weights(
+        p,
+        "default: the bundled weights for the benchmark (3dmatch / 3dlomatch: the indoor "
+        "default), else (synthetic* only) an untrained model (smoke mode)",
+    )
+    p.add_argument(
+        "--estimator",
+        metavar="NAME",
+        help="one of: " + ", ".join(ESTIMATORS) + " (default: the config's pose.method; fpfh: ransac)",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=5000,
+        metavar="N",
+        help="keep the top-N correspondences by score: " + ", ".join(map(str, SAMPLE_COUNTS)) + " (default 5000)",
+    )
     add_device(p)
     add_threads(p)
     p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate only the first N pairs")
@@ -72,8 +99,12 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", metavar="DIR", help="model-output cache (default: .eval_cache next to --out)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--combine", nargs="+", metavar="RESULT.json",
-                   help="print one table over earlier results (e.g. the four T-main columns) and exit")
+    p.add_argument(
+        "--combine",
+        nargs="+",
+        metavar="RESULT.json",
+        help="print one table over earlier results (e.g. the four T-main columns) and exit",
+    )
     return p
 
 
@@ -81,11 +112,25 @@ def parse_options(argv: list[str] | None = None, prog: str = PROG) -> EvalOption
     a = build_parser(prog).parse_args(argv)
     if a.benchmark is None:
         raise EvalError("the following arguments are required: --benchmark")
-    return EvalOptions(benchmark=a.benchmark, estimator=a.estimator, samples=a.samples, rotated=a.rotated,
-                       data_root=a.data_root, weights=a.weights, device=a.device, max_pairs=a.max_pairs,
-                       out=a.out, cache_dir=a.cache_dir, use_cache=not a.no_cache, method=a.method,
-                       config=a.config, overrides=tuple(a.overrides), progress=not a.no_progress,
-                       scenes=_split_scenes(a.scenes), benchmarks_dir=a.benchmarks_dir)
+    return EvalOptions(
+        benchmark=a.benchmark,
+        estimator=a.estimator,
+        samples=a.samples,
+        rotated=a.rotated,
+        data_root=a.data_root,
+        weights=a.weights,
+        device=a.device,
+        max_pairs=a.max_pairs,
+        out=a.out,
+        cache_dir=a.cache_dir,
+        use_cache=not a.no_cache,
+        method=a.method,
+        config=a.config,
+        overrides=tuple(a.overrides),
+        progress=not a.no_progress,
+        scenes=_split_scenes(a.scenes),
+        benchmarks_dir=a.benchmarks_dir,
+    )
 
 
 def _split_scenes(values: list[str] | None) -> list[str] | None:

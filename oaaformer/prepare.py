@@ -17,6 +17,7 @@ What happens to the inputs (all reported in ``RegisterResult.preprocessing`` and
    ``voxel_size`` far too small) is refused at once with :class:`RegistrationInputError`: the
    coarse attention is quadratic in that count (hours and gigabytes instead of seconds).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,15 +32,27 @@ from .errors import RegistrationInputError
 from .io import check_points, read_points
 from .registration.estimate import ESTIMATORS
 
-__all__ = ["as_points", "median_spacing", "count_superpoints", "typical_extent_voxels", "CloudPrep",
-           "PreparedPair", "read_pair", "prepare_pair", "check_voxel_size", "check_count", "check_estimator",
-           "DEFAULT_MAX_POINTS", "DEFAULT_MAX_SUPERPOINTS"]
+__all__ = [
+    "as_points",
+    "median_spacing",
+    "count_superpoints",
+    "typical_extent_voxels",
+    "CloudPrep",
+    "PreparedPair",
+    "read_pair",
+    "prepare_pair",
+    "check_voxel_size",
+    "check_count",
+    "check_estimator",
+    "DEFAULT_MAX_POINTS",
+    "DEFAULT_MAX_SUPERPOINTS",
+]
 
 # preprocessing thresholds, as multiples of the model voxel size v (see the module docstring)
-DENSE_RATIO = 0.35      # spacing below 0.35 v: grid-subsample at v
-SPARSE_RATIO = 3.0      # spacing above 3 v: units warning
+DENSE_RATIO = 0.35  # spacing below 0.35 v: grid-subsample at v
+SPARSE_RATIO = 3.0  # spacing above 3 v: units warning
 MIN_EXTENT_VOXELS = 8.0  # a cloud spanning fewer voxels than this: units warning
-SPACING_SAMPLE = 4000   # points used to estimate the median spacing
+SPACING_SAMPLE = 4000  # points used to estimate the median spacing
 DEFAULT_MAX_POINTS = 30000
 # superpoints per cloud at the coarsest level: training clouds have a few hundred (3DMatch
 # fragments 300-450); the coarse attention and angle kNN grow with the square of the count
@@ -61,14 +74,17 @@ def as_points(x, name: str = "points") -> np.ndarray:
         if isinstance(x, (list, tuple)):
             x = np.asarray(x)
         else:
-            raise TypeError(f"register: {name} must be an (N, 3) array or tensor, an Open3D point cloud or a "
-                            f"file path, got {type(x).__name__}")
+            raise TypeError(
+                f"register: {name} must be an (N, 3) array or tensor, an Open3D point cloud or a "
+                f"file path, got {type(x).__name__}"
+            )
     return check_points(x, f"register: {name}")
 
 
 def median_spacing(points: np.ndarray, sample: int = SPACING_SAMPLE, seed: int = 0) -> float:
     """Median distance from (a sample of) the points to their nearest other point."""
     from scipy.spatial import cKDTree
+
     if len(points) < 2:
         return float("nan")
     rng = np.random.default_rng(seed)
@@ -81,19 +97,22 @@ def median_spacing(points: np.ndarray, sample: int = SPACING_SAMPLE, seed: int =
 @dataclass
 class CloudPrep:
     """What preprocessing did to one cloud (spacings in input units)."""
+
     num_input: int
     num_used: int
     spacing: float
     extent: float
     downsampled: bool = False
     capped: bool = False
-    superpoints: int = 0        # at the coarsest level of the backbone
+    superpoints: int = 0  # at the coarsest level of the backbone
 
 
-def _prepare_cloud(pts_m: np.ndarray, name: str, v: float, scale: float, max_points: int,
-                   rng: np.random.Generator, notes: list[str]) -> tuple[np.ndarray, CloudPrep]:
+def _prepare_cloud(
+    pts_m: np.ndarray, name: str, v: float, scale: float, max_points: int, rng: np.random.Generator, notes: list[str]
+) -> tuple[np.ndarray, CloudPrep]:
     """One cloud already centred and scaled to model units -> ``(n, 3) float32`` network input."""
     from .ops import grid_subsample
+
     spacing_m = median_spacing(pts_m)
     extent_m = float(np.ptp(pts_m, axis=0).max())
     prep = CloudPrep(len(pts_m), len(pts_m), spacing_m / scale, extent_m / scale)
@@ -107,9 +126,12 @@ def _prepare_cloud(pts_m: np.ndarray, name: str, v: float, scale: float, max_poi
         prep.capped = True
     prep.num_used = len(out)
     if prep.capped or (prep.downsampled and prep.num_input > max_points):
-        notes.append(f"{name}: {prep.num_input} points is more than max_points={max_points}; downsampled to "
-                     f"{prep.num_used} (grid at the model voxel, {v / scale:.4g} input units"
-                     + (f", then a random subset of {max_points}" if prep.capped else "") + ")")
+        notes.append(
+            f"{name}: {prep.num_input} points is more than max_points={max_points}; downsampled to "
+            f"{prep.num_used} (grid at the model voxel, {v / scale:.4g} input units"
+            + (f", then a random subset of {max_points}" if prep.capped else "")
+            + ")"
+        )
     return out.astype(np.float32), prep
 
 
@@ -117,14 +139,16 @@ def count_superpoints(points_m: np.ndarray, cfg) -> int:
     """Superpoints of one cloud (model units, as the network gets it) at the coarsest backbone
     level: the grid subsampling of :func:`oaaformer.data.pyramid.build_pyramid`, level by level."""
     from .ops import grid_subsample
+
     bb = cfg.backbone
     pts = np.ascontiguousarray(points_m, dtype=np.float32)
     first = 0 if bb.subsample_first_level else 1
     for level in range(first, int(bb.num_stages)):
         if len(pts) <= 1:
             break
-        pts = np.asarray(grid_subsample(pts, np.array([len(pts)], np.int64),
-                                        float(bb.init_voxel_size) * 2 ** level).points)
+        pts = np.asarray(
+            grid_subsample(pts, np.array([len(pts)], np.int64), float(bb.init_voxel_size) * 2**level).points
+        )
     return int(len(pts))
 
 
@@ -140,7 +164,8 @@ def _check_superpoints(name: str, prep: CloudPrep, cfg, voxel_size, limit: int) 
         f"max_superpoints={limit}; its training clouds have a few hundred): the cloud is far sparser or "
         f"larger than the training data at the model voxel {v:g} {units} (median spacing {prep.spacing:.4g}, "
         f"extent {prep.extent:.4g} input units), e.g. millimetres instead of metres. Pass voxel_size={suggest} "
-        f"(CLI: --voxel-size {suggest}), rescale or crop the clouds, or raise max_superpoints")
+        f"(CLI: --voxel-size {suggest}), rescale or crop the clouds, or raise max_superpoints"
+    )
 
 
 def typical_extent_voxels(cfg) -> float:
@@ -158,31 +183,41 @@ def _units_warnings(name: str, prep: CloudPrep, cfg, scale: float, voxel_size) -
     clouds do (the spacing alone cannot tell a dense scan from a small one)."""
     v, units = float(cfg.backbone.init_voxel_size), cfg.data.units
     v_user = v / scale  # the model voxel expressed in the input's units
-    given = f"voxel_size={voxel_size:g} maps the model voxel {v:g} {units} to" if voxel_size else \
-        f"the model voxel is {v:g} {units} ="
+    given = (
+        f"voxel_size={voxel_size:g} maps the model voxel {v:g} {units} to"
+        if voxel_size
+        else f"the model voxel is {v:g} {units} ="
+    )
     suggest = f"{prep.extent / typical_extent_voxels(cfg):.3g}"
-    fix = (f"Fix: pass voxel_size={suggest} (CLI: --voxel-size {suggest}; the size in your units that "
-           f"matches the model's {v:g} {units}), rescale the clouds, or use weights trained at this scale")
+    fix = (
+        f"Fix: pass voxel_size={suggest} (CLI: --voxel-size {suggest}; the size in your units that "
+        f"matches the model's {v:g} {units}), rescale the clouds, or use weights trained at this scale"
+    )
     if prep.spacing > SPARSE_RATIO * v_user:
-        return [f"{name}: median point spacing {prep.spacing:.4g} is {prep.spacing / v_user:.1f}x the model "
-                f"voxel ({given} {v_user:.4g} input units): the cloud is much sparser than the training data, "
-                f"probably in other units (e.g. millimetres instead of metres: multiply by 0.001). {fix}"]
+        return [
+            f"{name}: median point spacing {prep.spacing:.4g} is {prep.spacing / v_user:.1f}x the model "
+            f"voxel ({given} {v_user:.4g} input units): the cloud is much sparser than the training data, "
+            f"probably in other units (e.g. millimetres instead of metres: multiply by 0.001). {fix}"
+        ]
     if prep.extent < MIN_EXTENT_VOXELS * v_user:
-        return [f"{name}: the cloud spans {prep.extent:.4g} input units, only {prep.extent / v_user:.1f} model "
-                f"voxels ({given} {v_user:.4g} input units): it is much smaller than the training data "
-                f"(about {typical_extent_voxels(cfg):.0f} voxels), e.g. an object given to a scene model or "
-                f"metres given to a model trained in smaller units. {fix}"]
+        return [
+            f"{name}: the cloud spans {prep.extent:.4g} input units, only {prep.extent / v_user:.1f} model "
+            f"voxels ({given} {v_user:.4g} input units): it is much smaller than the training data "
+            f"(about {typical_extent_voxels(cfg):.0f} voxels), e.g. an object given to a scene model or "
+            f"metres given to a model trained in smaller units. {fix}"
+        ]
     return []
 
 
 @dataclass
 class PreparedPair:
     """One pair ready for the network: the inputs, the clouds in model units and how to map back."""
-    src_in: np.ndarray          # (N, 3) float64, input units
+
+    src_in: np.ndarray  # (N, 3) float64, input units
     ref_in: np.ndarray
-    src_m: np.ndarray           # (n, 3) float32 network input (model units)
+    src_m: np.ndarray  # (n, 3) float32 network input (model units)
     ref_m: np.ndarray
-    centre: np.ndarray          # (3,) float64, input units
+    centre: np.ndarray  # (3,) float64, input units
     scale: float
     prep: dict[str, Any]
     notes: list[str]
@@ -203,7 +238,8 @@ def read_pair(src, ref, index: str = "") -> tuple[np.ndarray, np.ndarray]:
     if src_in.shape == ref_in.shape and np.array_equal(src_in, ref_in):
         raise RegistrationInputError(
             f"register: src{index} and ref{index} are identical ({len(src_in)} points); nothing to "
-            f"register (the same file or array given twice?)")
+            f"register (the same file or array given twice?)"
+        )
     for name, pts in (("src", src_in), ("ref", ref_in)):
         if len(pts) < 3:
             raise RegistrationInputError(f"register: {name}{index} has {len(pts)} point(s), need at least 3")
@@ -212,8 +248,12 @@ def read_pair(src, ref, index: str = "") -> tuple[np.ndarray, np.ndarray]:
 
 def check_voxel_size(voxel_size) -> None:
     if voxel_size is not None:
-        if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float, np.floating, np.integer)) \
-                or not np.isfinite(voxel_size) or voxel_size <= 0:
+        if (
+            isinstance(voxel_size, bool)
+            or not isinstance(voxel_size, (int, float, np.floating, np.integer))
+            or not np.isfinite(voxel_size)
+            or voxel_size <= 0
+        ):
             raise RegistrationInputError(f"register: voxel_size must be a positive number, got {voxel_size!r}")
 
 
@@ -226,8 +266,16 @@ def check_count(value, name: str, minimum: int, default=None) -> int | None:
     return int(value)
 
 
-def prepare_pair(src_in: np.ndarray, ref_in: np.ndarray, cfg, voxel_size, max_points, seed,
-                  index: str = "", max_superpoints: int = DEFAULT_MAX_SUPERPOINTS) -> PreparedPair:
+def prepare_pair(
+    src_in: np.ndarray,
+    ref_in: np.ndarray,
+    cfg,
+    voxel_size,
+    max_points,
+    seed,
+    index: str = "",
+    max_superpoints: int = DEFAULT_MAX_SUPERPOINTS,
+) -> PreparedPair:
     v = float(cfg.backbone.init_voxel_size)
     scale = v / float(voxel_size) if voxel_size is not None else 1.0
     centre = ref_in.mean(axis=0)
@@ -239,7 +287,8 @@ def prepare_pair(src_in: np.ndarray, ref_in: np.ndarray, cfg, voxel_size, max_po
                 f"register: {name}{index} spans {span:.3g} voxels at {given}; far too many for any model "
                 f"(the training clouds span about {typical_extent_voxels(cfg):.0f}): pass a voxel_size "
                 f"near {float(np.ptp(pts, axis=0).max()) / typical_extent_voxels(cfg):.3g} (the size in your "
-                f"units that matches the model's {v:g} {cfg.data.units})")
+                f"units that matches the model's {v:g} {cfg.data.units})"
+            )
     rng = np.random.default_rng(seed)
     notes: list[str] = []
     src_m, src_prep = _prepare_cloud((src_in - centre) * scale, f"src{index}", v, scale, max_points, rng, notes)
@@ -255,9 +304,14 @@ def prepare_pair(src_in: np.ndarray, ref_in: np.ndarray, cfg, voxel_size, max_po
         if len(pts) < 3:
             raise RegistrationInputError(
                 f"register: {name}{index} keeps {len(pts)} point(s) at the model voxel size; the cloud "
-                f"is too small for this model (pass voxel_size= smaller, see the warning above)")
-    prep = {"src": dataclasses.asdict(src_prep), "ref": dataclasses.asdict(ref_prep),
-            "centre": centre.tolist(), "scale": scale}
+                f"is too small for this model (pass voxel_size= smaller, see the warning above)"
+            )
+    prep = {
+        "src": dataclasses.asdict(src_prep),
+        "ref": dataclasses.asdict(ref_prep),
+        "centre": centre.tolist(),
+        "scale": scale,
+    }
     return PreparedPair(src_in, ref_in, src_m, ref_m, centre, scale, prep, notes, units_notes)
 
 

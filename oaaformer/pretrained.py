@@ -5,6 +5,7 @@ docs/model_card.md). This module names them, finds the file behind a weights arg
 name or a checkpoint path) and builds the network from it (:func:`load_model`, cached per weights
 file, config and device).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -17,15 +18,28 @@ import torch
 from .device import resolve_device
 from .errors import RegistrationInputError
 
-__all__ = ["WEIGHTS_DIR", "BUNDLED", "DEFAULT_WEIGHTS", "DEMO_WEIGHTS", "DEMO_FALLBACK_WEIGHTS", "UNTRAINED",
-           "WeightsNotAvailableError", "ModelInfo", "bundled_weights", "is_bundled_name", "weights_path",
-           "demo_weights_name", "load_model", "resolve_config"]
+__all__ = [
+    "WEIGHTS_DIR",
+    "BUNDLED",
+    "DEFAULT_WEIGHTS",
+    "DEMO_WEIGHTS",
+    "DEMO_FALLBACK_WEIGHTS",
+    "UNTRAINED",
+    "WeightsNotAvailableError",
+    "ModelInfo",
+    "bundled_weights",
+    "is_bundled_name",
+    "weights_path",
+    "demo_weights_name",
+    "load_model",
+    "resolve_config",
+]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # bundled weights name -> the preset it was trained with; see docs/model_card.md
 BUNDLED = {"indoor": "3dmatch", "scenes": "synthetic-scenes", "objects": "synthetic", "objects-tiny": "tiny"}
-DEFAULT_WEIGHTS = "indoor"   # indoor scans, 2.5 cm voxels (trained on real 3DMatch fragments)
-DEMO_WEIGHTS = "objects"     # the demo's object-scale model
+DEFAULT_WEIGHTS = "indoor"  # indoor scans, 2.5 cm voxels (trained on real 3DMatch fragments)
+DEMO_WEIGHTS = "objects"  # the demo's object-scale model
 # a small model trained on the CPU: the demo's weights where 'objects' is not installed
 DEMO_FALLBACK_WEIGHTS = "objects-tiny"
 UNTRAINED = "untrained"
@@ -38,7 +52,8 @@ class WeightsNotAvailableError(FileNotFoundError):
 @dataclass
 class ModelInfo:
     """Where a loaded model came from (``model.oaaformer_info``)."""
-    weights: str              # checkpoint path, bundled name, or "UNTRAINED"
+
+    weights: str  # checkpoint path, bundled name, or "UNTRAINED"
     trained: bool
     config_name: str
     voxel_size: float
@@ -79,7 +94,8 @@ def weights_path(weights: str, caller: str = "load_model") -> Path:
                 f"{caller}: bundled weights {weights!r} are not available in this installation "
                 f"({path} is missing; bundled now: {', '.join(have) if have else 'none yet'}; "
                 f"planned: {known}); pass weights=<checkpoint.pth> (CLI: --weights), e.g. one "
-                f"trained with `oaaformer train`")
+                f"trained with `oaaformer train`"
+            )
         return path
     path = Path(weights)
     if not path.exists():
@@ -100,6 +116,7 @@ def demo_weights_name() -> str:
 def resolve_config(config, caller: str = "load_model"):
     """A preset name or ``.yaml`` path -> its Config; a Config or None pass through."""
     from .config import Config, load_config
+
     if config is None or isinstance(config, Config):
         return config
     if isinstance(config, (str, os.PathLike)):
@@ -151,8 +168,9 @@ def load_model(weights: str | os.PathLike | None = None, config=None, device=Non
         with torch.random.fork_rng(devices=[]):  # seeded, without touching the caller's RNG
             torch.manual_seed(0)
             model = build_model(cfg)
-        info = ModelInfo("UNTRAINED", False, cfg.name, float(cfg.backbone.init_voxel_size), cfg.data.units,
-                         None, __version__)
+        info = ModelInfo(
+            "UNTRAINED", False, cfg.name, float(cfg.backbone.init_voxel_size), cfg.data.units, None, __version__
+        )
         return _cache(key, _finish_model(model, info, dev))
 
     path = weights_path(weights, caller="load_model")
@@ -166,20 +184,30 @@ def load_model(weights: str | os.PathLike | None = None, config=None, device=Non
         if ckpt.get("config") is None:
             raise RegistrationInputError(
                 f"load_model: {str(path)!r} stores no config (a bare state dict); pass config=<preset> "
-                f"naming the config it was trained with")
+                f"naming the config it was trained with"
+            )
         try:
             cfg = config_from_dict(ckpt["config"])
         except (ValueError, TypeError) as exc:
-            raise RegistrationInputError(f"load_model: {str(path)!r} stores an invalid config: "
-                                         f"{' '.join(str(exc).split())}") from None
+            raise RegistrationInputError(
+                f"load_model: {str(path)!r} stores an invalid config: {' '.join(str(exc).split())}"
+            ) from None
     if cfg.backbone.neighbor_limits is None and ckpt.get("neighbor_limits"):
-        cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(
-            cfg.backbone, neighbor_limits=list(ckpt["neighbor_limits"])))
+        cfg = dataclasses.replace(
+            cfg, backbone=dataclasses.replace(cfg.backbone, neighbor_limits=list(ckpt["neighbor_limits"]))
+        )
     model = build_model(cfg)
     load_state_checked(model, ckpt, model_config=cfg)
     # a checkpoint saved before the first optimiser step holds initial weights
-    info = ModelInfo(label, ckpt.get("step") != 0, cfg.name, float(cfg.backbone.init_voxel_size), cfg.data.units,
-                     ckpt.get("step"), ckpt.get("package_version"))
+    info = ModelInfo(
+        label,
+        ckpt.get("step") != 0,
+        cfg.name,
+        float(cfg.backbone.init_voxel_size),
+        cfg.data.units,
+        ckpt.get("step"),
+        ckpt.get("package_version"),
+    )
     return _cache(key, _finish_model(model, info, dev))
 
 

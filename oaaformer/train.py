@@ -19,6 +19,7 @@ a step stops at once (that step is not saved).
 Exit codes: 0 done; 2 bad arguments, config, checkpoint or --out folder (one line on stderr,
 nothing written); 130 interrupted (checkpoint saved); 1 an internal error (traceback).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,28 +35,42 @@ PROG = "python -m oaaformer.train"
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True,
-                   help="preset (3dmatch, kitti, modelnet, synthetic, synthetic-scenes, tiny) or a YAML path")
+    p = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--config",
+        required=True,
+        help="preset (3dmatch, kitti, modelnet, synthetic, synthetic-scenes, tiny) or a YAML path",
+    )
     p.add_argument("--data-root", default=None, help="dataset root (not needed for synthetic presets)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pth")
-    p.add_argument("--init-weights", default=None, metavar="W",
-                   help="fine-tune: start from these model weights (a checkpoint, exported weights or a bundled "
-                        "name such as 'objects'); fresh optimiser and schedule; ignored with --resume")
-    p.add_argument("--resume-weights", default=None, metavar="W",
-                   help="continue a run from compact weights that record its position (oaaformer export-weights "
-                        "output) when the full last.pth is not at hand: same config, step, schedule and data order; "
-                        "the optimiser's moments start afresh")
+    p.add_argument(
+        "--init-weights",
+        default=None,
+        metavar="W",
+        help="fine-tune: start from these model weights (a checkpoint, exported weights or a bundled "
+        "name such as 'objects'); fresh optimiser and schedule; ignored with --resume",
+    )
+    p.add_argument(
+        "--resume-weights",
+        default=None,
+        metavar="W",
+        help="continue a run from compact weights that record its position (oaaformer export-weights "
+        "output) when the full last.pth is not at hand: same config, step, schedule and data order; "
+        "the optimiser's moments start afresh",
+    )
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
     p.add_argument("--batch-size", type=int, default=None, help="pairs per process and step")
     add_device(p)
     add_threads(p)
     p.add_argument("--workers", type=int, default=None, help="DataLoader workers per process")
-    p.add_argument("--time-limit", type=float, default=None,
-                   help="stop cleanly (checkpoint saved) after this many seconds; resume later with --resume")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        help="stop cleanly (checkpoint saved) after this many seconds; resume later with --resume",
+    )
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between last.pth saves")
     p.add_argument("--log-every", type=int, default=10, help="steps between log lines / scalars (and step 1)")
     p.add_argument("--no-progress", action="store_true")
@@ -93,10 +108,14 @@ def main(argv=None, prog: str = PROG) -> int:
         fail(check_threads(args.threads))
     if args.init_weights and args.resume_weights:
         fail("--init-weights (fine-tune, fresh schedule) and --resume-weights (continue a run) exclude each other")
-    for flag, value, minimum in (("--epochs", args.epochs, 1), ("--max-steps", args.max_steps, 1),
-                                 ("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
-                                 ("--checkpoint-every", args.checkpoint_every, 1),
-                                 ("--log-every", args.log_every, 1)):
+    for flag, value, minimum in (
+        ("--epochs", args.epochs, 1),
+        ("--max-steps", args.max_steps, 1),
+        ("--batch-size", args.batch_size, 1),
+        ("--workers", args.workers, 0),
+        ("--checkpoint-every", args.checkpoint_every, 1),
+        ("--log-every", args.log_every, 1),
+    ):
         if value is not None and value < minimum:
             fail(f"{flag} must be >= {minimum}, got {value}")
     if args.time_limit is not None and not args.time_limit > 0:
@@ -105,6 +124,7 @@ def main(argv=None, prog: str = PROG) -> int:
     if out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file; expected a run folder")
     from .io.outputs import OutputLocationError, check_writable_dir
+
     try:  # before any work: a run that cannot save its checkpoints is lost
         check_writable_dir(out, f"--out {str(out)!r}", may_create=True)
     except OutputLocationError as exc:
@@ -137,21 +157,36 @@ def _fit(args, cfg, out: Path, device: str, prog: str, fail) -> int:
         device = f"cuda:{info.gpu}"
     trainer = None
     try:
-        trainer = Trainer(cfg, out, device=device, data_root=args.data_root, resume=args.resume, dist_info=info,
-                          max_steps=args.max_steps, time_limit=args.time_limit, checkpoint_every=args.checkpoint_every,
-                          log_every=args.log_every, progress=not args.no_progress,
-                          init_weights=None if args.resume else args.init_weights,
-                          resume_weights=None if args.resume else args.resume_weights)
+        trainer = Trainer(
+            cfg,
+            out,
+            device=device,
+            data_root=args.data_root,
+            resume=args.resume,
+            dist_info=info,
+            max_steps=args.max_steps,
+            time_limit=args.time_limit,
+            checkpoint_every=args.checkpoint_every,
+            log_every=args.log_every,
+            progress=not args.no_progress,
+            init_weights=None if args.resume else args.init_weights,
+            resume_weights=None if args.resume else args.resume_weights,
+        )
         trainer.fit(epochs=args.epochs)
     except KeyboardInterrupt:
         saved = trainer is not None and trainer.interrupt_checkpoint is not None
         if saved:
-            print(f"{prog}: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)",
-                  file=sys.stderr)
+            print(f"{prog}: interrupted; checkpoint saved in {out}/last.pth (resume with --resume)", file=sys.stderr)
         else:
-            print(f"{prog}: interrupted; no checkpoint written by this run"
-                  + (f" ({out}/last.pth keeps the previous save; resume with --resume)"
-                     if (out / "last.pth").is_file() else ""), file=sys.stderr)
+            print(
+                f"{prog}: interrupted; no checkpoint written by this run"
+                + (
+                    f" ({out}/last.pth keeps the previous save; resume with --resume)"
+                    if (out / "last.pth").is_file()
+                    else ""
+                ),
+                file=sys.stderr,
+            )
         return 130
     except (ValueError, FileNotFoundError) as exc:
         fail(str(exc))

@@ -11,6 +11,7 @@ into the screen), so scans and objects are seen face-on whatever their coordinat
 ``view="3d"`` draws 3D scatter plots; ``view="top"`` draws 2D projections onto the two main axes
 (a top-down view for scans of rooms and streets).
 """
+
 from __future__ import annotations
 
 import os
@@ -20,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 PathLike = str | os.PathLike
-SRC_COLOR = "#f2a900"   # source: amber (GeoTransformer figures use yellow/blue)
-REF_COLOR = "#1f77b4"   # reference: blue
+SRC_COLOR = "#f2a900"  # source: amber (GeoTransformer figures use yellow/blue)
+REF_COLOR = "#1f77b4"  # reference: blue
 INLIER_COLOR = "#2ca02c"
 OUTLIER_COLOR = "#d62728"
 
@@ -75,10 +76,12 @@ class _Canvas:
             return
         if self.view == "3d":
             from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
             segs = np.stack([a, b], axis=1)
             self.ax.add_collection3d(Line3DCollection(segs, colors=colors, linewidths=width, alpha=alpha))
         else:
             from matplotlib.collections import LineCollection
+
             segs = np.stack([a[:, [0, 2]], b[:, [0, 2]]], axis=1)
             self.ax.add_collection(LineCollection(segs, colors=colors, linewidths=width, alpha=alpha))
 
@@ -114,9 +117,9 @@ class _Display:
     def __init__(self, ref: np.ndarray):
         self.centre = ref.mean(0)
         cov = np.cov((ref - self.centre).T) if len(ref) > 3 else np.eye(3)
-        _, vecs = np.linalg.eigh(cov)                  # ascending variance
+        _, vecs = np.linalg.eigh(cov)  # ascending variance
         e1, e2, e3 = vecs[:, 2], vecs[:, 1], vecs[:, 0]
-        rot = np.stack([e1, e3, e2])                   # rows: display x, y, z
+        rot = np.stack([e1, e3, e2])  # rows: display x, y, z
         if np.linalg.det(rot) < 0:
             rot[1] *= -1
         self.rot = rot
@@ -125,13 +128,29 @@ class _Display:
         return (pts - self.centre) @ self.rot.T
 
 
-def render_registration(path: PathLike, src, ref, transform, *, gt_transform=None,
-                        src_corr=None, ref_corr=None, corr_scores=None,
-                        src_overlap_points=None, src_overlap=None,
-                        ref_overlap_points=None, ref_overlap=None,
-                        inlier_radius: float | None = None, title: str | None = None,
-                        view: str = "3d", max_points: int = 3000, max_lines: int = 150,
-                        seed: int = 0, dpi: int = 110, overwrite: bool = True) -> Path:
+def render_registration(
+    path: PathLike,
+    src,
+    ref,
+    transform,
+    *,
+    gt_transform=None,
+    src_corr=None,
+    ref_corr=None,
+    corr_scores=None,
+    src_overlap_points=None,
+    src_overlap=None,
+    ref_overlap_points=None,
+    ref_overlap=None,
+    inlier_radius: float | None = None,
+    title: str | None = None,
+    view: str = "3d",
+    max_points: int = 3000,
+    max_lines: int = 150,
+    seed: int = 0,
+    dpi: int = 110,
+    overwrite: bool = True,
+) -> Path:
     """Write a 4-panel PNG of one registration.
 
     Args:
@@ -167,8 +186,10 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
     src, ref, T = _np(src), _np(ref), _np(transform)
     for name, arr in (("src", src), ("ref", ref)):
         if arr is None or arr.ndim != 2 or arr.shape[1] != 3 or len(arr) == 0:
-            raise ValueError(f"render_registration: {name} must be a non-empty (N, 3) array, "
-                             f"got {None if arr is None else arr.shape}")
+            raise ValueError(
+                f"render_registration: {name} must be a non-empty (N, 3) array, "
+                f"got {None if arr is None else arr.shape}"
+            )
     if T is None or T.shape != (4, 4):
         raise ValueError(f"render_registration: transform must be (4, 4), got {None if T is None else T.shape}")
     T_gt = _np(gt_transform)
@@ -190,8 +211,10 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
         if pts is None or val is None or len(pts) == 0:
             continue
         if len(pts) != len(val):
-            raise ValueError(f"render_registration: {side}_overlap_points and {side}_overlap differ in "
-                             f"length ({len(pts)} vs {len(val)})")
+            raise ValueError(
+                f"render_registration: {side}_overlap_points and {side}_overlap differ in "
+                f"length ({len(pts)} vs {len(val)})"
+            )
         overlaps.append((side, pts, np.clip(val, 0, 1)))
 
     # Source shown in its own frame but placed beside the reference: its display copy is
@@ -217,8 +240,15 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
         shown = disp(pts) + (off if side == "src" else 0.0)
         sm = b.scatter(shown, values=val, cmap="plasma", size=max(5.0, 4 * size), alpha=1.0)
     if sm is not None:
-        fig.colorbar(sm, ax=b.ax, orientation="horizontal", shrink=0.5, pad=0.0, aspect=30,
-                     label="predicted overlap score (left: reference, right: source)")
+        fig.colorbar(
+            sm,
+            ax=b.ax,
+            orientation="horizontal",
+            shrink=0.5,
+            pad=0.0,
+            aspect=30,
+            label="predicted overlap score (left: reference, right: source)",
+        )
     b.finish()
 
     # (c) correspondences
@@ -238,8 +268,11 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
         order = np.argsort(-scores, kind="stable") if has_scores else rng.permutation(k)
         pick = order[:max_lines]
         if inlier is not None:
-            colors = np.where(inlier[pick, None], np.array([matplotlib.colors.to_rgba(INLIER_COLOR)]),
-                              np.array([matplotlib.colors.to_rgba(OUTLIER_COLOR)]))
+            colors = np.where(
+                inlier[pick, None],
+                np.array([matplotlib.colors.to_rgba(INLIER_COLOR)]),
+                np.array([matplotlib.colors.to_rgba(OUTLIER_COLOR)]),
+            )
         elif has_scores:
             sc = scores[pick]
             colors = matplotlib.colormaps["viridis"]((sc - sc.min()) / max(np.ptp(sc), 1e-12))
@@ -264,11 +297,15 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
     d.scatter(disp(_apply(T, src_s)), SRC_COLOR, size=size)
     d.finish()
 
-    handles = [matplotlib.lines.Line2D([], [], marker="o", ls="", color=REF_COLOR, label="reference"),
-               matplotlib.lines.Line2D([], [], marker="o", ls="", color=SRC_COLOR, label="source")]
+    handles = [
+        matplotlib.lines.Line2D([], [], marker="o", ls="", color=REF_COLOR, label="reference"),
+        matplotlib.lines.Line2D([], [], marker="o", ls="", color=SRC_COLOR, label="source"),
+    ]
     if T_gt is not None and src_c is not None:
-        handles += [matplotlib.lines.Line2D([], [], color=INLIER_COLOR, label="inlier"),
-                    matplotlib.lines.Line2D([], [], color=OUTLIER_COLOR, label="outlier")]
+        handles += [
+            matplotlib.lines.Line2D([], [], color=INLIER_COLOR, label="inlier"),
+            matplotlib.lines.Line2D([], [], color=OUTLIER_COLOR, label="outlier"),
+        ]
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=9, frameon=False)
     if title:
         fig.suptitle(title, fontsize=12)
@@ -284,8 +321,7 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
     return path
 
 
-def render_result(path: PathLike, result, src=None, ref=None, *, gt_transform=None, title=None,
-                  **kwargs) -> Path:
+def render_result(path: PathLike, result, src=None, ref=None, *, gt_transform=None, title=None, **kwargs) -> Path:
     """:func:`render_registration` from an :func:`oaaformer.register` result.
 
     ``src``/``ref`` default to the (preprocessed) clouds the result keeps; correspondences and
@@ -294,11 +330,21 @@ def render_result(path: PathLike, result, src=None, ref=None, *, gt_transform=No
     src = result.src_points if src is None else src
     ref = result.ref_points if ref is None else ref
     return render_registration(
-        path, src, ref, result.transform, gt_transform=gt_transform,
-        src_corr=result.src_corr_points, ref_corr=result.ref_corr_points, corr_scores=result.corr_scores,
-        src_overlap_points=result.src_overlap_points, src_overlap=result.src_overlap,
-        ref_overlap_points=result.ref_overlap_points, ref_overlap=result.ref_overlap,
-        title=title, **kwargs)
+        path,
+        src,
+        ref,
+        result.transform,
+        gt_transform=gt_transform,
+        src_corr=result.src_corr_points,
+        ref_corr=result.ref_corr_points,
+        corr_scores=result.corr_scores,
+        src_overlap_points=result.src_overlap_points,
+        src_overlap=result.src_overlap,
+        ref_overlap_points=result.ref_overlap_points,
+        ref_overlap=result.ref_overlap,
+        title=title,
+        **kwargs,
+    )
 
 
 def is_png(path: PathLike) -> bool:

@@ -1,4 +1,5 @@
 """Shared fixtures: the real-data root, seeds, device markers and the tools/ script loader."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -49,8 +50,10 @@ def geotransformer_reference() -> Path:
     (with the reason) when it is absent."""
     root = find_geotransformer_reference()
     if root is None:
-        pytest.skip("official GeoTransformer code not found: set OAAFORMER_GEOTR_REFERENCE or place it "
-                    "at ../shared/reference/geotransformer")
+        pytest.skip(
+            "official GeoTransformer code not found: set OAAFORMER_GEOTR_REFERENCE or place it "
+            "at ../shared/reference/geotransformer"
+        )
     return root
 
 
@@ -64,7 +67,9 @@ def geotransformer_official(geotransformer_reference, request, tmp_path_factory)
 
     helper = _import_tool("geotransformer_reference")
     cache = getattr(request.config, "cache", None)
-    build = Path(cache.mkdir("geotransformer-ext")) if cache is not None else tmp_path_factory.mktemp("geotransformer-ext")
+    build = (
+        Path(cache.mkdir("geotransformer-ext")) if cache is not None else tmp_path_factory.mktemp("geotransformer-ext")
+    )
     helper.import_reference(geotransformer_reference, build)
     experiments = {}
 
@@ -72,14 +77,21 @@ def geotransformer_official(geotransformer_reference, request, tmp_path_factory)
         if preset not in experiments:
             experiments[preset] = helper.Experiment(geotransformer_reference, preset)
         return experiments[preset]
-    return types.SimpleNamespace(root=geotransformer_reference, experiment=experiment, precompute=helper.precompute,
-                                 helper=helper, build_dir=build)
+
+    return types.SimpleNamespace(
+        root=geotransformer_reference,
+        experiment=experiment,
+        precompute=helper.precompute,
+        helper=helper,
+        build_dir=build,
+    )
 
 
 def _sigint_default() -> None:
     # A shell without job control starts background jobs with SIGINT ignored, and a child inherits
     # that, so Python would install no KeyboardInterrupt handler: give the child the default back.
     import signal
+
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
@@ -91,6 +103,7 @@ def interruptible_popen():
 
     def popen(cmd, **kwargs):
         return subprocess.Popen(cmd, preexec_fn=_sigint_default, **kwargs)
+
     return popen
 
 
@@ -129,6 +142,7 @@ def load_tool():
 def pytest_collection_modifyitems(config, items):
     try:
         import torch
+
         has_cuda = torch.cuda.is_available()
     except Exception:  # pragma: no cover
         has_cuda = False

@@ -8,6 +8,7 @@ collated one pair per batch.
 
     python tools/bench_data.py [--workers 2] [--pairs 60] [--limits 38,36,36,38] [--train]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,12 +52,22 @@ def build_tree(shared: Path, root: Path) -> None:
     for bm in ("3DMatch", "3DLoMatch"):
         (root / "metadata/benchmarks" / bm).symlink_to(shared / "3dmatch/benchmarks" / bm)
     import json
+
     recs = []
     for name, (i, j) in PAIRS.items():
         T = np.asarray(json.loads((shared / "3dmatch/pairs" / name / "gt.json").read_text())["T_source_to_target"])
-        recs.append(dict(scene_name=SCENE, frag_id0=i, frag_id1=j, pcd0=f"train/{SCENE}/cloud_bin_{i}.pth",
-                         pcd1=f"train/{SCENE}/cloud_bin_{j}.pth", rotation=T[:3, :3], translation=T[:3, 3],
-                         overlap=0.5))
+        recs.append(
+            dict(
+                scene_name=SCENE,
+                frag_id0=i,
+                frag_id1=j,
+                pcd0=f"train/{SCENE}/cloud_bin_{i}.pth",
+                pcd1=f"train/{SCENE}/cloud_bin_{j}.pth",
+                rotation=T[:3, :3],
+                translation=T[:3, 3],
+                overlap=0.5,
+            )
+        )
     (root / "metadata/train.pkl").write_bytes(pickle.dumps(recs))
 
 
@@ -100,6 +111,7 @@ def main(argv=None) -> int:
         items = [ds[i] for i in range(10)]
         t_read = (time.perf_counter() - t0) / 10
         from oaaformer.ops import set_num_threads
+
         set_num_threads(1)  # as inside a DataLoader worker (worker_init_fn)
         torch.set_num_threads(1)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -119,11 +131,15 @@ def main(argv=None) -> int:
         dt = time.perf_counter() - t0
         rate = (n - 1) / dt
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}")
-    print(f"split={'train (augmented)' if args.train else 'test'} limits={limits or 'histogram bound'} "
-          f"points/pair(last)={n0} level sizes={nl} neighbour widths={widths}")
+    print(
+        f"split={'train (augmented)' if args.train else 'test'} limits={limits or 'histogram bound'} "
+        f"points/pair(last)={n0} level sizes={nl} neighbour widths={widths}"
+    )
     print(f"load average {os.getloadavg()[0]:.1f}")
-    print(f"single process, 1 thread: read {t_read * 1e3:.1f} ms/pair, collate {t_coll * 1e3:.1f} ms/pair wall "
-          f"({c_coll * 1e3:.1f} ms CPU) -> {1 / (t_read + t_coll):.1f} pairs/s")
+    print(
+        f"single process, 1 thread: read {t_read * 1e3:.1f} ms/pair, collate {t_coll * 1e3:.1f} ms/pair wall "
+        f"({c_coll * 1e3:.1f} ms CPU) -> {1 / (t_read + t_coll):.1f} pairs/s"
+    )
     print(f"DataLoader workers={args.workers}: {rate:.1f} pairs/s over {n - 1} pairs")
     return 0
 

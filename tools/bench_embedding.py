@@ -14,6 +14,7 @@ which keeps every projection's codes. Each case embeds ``S`` clouds of ``n`` sup
 Prints wall time (median) and peak memory (CPU: resident-set high-water mark of a fresh process
 per case; CUDA: ``max_memory_allocated``). Not a test; results go to docs/benchmarks.md.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -76,12 +77,20 @@ def main() -> None:
         method, S, n = args.one
         print(json.dumps(measure(method, int(S), int(n), device, args.repeats)))
         return
-    print(f"# geometric structure embedding (d 256, k_a 3), forward + backward, {device_label(device)}, "
-          f"torch {torch.__version__}")
+    print(
+        f"# geometric structure embedding (d 256, k_a 3), forward + backward, {device_label(device)}, "
+        f"torch {torch.__version__}"
+    )
     print("| case | method | time (s) | peak memory (MiB) |")
     print("|---|---|---:|---:|")
-    rows = side_by_side(__file__, device, CASES, [("plain", "plain autograd (peer)"), ("node", "one autograd node")],
-                        ["--repeats", args.repeats], lambda method, S, n: measure(method, S, n, device, args.repeats))
+    rows = side_by_side(
+        __file__,
+        device,
+        CASES,
+        [("plain", "plain autograd (peer)"), ("node", "one autograd node")],
+        ["--repeats", args.repeats],
+        lambda method, S, n: measure(method, S, n, device, args.repeats),
+    )
     for name, label, row in rows:
         print(f"| {name} | {label} | {row['seconds']:.3f} | {row['peak_mib']:.0f} |", flush=True)
 

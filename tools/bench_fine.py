@@ -12,6 +12,7 @@ compute). Linear attention should grow ~2x per doubling, softmax ~4x.
 
 Not a test; results go to docs/benchmarks.md ("Fine level: linear vs softmax attention").
 """
+
 from __future__ import annotations
 
 import argparse
@@ -95,7 +96,7 @@ def time_model(model, n, d, device, repeats, train, dtype=torch.float32):
         step()
         cuda_sync(device)
         times.append(clock() - t0)
-    peak = torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda" else float("nan")
+    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
     return statistics.median(times), peak
 
 
@@ -114,6 +115,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     from oaaformer.device import resolve_device
+
     device = resolve_device(args.device, "bench_fine", SystemExit, flag="--device")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -125,11 +127,15 @@ def main(argv=None):
 
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     mode = "forward+backward" if args.train else "forward (no_grad)"
-    print(f"# LTM d={args.d} h={args.heads} blocks=[self,cross]x3 pe={args.pe}; {mode}; device={device} "
-          f"({dev_name}); threads={torch.get_num_threads()}; torch {torch.__version__}; median of {args.repeats}; "
-          f"{'wall' if device.type == 'cuda' else 'process CPU'} time")
-    print("| points/cloud | linear (ms) | x vs 1x | softmax (ms) | x vs 1x | softmax/linear |"
-          + (" linear peak MiB | softmax peak MiB |" if device.type == "cuda" else ""))
+    print(
+        f"# LTM d={args.d} h={args.heads} blocks=[self,cross]x3 pe={args.pe}; {mode}; device={device} "
+        f"({dev_name}); threads={torch.get_num_threads()}; torch {torch.__version__}; median of {args.repeats}; "
+        f"{'wall' if device.type == 'cuda' else 'process CPU'} time"
+    )
+    print(
+        "| points/cloud | linear (ms) | x vs 1x | softmax (ms) | x vs 1x | softmax/linear |"
+        + (" linear peak MiB | softmax peak MiB |" if device.type == "cuda" else "")
+    )
     print("|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if device.type == "cuda" else ""))
     base_lin = base_soft = None
     for s in args.scales:

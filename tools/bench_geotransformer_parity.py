@@ -9,6 +9,7 @@ the parity tests do (tools/geotransformer_reference.py: its CPU extension is com
 
     python tools/bench_geotransformer_parity.py --threads 2 --repeats 3
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,20 +30,36 @@ import geotransformer_reference as g  # noqa: E402
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--reference", type=Path, default=REPO.parent / "shared" / "reference" / "geotransformer",
-                   help="official GeoTransformer checkout (default ../shared/reference/geotransformer)")
-    p.add_argument("--pair", type=Path,
-                   default=REPO.parent / "shared" / "data" / "3dmatch" / "pairs" / "regtr_redkitchen_0_5",
-                   help="a pair folder with cloud_bin_<i>.pth (reference) and cloud_bin_<j>.pth (source) and gt.json")
+    p.add_argument(
+        "--reference",
+        type=Path,
+        default=REPO.parent / "shared" / "reference" / "geotransformer",
+        help="official GeoTransformer checkout (default ../shared/reference/geotransformer)",
+    )
+    p.add_argument(
+        "--pair",
+        type=Path,
+        default=REPO.parent / "shared" / "data" / "3dmatch" / "pairs" / "regtr_redkitchen_0_5",
+        help="a pair folder with cloud_bin_<i>.pth (reference) and cloud_bin_<j>.pth (source) and gt.json",
+    )
     p.add_argument("--ref", default="cloud_bin_0.pth", help="reference fragment in --pair")
     p.add_argument("--src", default="cloud_bin_5.pth", help="source fragment in --pair")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads for both models (default 2)")
     p.add_argument("--repeats", type=int, default=3, help="timed forwards per model after one warm-up (default 3)")
-    p.add_argument("--neighbor-limits", type=int, nargs=4, default=[38, 36, 36, 38],
-                   help="neighbour limits per level, the same for both (default 38 36 36 38)")
-    p.add_argument("--build-dir", type=Path, default=g.default_build_dir(),
-                   help="where the official CPU extension is compiled (once; default $OAAFORMER_GEOTR_BUILD, "
-                        "else ~/.cache/oaaformer/geotransformer-ext)")
+    p.add_argument(
+        "--neighbor-limits",
+        type=int,
+        nargs=4,
+        default=[38, 36, 36, 38],
+        help="neighbour limits per level, the same for both (default 38 36 36 38)",
+    )
+    p.add_argument(
+        "--build-dir",
+        type=Path,
+        default=g.default_build_dir(),
+        help="where the official CPU extension is compiled (once; default $OAAFORMER_GEOTR_BUILD, "
+        "else ~/.cache/oaaformer/geotransformer-ext)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     return p
 
@@ -65,8 +82,9 @@ def main(argv=None) -> int:
     ref = torch.load(args.pair / args.ref, weights_only=False).astype(np.float32)
     src = torch.load(args.pair / args.src, weights_only=False).astype(np.float32)
     T = np.asarray(json.loads((args.pair / "gt.json").read_text())["T_source_to_target"], np.float32)
-    data = g.precompute(torch.from_numpy(np.concatenate([ref, src])), torch.tensor([len(ref), len(src)]),
-                        exp.cfg, args.neighbor_limits)
+    data = g.precompute(
+        torch.from_numpy(np.concatenate([ref, src])), torch.tensor([len(ref), len(src)]), exp.cfg, args.neighbor_limits
+    )
     data.update(features=torch.ones(len(ref) + len(src), 1), transform=torch.from_numpy(T), batch_size=1)
     batch = {k: data[k] for k in ("points", "lengths", "neighbors", "subsampling", "upsampling", "features")}
     batch.update(batch_size=1)
@@ -89,16 +107,26 @@ def main(argv=None) -> int:
                 ts.append(time.perf_counter() - t0)
             times[name] = ts
         diff = float((run_ours().double() - run_theirs().double()).abs().max())
-    res = {"pair": str(args.pair), "points": [len(ref), len(src)], "threads": args.threads,
-           "superpoints": [int(x) for x in data["lengths"][-1]],
-           "median_s": {k: statistics.median(v) for k, v in times.items()},
-           "times_s": times, "transform_max_abs_diff": diff, "torch": torch.__version__}
-    print(f"pair {args.pair.name}: {len(ref)} / {len(src)} points, {args.threads} threads, "
-          f"{args.repeats} timed forwards each (after one warm-up)")
+    res = {
+        "pair": str(args.pair),
+        "points": [len(ref), len(src)],
+        "threads": args.threads,
+        "superpoints": [int(x) for x in data["lengths"][-1]],
+        "median_s": {k: statistics.median(v) for k, v in times.items()},
+        "times_s": times,
+        "transform_max_abs_diff": diff,
+        "torch": torch.__version__,
+    }
+    print(
+        f"pair {args.pair.name}: {len(ref)} / {len(src)} points, {args.threads} threads, "
+        f"{args.repeats} timed forwards each (after one warm-up)"
+    )
     for k, v in times.items():
         print(f"  {k:14s} median {statistics.median(v):7.2f} s   ({', '.join(f'{t:.2f}' for t in v)})")
-    print(f"  speed-up {res['median_s']['official'] / res['median_s']['ours_all_off']:.2f}x; "
-          f"transforms differ by {diff:.2e} (max abs)")
+    print(
+        f"  speed-up {res['median_s']['official'] / res['median_s']['ours_all_off']:.2f}x; "
+        f"transforms differ by {diff:.2e} (max abs)"
+    )
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
     return 0

@@ -28,6 +28,7 @@ Weights are random (``torch.manual_seed(0)``): timings are representative, match
 
 Not a test; results go to docs/benchmarks.md ("## Network").
 """
+
 from __future__ import annotations
 
 import argparse
@@ -90,13 +91,22 @@ def load_pair(path):
     3DMatch-scale synthetic scene pair (for machines without ../shared/data)."""
     if str(path).startswith("synthetic"):
         from oaaformer.data import SyntheticPairs
+
         index = int(str(path).split(":")[1]) if ":" in str(path) else 0
         it = SyntheticPairs(kind="scenes", num_pairs=index + 1, seed=0, split="test")[index]
-        return {"src_points": it["src_points"], "ref_points": it["ref_points"], "transform": it["transform"],
-                "name": f"synthetic scene {index}"}
+        return {
+            "src_points": it["src_points"],
+            "ref_points": it["ref_points"],
+            "transform": it["transform"],
+            "name": f"synthetic scene {index}",
+        }
     pair = read_real_pair(Path(path))
-    return {"src_points": pair["src_points"].astype(np.float32), "ref_points": pair["ref_points"].astype(np.float32),
-            "transform": pair["transform"], "name": pair["name"]}
+    return {
+        "src_points": pair["src_points"].astype(np.float32),
+        "ref_points": pair["ref_points"].astype(np.float32),
+        "transform": pair["transform"],
+        "name": pair["name"],
+    }
 
 
 def build(cfg, device):
@@ -110,18 +120,25 @@ def section_params(args):
     print("| config | total | backbone | coarse transformer | overlap head | LTM | OT |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     rows = [(name, ()) for name in available_presets()]
-    rows += [(f"{args.config} GeoTr (all modules off)", ("model.soft_matching=false", "model.overlap_detection=false",
-                                                          "model.linear_transformer=false")),
-             (f"{args.config} MLP overlap head", ("model.overlap_head=mlp",)),
-             (f"{args.config} absolute PE", ("model.position_embedding=absolute",))]
+    rows += [
+        (
+            f"{args.config} GeoTr (all modules off)",
+            ("model.soft_matching=false", "model.overlap_detection=false", "model.linear_transformer=false"),
+        ),
+        (f"{args.config} MLP overlap head", ("model.overlap_head=mlp",)),
+        (f"{args.config} absolute PE", ("model.position_embedding=absolute",)),
+    ]
     for label, ov in rows:
         name = label.split()[0]
         model = oaaformer.build_model(oaaformer.load_config(name, *ov))
 
         def count(m):
             return sum(p.numel() for p in m.parameters()) if m is not None else 0
-        print(f"| {label} | {count(model):,} | {count(model.backbone):,} | {count(model.transformer):,} | "
-              f"{count(model.overlap_head):,} | {count(model.ltm):,} | {count(model.optimal_transport):,} |")
+
+        print(
+            f"| {label} | {count(model):,} | {count(model.backbone):,} | {count(model.transformer):,} | "
+            f"{count(model.overlap_head):,} | {count(model.ltm):,} | {count(model.optimal_transport):,} |"
+        )
 
 
 def run_forward(model, item, cfg, device, repeats, label):
@@ -164,11 +181,15 @@ def run_forward(model, item, cfg, device, repeats, label):
         info = {
             "levels": [int(x.sum()) for x in batch["lengths"]],
             "superpoints": (out["ref_points_c"].shape[0], out["src_points_c"].shape[0]),
-            "coarse": int(out["coarse_matches"].shape[0]), "fallback": bool(out["coarse_fallback"]),
+            "coarse": int(out["coarse_matches"].shape[0]),
+            "fallback": bool(out["coarse_fallback"]),
             "region": (int(out["ref_region"].numel()), int(out["src_region"].numel())) if "ref_region" in out else None,
             "corr": int(out["corr_scores"].shape[0]),
-            "peak_total": (torch.cuda.max_memory_allocated(device) if device.type == "cuda"
-                           else max(r for _, r in sampler.samples) - sampler.base),
+            "peak_total": (
+                torch.cuda.max_memory_allocated(device)
+                if device.type == "cuda"
+                else max(r for _, r in sampler.samples) - sampler.base
+            ),
         }
     model.profile_stages = False
     med = {s: statistics.median(times[s]) for s in STAGES}
@@ -182,25 +203,35 @@ def print_stage_table(results, device):
     print("|---|---|---:|---:|")
     for label, (med, pk, total, info) in results:
         for s in STAGES:
-            p = "-" if np.isnan(pk[s]) else f"{pk[s] / 2 ** 20:.0f}"
+            p = "-" if np.isnan(pk[s]) else f"{pk[s] / 2**20:.0f}"
             print(f"| {label} | {s} | {med[s] * 1e3:.1f} | {p} |")
-        print(f"| {label} | **forward total** (excl. input) | **{total * 1e3:.1f}** | "
-              f"**{info['peak_total'] / 2 ** 20:.0f}** |")
+        print(
+            f"| {label} | **forward total** (excl. input) | **{total * 1e3:.1f}** | "
+            f"**{info['peak_total'] / 2**20:.0f}** |"
+        )
     print()
     for label, (_, _, _, info) in results:
-        print(f"- {label}: points per level {info['levels']}, superpoints {info['superpoints']}, "
-              f"coarse matches {info['coarse']} (fallback {info['fallback']}), LTM region {info['region']}, "
-              f"correspondences {info['corr']}")
+        print(
+            f"- {label}: points per level {info['levels']}, superpoints {info['superpoints']}, "
+            f"coarse matches {info['coarse']} (fallback {info['fallback']}), LTM region {info['region']}, "
+            f"correspondences {info['corr']}"
+        )
 
 
 def section_pair(args, cfg, device, item):
-    print(f"\n### 3DMatch pair forward ({item['name']}, {len(item['ref_points'])} + {len(item['src_points'])} "
-          f"points), config {args.config}, estimator {cfg.pose.method}\n")
+    print(
+        f"\n### 3DMatch pair forward ({item['name']}, {len(item['ref_points'])} + {len(item['src_points'])} "
+        f"points), config {args.config}, estimator {cfg.pose.method}\n"
+    )
     results = []
     variants = [("OAAFormer", ())]
     if not args.no_geotr:
-        variants.append(("GeoTr (all off)", ("model.soft_matching=false", "model.overlap_detection=false",
-                                             "model.linear_transformer=false")))
+        variants.append(
+            (
+                "GeoTr (all off)",
+                ("model.soft_matching=false", "model.overlap_detection=false", "model.linear_transformer=false"),
+            )
+        )
     for label, ov in variants:
         c = oaaformer.config.apply_overrides(cfg, ov)
         results.append((label, run_forward(build(c, device), item, c, device, args.repeats, label)))
@@ -216,45 +247,71 @@ def tile_state(out, parts, overlaps, feats, k, offset=50.0):
         pts = out[f"{side}_points_f"]
         m = pts.shape[0]
         new[f"{side}_points_f"] = torch.cat([shift(pts, i) for i in range(k)])
-        idx = torch.cat([torch.where(part.patch_mask, part.patch_idx + i * m, torch.full_like(part.patch_idx, k * m))
-                         for i in range(k)])
-        new[f"{side}_part"] = Partition(part.point_to_node.repeat(k), part.node_masks.repeat(k), idx,
-                                        part.patch_mask.repeat(k, 1))
+        idx = torch.cat(
+            [
+                torch.where(part.patch_mask, part.patch_idx + i * m, torch.full_like(part.patch_idx, k * m))
+                for i in range(k)
+            ]
+        )
+        new[f"{side}_part"] = Partition(
+            part.point_to_node.repeat(k), part.node_masks.repeat(k), idx, part.patch_mask.repeat(k, 1)
+        )
     a, b = out["ref_points_c"].shape[0], out["src_points_c"].shape[0]
     cm = out["coarse_matches"]
     new["coarse_matches"] = torch.cat([cm + cm.new_tensor([i * a, i * b]) for i in range(k)])
     ro, so = overlaps
     rf, sf = feats
-    return (new, (None if ro is None else ro.repeat(k)), (None if so is None else so.repeat(k)),
-            rf.repeat(k, 1), sf.repeat(k, 1))
+    return (
+        new,
+        (None if ro is None else ro.repeat(k)),
+        (None if so is None else so.repeat(k)),
+        rf.repeat(k, 1),
+        sf.repeat(k, 1),
+    )
 
 
 def section_scaling(args, cfg, device, item):
-    print("\n### Fine stage vs overlap-region size (the pair's GT overlap region and best GT coarse matches, "
-          "tiled k times)\n")
+    print(
+        "\n### Fine stage vs overlap-region size (the pair's GT overlap region and best GT coarse matches, "
+        "tiled k times)\n"
+    )
     model = build(cfg, device)
     batch = model._to_device(collate([item], cfg))
     with torch.no_grad():
-        fc, ff = model.backbone(batch["features"], batch["points"], batch["neighbors"], batch["subsampling"],
-                                batch["upsampling"], [None] * len(batch["points"]), 1)
+        fc, ff = model.backbone(
+            batch["features"],
+            batch["points"],
+            batch["neighbors"],
+            batch["subsampling"],
+            batch["upsampling"],
+            [None] * len(batch["points"]),
+            1,
+        )
         lc, lf = batch["lengths"][-1], batch["lengths"][cfg.fine.fine_level - 1]
         pc, pf = batch["points"][-1], batch["points"][cfg.fine.fine_level - 1]
-        out = {"ref_points_c": pc[:lc[0]], "src_points_c": pc[lc[0]:], "ref_points_f": pf[:lf[0]],
-               "src_points_f": pf[lf[0]:]}
-        rp, sp, gt, ro, so = model._coarse_stage(out, fc[:lc[0]], fc[lc[0]:], batch["transform"][0])
+        out = {
+            "ref_points_c": pc[: lc[0]],
+            "src_points_c": pc[lc[0] :],
+            "ref_points_f": pf[: lf[0]],
+            "src_points_f": pf[lf[0] :],
+        }
+        rp, sp, gt, ro, so = model._coarse_stage(out, fc[: lc[0]], fc[lc[0] :], batch["transform"][0])
     # random weights predict no meaningful overlap: stand in for a trained model with the GT
     # overlap labels (region = the true overlap patches) and the best GT coarse matches
     ro, so = out["ref_overlap_labels"], out["src_overlap_labels"]
     keep = gt.overlaps > cfg.coarse_matching.overlap_threshold
-    order = torch.argsort(gt.overlaps[keep], descending=True)[:args.coarse]
+    order = torch.argsort(gt.overlaps[keep], descending=True)[: args.coarse]
     out["coarse_matches"] = gt.indices[keep][order]
     print("| k | region points (ref + src) | coarse matches | fine stage (ms) | x vs 1x | LTM only (ms) | x vs 1x |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     base = base_ltm = None
     for k in args.scales:
-        st, ro_k, so_k, rf_k, sf_k = tile_state(out, (rp, sp), (ro, so), (ff[:lf[0]], ff[lf[0]:]), k)
-        o = {"ref_points_f": st["ref_points_f"], "src_points_f": st["src_points_f"],
-             "coarse_matches": st["coarse_matches"]}
+        st, ro_k, so_k, rf_k, sf_k = tile_state(out, (rp, sp), (ro, so), (ff[: lf[0]], ff[lf[0] :]), k)
+        o = {
+            "ref_points_f": st["ref_points_f"],
+            "src_points_f": st["src_points_f"],
+            "coarse_matches": st["coarse_matches"],
+        }
         ts, tl = [], []
         clock = time.process_time if device.type == "cpu" else time.perf_counter
         for r in range(args.repeats + 1):
@@ -266,8 +323,12 @@ def section_scaling(args, cfg, device, item):
             cuda_sync(device)
             t1 = clock()
             with torch.no_grad():
-                model.ltm(rf_k[o2["ref_region"]], sf_k[o2["src_region"]], st["ref_points_f"][o2["ref_region"]],
-                          st["src_points_f"][o2["src_region"]])
+                model.ltm(
+                    rf_k[o2["ref_region"]],
+                    sf_k[o2["src_region"]],
+                    st["ref_points_f"][o2["ref_region"]],
+                    st["src_points_f"][o2["src_region"]],
+                )
             cuda_sync(device)
             if r:
                 ts.append(t1 - t0)
@@ -275,8 +336,11 @@ def section_scaling(args, cfg, device, item):
         t, t_ltm = statistics.median(ts), statistics.median(tl)
         base, base_ltm = base or t, base_ltm or t_ltm
         reg = o2["ref_region"].numel() + o2["src_region"].numel()
-        print(f"| {k} | {reg} | {o2['coarse_matches'].shape[0]} | {t * 1e3:.1f} | {t / base:.2f} | "
-              f"{t_ltm * 1e3:.1f} | {t_ltm / base_ltm:.2f} |", flush=True)
+        print(
+            f"| {k} | {reg} | {o2['coarse_matches'].shape[0]} | {t * 1e3:.1f} | {t / base:.2f} | "
+            f"{t_ltm * 1e3:.1f} | {t_ltm / base_ltm:.2f} |",
+            flush=True,
+        )
 
 
 def densify(points: np.ndarray, n: int, rng, sigma=0.005) -> np.ndarray:
@@ -305,26 +369,37 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     ap.add_argument("--config", default="3dmatch")
-    ap.add_argument("--pair", default=str(DEFAULT_PAIR),
-                    help="folder with gt.json and the two .pth fragments, or synthetic[:INDEX]")
+    ap.add_argument(
+        "--pair", default=str(DEFAULT_PAIR), help="folder with gt.json and the two .pth fragments, or synthetic[:INDEX]"
+    )
     ap.add_argument("--estimator", default=None, choices=ESTIMATORS, help="default: the config's pose.method")
     ap.add_argument("--neighbor-limits", type=int, nargs="+", default=GEOTR_LIMITS)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads (default: 1 on CPU so that CPU time = uncontended time; torch's default on CUDA)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: 1 on CPU so that CPU time = uncontended time; torch's default on CUDA)",
+    )
     ap.add_argument("--scales", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--tiles", type=int, nargs="*", default=[4], help="large section: scenes tiled t times")
     ap.add_argument("--coarse", type=int, default=256, help="coarse matches per tile in the scaling section")
     ap.add_argument("--large", type=int, nargs="*", default=[60000, 100000])
     ap.add_argument("--no-geotr", action="store_true", help="skip the GeoTr-baseline row of the pair section")
-    ap.add_argument("--sections", nargs="+", default=["params", "pair", "scaling", "large"],
-                    choices=["params", "pair", "scaling", "large"])
+    ap.add_argument(
+        "--sections",
+        nargs="+",
+        default=["params", "pair", "scaling", "large"],
+        choices=["params", "pair", "scaling", "large"],
+    )
     args = ap.parse_args(argv)
     from oaaformer.device import resolve_device
+
     device = resolve_device(args.device, "bench_model", SystemExit, flag="--device")
     if args.threads or device.type == "cpu":
         torch.set_num_threads(args.threads or 1)
         from oaaformer.ops import set_num_threads
+
         set_num_threads(args.threads or 1)  # the C++ input preparation too
     overrides = [f"backbone.neighbor_limits={list(args.neighbor_limits)}"]
     if args.estimator:
@@ -332,9 +407,11 @@ def main(argv=None):
     cfg = oaaformer.load_config(args.config, *overrides)
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     clock = "process CPU time" if device.type == "cpu" else "wall time after CUDA synchronisation"
-    print(f"# bench_model: device={device} ({dev_name}), threads={torch.get_num_threads()}, {clock}, "
-          f"torch {torch.__version__}, "
-          f"config={args.config}, neighbor_limits={args.neighbor_limits}, load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"# bench_model: device={device} ({dev_name}), threads={torch.get_num_threads()}, {clock}, "
+        f"torch {torch.__version__}, "
+        f"config={args.config}, neighbor_limits={args.neighbor_limits}, load average {os.getloadavg()[0]:.1f}"
+    )
     if "params" in args.sections:
         section_params(args)
     pair = args.pair

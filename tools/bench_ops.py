@@ -14,6 +14,7 @@ prebuilt legacy PointCloud (the Vector3dVector conversion is excluded, in its fa
 
     python tools/bench_ops.py [--fragment PATH] [--repeats 7] [--threads N] [--only fragment]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,15 @@ from oaaformer import ops
 from oaaformer.bench import interleaved_medians, synthetic_scene  # also the core of `oaaformer bench`
 from oaaformer.io import read_points
 
-_DEFAULT_FRAGMENT = (Path(__file__).resolve().parents[1].parent / "shared" / "data" / "3dmatch"
-                     / "pairs" / "regtr_redkitchen_0_5" / "cloud_bin_0.pth")
+_DEFAULT_FRAGMENT = (
+    Path(__file__).resolve().parents[1].parent
+    / "shared"
+    / "data"
+    / "3dmatch"
+    / "pairs"
+    / "regtr_redkitchen_0_5"
+    / "cloud_bin_0.pth"
+)
 RADIUS, MAX_NEIGHBORS, K, VOXEL = 0.0625, 40, 16, 0.025
 
 
@@ -43,9 +51,13 @@ def bench_input(name: str, raw: np.ndarray, repeats: int) -> list[tuple[str, str
     n_raw = np.array([len(raw32)], np.int64)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw32.astype(np.float64)))
     label = f"grid_subsample (v={VOXEL})"
-    for impl, ms in interleaved_medians([
+    for impl, ms in interleaved_medians(
+        [
             ("ours", lambda: ops.grid_subsample(raw32, n_raw, VOXEL)),
-            ("open3d voxel_down_sample", lambda: pcd.voxel_down_sample(VOXEL))], repeats):
+            ("open3d voxel_down_sample", lambda: pcd.voxel_down_sample(VOXEL)),
+        ],
+        repeats,
+    ):
         rows.append((label, impl, ms))
 
     # Neighbour searches on the 2.5 cm cloud (the fragment is already on that grid).
@@ -70,16 +82,24 @@ def bench_input(name: str, raw: np.ndarray, repeats: int) -> list[tuple[str, str
         return nns.knn_search(pts_t, K)
 
     label = f"radius (r={RADIUS}, max {MAX_NEIGHBORS})"
-    for impl, ms in interleaved_medians([
+    for impl, ms in interleaved_medians(
+        [
             ("ours", lambda: ops.radius_neighbors(pts, pts, lens, lens, RADIUS, MAX_NEIGHBORS)),
             ("scipy cKDTree.query", scipy_radius),
-            ("open3d.core hybrid_search", o3d_radius)], repeats):
+            ("open3d.core hybrid_search", o3d_radius),
+        ],
+        repeats,
+    ):
         rows.append((label, impl, ms))
     label = f"knn (k={K})"
-    for impl, ms in interleaved_medians([
+    for impl, ms in interleaved_medians(
+        [
             ("ours", lambda: ops.knn(pts, pts, K)),
             ("scipy cKDTree.query", scipy_knn),
-            ("open3d.core knn_search", o3d_knn)], repeats):
+            ("open3d.core knn_search", o3d_knn),
+        ],
+        repeats,
+    ):
         rows.append((label, impl, ms))
     return rows, len(raw32), len(pts)
 
@@ -100,8 +120,7 @@ def main() -> None:
     ap.add_argument("--fragment", type=Path, default=_DEFAULT_FRAGMENT)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=None, help="ops.set_num_threads (default: all)")
-    ap.add_argument("--only", choices=["fragment", "synthetic"], default=None,
-                    help="run one input only (quick checks)")
+    ap.add_argument("--only", choices=["fragment", "synthetic"], default=None, help="run one input only (quick checks)")
     args = ap.parse_args()
     if args.threads:
         ops.set_num_threads(args.threads)
@@ -125,12 +144,19 @@ def main() -> None:
             results[(op, impl, name)] = ms
 
     names = [n for n, _ in inputs]
-    print(f"machine: {os.cpu_count()} CPUs ({cpu_model()}); ours: {ops.get_num_threads()} threads;"
-          f" median of {args.repeats} interleaved rounds; load average before: {os.getloadavg()[0]:.1f}")
+    print(
+        f"machine: {os.cpu_count()} CPUs ({cpu_model()}); ours: {ops.get_num_threads()} threads;"
+        f" median of {args.repeats} interleaved rounds; load average before: {os.getloadavg()[0]:.1f}"
+    )
     for n in names:
         print(f"  {n}: {sizes[n][0]} points raw, {sizes[n][1]} after the 0.025 grid")
-    head = "| op | implementation | " + " | ".join(f"{n} (ms)" for n in names) + " | " + \
-        " | ".join(f"ours speed-up, {n}" for n in names) + " |"
+    head = (
+        "| op | implementation | "
+        + " | ".join(f"{n} (ms)" for n in names)
+        + " | "
+        + " | ".join(f"ours speed-up, {n}" for n in names)
+        + " |"
+    )
     print(head)
     print("|" + "---|" * (2 + 2 * len(names)))
     ops_order = list(dict.fromkeys(op for op, _, _ in results))
@@ -138,10 +164,10 @@ def main() -> None:
         impls = list(dict.fromkeys(i for o, i, _ in results if o == op))
         for impl in impls:
             ms = [results[(op, impl, n)] for n in names]
-            ratio = ["" if impl == "ours" else f"{results[(op, impl, n)] / results[(op, 'ours', n)]:.2f}x"
-                     for n in names]
-            print(f"| {op} | {impl} | " + " | ".join(f"{m:.1f}" for m in ms) + " | " +
-                  " | ".join(ratio) + " |")
+            ratio = [
+                "" if impl == "ours" else f"{results[(op, impl, n)] / results[(op, 'ours', n)]:.2f}x" for n in names
+            ]
+            print(f"| {op} | {impl} | " + " | ".join(f"{m:.1f}" for m in ms) + " | " + " | ".join(ratio) + " |")
 
 
 if __name__ == "__main__":

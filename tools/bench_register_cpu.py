@@ -34,6 +34,7 @@ copies of the pair tiled 30 m apart until each cloud holds N points after the mo
 Not a test; prints a markdown table (and ``--json`` a JSON line). The machine's load average is
 printed with the table: timings on a shared machine are noisy.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -89,10 +90,18 @@ def ours_runner(src: Path, ref: Path, model, table: str = "inference", **kw):
         tm = res.timings
         model.profile_stages = False
         model.transformer.embedding.table = "inference"
-        return {"read": t_read, "prepare": tm["preprocess"] + tm["collate"], "backbone": st.get("backbone", 0.0),
-                "coarse": st.get("coarse", 0.0), "fine": st.get("fine", 0.0),
-                "pose": tm["pose"] + tm.get("diagnostics", 0.0), "network": tm["network"], "total": total,
-                "correspondences": len(res.corr_scores)}
+        return {
+            "read": t_read,
+            "prepare": tm["preprocess"] + tm["collate"],
+            "backbone": st.get("backbone", 0.0),
+            "coarse": st.get("coarse", 0.0),
+            "fine": st.get("fine", 0.0),
+            "pose": tm["pose"] + tm.get("diagnostics", 0.0),
+            "network": tm["network"],
+            "total": total,
+            "correspondences": len(res.corr_scores),
+        }
+
     return once
 
 
@@ -117,15 +126,22 @@ def cli_runner(src: Path, ref: Path, threads: int):
 
     def once() -> dict:
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "oaaformer.cli", "register", str(src), str(ref), "--device", "cpu"],
-                       check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        subprocess.run(
+            [sys.executable, "-m", "oaaformer.cli", "register", str(src), str(ref), "--device", "cpu"],
+            check=True,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         return {"total": time.perf_counter() - t0}
+
     return once
 
 
 # ------------------------------------------------------------------------------------ official
 def load_official(build_dir: Path):
     from geotransformer_reference import Experiment, cpu_only, import_reference  # the tests' oracle loader
+
     import_reference(REFERENCE, build_dir)
     exp = Experiment(REFERENCE, "3dmatch")
     model = exp.build_model(seed=0).eval()
@@ -134,8 +150,10 @@ def load_official(build_dir: Path):
 
 def official_runner(src: Path | None, ref: Path | None, build_dir: Path, points=None):
     import torch
+
     exp, model, cpu_only = load_official(build_dir)
     from geotransformer.utils.data import registration_collate_fn_stack_mode
+
     cfg = exp.cfg
     spans = {}
 
@@ -145,6 +163,7 @@ def official_runner(src: Path | None, ref: Path | None, build_dir: Path, points=
 
         def post(*_):
             spans[name] = spans.get(name, 0.0) + time.perf_counter() - spans.pop(name + "_t0")
+
         module.register_forward_pre_hook(pre)
         module.register_forward_hook(post)
 
@@ -161,11 +180,16 @@ def official_runner(src: Path | None, ref: Path | None, build_dir: Path, points=
             src_pts, ref_pts = points
         t_read = time.perf_counter() - t0
         t1 = time.perf_counter()
-        data = {"ref_points": ref_pts, "src_points": src_pts,
-                "ref_feats": np.ones((len(ref_pts), 1), np.float32), "src_feats": np.ones((len(src_pts), 1), np.float32),
-                "transform": np.eye(4, dtype=np.float32)}
-        batch = registration_collate_fn_stack_mode([data], cfg.backbone.num_stages, cfg.backbone.init_voxel_size,
-                                                   cfg.backbone.init_radius, GEOTR_LIMITS)
+        data = {
+            "ref_points": ref_pts,
+            "src_points": src_pts,
+            "ref_feats": np.ones((len(ref_pts), 1), np.float32),
+            "src_feats": np.ones((len(src_pts), 1), np.float32),
+            "transform": np.eye(4, dtype=np.float32),
+        }
+        batch = registration_collate_fn_stack_mode(
+            [data], cfg.backbone.num_stages, cfg.backbone.init_voxel_size, cfg.backbone.init_radius, GEOTR_LIMITS
+        )
         batch["transform"] = torch.from_numpy(data["transform"])
         # its neighbour tables are column slices; its trainer's to_cuda copies make them
         # contiguous (its index_select uses .view): the same copy here
@@ -179,9 +203,18 @@ def official_runner(src: Path | None, ref: Path | None, build_dir: Path, points=
         bb, tr = spans.get("backbone", 0.0), spans.get("transformer", 0.0)
         # coarse = the transformer; the rest of the forward is coarse matching and the fine level
         # with its LGR pose (one call in the official model)
-        return {"read": t_read, "prepare": t_prep, "backbone": bb, "coarse": tr, "fine": t_net - bb - tr,
-                "pose": float("nan"), "network": t_net, "total": total,
-                "correspondences": int(out["src_corr_points"].shape[0])}
+        return {
+            "read": t_read,
+            "prepare": t_prep,
+            "backbone": bb,
+            "coarse": tr,
+            "fine": t_net - bb - tr,
+            "pose": float("nan"),
+            "network": t_net,
+            "total": total,
+            "correspondences": int(out["src_corr_points"].shape[0]),
+        }
+
     return once
 
 
@@ -191,6 +224,7 @@ def tiled_pair(scene: str, src: int, ref: int, target: int, voxel: float = 0.025
     import torch
 
     from oaaformer.ops import grid_subsample
+
     s = torch.load(fragment(scene, src), weights_only=False)
     r = torch.load(fragment(scene, ref), weights_only=False)
     n = len(grid_subsample(np.asarray(s, np.float32), np.array([len(s)]), voxel).points)
@@ -206,6 +240,7 @@ def tiled_pair(scene: str, src: int, ref: int, target: int, voxel: float = 0.025
 
 def child_large(args) -> dict:
     import torch
+
     torch.set_num_threads(args.threads)
     src, ref = tiled_pair(args.scene, args.src, args.ref, args.large)
     if args.child == "official":
@@ -213,11 +248,13 @@ def child_large(args) -> dict:
         row = official_runner(None, None, Path(args.build_dir), points=(src, ref))()
     else:
         import oaaformer
+
         model = oaaformer.load_model(args.weights, device="cpu")
         if args.child == "exact":
             model.transformer.embedding.table = "off"
         base = vm_kib("VmRSS")
         from oaaformer import api
+
         model.profile_stages = True
         model.stage_stats = {}
         t0 = time.perf_counter()
@@ -231,13 +268,31 @@ def large_rows(args) -> dict:
     rows = {}
     kinds = ["ours"] + (["exact"] if args.exact else []) + (["official"] if args.large_official else [])
     for kind in kinds:
-        cmd = [sys.executable, __file__, "--child", kind, "--large", str(args.large), "--threads", str(args.threads),
-               "--scene", args.scene, "--src", str(args.src), "--ref", str(args.ref), "--build-dir", args.build_dir]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--child",
+            kind,
+            "--large",
+            str(args.large),
+            "--threads",
+            str(args.threads),
+            "--scene",
+            args.scene,
+            "--src",
+            str(args.src),
+            "--ref",
+            str(args.ref),
+            "--build-dir",
+            args.build_dir,
+        ]
         if args.weights:
             cmd += ["--weights", args.weights]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
-            rows[kind] = {"error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"rc {out.returncode}"}
+            rows[kind] = {
+                "error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"rc {out.returncode}"
+            }
         else:
             rows[kind] = json.loads(out.stdout.strip().splitlines()[-1])
     return rows
@@ -249,8 +304,9 @@ def fmt(x) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    )
     p.add_argument("--scene", default="7-scenes-redkitchen", help="3DMatch test scene under shared/data/3dmatch/test")
     p.add_argument("--src", type=int, default=5, help="source fragment index (default 5)")
     p.add_argument("--ref", type=int, default=0, help="reference fragment index (default 0)")
@@ -262,8 +318,11 @@ def main(argv=None) -> int:
     p.add_argument("--no-official", action="store_true", help="skip the official GeoTransformer row")
     p.add_argument("--large", type=int, default=0, metavar="N", help="peak memory for N points per cloud (0: skip)")
     p.add_argument("--large-official", action="store_true", help="also run the official model on the large case")
-    p.add_argument("--build-dir", default=str(Path.home() / ".cache" / "oaaformer" / "geotransformer-ext"),
-                   help="cache folder of the official extension build")
+    p.add_argument(
+        "--build-dir",
+        default=str(Path.home() / ".cache" / "oaaformer" / "geotransformer-ext"),
+        help="cache folder of the official extension build",
+    )
     p.add_argument("--json", action="store_true", help="also print the results as one JSON line")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -275,6 +334,7 @@ def main(argv=None) -> int:
     import torch
 
     import oaaformer
+
     torch.set_num_threads(args.threads)
     src, ref = fragment(args.scene, args.src), fragment(args.scene, args.ref)
     for f in (src, ref):
@@ -293,17 +353,24 @@ def main(argv=None) -> int:
     large = large_rows(args) if args.large else {}
     load1 = os.getloadavg()[0]
 
-    print(f"\n{args.scene} cloud_bin_{args.src} -> cloud_bin_{args.ref}, CPU {cpu_name()}, {args.threads} threads, "
-          f"torch {torch.__version__}, median of {args.repeats} (load average {load0:.1f} -> {load1:.1f})\n")
+    print(
+        f"\n{args.scene} cloud_bin_{args.src} -> cloud_bin_{args.ref}, CPU {cpu_name()}, {args.threads} threads, "
+        f"torch {torch.__version__}, median of {args.repeats} (load average {load0:.1f} -> {load1:.1f})\n"
+    )
     print("| row | " + " | ".join(STAGES) + " | network | total (s) | corr |")
     print("|---|" + "---:|" * (len(STAGES) + 3))
     for name, r in rows.items():
-        print(f"| {name} | " + " | ".join(fmt(r.get(s)) for s in STAGES)
-              + f" | {fmt(r.get('network'))} | **{fmt(r['total'])}** | {r.get('correspondences', '-')} |")
+        print(
+            f"| {name} | "
+            + " | ".join(fmt(r.get(s)) for s in STAGES)
+            + f" | {fmt(r.get('network'))} | **{fmt(r['total'])}** | {r.get('correspondences', '-')} |"
+        )
     off = rows.get("GeoTransformer (official)")
     if off:
-        print(f"\noaaformer total vs official total: {off['total'] / rows['oaaformer']['total']:.1f}x faster; "
-              f"network vs official forward: {off['network'] / rows['oaaformer']['network']:.1f}x")
+        print(
+            f"\noaaformer total vs official total: {off['total'] / rows['oaaformer']['total']:.1f}x faster; "
+            f"network vs official forward: {off['network'] / rows['oaaformer']['network']:.1f}x"
+        )
     if large:
         print(f"\nPeak memory, {args.large} points per cloud (fresh process each, VmHWM):\n")
         print("| row | points after prep (src, ref) | time (s) | peak RSS (MiB) | above start (MiB) |")
@@ -312,8 +379,10 @@ def main(argv=None) -> int:
             if "error" in r:
                 print(f"| {name} | failed: {r['error']} | | | |")
             else:
-                print(f"| {name} | {r.get('points', '-')} | {fmt(r.get('total'))} | {r['peak_mib']:.0f} | "
-                      f"{r['above_start_mib']:.0f} |")
+                print(
+                    f"| {name} | {r.get('points', '-')} | {fmt(r.get('total'))} | {r['peak_mib']:.0f} | "
+                    f"{r['above_start_mib']:.0f} |"
+                )
     if args.json:
         print(json.dumps({"rows": rows, "large": large, "threads": args.threads, "load": [load0, load1]}))
     return 0

@@ -14,6 +14,7 @@ Prints wall time per forward + backward (median), peak memory (CPU: the process'
 high-water mark, one fresh process per case; CUDA: ``max_memory_allocated``) and the dispatched
 aten ops. Not a test; results go to docs/benchmarks.md ("Sinkhorn as one autograd node").
 """
+
 from __future__ import annotations
 
 import argparse
@@ -108,14 +109,20 @@ def main() -> None:
         method, M, K = args.one
         print(json.dumps(measure(method, int(M), int(K), device, args.iterations, args.repeats)))
         return
-    print(f"# Sinkhorn, {args.iterations} rounds, forward + backward, {device_label(device)}, "
-          f"torch {torch.__version__}")
+    print(
+        f"# Sinkhorn, {args.iterations} rounds, forward + backward, {device_label(device)}, torch {torch.__version__}"
+    )
     print("| case | method | time (s) | peak memory (MiB) | dispatched ops |")
     print("|---|---|---:|---:|---:|")
     methods = [("unrolled", "unrolled autograd (peer)"), ("node", "one autograd node")]
-    rows = side_by_side(__file__, device, CASES, methods,
-                        ["--iterations", args.iterations, "--repeats", args.repeats],
-                        lambda method, M, K: measure(method, M, K, device, args.iterations, args.repeats))
+    rows = side_by_side(
+        __file__,
+        device,
+        CASES,
+        methods,
+        ["--iterations", args.iterations, "--repeats", args.repeats],
+        lambda method, M, K: measure(method, M, K, device, args.iterations, args.repeats),
+    )
     for name, label, row in rows:
         print(f"| {name} | {label} | {row['seconds']:.3f} | {row['peak_mib']:.0f} | {row['ops']} |", flush=True)
 

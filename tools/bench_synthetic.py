@@ -9,6 +9,7 @@ pairs of ``benchmark_dataset``). ``--loader-workers N`` also measures pairs/s th
 (``time.process_time``) is also reported, since wall time is unreliable on a shared machine.
 Prints a Markdown table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,11 +39,18 @@ def bench_set(name: str, n: int) -> dict:
         ov.append(it["overlap"])
         npts += [len(it["src_points"]), len(it["ref_points"])]
     t = np.asarray(times)
-    return {"name": name, "pairs": n, "pairs_per_s": n / t.sum(), "cpu_pairs_per_s": n / np.sum(cpu),
-            "ms_mean": 1e3 * t.mean(),
-            "ms_p95": 1e3 * np.percentile(t, 95), "ms_max": 1e3 * t.max(), "overlap": _stats(ov),
-            "overlap_p10_p50_p90": " / ".join(f"{v:.3f}" for v in np.percentile(ov, [10, 50, 90])),
-            "points": f"{np.mean(npts):.0f} / {np.min(npts)} / {np.max(npts)}"}
+    return {
+        "name": name,
+        "pairs": n,
+        "pairs_per_s": n / t.sum(),
+        "cpu_pairs_per_s": n / np.sum(cpu),
+        "ms_mean": 1e3 * t.mean(),
+        "ms_p95": 1e3 * np.percentile(t, 95),
+        "ms_max": 1e3 * t.max(),
+        "overlap": _stats(ov),
+        "overlap_p10_p50_p90": " / ".join(f"{v:.3f}" for v in np.percentile(ov, [10, 50, 90])),
+        "points": f"{np.mean(npts):.0f} / {np.min(npts)} / {np.max(npts)}",
+    }
 
 
 def bench_loader(kind: str, workers: int, n: int) -> float:
@@ -66,19 +74,30 @@ def main() -> None:
     p.add_argument("--loader-workers", type=int, nargs="*", default=[], help="worker counts to measure")
     p.add_argument("--loader-pairs", type=int, default=40)
     args = p.parse_args()
-    print(f"host: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
-    print("| set | pairs | pairs/s (wall) | pairs/s (CPU time) | ms mean / p95 / max (wall) | "
-          "overlap mean / min / max | overlap p10 / p50 / p90 | points mean / min / max |")
+    print(
+        f"host: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}"
+    )
+    print(
+        "| set | pairs | pairs/s (wall) | pairs/s (CPU time) | ms mean / p95 / max (wall) | "
+        "overlap mean / min / max | overlap p10 / p50 / p90 | points mean / min / max |"
+    )
     print("|---|---|---|---|---|---|---|---|")
-    for name, n in (("synthetic", args.objects), ("synthetic-lo", args.objects),
-                    ("synthetic-scenes", args.scenes), ("synthetic-scenes-lo", args.scenes)):
+    for name, n in (
+        ("synthetic", args.objects),
+        ("synthetic-lo", args.objects),
+        ("synthetic-scenes", args.scenes),
+        ("synthetic-scenes-lo", args.scenes),
+    ):
         if n <= 0:
             continue
         r = bench_set(name, n)
-        print(f"| {r['name']} | {r['pairs']} | {r['pairs_per_s']:.1f} | {r['cpu_pairs_per_s']:.1f} | "
-              f"{r['ms_mean']:.0f} / {r['ms_p95']:.0f} / "
-              f"{r['ms_max']:.0f} | {r['overlap']} | {r['overlap_p10_p50_p90']} | {r['points']} |", flush=True)
+        print(
+            f"| {r['name']} | {r['pairs']} | {r['pairs_per_s']:.1f} | {r['cpu_pairs_per_s']:.1f} | "
+            f"{r['ms_mean']:.0f} / {r['ms_p95']:.0f} / "
+            f"{r['ms_max']:.0f} | {r['overlap']} | {r['overlap_p10_p50_p90']} | {r['points']} |",
+            flush=True,
+        )
     for workers in args.loader_workers:
         for kind in ("objects", "scenes"):
             rate = bench_loader(kind, workers, args.loader_pairs * max(workers, 1))

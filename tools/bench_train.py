@@ -18,6 +18,7 @@ median seconds per step, pairs per second, peak GPU memory and the fraction of t
 GPU was busy (kernel time over a profiled window), then our arms' speed-up over the official one.
 Not a test.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,7 @@ def parse_args(argv=None):
     ap.add_argument("--data-root", required=True, help="3DMatch root (Predator or GeoTransformer layout)")
     ap.add_argument("--scenes", nargs="+", required=True, help="scenes whose pairs are used")
     ap.add_argument("--pairs", type=int, default=12, help="distinct pairs cycled through (default 12)")
-    ap.add_argument("--arms", nargs="+", default=["full", "geotr", "official"],
-                    choices=["full", "geotr", "official"])
+    ap.add_argument("--arms", nargs="+", default=["full", "geotr", "official"], choices=["full", "geotr", "official"])
     ap.add_argument("--reference", default=None, help="official GeoTransformer checkout (arm 'official')")
     ap.add_argument("--device", default=default_device())
     ap.add_argument("--warmup", type=int, default=5)
@@ -63,9 +63,17 @@ def parse_args(argv=None):
 def sample_items(a, cfg):
     """``a.pairs`` augmented training items of the named scenes (deterministic)."""
     from oaaformer.data.threedmatch import ThreeDMatch
+
     d = cfg.data
-    ds = ThreeDMatch(a.data_root, split="train", point_limit=d.point_limit, augment=True,
-                     augment_noise=d.augment_noise, scenes=list(a.scenes), min_overlap=d.min_overlap)
+    ds = ThreeDMatch(
+        a.data_root,
+        split="train",
+        point_limit=d.point_limit,
+        augment=True,
+        augment_noise=d.augment_noise,
+        scenes=list(a.scenes),
+        min_overlap=d.min_overlap,
+    )
     picks = np.random.default_rng(0).choice(len(ds), size=min(a.pairs, len(ds)), replace=False)
     return [ds[int(i)] for i in picks]
 
@@ -76,8 +84,11 @@ def our_arm(name, a, items, limits, device):
     from oaaformer.engine.trainer import move_to_device
     from oaaformer.losses import compute_loss
     from oaaformer.models import build_model
-    cfg = apply_overrides(load_config("3dmatch"), ARM_SWITCHES[name] + list(a.overrides)
-                          + [f"backbone.neighbor_limits=[{','.join(map(str, limits))}]"])
+
+    cfg = apply_overrides(
+        load_config("3dmatch"),
+        ARM_SWITCHES[name] + list(a.overrides) + [f"backbone.neighbor_limits=[{','.join(map(str, limits))}]"],
+    )
     torch.manual_seed(0)
     model = build_model(cfg).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
@@ -91,12 +102,14 @@ def our_arm(name, a, items, limits, device):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+
     label = f"{name}{' bf16' if amp else ''}"
     return label, step, batches, sum(p.numel() for p in model.parameters())
 
 
 def official_arm(a, items, limits, device):
     from geotransformer_reference import load_reference
+
     ref = load_reference(a.reference, "3dmatch")
     cfg = ref.make_cfg()
     torch.manual_seed(0)
@@ -105,10 +118,13 @@ def official_arm(a, items, limits, device):
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     batches = []
     for it in items:
-        d = dict(ref_points=it["ref_points"].astype(np.float32), src_points=it["src_points"].astype(np.float32),
-                 ref_feats=np.ones((len(it["ref_points"]), 1), np.float32),
-                 src_feats=np.ones((len(it["src_points"]), 1), np.float32),
-                 transform=np.asarray(it["transform"], np.float32))
+        d = dict(
+            ref_points=it["ref_points"].astype(np.float32),
+            src_points=it["src_points"].astype(np.float32),
+            ref_feats=np.ones((len(it["ref_points"]), 1), np.float32),
+            src_feats=np.ones((len(it["src_points"]), 1), np.float32),
+            transform=np.asarray(it["transform"], np.float32),
+        )
         b = ref.collate([d], cfg, limits)
         batches.append(ref.to_cuda(b) if device.type == "cuda" else b)
 
@@ -118,6 +134,7 @@ def official_arm(a, items, limits, device):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+
     return "official GeoTransformer", step, batches, sum(p.numel() for p in model.parameters())
 
 
@@ -139,6 +156,7 @@ def measure(step, batches, a, device):
     busy = float("nan")
     if cuda and a.profile_steps > 0:
         from torch.profiler import ProfilerActivity, profile
+
         with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
             t0 = time.perf_counter()
             for k in range(a.profile_steps):
@@ -156,22 +174,29 @@ def main(argv=None) -> int:
     device = torch.device(a.device)
     from oaaformer.config import load_config
     from oaaformer.data.calibration import calibrate_neighbor_limits
+
     base = load_config("3dmatch")
     items = sample_items(a, base)
     limits = calibrate_neighbor_limits(items, base)
-    print(f"# {len(items)} pairs of {', '.join(a.scenes)}; neighbour limits {limits}; "
-          f"{torch.cuda.get_device_name() if device.type == 'cuda' else 'cpu'}; torch {torch.__version__}")
+    print(
+        f"# {len(items)} pairs of {', '.join(a.scenes)}; neighbour limits {limits}; "
+        f"{torch.cuda.get_device_name() if device.type == 'cuda' else 'cpu'}; torch {torch.__version__}"
+    )
     rows = []
     for arm in a.arms:
-        label, step, batches, nparams = (official_arm(a, items, limits, device) if arm == "official"
-                                         else our_arm(arm, a, items, limits, device))
+        label, step, batches, nparams = (
+            official_arm(a, items, limits, device) if arm == "official" else our_arm(arm, a, items, limits, device)
+        )
         s, peak, busy = measure(step, batches, a, device)
         rows.append((arm, label, s, peak, busy, nparams))
         del step, batches
         if device.type == "cuda":
             torch.cuda.empty_cache()
-        print(f"{label:28s} {s * 1e3:8.1f} ms/step  {1 / s:6.2f} pairs/s  peak {peak:5.2f} GiB  "
-              f"GPU busy {busy:5.1%}  params {nparams / 1e6:.2f} M", flush=True)
+        print(
+            f"{label:28s} {s * 1e3:8.1f} ms/step  {1 / s:6.2f} pairs/s  peak {peak:5.2f} GiB  "
+            f"GPU busy {busy:5.1%}  params {nparams / 1e6:.2f} M",
+            flush=True,
+        )
     official = next((r for r in rows if r[0] == "official"), None)
     if official is not None:
         for arm, label, s, *_ in rows:

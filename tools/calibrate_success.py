@@ -13,6 +13,7 @@ is left out here. Not a test; results go to docs/benchmarks.md ("A success signa
     python tools/calibrate_success.py --weights scenes --pairs 24 --records runs/tau13/val_tau0.03.pth
     python tools/calibrate_success.py --weights objects --overlap lo --pairs 200 --records runs/val_lo200.pth
 """
+
 from __future__ import annotations
 
 import argparse

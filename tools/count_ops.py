@@ -9,6 +9,7 @@ dispatch mode: what bounds GPU training when each op is a small kernel launch. N
 ``--gpu-path`` counts the ops a CUDA step dispatches where the CPU path differs
 (``oaaformer/modules/device_strategy.py``: one padded embedding pass, fused log-sum-exps).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,12 +38,15 @@ def main() -> None:
     a = ap.parse_args()
     if a.gpu_path:
         from oaaformer.modules import device_strategy
+
         device_strategy.CACHE_FRIENDLY_DEVICES.clear()
     from oaaformer.config import apply_overrides, load_config
     from oaaformer.engine.trainer import Trainer
 
-    cfg = apply_overrides(load_config(a.config), list(a.overrides) + [
-        "train.num_workers=0", f"train.batch_size={a.batch_size}", "train.deterministic=false"])
+    cfg = apply_overrides(
+        load_config(a.config),
+        list(a.overrides) + ["train.num_workers=0", f"train.batch_size={a.batch_size}", "train.deterministic=false"],
+    )
     counts, phase = collections.Counter(), ["forward"]
     with tempfile.TemporaryDirectory() as run:
         trainer = Trainer(cfg, run, device="cpu", progress=False)
@@ -56,9 +60,11 @@ def main() -> None:
             losses["loss"].backward()
     total = sum(counts.values())
     path = "GPU path" if a.gpu_path else "CPU path"
-    print(f"# {a.config}, batch {a.batch_size}, {path}: {total} aten ops per training step "
-          f"(forward {counts['forward']}, loss {counts['loss']}, backward {counts['backward']}); "
-          f"{total / a.batch_size:.0f} per pair")
+    print(
+        f"# {a.config}, batch {a.batch_size}, {path}: {total} aten ops per training step "
+        f"(forward {counts['forward']}, loss {counts['loss']}, backward {counts['backward']}); "
+        f"{total / a.batch_size:.0f} per pair"
+    )
 
 
 if __name__ == "__main__":

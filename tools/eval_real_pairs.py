@@ -11,6 +11,7 @@ true and the estimated pose, which tell a matching failure from an estimator fai
     python tools/eval_real_pairs.py --weights oaaformer/weights/scenes-tiny.pth --estimators fsr lgr
     python tools/eval_real_pairs.py --weights scenes --no-fpfh          # bundled name, model rows only
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,33 +24,44 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tools"))   # sample_data, also when imported (tests)
+sys.path.insert(0, str(REPO / "tools"))  # sample_data, also when imported (tests)
 
 from oaaformer.metrics import info_rmse_squared, inlier_ratio, transform_errors  # noqa: E402
 from oaaformer.registration.estimate import ESTIMATORS  # noqa: E402
 
 from sample_data import data_root, real_pairs  # noqa: E402
 
-RMSE_THRESHOLD = 0.2          # 3DMatch registration recall (m)
-FPFH_VOXEL = 0.025            # FPFH baseline voxel (m), as the model's
-RANSAC_DIST = 0.05            # RANSAC inlier threshold (m), the paper's protocol
-INLIER_RADIUS = 0.1           # IR radius (m), 3DMatch's inlier threshold
+RMSE_THRESHOLD = 0.2  # 3DMatch registration recall (m)
+FPFH_VOXEL = 0.025  # FPFH baseline voxel (m), as the model's
+RANSAC_DIST = 0.05  # RANSAC inlier threshold (m), the paper's protocol
+INLIER_RADIUS = 0.1  # IR radius (m), 3DMatch's inlier threshold
 
 
 def pairs(root: Path):
     """Yield ``(name, src (N,3), ref (M,3), T_gt (4,4), info (6,6), overlap, benchmark)``, float64."""
     for pair in real_pairs(root):
         gt = pair["gt"]
-        yield (pair["name"], pair["src_points"], pair["ref_points"], pair["transform"],
-               np.asarray(gt["info_matrix_6x6_gt_info"], np.float64), gt["overlap"]["gt_overlap_log"],
-               gt.get("benchmark_membership", "?"))
+        yield (
+            pair["name"],
+            pair["src_points"],
+            pair["ref_points"],
+            pair["transform"],
+            np.asarray(gt["info_matrix_6x6_gt_info"], np.float64),
+            gt["overlap"]["gt_overlap_log"],
+            gt.get("benchmark_membership", "?"),
+        )
 
 
 def score(T_est, T_gt, info):
     rre, rte = transform_errors(T_est, T_gt)
     rmse = float(np.sqrt(info_rmse_squared(T_est, T_gt, info)))
-    return {"rre": rre, "rte": rte, "rmse": rmse, "rr": rmse < RMSE_THRESHOLD,
-            "rr_rre_rte": bool(rre < 15.0 and rte < 0.3)}
+    return {
+        "rre": rre,
+        "rte": rte,
+        "rmse": rmse,
+        "rr": rmse < RMSE_THRESHOLD,
+        "rr_rre_rte": bool(rre < 15.0 and rte < 0.3),
+    }
 
 
 def correspondence_stats(src_corr, ref_corr, T_gt, T_est):
@@ -66,6 +78,7 @@ def load_model(weights, device, overrides):
     """The model once, with inference-time config overrides (e.g. ``coarse_matching.tau=0.03``)."""
     import oaaformer
     from oaaformer.config.loader import apply_overrides
+
     model = oaaformer.load_model(weights, device=device)
     if overrides:
         model.cfg = apply_overrides(model.cfg, overrides)
@@ -74,6 +87,7 @@ def load_model(weights, device, overrides):
 
 def run_model(src, ref, model, estimator):
     import oaaformer
+
     t0 = time.perf_counter()
     res = oaaformer.register(src, ref, estimator=estimator, model=model)
     return res.transform, time.perf_counter() - t0, res
@@ -81,6 +95,7 @@ def run_model(src, ref, model, estimator):
 
 def run_fpfh_ransac(src, ref, seed):
     from oaaformer.registration import fpfh_correspondences, ransac
+
     t0 = time.perf_counter()
     s, r, _, _ = fpfh_correspondences(src, ref, FPFH_VOXEL)
     T = ransac(s, r, RANSAC_DIST, 50000, 0.999, seed=seed).transform
@@ -102,13 +117,20 @@ def main() -> None:
     p.add_argument("--no-fpfh", action="store_true", help="skip the FPFH + RANSAC-50k rows")
     p.add_argument("--seeds", type=int, default=3, help="RANSAC seeds per pair (successes are counted over seeds)")
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="inference-time config overrides, e.g. coarse_matching.tau=0.03 (weights unchanged)")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="inference-time config overrides, e.g. coarse_matching.tau=0.03 (weights unchanged)",
+    )
     a = p.parse_args()
     root = data_root()
     if not (root / "3dmatch" / "pairs").is_dir():
         sys.exit(f"eval_real_pairs: no 3dmatch/pairs under {root} (set OAAFORMER_DATA)")
     import warnings
+
     warnings.simplefilter("ignore")  # the API's units/interim-weights warnings are not results
     rows = []
     model = load_model(a.weights, a.device, a.overrides)
@@ -116,23 +138,44 @@ def main() -> None:
     for name, src, ref, T_gt, info, overlap, member in pairs(root):
         for est in a.estimators:
             T, dt, res = run_model(src, ref, model, est)
-            rows.append({"pair": name, "benchmark": member, "overlap": overlap, "method": f"{label} + {est.upper()}",
-                         "time_s": dt, "success_signal": bool(res.success),
-                         "support_margin": float(res.support_margin), **score(T, T_gt, info),
-                         **correspondence_stats(res.src_corr_points, res.ref_corr_points, T_gt, T)})
+            rows.append(
+                {
+                    "pair": name,
+                    "benchmark": member,
+                    "overlap": overlap,
+                    "method": f"{label} + {est.upper()}",
+                    "time_s": dt,
+                    "success_signal": bool(res.success),
+                    "support_margin": float(res.support_margin),
+                    **score(T, T_gt, info),
+                    **correspondence_stats(res.src_corr_points, res.ref_corr_points, T_gt, T),
+                }
+            )
         if not a.no_fpfh:
             for seed in range(a.seeds):
                 T, dt, (s, r) = run_fpfh_ransac(src, ref, seed)
-                rows.append({"pair": name, "benchmark": member, "overlap": overlap,
-                             "method": f"FPFH + RANSAC-50k (seed {seed})", "time_s": dt, **score(T, T_gt, info),
-                             **correspondence_stats(s, r, T_gt, T)})
-    print("| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | IR (%) "
-          "| inliers true / est. pose | API success (margin) | time (s) |")
+                rows.append(
+                    {
+                        "pair": name,
+                        "benchmark": member,
+                        "overlap": overlap,
+                        "method": f"FPFH + RANSAC-50k (seed {seed})",
+                        "time_s": dt,
+                        **score(T, T_gt, info),
+                        **correspondence_stats(s, r, T_gt, T),
+                    }
+                )
+    print(
+        "| pair | set | overlap | method | RRE (°) | RTE (m) | RMSE (m) | registered | IR (%) "
+        "| inliers true / est. pose | API success (margin) | time (s) |"
+    )
     print("|---|---|---:|---|---:|---:|---:|---|---:|---:|---|---:|")
     for r in rows:
-        print(f"| {r['pair']} | {r['benchmark']} | {r['overlap']:.2f} | {r['method']} | {r['rre']:.2f} | "
-              f"{r['rte']:.3f} | {r['rmse']:.3f} | {'yes' if r['rr'] else 'no'} | {100 * r['ir']:.1f} | "
-              f"{r['inliers_gt']} / {r['inliers_est']} | {_signal(r)} | {r['time_s']:.1f} |")
+        print(
+            f"| {r['pair']} | {r['benchmark']} | {r['overlap']:.2f} | {r['method']} | {r['rre']:.2f} | "
+            f"{r['rte']:.3f} | {r['rmse']:.3f} | {'yes' if r['rr'] else 'no'} | {100 * r['ir']:.1f} | "
+            f"{r['inliers_gt']} / {r['inliers_est']} | {_signal(r)} | {r['time_s']:.1f} |"
+        )
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 

@@ -7,6 +7,7 @@ weights, optionally split into parts (``--split-mb``) and joined again (``--join
 
 The logic lives in :mod:`oaaformer.io.export`; ``oaaformer export-weights --help`` lists the options.
 """
+
 from __future__ import annotations
 
 import sys

@@ -13,6 +13,7 @@ per band of GT overlap. Not a test; results go to docs/benchmarks.md.
 
     python tools/fit_ceiling.py --weights oaaformer/weights/objects.pth --split test --overlap lo --pairs 200
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,11 +59,23 @@ def pair_rows(records, data, pose_cfg, eval_cfg, radii, estimators=("fsr",)):
         for method in estimators:
             T = estimate(method, top, pose_cfg)
             d_est = nearest_distances(item["src_points"], tree, T)
-            candidates.append({"estimator": method, "registered": registered(T, top, eval_cfg),
-                               "fit_est": [float(np.mean(d_est < r)) for r in radii]})
-        rows.append({"pair": i, "overlap": float(item["overlap"]), "registered": candidates[0]["registered"],
-                     "fit_gt": [float(np.mean(d_gt < r)) for r in radii], "fit_est": candidates[0]["fit_est"],
-                     "candidates": candidates})
+            candidates.append(
+                {
+                    "estimator": method,
+                    "registered": registered(T, top, eval_cfg),
+                    "fit_est": [float(np.mean(d_est < r)) for r in radii],
+                }
+            )
+        rows.append(
+            {
+                "pair": i,
+                "overlap": float(item["overlap"]),
+                "registered": candidates[0]["registered"],
+                "fit_gt": [float(np.mean(d_gt < r)) for r in radii],
+                "fit_est": candidates[0]["fit_est"],
+                "candidates": candidates,
+            }
+        )
     return rows
 
 
@@ -80,31 +93,51 @@ def summarize(rows, radii) -> str:
     lines = [f"{n} pairs, {first} RR {100.0 * (n - len(fails)) / n:.1f} % ({len(fails)} failures)"]
     for k, radius in enumerate(radii):
         ambiguous = sum(r["fit_est"][k] >= r["fit_gt"][k] for r in fails)
-        lines.append(f"fit radius {radius:g}: {ambiguous} of the {len(fails)} failures fit the clouds at least as "
-                     f"well as the truth; fit-based ceiling RR <= {100.0 * (n - ambiguous) / n:.1f} %")
+        lines.append(
+            f"fit radius {radius:g}: {ambiguous} of the {len(fails)} failures fit the clouds at least as "
+            f"well as the truth; fit-based ceiling RR <= {100.0 * (n - ambiguous) / n:.1f} %"
+        )
         if len(names) > 1:
             pooled = sum(ambiguous_by_pool(r, k) for r in rows)
-            lines.append(f"fit radius {radius:g}, wrong poses of {'+'.join(names)} pooled: {pooled} pairs ambiguous; "
-                         f"ceiling RR <= {100.0 * (n - pooled) / n:.1f} %")
+            lines.append(
+                f"fit radius {radius:g}, wrong poses of {'+'.join(names)} pooled: {pooled} pairs ambiguous; "
+                f"ceiling RR <= {100.0 * (n - pooled) / n:.1f} %"
+            )
     for band in recall_by_overlap([r["overlap"] for r in rows], [float(r["registered"]) for r in rows]):
-        lines.append(f"GT overlap [{band['low']:.1f}, {band['high']:.1f}): {band['pairs']:4d} pairs, "
-                     f"RR {100.0 * band['rr']:5.1f} %")
+        lines.append(
+            f"GT overlap [{band['low']:.1f}, {band['high']:.1f}): {band['pairs']:4d} pairs, "
+            f"RR {100.0 * band['rr']:5.1f} %"
+        )
     return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", required=True, help="checkpoint or exported weights of a synthetic preset")
-    ap.add_argument("--split", choices=("val", "test"), default="val",
-                    help="validation pairs, or the first --pairs of the fixed benchmark (synthetic[-lo] / synthetic-scenes[-lo])")
+    ap.add_argument(
+        "--split",
+        choices=("val", "test"),
+        default="val",
+        help="validation pairs, or the first --pairs of the fixed benchmark (synthetic[-lo] / synthetic-scenes[-lo])",
+    )
     ap.add_argument("--overlap", choices=("normal", "lo"), default="lo")
     ap.add_argument("--pairs", type=int, default=200)
-    ap.add_argument("--radii", type=float, nargs="+", default=None,
-                    help="cloud-fit radii (default: the config's data.matching_radius and 0.6x it)")
+    ap.add_argument(
+        "--radii",
+        type=float,
+        nargs="+",
+        default=None,
+        help="cloud-fit radii (default: the config's data.matching_radius and 0.6x it)",
+    )
     ap.add_argument("--records", default=None, help="cache of the network outputs (a .pth file), as tune_pose.py")
     ap.add_argument("--per-pair", action="store_true", help="also print one line per failure")
-    ap.add_argument("--estimators", nargs="+", default=["fsr"], choices=ESTIMATORS,
-                    help="pose estimators whose wrong poses are pooled for the ceiling (the first gives RR)")
+    ap.add_argument(
+        "--estimators",
+        nargs="+",
+        default=["fsr"],
+        choices=ESTIMATORS,
+        help="pose estimators whose wrong poses are pooled for the ceiling (the first gives RR)",
+    )
     args = ap.parse_args()
     if args.pairs < 1:
         raise SystemExit(f"--pairs expected a positive int, got {args.pairs}")
@@ -135,7 +168,9 @@ def main() -> None:
     if args.per_pair:
         for r in rows:
             if not r["registered"]:
-                fits = " ".join(f"r={rad:g}: gt {g:.2f} est {e:.2f}" for rad, g, e in zip(radii, r["fit_gt"], r["fit_est"]))
+                fits = " ".join(
+                    f"r={rad:g}: gt {g:.2f} est {e:.2f}" for rad, g, e in zip(radii, r["fit_gt"], r["fit_est"])
+                )
                 print(f"pair {r['pair']:4d} overlap {r['overlap']:.2f} {fits}")
 
 

@@ -24,6 +24,7 @@ of its attention layers), ``ipdb`` and ``IPython.embed`` (unused imports) and ``
 no Open3D). ``ensure_dir`` is replaced while a ``config.py`` runs (it would create output folders
 inside the checkout).
 """
+
 from __future__ import annotations
 
 import importlib
@@ -46,9 +47,14 @@ EXPERIMENTS = {
 }
 
 # relative to geotransformer/extensions: the sources of its setup.py, less the CUDA ones
-_EXT_SOURCES = ("extra/cloud/cloud.cpp", "cpu/grid_subsampling/grid_subsampling.cpp",
-                "cpu/grid_subsampling/grid_subsampling_cpu.cpp", "cpu/radius_neighbors/radius_neighbors.cpp",
-                "cpu/radius_neighbors/radius_neighbors_cpu.cpp", "pybind.cpp")
+_EXT_SOURCES = (
+    "extra/cloud/cloud.cpp",
+    "cpu/grid_subsampling/grid_subsampling.cpp",
+    "cpu/grid_subsampling/grid_subsampling_cpu.cpp",
+    "cpu/radius_neighbors/radius_neighbors.cpp",
+    "cpu/radius_neighbors/radius_neighbors_cpu.cpp",
+    "pybind.cpp",
+)
 
 
 def default_build_dir() -> Path:
@@ -58,6 +64,7 @@ def default_build_dir() -> Path:
 
 
 # ------------------------------------------------------------------------------------ stand-ins
+
 
 class _EasyDict(dict):
     def __getattr__(self, name):
@@ -144,6 +151,7 @@ def install_shims() -> None:
 
 # ------------------------------------------------------------------------------ extension, import
 
+
 def build_extension(reference: Path, build_dir: Path | None = None, verbose: bool = False):
     """Compile the reference's CPU extension (cached in ``build_dir``, default
     :func:`default_build_dir`) and register it as ``geotransformer.ext``. One translation unit
@@ -167,9 +175,14 @@ def build_extension(reference: Path, build_dir: Path | None = None, verbose: boo
         unity.write_text(text)
     out = build_dir / "build"
     out.mkdir(parents=True, exist_ok=True)
-    ext = load(name="geotransformer_ext_reference", sources=[str(unity)],
-               extra_include_paths=[str(build_dir / "stub_include"), str(ext_dir)],
-               extra_cflags=["-O2"], build_directory=str(out), verbose=verbose)
+    ext = load(
+        name="geotransformer_ext_reference",
+        sources=[str(unity)],
+        extra_include_paths=[str(build_dir / "stub_include"), str(ext_dir)],
+        extra_cflags=["-O2"],
+        build_directory=str(out),
+        verbose=verbose,
+    )
     sys.modules["geotransformer.ext"] = ext
     return ext
 
@@ -177,8 +190,10 @@ def build_extension(reference: Path, build_dir: Path | None = None, verbose: boo
 def _check_root(reference) -> Path:
     root = Path(reference).resolve()
     if not (root / "geotransformer").is_dir() or not (root / "experiments").is_dir():
-        raise FileNotFoundError(f"geotransformer_reference: expected a GeoTransformer checkout (with "
-                                f"geotransformer/ and experiments/), got {root}")
+        raise FileNotFoundError(
+            f"geotransformer_reference: expected a GeoTransformer checkout (with "
+            f"geotransformer/ and experiments/), got {root}"
+        )
     return root
 
 
@@ -190,6 +205,7 @@ def import_reference(reference: Path, build_dir: Path | None = None):
     if str(reference) not in sys.path:
         sys.path.insert(0, str(reference))
     import geotransformer  # noqa: F401  (the reference package)
+
     return geotransformer
 
 
@@ -208,6 +224,7 @@ class cpu_only:
 
 
 # ---------------------------------------------------------------------------------- experiments
+
 
 def _load_module(name: str, path: Path):
     spec = importlib.util.spec_from_file_location(name, path)
@@ -262,8 +279,14 @@ def precompute(points: torch.Tensor, lengths: torch.Tensor, cfg, neighbor_limits
     """The reference collate's input preparation (``precompute_data_stack_mode``)."""
     from geotransformer.utils.data import precompute_data_stack_mode
 
-    out = precompute_data_stack_mode(points.float().contiguous(), lengths.long(), cfg.backbone.num_stages,
-                                     cfg.backbone.init_voxel_size, cfg.backbone.init_radius, list(neighbor_limits))
+    out = precompute_data_stack_mode(
+        points.float().contiguous(),
+        lengths.long(),
+        cfg.backbone.num_stages,
+        cfg.backbone.init_voxel_size,
+        cfg.backbone.init_radius,
+        list(neighbor_limits),
+    )
     # its neighbour tables are column slices; its trainer's to_cuda copies make them contiguous
     # (its index_select uses .view): the same copy here
     return {k: [t.contiguous() for t in v] for k, v in out.items()}
@@ -290,6 +313,7 @@ class Float32Module(torch.nn.Module):
 
 # ------------------------------------------------------------------------- the benchmarks' peer
 
+
 class Reference:
     """One official experiment as the benchmarks use it: ``make_cfg``, ``create_model``,
     ``OverallLoss``, its stacked collate (``collate_stack``, and :meth:`collate`),
@@ -313,8 +337,14 @@ class Reference:
         """The official stacked batch (``[ref_1..ref_B, src_1..src_B]``) of ``data_dicts``
         (each with ``ref_points``, ``src_points`` (N, 3) float32, ``ref_feats``, ``src_feats``
         (N, 1) float32 and ``transform`` (4, 4) float32)."""
-        return self.collate_stack(data_dicts, cfg.backbone.num_stages, cfg.backbone.init_voxel_size,
-                                  cfg.backbone.init_radius, neighbor_limits, precompute_data=True)
+        return self.collate_stack(
+            data_dicts,
+            cfg.backbone.num_stages,
+            cfg.backbone.init_voxel_size,
+            cfg.backbone.init_radius,
+            neighbor_limits,
+            precompute_data=True,
+        )
 
 
 def load_reference(root, benchmark: str = "3dmatch", build_dir: Path | None = None) -> Reference:

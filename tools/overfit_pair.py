@@ -9,6 +9,7 @@ stalls here will not learn from real data either. Not a test; results go to docs
     python tools/overfit_pair.py --config tiny --kind objects --lr 1e-3 --steps 60
     python tools/overfit_pair.py --config tiny-scenes --kind scenes --lr 1e-4 --steps 40
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,20 +25,25 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--every", type=int, default=5, help="print every N steps")
     ap.add_argument("--seed", type=int, default=5, help="seed of the pair (train split, index 0)")
-    ap.add_argument("overrides", nargs="*", help="config overrides key=value (e.g. backbone.neighbor_limits=[34,31,32,33])")
+    ap.add_argument(
+        "overrides", nargs="*", help="config overrides key=value (e.g. backbone.neighbor_limits=[34,31,32,33])"
+    )
     args = ap.parse_args()
     if args.steps < 1 or args.lr <= 0:
         ap.error("--steps expected >= 1 and --lr > 0")
     from oaaformer.config import load_config
     from oaaformer.data import SyntheticPairs
     from oaaformer.engine.trainer import Trainer
-    pair = SyntheticPairs(args.kind, "all" if args.kind == "scenes" else "normal", num_pairs=1, seed=args.seed,
-                          split="train")[0]
+
+    pair = SyntheticPairs(
+        args.kind, "all" if args.kind == "scenes" else "normal", num_pairs=1, seed=args.seed, split="train"
+    )[0]
     data = [pair]  # a list is a map-style dataset
     cfg = load_config(args.config, "train.num_workers=0", f"train.lr={args.lr}", *args.overrides)
     with tempfile.TemporaryDirectory() as run:
-        trainer = Trainer(cfg, run, device="cpu", train_dataset=data, val_dataset=data, progress=False,
-                          checkpoint_every=10 ** 9)
+        trainer = Trainer(
+            cfg, run, device="cpu", train_dataset=data, val_dataset=data, progress=False, checkpoint_every=10**9
+        )
         started = time.perf_counter()
         for step in range(1, args.steps + 1):
             out = trainer.train_step(next(iter(trainer._loader(data, None, 1, 0))))

@@ -11,6 +11,7 @@ the same budget): total loss per step and validation RR/IR per epoch of each run
 ``--key`` overlays one logged quantity of each run (e.g. ``coarse_spread``) with the learning rate
 beside it instead of the validation panel.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,7 +43,7 @@ def plot_losses(ax, train, keys, window, label_prefix=""):
         vals = [r[key] for r in train if key in r]
         if vals and any(v != 0 for v in vals):
             sm = smooth(vals, window)
-            ax.plot(steps[len(steps) - len(sm):], sm, label=label_prefix + key)
+            ax.plot(steps[len(steps) - len(sm) :], sm, label=label_prefix + key)
 
 
 def plot_validation(ax, val, keys, label_prefix="", **style):

@@ -8,6 +8,7 @@ wall time, and the ops with the most host and device time.
 Prints a summary (seconds per step, the fraction spent waiting for the DataLoader, the fraction
 of wall time the GPU was busy, aten ops per step) and the profiler's top-15 tables. Not a test.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,6 +29,7 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args()
     from oaaformer.device import resolve_device
+
     a.device = str(resolve_device(a.device, "profile_train", SystemExit, flag="--device"))
 
     from torch.profiler import ProfilerActivity, profile

@@ -1,5 +1,6 @@
 """The sample data of the tools in tools/ (run as ``python tools/X.py``, so this folder is on
 ``sys.path``): where it lives and the real 3DMatch pairs in it."""
+
 from __future__ import annotations
 
 import json
@@ -22,11 +23,16 @@ def read_real_pair(folder: Path) -> dict:
     ``ref_points (M,3)`` float64 (source = ``gt["source"]``), ``transform (4,4)`` float64
     (``T_source_to_target``, verbatim), ``gt`` (the parsed json) and ``name``."""
     from oaaformer.io import read_points
+
     folder = Path(folder)
     gt = json.loads((folder / "gt.json").read_text())
-    return {"src_points": np.asarray(read_points(folder / gt["source"]["file"]), np.float64),
-            "ref_points": np.asarray(read_points(folder / gt["target"]["file"]), np.float64),
-            "transform": np.asarray(gt["T_source_to_target"], np.float64), "gt": gt, "name": folder.name}
+    return {
+        "src_points": np.asarray(read_points(folder / gt["source"]["file"]), np.float64),
+        "ref_points": np.asarray(read_points(folder / gt["target"]["file"]), np.float64),
+        "transform": np.asarray(gt["T_source_to_target"], np.float64),
+        "gt": gt,
+        "name": folder.name,
+    }
 
 
 def real_pairs(root: Path | None = None, names=None):

@@ -11,6 +11,7 @@ results go to docs/benchmarks.md.
 
     python tools/tune_pose.py --weights runs/objects/last.pth --overlap lo --pairs 200
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,8 +60,10 @@ def coarse_match_summary(records, cfg) -> str:
     the validation split so that the median lies in 256-512 and the fallback rarely fires."""
     counts = np.array([len(r["coarse_matches"]) for r in records])
     flags = [r["coarse_fallback"] for r in records if "coarse_fallback" in r]
-    text = (f"coarse matches: median {np.median(counts):.0f} (target 256-512) at "
-            f"coarse_matching.tau={cfg.coarse_matching.tau:g}")
+    text = (
+        f"coarse matches: median {np.median(counts):.0f} (target 256-512) at "
+        f"coarse_matching.tau={cfg.coarse_matching.tau:g}"
+    )
     if cfg.model.soft_matching and flags:
         text += f"; soft-matching fallback on {sum(flags)} of {len(flags)} pairs"
     return text
@@ -75,6 +78,7 @@ def inlier_mask(rec, T: np.ndarray, radius: float) -> np.ndarray:
 def registered(T: np.ndarray, rec, eval_cfg) -> bool:
     """The RR criterion of the config: RRE and RTE of ``T`` against the pair's GT under their thresholds."""
     from oaaformer.metrics import transform_errors
+
     rre, rte = transform_errors(T, rec["transform_gt"])
     return bool(rre < eval_cfg.rre_threshold and rte < eval_cfg.rte_threshold)
 
@@ -89,6 +93,7 @@ def oracle_transform(rec, radius: float) -> np.ndarray:
     """SVD on the correspondences that are inliers under the GT pose (the outlier-rejection
     ceiling); the identity with fewer than 3."""
     from oaaformer.registration import weighted_svd
+
     keep = inlier_mask(rec, rec["transform_gt"], radius)
     if keep.sum() < 3:
         return np.eye(4)
@@ -115,15 +120,20 @@ def print_failures(records, pose, radius: float, eval_cfg) -> None:
         fails += 1
         (n_gt, s_gt), (n_est, s_est) = support(top, top["transform_gt"]), support(top, T)
         outvoted += n_est > n_gt
-        print(f"pair {i:4d}: {len(top['src_corr_points']):5d} corr; inliers true pose {n_gt:4d} (scores {s_gt:6.2f}), "
-              f"FSR pose {n_est:4d} ({s_est:6.2f}); RRE {rre:6.1f} RTE {rte:.3f}")
-    print(f"{fails} FSR failures; in {outvoted} the wrong pose has more inliers than the true one "
-          f"(no consensus count can pick the truth), {fails - outvoted} are search failures")
+        print(
+            f"pair {i:4d}: {len(top['src_corr_points']):5d} corr; inliers true pose {n_gt:4d} (scores {s_gt:6.2f}), "
+            f"FSR pose {n_est:4d} ({s_est:6.2f}); RRE {rre:6.1f} RTE {rte:.3f}"
+        )
+    print(
+        f"{fails} FSR failures; in {outvoted} the wrong pose has more inliers than the true one "
+        f"(no consensus count can pick the truth), {fails - outvoted} are search failures"
+    )
 
 
 def _parse_sweep(item: str):
     """``"k=20,40"`` -> ``("k", [20, 40])`` with each value typed like the FSRConfig field."""
     from oaaformer.config.schema import FSRConfig
+
     key, sep, values = item.partition("=")
     fields = {f.name: f for f in dataclasses.fields(FSRConfig)}
     if not sep or key not in fields or not values:
@@ -138,17 +148,24 @@ def _parse_sweep(item: str):
 def cache_key(weights: str, overlap: str, num_pairs: int, overrides) -> dict:
     """What the records depend on: the weights' contents, the setting, the pair count, the overrides."""
     from oaaformer.evaluation.cache import file_sha256
-    return {"weights_sha256": file_sha256(weights), "overlap": overlap, "pairs": num_pairs,
-            "overrides": sorted(overrides)}
+
+    return {
+        "weights_sha256": file_sha256(weights),
+        "overlap": overlap,
+        "pairs": num_pairs,
+        "overrides": sorted(overrides),
+    }
 
 
 def load_records(path, key: dict):
     """The cached records of ``path`` when they were made under ``key`` (:func:`cache_key`);
     None otherwise (no cache, or a stale one: it is recomputed and replaced)."""
     import os
+
     if not path or not os.path.exists(path):
         return None
     from oaaformer.io.safe_pickle import torch_load
+
     # the restricted loader: numbers, strings, containers and numeric arrays only, no code runs
     blob = torch_load(path, caller="tune_pose --records", what="cached validation records")
     if blob.get("key") != key:
@@ -160,6 +177,7 @@ def load_records(path, key: dict):
 def save_records(path, key: dict, records) -> None:
     if path:
         from oaaformer.io.atomic import atomic_write
+
         with atomic_write(path) as fh:
             torch.save({"key": key, "records": records}, fh)
 
@@ -170,20 +188,38 @@ def main() -> None:
     ap.add_argument("--overlap", default=None, help="validation setting (default: the config's data.overlap)")
     ap.add_argument("--pairs", type=int, default=200, help="validation pairs (default 200)")
     ap.add_argument("--radii", type=float, nargs="+", default=[0.1, 0.07, 0.05, 0.03])
-    ap.add_argument("--estimators", nargs="+", default=["fsr", "lgr"],
-                    help="estimators to score (the oracle row is always added)")
-    ap.add_argument("--fsr", nargs="*", default=[], metavar="KEY=V1,V2",
-                    help="also sweep these FSR options (pose.fsr keys) at every radius, one at a time, "
-                         "e.g. k=20,40 seed_ratio=0.3,1.0")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
-                    help="inference-time config overrides before the forwards, e.g. point_matching.topk=5 "
-                         "coarse_matching.k_s=5 (the weights stay the same)")
-    ap.add_argument("--records", default=None,
-                    help="cache of the network outputs (a .pth file): read when it exists and matches "
-                         "--weights/--overlap/--pairs, else written after the forwards")
-    ap.add_argument("--failures", action="store_true",
-                    help="per FSR failure at the first radius: inliers (and their score sum) under the true "
-                         "pose vs under FSR's pose, to tell search failures from a wrong cluster that outvotes the truth")
+    ap.add_argument(
+        "--estimators", nargs="+", default=["fsr", "lgr"], help="estimators to score (the oracle row is always added)"
+    )
+    ap.add_argument(
+        "--fsr",
+        nargs="*",
+        default=[],
+        metavar="KEY=V1,V2",
+        help="also sweep these FSR options (pose.fsr keys) at every radius, one at a time, "
+        "e.g. k=20,40 seed_ratio=0.3,1.0",
+    )
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="inference-time config overrides before the forwards, e.g. point_matching.topk=5 "
+        "coarse_matching.k_s=5 (the weights stay the same)",
+    )
+    ap.add_argument(
+        "--records",
+        default=None,
+        help="cache of the network outputs (a .pth file): read when it exists and matches "
+        "--weights/--overlap/--pairs, else written after the forwards",
+    )
+    ap.add_argument(
+        "--failures",
+        action="store_true",
+        help="per FSR failure at the first radius: inliers (and their score sum) under the true "
+        "pose vs under FSR's pose, to tell search failures from a wrong cluster that outvotes the truth",
+    )
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     args = ap.parse_args()
     fsr_sweeps = [_parse_sweep(item) for item in args.fsr]
@@ -201,8 +237,10 @@ def main() -> None:
     if records is None:
         records = validation_records(model, cfg, overlap, args.pairs)
         save_records(args.records, key, records)
-    print(f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}) in {time.perf_counter() - t0:.0f} s; "
-          f"RR: RRE < {cfg.eval.rre_threshold} and RTE < {cfg.eval.rte_threshold}")
+    print(
+        f"{len(records)} validation pairs ({cfg.name}, overlap {overlap}) in {time.perf_counter() - t0:.0f} s; "
+        f"RR: RRE < {cfg.eval.rre_threshold} and RTE < {cfg.eval.rte_threshold}"
+    )
     print(coarse_match_summary(records, cfg))
 
     def recall(transforms) -> float:

@@ -9,6 +9,7 @@ The file is read with the restricted loader (no code from it runs), written atom
 back: the tool fails unless every tensor, number and string of the old file comes back equal
 (tensors bit for bit).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,10 @@ def _same(a, b, where: str = "ckpt") -> None:
             raise AssertionError(f"{where}: {type(a).__name__} vs {type(b).__name__}")
         if ta.dtype != tb.dtype or ta.shape != tb.shape:
             raise AssertionError(f"{where}: {ta.dtype}{tuple(ta.shape)} vs {tb.dtype}{tuple(tb.shape)}")
-        if ta.contiguous().reshape(-1).view(torch.uint8).numpy().tobytes() != \
-                tb.contiguous().reshape(-1).view(torch.uint8).numpy().tobytes():
+        if (
+            ta.contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+            != tb.contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+        ):
             raise AssertionError(f"{where}: tensor values differ")
     elif isinstance(a, dict) and isinstance(b, dict):
         if list(a) != list(b):

@@ -1,4 +1,5 @@
 """Load presets (packaged YAML overlays on the schema defaults) and apply ``a.b=c`` overrides."""
+
 from __future__ import annotations
 
 import copy
@@ -42,7 +43,8 @@ def _resolve_preset(name: str | Path) -> dict[str, Any]:
         path = PRESET_DIR / f"{name}.yaml"
         if not path.is_file():
             raise ValueError(
-                f"load_config: unknown preset {name!r}; expected one of {available_presets()} or a .yaml path")
+                f"load_config: unknown preset {name!r}; expected one of {available_presets()} or a .yaml path"
+            )
         data = _read_yaml(path)
     base = data.pop("base", None)  # presets may inherit from another preset
     if base is not None:
@@ -104,8 +106,9 @@ def _build(cls, data: Mapping[str, Any], where: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
-        raise ValueError(f"load_config: unknown key(s) {sorted(unknown)} in {where or 'config'}; "
-                         f"expected some of {sorted(fields)}")
+        raise ValueError(
+            f"load_config: unknown key(s) {sorted(unknown)} in {where or 'config'}; expected some of {sorted(fields)}"
+        )
     kwargs = {}
     for name, value in data.items():
         key = f"{where}.{name}" if where else name
@@ -121,6 +124,7 @@ def _build(cls, data: Mapping[str, Any], where: str):
     out = cls(**kwargs)
     if cls is Config:  # every loaded config: presets, YAML, overrides, checkpoints
         from .validate import validate_config
+
         validate_config(out)
     return out
 

@@ -1,6 +1,7 @@
 """Typed configuration schema. Defaults are the 3DMatch preset; the other
 presets in ``oaaformer/presets/*.yaml`` are overlays on these defaults. Where the paper leaves a
 value open, the default is the one of docs/design.md, Design decisions. Importing does nothing."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -8,25 +9,25 @@ from dataclasses import dataclass, field
 
 @dataclass
 class DataConfig:
-    dataset: str = "3dmatch"          # 3dmatch | kitti | modelnet | synthetic | synthetic-scenes
+    dataset: str = "3dmatch"  # 3dmatch | kitti | modelnet | synthetic | synthetic-scenes
     root: str | None = None
     point_limit: int | None = 30000  # random subset per cloud at train time (None: no limit)
-    matching_radius: float = 0.05     # r_m: superpoint-overlap / fine GT radius
-    augment_noise: float = 0.005      # uniform noise amplitude (3DMatch: (U-0.5)*0.005)
-    augment_rotation: str = "full"    # full | none | modelnet (protocol-specific)
+    matching_radius: float = 0.05  # r_m: superpoint-overlap / fine GT radius
+    augment_noise: float = 0.005  # uniform noise amplitude (3DMatch: (U-0.5)*0.005)
+    augment_rotation: str = "full"  # full | none | modelnet (protocol-specific)
     augment_scale: list[float] | None = None  # KITTI: [0.8, 1.2]
-    augment_shift: float = 0.0        # KITTI: 2.0
+    augment_shift: float = 0.0  # KITTI: 2.0
     units: str = "m"
     # dataset selection (oaaformer.data.build_dataset)
-    benchmark: str = "3DMatch"        # 3DMatch | 3DLoMatch (test split of 3dmatch)
-    rotated: bool = False             # rotated 3DMatch/3DLoMatch (Haar-uniform rotation per fragment)
-    overlap: str = "normal"           # ModelNet / synthetic: normal | lo (ModelLoNet)
+    benchmark: str = "3DMatch"  # 3DMatch | 3DLoMatch (test split of 3dmatch)
+    rotated: bool = False  # rotated 3DMatch/3DLoMatch (Haar-uniform rotation per fragment)
+    overlap: str = "normal"  # ModelNet / synthetic: normal | lo (ModelLoNet)
     # synthetic training pairs: normal | lo | all (both ranges); None: objects normal (p_keep
     # 0.7: one model serves both settings), scenes all
     train_overlap: str | None = None
-    data_dir: str | None = None    # fragments elsewhere than <root>/data (e.g. Predator layout)
+    data_dir: str | None = None  # fragments elsewhere than <root>/data (e.g. Predator layout)
     metadata_dir: str | None = None  # metadata elsewhere than <root>/metadata
-    seed: int = 0                     # base seed of the data augmentation / rotated benchmark
+    seed: int = 0  # base seed of the data augmentation / rotated benchmark
     # synthetic-scenes training only: a folder of real fragments (or a 3dmatch/pairs-style tree)
     # whose overlapping crops replace this fraction of the generated pairs (data.fragment_crops)
     fragment_crops: str | None = None
@@ -38,7 +39,7 @@ class DataConfig:
     val_scenes: list[str] | None = None
     split_file: str | None = None
     val_split_file: str | None = None
-    min_overlap: float = 0.1          # 3DLoMatch's lower edge (gt_overlap.log definition)
+    min_overlap: float = 0.1  # 3DLoMatch's lower edge (gt_overlap.log definition)
     pair_cache_dir: str | None = None  # per-scene pair overlaps (default ~/.cache/oaaformer/3dmatch_pairs)
     # 3dmatch training: this fraction of the training stream are generated synthetic-scenes pairs
     synthetic_fraction: float = 0.0
@@ -46,10 +47,10 @@ class DataConfig:
 
 @dataclass
 class BackboneConfig:
-    num_stages: int = 4               # L
-    init_voxel_size: float = 0.025    # v
-    init_radius: float = 0.0625       # r = 2.5 v
-    init_sigma: float = 0.05          # sigma = 2 v
+    num_stages: int = 4  # L
+    init_voxel_size: float = 0.025  # v
+    init_radius: float = 0.0625  # r = 2.5 v
+    init_sigma: float = 0.05  # sigma = 2 v
     kernel_size: int = 15
     input_dim: int = 1
     init_dim: int = 64
@@ -65,8 +66,9 @@ class BackboneConfig:
 @dataclass
 class CoarseConfig:
     """GeoTransformer coarse transformer (paper Section 3.2)."""
-    input_dim: int = 1024             # C_c
-    hidden_dim: int = 256             # d_h
+
+    input_dim: int = 1024  # C_c
+    hidden_dim: int = 256  # d_h
     output_dim: int = 256
     num_heads: int = 4
     blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
@@ -88,69 +90,74 @@ class CoarseConfig:
 @dataclass
 class OverlapConfig:
     """Overlap region detection module (paper Section 3.2, Eqs. 1-4)."""
-    theta_o: float = 0.5              # theta_o: a superpoint overlaps when O > theta_o
+
+    theta_o: float = 0.5  # theta_o: a superpoint overlaps when O > theta_o
     logit_scale: float | None = None  # s of the weight map: None means 1/sqrt(d); 1.0 is the paper's literal form
-    label_overlap: float = 0.0        # o-bar = 1 for the nodes of pairs of A with overlap > this
+    label_overlap: float = 0.0  # o-bar = 1 for the nodes of pairs of A with overlap > this
 
 
 @dataclass
 class CoarseMatchingConfig:
     """Soft matching (paper Section 3.2, Eqs. 5-6) and the GeoTr dual-normalised top-k."""
-    tau: float = 0.1                  # softmax temperature of the soft matching
+
+    tau: float = 0.1  # softmax temperature of the soft matching
     theta_m: float = 0.05
     k_s: int = 3
-    max_coarse: int = 1024            # cap on the coarse matches (the top ones by score)
-    num_correspondences: int = 256    # dual_topk k (3DMatch/KITTI 256, ModelNet 128)
-    num_targets: int = 128            # GT matches sampled for the fine stage at train time
-    overlap_threshold: float = 0.1    # positive-pair overlap for training targets
-    num_points_in_patch: int = 64     # K (3DMatch 64, KITTI/ModelNet 128)
+    max_coarse: int = 1024  # cap on the coarse matches (the top ones by score)
+    num_correspondences: int = 256  # dual_topk k (3DMatch/KITTI 256, ModelNet 128)
+    num_targets: int = 128  # GT matches sampled for the fine stage at train time
+    overlap_threshold: float = 0.1  # positive-pair overlap for training targets
+    num_points_in_patch: int = 64  # K (3DMatch 64, KITTI/ModelNet 128)
 
 
 @dataclass
 class FineConfig:
     """Linear-attention fine level (paper Section 3.3)."""
-    fine_level: int = 2               # 1-based level index of the fine features (ModelNet: 1)
+
+    fine_level: int = 2  # 1-based level index of the fine features (ModelNet: 1)
     hidden_dim: int = 256
     num_heads: int = 4
     blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
     pe_scale: float | None = None  # s_pe: None means the fine level's voxel size
-    rope_in_cross: bool = False       # RoPE in cross layers too
-    region_source: str = "union"      # union | gt | pred
-    region_guard_ratio: float = 0.1   # guard: top fraction of superpoints by O if empty
+    rope_in_cross: bool = False  # RoPE in cross layers too
+    region_source: str = "union"  # union | gt | pred
+    region_guard_ratio: float = 0.1  # guard: top fraction of superpoints by O if empty
     abs_pe_num_frequencies: int | None = None  # absolute-PE ablation; None: RoPE's d_h // 6
-    attention_eps: float = 1e-6       # linear-attention denominator epsilon
+    attention_eps: float = 1e-6  # linear-attention denominator epsilon
 
 
 @dataclass
 class PointMatchingConfig:
     """Sinkhorn optimal transport + hard matching (paper Section 3.3)."""
+
     num_iterations: int = 100
-    topk: int = 3                     # k_f (KITTI 2)
+    topk: int = 3  # k_f (KITTI 2)
     threshold: float = 0.05
-    mutual: bool = True               # GeoTr's mutual top-k on every benchmark
+    mutual: bool = True  # GeoTr's mutual top-k on every benchmark
 
 
 @dataclass
 class FSRConfig:
     """FSR options (paper Section 3.4); names match oaaformer.registration.fsr keyword arguments."""
+
     max_corr: int = 5000
-    seed_ratio: float = 0.3           # N_s = 30% of |C|
+    seed_ratio: float = 0.3  # N_s = 30% of |C|
     nms_radius: float | None = None  # R: None means acceptance_radius
     k: int = 20
     sigma_s: float = 10.0
-    refine_steps: int = 5             # LGR-style steps on the winner's inliers (0: the paper's form)
-    seed_score: str = "eig_conf"      # eig_conf (v * z) | eig | conf
-    knn_space: str = "compat"         # compat | xyz | score
+    refine_steps: int = 5  # LGR-style steps on the winner's inliers (0: the paper's form)
+    seed_score: str = "eig_conf"  # eig_conf (v * z) | eig | conf
+    knn_space: str = "compat"  # compat | xyz | score
     compat_radius: float | None = None  # d_c of M: None means acceptance_radius
-    spectral_max: int = 1000          # exact spectral step up to this N, anchors beyond (0: exact)
-    cm_length: bool = True            # CM = feature term x length term (False: the feature term alone)
+    spectral_max: int = 1000  # exact spectral step up to this N, anchors beyond (0: exact)
+    cm_length: bool = True  # CM = feature term x length term (False: the feature term alone)
     cm_zero_diag: bool = False
 
 
 @dataclass
 class PoseConfig:
-    method: str = "lgr"               # lgr | fsr | svd | ransac
-    acceptance_radius: float = 0.1    # tau_a: FSR, SVD inliers; also tau_lgr unless set below
+    method: str = "lgr"  # lgr | fsr | svd | ransac
+    acceptance_radius: float = 0.1  # tau_a: FSR, SVD inliers; also tau_lgr unless set below
     lgr_acceptance_radius: float | None = None  # tau_lgr; None means acceptance_radius
     lgr_refine_steps: int = 5
     lgr_min_local_correspondences: int = 3
@@ -167,14 +174,14 @@ class PoseConfig:
 
 @dataclass
 class LossConfig:
-    positive_margin: float = 0.1      # Delta_p
-    negative_margin: float = 1.4      # Delta_n
-    positive_optimal: float = 0.1     # O_p
-    negative_optimal: float = 1.4     # O_n
-    log_scale: float = 24.0           # gamma (KITTI 40)
+    positive_margin: float = 0.1  # Delta_p
+    negative_margin: float = 1.4  # Delta_n
+    positive_optimal: float = 0.1  # O_p
+    negative_optimal: float = 1.4  # O_n
+    log_scale: float = 24.0  # gamma (KITTI 40)
     positive_overlap: float = 0.1
     strict_mask: bool = False
-    positive_radius: float = 0.05     # fine NLL r_pos
+    positive_radius: float = 0.05  # fine NLL r_pos
     weight_coarse: float = 1.0
     weight_fine: float = 1.0
     weight_overlap: float = 0.5
@@ -184,19 +191,19 @@ class LossConfig:
 @dataclass
 class TrainConfig:
     epochs: int = 40
-    max_iterations: int | None = None   # ModelNet: 400k iterations
+    max_iterations: int | None = None  # ModelNet: 400k iterations
     iterations_per_epoch: int | None = None
     batch_size: int = 1
     lr: float = 1e-4
     weight_decay: float = 1e-6
-    scheduler: str = "step"           # step | cosine_warmup
+    scheduler: str = "step"  # step | cosine_warmup
     lr_decay: float = 0.95
-    lr_decay_steps: int = 1           # epochs between decays (KITTI 4)
+    lr_decay_steps: int = 1  # epochs between decays (KITTI 4)
     warmup_steps: int = 0
     warmup_factor: float = 0.1
     min_lr_factor: float = 0.1
     grad_clip: float | None = None
-    amp: bool = True                  # bf16 autocast on CUDA only
+    amp: bool = True  # bf16 autocast on CUDA only
     seed: int = 7351
     # bitwise-reproducible kernels (torch.use_deterministic_algorithms); None: on for CPU runs,
     # off on CUDA (speed); true forces it on CUDA too (warn-only for ops without such a kernel)
@@ -207,20 +214,21 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    inlier_radius: float = 0.1        # IR residual threshold
+    inlier_radius: float = 0.1  # IR residual threshold
     fmr_threshold: float = 0.05
     rmse_threshold: float = 0.2
-    rre_threshold: float = 15.0       # generic RR for benchmarks without an info matrix
+    rre_threshold: float = 15.0  # generic RR for benchmarks without an info matrix
     rte_threshold: float = 0.3
 
 
 @dataclass
 class ModelSwitches:
     """The paper's ablation switches (Tables 3, 4, 7). All off = the GeoTransformer baseline."""
-    soft_matching: bool = True        # SMM (else GeoTr dual_topk)
-    overlap_detection: bool = True    # ODM
-    overlap_head: str = "odm"         # odm | mlp (Table 3 "MLP-directly")
-    linear_transformer: bool = True   # LTM at the fine level
+
+    soft_matching: bool = True  # SMM (else GeoTr dual_topk)
+    overlap_detection: bool = True  # ODM
+    overlap_head: str = "odm"  # odm | mlp (Table 3 "MLP-directly")
+    linear_transformer: bool = True  # LTM at the fine level
     position_embedding: str = "rope"  # rope | absolute | none (Table 7)
 
 

@@ -11,6 +11,7 @@
 Dataset names are imported lazily, so importing :mod:`oaaformer.data` stays cheap and works before
 every submodule exists (e.g. ``SyntheticPairs`` raises ImportError until synthetic.py lands).
 """
+
 from __future__ import annotations
 
 import importlib
@@ -21,15 +22,28 @@ from .collate import Collate, build_dataloader, collate, resolve_neighbor_limits
 from .pyramid import build_pyramid, default_neighbor_limits, histogram_bound
 
 _LAZY = {
-    "calibrate_neighbor_limits": "calibration", "ensure_neighbor_limits": "calibration",
-    "ThreeDMatch": "threedmatch", "KittiOdometry": "kitti", "ModelNet": "modelnet",
-    "SyntheticPairs": "synthetic", "synthetic_eval_set": "synthetic", "build_dataset": "factory",
-    "FragmentCrops": "fragment_crops", "fragments_in": "fragment_crops",
+    "calibrate_neighbor_limits": "calibration",
+    "ensure_neighbor_limits": "calibration",
+    "ThreeDMatch": "threedmatch",
+    "KittiOdometry": "kitti",
+    "ModelNet": "modelnet",
+    "SyntheticPairs": "synthetic",
+    "synthetic_eval_set": "synthetic",
+    "build_dataset": "factory",
+    "FragmentCrops": "fragment_crops",
+    "fragments_in": "fragment_crops",
 }
 
-__all__ = sorted(_LAZY) + ["collate", "Collate", "build_dataloader", "worker_init_fn",
-                            "resolve_neighbor_limits", "build_pyramid", "default_neighbor_limits",
-                            "histogram_bound"]
+__all__ = sorted(_LAZY) + [
+    "collate",
+    "Collate",
+    "build_dataloader",
+    "worker_init_fn",
+    "resolve_neighbor_limits",
+    "build_pyramid",
+    "default_neighbor_limits",
+    "histogram_bound",
+]
 
 
 def __getattr__(name: str):
@@ -39,12 +53,22 @@ def __getattr__(name: str):
         except ModuleNotFoundError as exc:
             if exc.name != f"{__name__}.{_LAZY[name]}":
                 raise
-            raise ImportError(f"oaaformer.data.{name} is not available yet: module "
-                              f"oaaformer/data/{_LAZY[name]}.py does not exist") from None
+            raise ImportError(
+                f"oaaformer.data.{name} is not available yet: module oaaformer/data/{_LAZY[name]}.py does not exist"
+            ) from None
         value = getattr(module, name)
         globals()[name] = value
         return value
-    if name in ("formats", "augmentation", "pyramid", "calibration", "threedmatch", "kitti", "modelnet",
-                "synthetic", "factory"):
+    if name in (
+        "formats",
+        "augmentation",
+        "pyramid",
+        "calibration",
+        "threedmatch",
+        "kitti",
+        "modelnet",
+        "synthetic",
+        "factory",
+    ):
         return importlib.import_module(f"{__name__}.{name}")
     raise AttributeError(f"module 'oaaformer.data' has no attribute {name!r}")

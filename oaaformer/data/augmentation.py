@@ -5,6 +5,7 @@ Every function takes its random generator explicitly (``np.random.Generator``, o
 stream). Transforms follow the package convention: ``T (4,4)`` maps src onto ref,
 ``ref ~= src @ R.T + t``; every function that moves a cloud returns the updated ``T``.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,10 +14,21 @@ from collections.abc import Sequence
 import numpy as np
 
 __all__ = [
-    "item_rng", "haar_rotation", "euler_zyx_rotation", "random_euler_rotation", "rigid",
-    "apply_rigid", "random_subset", "augment_3dmatch", "augment_kitti",
-    "uniform_2_sphere", "modelnet_crop", "modelnet_euler_transform", "modelnet_resample",
-    "modelnet_jitter", "transform_rotated_pair",
+    "item_rng",
+    "haar_rotation",
+    "euler_zyx_rotation",
+    "random_euler_rotation",
+    "rigid",
+    "apply_rigid",
+    "random_subset",
+    "augment_3dmatch",
+    "augment_kitti",
+    "uniform_2_sphere",
+    "modelnet_crop",
+    "modelnet_euler_transform",
+    "modelnet_resample",
+    "modelnet_jitter",
+    "transform_rotated_pair",
 ]
 
 _counter = 0
@@ -30,18 +42,19 @@ def item_rng(seed: int, index: int, epoch: int | None = None) -> np.random.Gener
     reproducible when a run is resumed. Without it: distinct per process/DataLoader worker (the
     worker's torch seed), per item and per call; outside workers (seed, index, call count)."""
     if epoch is not None:
-        return np.random.default_rng([int(seed) % (2 ** 63), int(epoch), int(index)])
+        return np.random.default_rng([int(seed) % (2**63), int(epoch), int(index)])
     global _counter
     _counter += 1
     worker_seed = 0
     try:
         import torch.utils.data
+
         info = torch.utils.data.get_worker_info()
         if info is not None:
-            worker_seed = int(info.seed) % (2 ** 63)
+            worker_seed = int(info.seed) % (2**63)
     except ImportError:  # pragma: no cover
         pass
-    return np.random.default_rng([int(seed) % (2 ** 63), worker_seed, int(index), _counter])
+    return np.random.default_rng([int(seed) % (2**63), worker_seed, int(index), _counter])
 
 
 def rigid(R: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
@@ -67,11 +80,13 @@ def haar_rotation(rng) -> np.ndarray:
         q = rng.normal(size=4)
         n = np.linalg.norm(q)
     w, x, y, z = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _rx(a):
@@ -122,8 +137,15 @@ def _rotate_one(ref, src, T, rng, rotation_factor):
     return ref, src, rigid(R, t)
 
 
-def augment_3dmatch(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: float = 0.005,
-                    rotation: bool = True, rotation_factor: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def augment_3dmatch(
+    ref: np.ndarray,
+    src: np.ndarray,
+    T: np.ndarray,
+    rng,
+    noise: float = 0.005,
+    rotation: bool = True,
+    rotation_factor: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """3DMatch training augmentation (GeoTr's): a random ZYX rotation of ref (p = 0.5)
     or src, then uniform noise ``(U[0,1) - 0.5) * noise`` on every coordinate of both clouds.
 
@@ -136,10 +158,17 @@ def augment_3dmatch(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise:
     return ref, src, T
 
 
-def augment_kitti(ref: np.ndarray, src: np.ndarray, T: np.ndarray, rng, noise: float = 0.01,
-                  rotation: bool = True, rotation_factor: float = 1.0,
-                  scale: Sequence[float] | None = (0.8, 1.2),
-                  shift: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def augment_kitti(
+    ref: np.ndarray,
+    src: np.ndarray,
+    T: np.ndarray,
+    rng,
+    noise: float = 0.01,
+    rotation: bool = True,
+    rotation_factor: float = 1.0,
+    scale: Sequence[float] | None = (0.8, 1.2),
+    shift: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """KITTI training augmentation (GeoTr's, in its order): noise ``(U - 0.5) * noise``; a
     random ZYX rotation of one cloud (p = 0.5); a common scale from U[scale]; independent shifts
     U[-shift, shift]^3 per cloud. ``T`` is updated throughout (src -> ref)."""
@@ -171,6 +200,7 @@ def transform_rotated_pair(T: np.ndarray, ref_rotation: np.ndarray, src_rotation
 # ---------------------------------------------------------------------------------------------
 # ModelNet (RPM-Net protocol as used by Predator/RegTR). ``rs`` is a legacy
 # np.random.RandomState so that the reference's stream is reproduced draw for draw.
+
 
 def uniform_2_sphere(rs) -> np.ndarray:
     """A direction uniform on S^2: ``phi ~ U[0, 2 pi)`` then ``cos(theta) ~ U[-1, 1]``."""

@@ -6,6 +6,7 @@ Items of the (training) dataset are collated one pair at a time with the histogr
 ``sample_threshold`` queries. ``limit_l`` is the number of bins whose cumulative count is below
 ``keep_ratio`` of the level's total. The result can be stored in a JSON file and reused.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,13 @@ import numpy as np
 
 from .pyramid import build_pyramid, histogram_bound
 
-__all__ = ["calibrate_neighbor_limits", "ensure_neighbor_limits", "limits_from_histogram",
-           "neighbor_histogram", "calibration_key"]
+__all__ = [
+    "calibrate_neighbor_limits",
+    "ensure_neighbor_limits",
+    "limits_from_histogram",
+    "neighbor_histogram",
+    "calibration_key",
+]
 
 
 def limits_from_histogram(hist: np.ndarray, keep_ratio: float = 0.8) -> list[int]:
@@ -33,9 +39,15 @@ def neighbor_histogram(item: dict, backbone) -> np.ndarray:
     h = histogram_bound(backbone.init_voxel_size, backbone.init_radius)
     ref = np.asarray(item["ref_points"], np.float32)
     src = np.asarray(item["src_points"], np.float32)
-    pyr = build_pyramid(np.concatenate([ref, src]), np.array([len(ref), len(src)], np.int64),
-                        backbone.num_stages, backbone.init_voxel_size, backbone.init_radius,
-                        [h] * backbone.num_stages, subsample_first_level=backbone.subsample_first_level)
+    pyr = build_pyramid(
+        np.concatenate([ref, src]),
+        np.array([len(ref), len(src)], np.int64),
+        backbone.num_stages,
+        backbone.init_voxel_size,
+        backbone.init_radius,
+        [h] * backbone.num_stages,
+        subsample_first_level=backbone.subsample_first_level,
+    )
     hists = []
     for nb in pyr["neighbors"]:
         counts = np.sum(nb < nb.shape[0], axis=1)
@@ -46,8 +58,10 @@ def neighbor_histogram(item: dict, backbone) -> np.ndarray:
 def calibration_key(dataset, backbone, keep_ratio: float, sample_threshold: int) -> str:
     """Cache key: the dataset's ``calibration_key`` (else class name and length) + backbone geometry."""
     ds = getattr(dataset, "calibration_key", None) or f"{type(dataset).__name__}(len={len(dataset)})"
-    return (f"{ds}|L={backbone.num_stages}|v={backbone.init_voxel_size!r}|r={backbone.init_radius!r}"
-            f"|first={bool(backbone.subsample_first_level)}|keep={keep_ratio!r}|n={int(sample_threshold)}")
+    return (
+        f"{ds}|L={backbone.num_stages}|v={backbone.init_voxel_size!r}|r={backbone.init_radius!r}"
+        f"|first={bool(backbone.subsample_first_level)}|keep={keep_ratio!r}|n={int(sample_threshold)}"
+    )
 
 
 def _read_cache(path: Path) -> dict:
@@ -56,16 +70,24 @@ def _read_cache(path: Path) -> dict:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise ValueError(f"calibrate_neighbor_limits: cache {path} is not valid JSON "
-                         f"(expected {{key: {{'neighbor_limits': [...]}}}}): {exc}") from None
+        raise ValueError(
+            f"calibrate_neighbor_limits: cache {path} is not valid JSON "
+            f"(expected {{key: {{'neighbor_limits': [...]}}}}): {exc}"
+        ) from None
     if not isinstance(data, dict):
         raise ValueError(f"calibrate_neighbor_limits: cache {path} expected a JSON object, got {type(data).__name__}")
     return data
 
 
-def calibrate_neighbor_limits(dataset, cfg, keep_ratio: float = 0.8, sample_threshold: int = 2000,
-                              cache_path: str | Path | None = None, max_items: int | None = None,
-                              verbose: bool = False) -> list[int]:
+def calibrate_neighbor_limits(
+    dataset,
+    cfg,
+    keep_ratio: float = 0.8,
+    sample_threshold: int = 2000,
+    cache_path: str | Path | None = None,
+    max_items: int | None = None,
+    verbose: bool = False,
+) -> list[int]:
     """Neighbour limits for ``cfg.backbone`` calibrated on ``dataset`` (items in index order).
 
     Args:
@@ -109,8 +131,11 @@ def calibrate_neighbor_limits(dataset, cfg, keep_ratio: float = 0.8, sample_thre
         print(f"{func}: {limits} from {n_items} items ({key})")
     if cache_path is not None:
         data = _read_cache(cache_path)
-        data[key] = {"neighbor_limits": limits, "items": n_items,
-                     "queries_per_level": [int(x) for x in hist.sum(axis=1)]}
+        data[key] = {
+            "neighbor_limits": limits,
+            "items": n_items,
+            "queries_per_level": [int(x) for x in hist.sum(axis=1)],
+        }
         cache_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache_path.with_name(f"{cache_path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(data, indent=1, sort_keys=True))

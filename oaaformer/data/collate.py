@@ -4,6 +4,7 @@ A batch of B pairs stacks the clouds as ``[ref_1..ref_B, src_1..src_B]`` and run
 input preparation of :mod:`oaaformer.data.pyramid` on the stack, so every neighbour search stays
 inside its own cloud.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -27,8 +28,10 @@ def resolve_neighbor_limits(cfg) -> list[int]:
     if bb.neighbor_limits is not None:
         limits = [int(x) for x in bb.neighbor_limits]
         if len(limits) != bb.num_stages:
-            raise ValueError(f"collate: cfg.backbone.neighbor_limits expected {bb.num_stages} entries "
-                             f"(cfg.backbone.num_stages), got {limits}")
+            raise ValueError(
+                f"collate: cfg.backbone.neighbor_limits expected {bb.num_stages} entries "
+                f"(cfg.backbone.num_stages), got {limits}"
+            )
         return limits
     return default_neighbor_limits(bb.num_stages, bb.init_voxel_size, bb.init_radius)
 
@@ -45,8 +48,9 @@ def _points(func: str, item: dict, key: str, k: int) -> np.ndarray:
         pts = pts.detach().cpu().numpy()
     pts = np.asarray(pts)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.dtype.kind not in "fiu":
-        raise ValueError(f"{func}: items[{k}][{key!r}] expected a (N, 3) float array, got "
-                         f"{pts.dtype} array of shape {pts.shape}")
+        raise ValueError(
+            f"{func}: items[{k}][{key!r}] expected a (N, 3) float array, got {pts.dtype} array of shape {pts.shape}"
+        )
     if len(pts) < MIN_POINTS:  # one point leaves the backbone's neighbourhoods empty
         raise ValueError(f"{func}: items[{k}][{key!r}] expected at least {MIN_POINTS} points, got {len(pts)}")
     return np.ascontiguousarray(pts, dtype=np.float32)
@@ -89,18 +93,27 @@ def collate(items: Sequence[dict[str, Any]], cfg) -> dict[str, Any]:
     points = np.concatenate(clouds, axis=0)
     lengths = np.asarray([len(c) for c in clouds], dtype=np.int64)
     bb = cfg.backbone
-    pyr = build_pyramid(points, lengths, bb.num_stages, bb.init_voxel_size, bb.init_radius,
-                        resolve_neighbor_limits(cfg), subsample_first_level=bb.subsample_first_level)
+    pyr = build_pyramid(
+        points,
+        lengths,
+        bb.num_stages,
+        bb.init_voxel_size,
+        bb.init_radius,
+        resolve_neighbor_limits(cfg),
+        subsample_first_level=bb.subsample_first_level,
+    )
 
     def _t(arrays):
         return [torch.from_numpy(np.ascontiguousarray(a)) for a in arrays]
 
-    batch: dict[str, Any] = {key: _t(pyr[key]) for key in ("points", "lengths", "neighbors", "subsampling",
-                                                          "upsampling")}
+    batch: dict[str, Any] = {
+        key: _t(pyr[key]) for key in ("points", "lengths", "neighbors", "subsampling", "upsampling")
+    }
     batch["features"] = torch.ones((len(pyr["points"][0]), 1), dtype=torch.float32)
     if all("transform" in it and it["transform"] is not None for it in items):
         batch["transform"] = torch.from_numpy(
-            np.stack([_transform(func, it, k) for k, it in enumerate(items)]).astype(np.float32))
+            np.stack([_transform(func, it, k) for k, it in enumerate(items)]).astype(np.float32)
+        )
     batch["batch_size"] = len(items)
     batch["meta"] = [{k: v for k, v in it.items() if k not in _POINT_KEYS and k != "transform"} for it in items]
     return batch
@@ -122,13 +135,15 @@ def worker_init_fn(worker_id: int) -> None:
     torch.set_num_threads(1)
     try:
         from oaaformer.ops import set_num_threads
+
         set_num_threads(1)
     except ImportError:  # pragma: no cover - ops without the thread control
         pass
 
 
-def build_dataloader(dataset, cfg, batch_size: int | None = None, shuffle: bool = False,
-                     num_workers: int | None = None, **kwargs) -> torch.utils.data.DataLoader:
+def build_dataloader(
+    dataset, cfg, batch_size: int | None = None, shuffle: bool = False, num_workers: int | None = None, **kwargs
+) -> torch.utils.data.DataLoader:
     """A ``DataLoader`` yielding collated batches (``batch_size``/``num_workers`` default to
     ``cfg.train``); extra keyword arguments go to the ``DataLoader``."""
     batch_size = cfg.train.batch_size if batch_size is None else batch_size
@@ -136,5 +151,6 @@ def build_dataloader(dataset, cfg, batch_size: int | None = None, shuffle: bool 
     if num_workers > 0:
         kwargs.setdefault("worker_init_fn", worker_init_fn)
         kwargs.setdefault("persistent_workers", False)
-    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers,
-                                       collate_fn=Collate(cfg), **kwargs)
+    return torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers, collate_fn=Collate(cfg), **kwargs
+    )

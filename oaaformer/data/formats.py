@@ -11,6 +11,7 @@
 Every parse error names the file, the 1-based line number and what was expected. Missing files
 raise ``FileNotFoundError`` naming the expected path.
 """
+
 from __future__ import annotations
 
 import pickle
@@ -23,10 +24,22 @@ import numpy as np
 PathLike = str | Path
 
 __all__ = [
-    "PairMatrices", "read_gt_log", "write_gt_log", "read_gt_info", "write_gt_info",
-    "read_gt_overlap", "write_gt_overlap", "read_3dmatch_metadata", "read_geotr_3dmatch_pkl",
-    "read_predator_3dmatch_pkl", "read_geotr_kitti_pkl", "write_geotr_kitti_pkl",
-    "load_fragment", "read_velodyne_bin", "read_kitti_poses", "read_kitti_calib",
+    "PairMatrices",
+    "read_gt_log",
+    "write_gt_log",
+    "read_gt_info",
+    "write_gt_info",
+    "read_gt_overlap",
+    "write_gt_overlap",
+    "read_3dmatch_metadata",
+    "read_geotr_3dmatch_pkl",
+    "read_predator_3dmatch_pkl",
+    "read_geotr_kitti_pkl",
+    "write_geotr_kitti_pkl",
+    "load_fragment",
+    "read_velodyne_bin",
+    "read_kitti_poses",
+    "read_kitti_calib",
 ]
 
 
@@ -36,6 +49,7 @@ class PairMatrices(NamedTuple):
     ``pairs (K,2) int64`` holds ``[id0, id1]`` per entry (id0 = reference/target fragment,
     id1 = source), ``num_fragments (K,) int64`` the third header field, all float64 matrices.
     """
+
     pairs: np.ndarray
     num_fragments: np.ndarray
     matrices: np.ndarray
@@ -79,8 +93,10 @@ def _parse_header(func: str, path: Path, lineno: int, text: str, block: int) -> 
     except ValueError:
         ids = None
     if ids is None or len(ids) != 3 or min(ids) < 0:
-        raise ValueError(f"{func}: {path}:{lineno}: expected a header 'id0 id1 n_fragments' "
-                         f"(3 non-negative integers) starting block {block}, got {text!r}")
+        raise ValueError(
+            f"{func}: {path}:{lineno}: expected a header 'id0 id1 n_fragments' "
+            f"(3 non-negative integers) starting block {block}, got {text!r}"
+        )
     return ids
 
 
@@ -91,9 +107,11 @@ def _read_blocks(func: str, path: PathLike, size: int, what: str) -> PairMatrice
     if len(lines) % (rows_per_block + 1):
         # locate the first block that is cut short, for a precise message
         lineno = lines[-1][0] if lines else 1
-        raise ValueError(f"{func}: {path}:{lineno}: expected blocks of {rows_per_block + 1} lines "
-                         f"(header + {rows_per_block} matrix rows), got {len(lines)} non-blank lines "
-                         f"(file truncated?)")
+        raise ValueError(
+            f"{func}: {path}:{lineno}: expected blocks of {rows_per_block + 1} lines "
+            f"(header + {rows_per_block} matrix rows), got {len(lines)} non-blank lines "
+            f"(file truncated?)"
+        )
     n = len(lines) // (rows_per_block + 1)
     pairs = np.zeros((n, 2), np.int64)
     nfrag = np.zeros((n,), np.int64)
@@ -106,8 +124,9 @@ def _read_blocks(func: str, path: PathLike, size: int, what: str) -> PairMatrice
         nfrag[k] = ids[2]
         for r in range(rows_per_block):
             lineno, text = lines[base + 1 + r]
-            mats[k, r] = _parse_floats(func, path, lineno, text, size,
-                                       f"row {r} of the {size}x{size} matrix of pair {ids[0]} {ids[1]}")
+            mats[k, r] = _parse_floats(
+                func, path, lineno, text, size, f"row {r} of the {size}x{size} matrix of pair {ids[0]} {ids[1]}"
+            )
     return PairMatrices(pairs, nfrag, mats)
 
 
@@ -176,10 +195,12 @@ def write_gt_overlap(path: PathLike, pairs, overlap) -> None:
 # ---------------------------------------------------------------------------------------------
 # pickled pair metadata
 
+
 def _load_pickle(func: str, path: PathLike, what: str):
     """Unpickle admitting only plain data (lists, dicts, tuples of strings, numbers and numeric
     numpy arrays): a file that would run code is refused and nothing from it runs."""
     from oaaformer.io.safe_pickle import UnreadableFileError, load_pickle
+
     path = _require_file(func, path, what)
     try:
         return load_pickle(path, caller=func, what=what)
@@ -191,8 +212,10 @@ def _rigid(func: str, path: Path, k: int, rot, trans) -> np.ndarray:
     rot = np.asarray(rot, np.float64)
     trans = np.asarray(trans, np.float64).reshape(-1)
     if rot.shape != (3, 3) or trans.shape != (3,):
-        raise ValueError(f"{func}: {path}: entry {k}: expected rotation (3,3) and translation (3,), "
-                         f"got {rot.shape} and {trans.shape}")
+        raise ValueError(
+            f"{func}: {path}: entry {k}: expected rotation (3,3) and translation (3,), "
+            f"got {rot.shape} and {trans.shape}"
+        )
     T = np.eye(4)
     T[:3, :3] = rot
     T[:3, 3] = trans
@@ -204,10 +227,11 @@ def _scene_and_frame(func: str, path: Path, k: int, rel: str) -> tuple:
     parts = str(rel).replace("\\", "/").split("/")
     stem = parts[-1]
     if len(parts) < 2 or not stem.startswith("cloud_bin_") or not stem.endswith(".pth"):
-        raise ValueError(f"{func}: {path}: entry {k}: expected a fragment path like "
-                         f"'test/<scene>/cloud_bin_<i>.pth', got {rel!r}")
+        raise ValueError(
+            f"{func}: {path}: entry {k}: expected a fragment path like 'test/<scene>/cloud_bin_<i>.pth', got {rel!r}"
+        )
     try:
-        frame = int(stem[len("cloud_bin_"):-len(".pth")])
+        frame = int(stem[len("cloud_bin_") : -len(".pth")])
     except ValueError:
         raise ValueError(f"{func}: {path}: entry {k}: expected an integer fragment id in {rel!r}") from None
     return parts[-2], frame
@@ -238,10 +262,17 @@ def _geotr_3dmatch_records(func: str, path: Path, data) -> list[dict]:
     keys = ("scene_name", "frag_id0", "frag_id1", "pcd0", "pcd1", "rotation", "translation")
     out = []
     for k, d in enumerate(_checked_dicts(func, path, data, keys)):
-        out.append(dict(scene=str(d["scene_name"]), ref_frame=int(d["frag_id0"]), src_frame=int(d["frag_id1"]),
-                        ref_path=str(d["pcd0"]), src_path=str(d["pcd1"]),
-                        transform=_rigid(func, path, k, d["rotation"], d["translation"]),
-                        overlap=float(d.get("overlap", np.nan))))
+        out.append(
+            dict(
+                scene=str(d["scene_name"]),
+                ref_frame=int(d["frag_id0"]),
+                src_frame=int(d["frag_id1"]),
+                ref_path=str(d["pcd0"]),
+                src_path=str(d["pcd1"]),
+                transform=_rigid(func, path, k, d["rotation"], d["translation"]),
+                overlap=float(d.get("overlap", np.nan)),
+            )
+        )
     return out
 
 
@@ -268,9 +299,17 @@ def _predator_3dmatch_records(func: str, path: Path, data) -> list[dict]:
         scene, src_frame = _scene_and_frame(func, path, k, data["src"][k])
         _, ref_frame = _scene_and_frame(func, path, k, data["tgt"][k])
         ov = float(data["overlap"][k]) if "overlap" in data else float("nan")
-        out.append(dict(scene=scene, ref_frame=ref_frame, src_frame=src_frame,
-                        ref_path=str(data["tgt"][k]), src_path=str(data["src"][k]),
-                        transform=_rigid(func, path, k, data["rot"][k], data["trans"][k]), overlap=ov))
+        out.append(
+            dict(
+                scene=scene,
+                ref_frame=ref_frame,
+                src_frame=src_frame,
+                ref_path=str(data["tgt"][k]),
+                src_path=str(data["src"][k]),
+                transform=_rigid(func, path, k, data["rot"][k], data["trans"][k]),
+                overlap=ov,
+            )
+        )
     return out
 
 
@@ -297,18 +336,32 @@ def read_geotr_kitti_pkl(path: PathLike) -> list[dict]:
         T = np.asarray(d["transform"], np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"{func}: {path}: entry {k}: expected transform (4,4), got {T.shape}")
-        out.append(dict(seq=int(d["seq_id"]), ref_frame=int(d["frame0"]), src_frame=int(d["frame1"]),
-                        transform=T, ref_path=str(d.get("pcd0", "")), src_path=str(d.get("pcd1", ""))))
+        out.append(
+            dict(
+                seq=int(d["seq_id"]),
+                ref_frame=int(d["frame0"]),
+                src_frame=int(d["frame1"]),
+                transform=T,
+                ref_path=str(d.get("pcd0", "")),
+                src_path=str(d.get("pcd1", "")),
+            )
+        )
     return out
 
 
 def write_geotr_kitti_pkl(path: PathLike, records: Sequence[dict]) -> None:
     """Write records (as returned by :func:`read_geotr_kitti_pkl`) in GeoTransformer's format."""
-    data = [dict(seq_id=int(r["seq"]), frame0=int(r["ref_frame"]), frame1=int(r["src_frame"]),
-                 transform=np.asarray(r["transform"], np.float64),
-                 pcd0=r.get("ref_path") or f"downsampled/{int(r['seq']):02d}/{int(r['ref_frame']):06d}.npy",
-                 pcd1=r.get("src_path") or f"downsampled/{int(r['seq']):02d}/{int(r['src_frame']):06d}.npy")
-            for r in records]
+    data = [
+        dict(
+            seq_id=int(r["seq"]),
+            frame0=int(r["ref_frame"]),
+            frame1=int(r["src_frame"]),
+            transform=np.asarray(r["transform"], np.float64),
+            pcd0=r.get("ref_path") or f"downsampled/{int(r['seq']):02d}/{int(r['ref_frame']):06d}.npy",
+            pcd1=r.get("src_path") or f"downsampled/{int(r['seq']):02d}/{int(r['src_frame']):06d}.npy",
+        )
+        for r in records
+    ]
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as fh:
@@ -319,9 +372,11 @@ def write_geotr_kitti_pkl(path: PathLike, records: Sequence[dict]) -> None:
 # ---------------------------------------------------------------------------------------------
 # point files
 
+
 def _as_points(func: str, path: Path, arr, what: str) -> np.ndarray:
     try:
         import torch
+
         if isinstance(arr, torch.Tensor):
             arr = arr.detach().cpu().numpy()
     except ImportError:  # pragma: no cover
@@ -329,8 +384,10 @@ def _as_points(func: str, path: Path, arr, what: str) -> np.ndarray:
     arr = np.asarray(arr) if isinstance(arr, (np.ndarray, list)) else arr
     if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] < 3 or arr.dtype.kind not in "fiu":
         shape = getattr(arr, "shape", None)
-        raise ValueError(f"{func}: {path}: expected {what} (N,3) numeric array, got "
-                         f"{type(arr).__name__}{'' if shape is None else ' of shape ' + str(tuple(shape))}")
+        raise ValueError(
+            f"{func}: {path}: expected {what} (N,3) numeric array, got "
+            f"{type(arr).__name__}{'' if shape is None else ' of shape ' + str(tuple(shape))}"
+        )
     pts = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
     if not np.isfinite(pts).all():
         raise ValueError(f"{func}: {path}: expected finite coordinates, found NaN/Inf")
@@ -347,6 +404,7 @@ def load_fragment(path: PathLike) -> np.ndarray:
         ValueError: corrupt file or not an (N,3) numeric array; FileNotFoundError: missing file.
     """
     from oaaformer.io.safe_pickle import UnreadableFileError, UnsafeFileError
+
     func = "load_fragment"
     path = Path(path)
     if not path.is_file():
@@ -357,11 +415,13 @@ def load_fragment(path: PathLike) -> np.ndarray:
     try:
         if suffix == ".pth":
             from oaaformer.io.safe_pickle import torch_load
+
             arr = torch_load(path, caller=func, what="a saved (N,3) point array")
         elif suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
         elif suffix == ".ply":
             import open3d as o3d
+
             arr = np.asarray(o3d.io.read_point_cloud(str(path)).points)
         else:
             raise ValueError(f"{func}: {path}: expected a .pth, .npy, .bin or .ply file, got suffix {suffix!r}")
@@ -372,11 +432,13 @@ def load_fragment(path: PathLike) -> np.ndarray:
     except ValueError as exc:
         if str(exc).startswith(func):
             raise
-        raise ValueError(f"{func}: {path} is corrupt: expected a saved (N,3) point array "
-                         f"({type(exc).__name__}: {exc})") from None
+        raise ValueError(
+            f"{func}: {path} is corrupt: expected a saved (N,3) point array ({type(exc).__name__}: {exc})"
+        ) from None
     except Exception as exc:
-        raise ValueError(f"{func}: {path} is corrupt: expected a saved (N,3) point array "
-                         f"({type(exc).__name__}: {exc})") from None
+        raise ValueError(
+            f"{func}: {path} is corrupt: expected a saved (N,3) point array ({type(exc).__name__}: {exc})"
+        ) from None
     return _as_points(func, path, arr, "a point")
 
 
@@ -386,8 +448,10 @@ def read_velodyne_bin(path: PathLike) -> np.ndarray:
     path = _require_file(func, path, "a KITTI velodyne scan")
     raw = np.fromfile(path, dtype="<f4")
     if raw.size % 4:
-        raise ValueError(f"{func}: {path}: expected float32 x,y,z,reflectance records (size a multiple "
-                         f"of 16 bytes), got {path.stat().st_size} bytes")
+        raise ValueError(
+            f"{func}: {path}: expected float32 x,y,z,reflectance records (size a multiple "
+            f"of 16 bytes), got {path.stat().st_size} bytes"
+        )
     return _as_points(func, path, raw.reshape(-1, 4), "a velodyne")
 
 
@@ -398,7 +462,9 @@ def read_kitti_poses(path: PathLike) -> np.ndarray:
     lines = _numbered_lines(func, path)
     poses = np.tile(np.eye(4), (len(lines), 1, 1))
     for k, (lineno, text) in enumerate(lines):
-        poses[k, :3, :] = np.asarray(_parse_floats(func, path, lineno, text, 12, f"3x4 pose of frame {k}")).reshape(3, 4)
+        poses[k, :3, :] = np.asarray(_parse_floats(func, path, lineno, text, 12, f"3x4 pose of frame {k}")).reshape(
+            3, 4
+        )
     return poses
 
 

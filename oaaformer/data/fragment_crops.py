@@ -17,6 +17,7 @@ cloud's points with a neighbour in the other within 1.5 voxels under ``transform
 fall slightly outside ``overlap_range``. Crops are training data only: the fragments they come
 from must not be evaluated on (see ``docs/model_card.md``).
 """
+
 from __future__ import annotations
 
 import operator
@@ -66,9 +67,19 @@ class FragmentCrops(PairDataset):
     float64`` (``ref ~= src @ R.T + t``), ``overlap`` (float), ``scene`` (an id), ``index``.
     """
 
-    def __init__(self, fragments: Sequence, num_pairs: int = 1000, seed: int = 0,
-                 overlap_range: tuple = (0.1, 0.7), crop_radius: tuple = (0.6, 2.5), voxel_size: float = 0.025,
-                 keep: tuple = (0.7, 0.95), jitter: float = 0.004, rot_mag_deg: float = 45.0, trans_mag: float = 0.5):
+    def __init__(
+        self,
+        fragments: Sequence,
+        num_pairs: int = 1000,
+        seed: int = 0,
+        overlap_range: tuple = (0.1, 0.7),
+        crop_radius: tuple = (0.6, 2.5),
+        voxel_size: float = 0.025,
+        keep: tuple = (0.7, 0.95),
+        jitter: float = 0.004,
+        rot_mag_deg: float = 45.0,
+        trans_mag: float = 0.5,
+    ):
         if isinstance(num_pairs, bool) or not isinstance(num_pairs, (int, np.integer)) or num_pairs <= 0:
             raise ValueError(f"FragmentCrops: num_pairs expected a positive int, got {num_pairs!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -78,8 +89,9 @@ class FragmentCrops(PairDataset):
             raise ValueError(f"FragmentCrops: overlap_range expected 0 < lo < hi <= 1, got {overlap_range!r}")
         for name, (a, b) in (("crop_radius", crop_radius), ("keep", keep)):
             if not 0.0 < a <= b or (name == "keep" and b > 1.0):
-                raise ValueError(f"FragmentCrops: {name} expected 0 < min <= max{' <= 1' if name == 'keep' else ''}, "
-                                 f"got {(a, b)!r}")
+                raise ValueError(
+                    f"FragmentCrops: {name} expected 0 < min <= max{' <= 1' if name == 'keep' else ''}, got {(a, b)!r}"
+                )
         if not voxel_size > 0 or not jitter >= 0:
             raise ValueError(f"FragmentCrops: voxel_size expected > 0 and jitter >= 0, got {voxel_size!r}, {jitter!r}")
         if len(fragments) == 0:
@@ -89,8 +101,10 @@ class FragmentCrops(PairDataset):
             pts = self._read(f, k)
             grid = voxel_barycentres(pts, voxel_size)
             if len(grid) < MIN_CROP_POINTS:
-                raise ValueError(f"FragmentCrops: fragment {self._name(f, k)} has {len(grid)} points at "
-                                 f"{voxel_size} m voxels, expected at least {MIN_CROP_POINTS}")
+                raise ValueError(
+                    f"FragmentCrops: fragment {self._name(f, k)} has {len(grid)} points at "
+                    f"{voxel_size} m voxels, expected at least {MIN_CROP_POINTS}"
+                )
             self.names.append(self._name(f, k))
             self.fragments.append(grid)
         self.num_pairs, self.seed, self.epoch = int(num_pairs), int(seed), 0
@@ -106,6 +120,7 @@ class FragmentCrops(PairDataset):
     def _read(f, k: int) -> np.ndarray:
         if isinstance(f, (str, Path)):  # read_points validates (and names a missing file)
             from oaaformer.io import read_points
+
             return read_points(f)
         pts = np.asarray(f, np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
@@ -131,15 +146,23 @@ class FragmentCrops(PairDataset):
         ref_idx, src_idx = self._crops(pts, rng)
         ref = self._resample(pts[ref_idx], rng)
         src_local = self._resample(pts[src_idx], rng)
-        motion = make_transform(axis_angle_to_matrix(rng.normal(size=3), np.deg2rad(rng.uniform(0, self.rot_mag_deg))),
-                                rng.uniform(-self.trans_mag, self.trans_mag, 3))
+        motion = make_transform(
+            axis_angle_to_matrix(rng.normal(size=3), np.deg2rad(rng.uniform(0, self.rot_mag_deg))),
+            rng.uniform(-self.trans_mag, self.trans_mag, 3),
+        )
         src = apply_transform(src_local, motion)
         transform = invert_transform(motion)
         ov = overlap_ratio(src, ref, transform, 1.5 * self.voxel_size)
-        return {"src_points": np.ascontiguousarray(src[rng.permutation(len(src))], np.float32),
-                "ref_points": np.ascontiguousarray(ref[rng.permutation(len(ref))], np.float32),
-                "transform": transform, "overlap": ov, "index": i,
-                "scene": f"crops-{self.names[k]}-s{self.seed}-e{self.epoch}-{i:06d}", "ref_frame": 0, "src_frame": 1}
+        return {
+            "src_points": np.ascontiguousarray(src[rng.permutation(len(src))], np.float32),
+            "ref_points": np.ascontiguousarray(ref[rng.permutation(len(ref))], np.float32),
+            "transform": transform,
+            "overlap": ov,
+            "index": i,
+            "scene": f"crops-{self.names[k]}-s{self.seed}-e{self.epoch}-{i:06d}",
+            "ref_frame": 0,
+            "src_frame": 1,
+        }
 
     def _crops(self, pts: np.ndarray, rng: np.random.Generator) -> tuple:
         """Indices of crops A and B: balls of one radius ``r`` around two random fragment points

@@ -14,6 +14,7 @@ once by Open3D point-to-point ICP on the raw scans (0.2 m, 200 iterations) and c
 GeoTransformer-format pkl (``<root>/icp_cache/<split>.pkl`` unless ``cache_path`` is given),
 which later runs (and other tools) reuse. Open3D is imported only while building that cache.
 """
+
 from __future__ import annotations
 
 import re
@@ -39,11 +40,14 @@ SPLIT_SEQUENCES = {"train": (0, 1, 2, 3, 4, 5), "val": (6, 7), "test": (8, 9, 10
 _DROPPED = {"test": {(8, 15, 58)}}  # known-bad test pair (Predator/D3Feat)
 
 # The fixed velodyne -> camera0 calibration used by D3Feat/Predator for every sequence
-TR_VELO_TO_CAM = np.array([
-    [7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
-    [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
-    [9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01],
-    [0.0, 0.0, 0.0, 1.0]])
+TR_VELO_TO_CAM = np.array(
+    [
+        [7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
+        [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
+        [9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 
 def relative_velodyne_pose(pose_src: np.ndarray, pose_ref: np.ndarray, tr: np.ndarray) -> np.ndarray:
@@ -52,8 +56,9 @@ def relative_velodyne_pose(pose_src: np.ndarray, pose_ref: np.ndarray, tr: np.nd
     return np.linalg.inv(tr) @ np.linalg.inv(pose_ref) @ pose_src @ tr
 
 
-def kitti_pair_walk(positions: np.ndarray, frame_ids: Iterable[int], min_distance: float = 10.0,
-                    window: int = 100) -> list[tuple[int, int]]:
+def kitti_pair_walk(
+    positions: np.ndarray, frame_ids: Iterable[int], min_distance: float = 10.0, window: int = 100
+) -> list[tuple[int, int]]:
     """D3Feat/Predator pair selection on one sequence.
 
     From frame ``c`` (the first available frame): find the first frame in ``[c, c + window)`` whose
@@ -76,7 +81,7 @@ def kitti_pair_walk(positions: np.ndarray, frame_ids: Iterable[int], min_distanc
         return pairs
     cur = ids[0]
     while cur in available:
-        dist = np.linalg.norm(positions[cur:cur + window] - positions[cur], axis=1)
+        dist = np.linalg.norm(positions[cur : cur + window] - positions[cur], axis=1)
         far = np.flatnonzero(dist > min_distance)
         if len(far) == 0:
             cur += 1
@@ -113,13 +118,29 @@ class KittiOdometry(PairDataset):
     ``seq_id``, ``ref_frame``, ``src_frame``, ``index``.
     """
 
-    def __init__(self, root: str | Path, split: str = "train", sequences: Sequence[int] | None = None,
-                 metadata_dir: str | Path | None = None, use_metadata: bool = True, refine: str = "icp",
-                 cache_path: str | Path | None = None, calibration: str = "fixed", voxel_size: float = 0.3,
-                 point_limit: int | None = -1, augment: bool | None = None, augment_noise: float = 0.01,
-                 augment_rotation: bool = True, augment_scale: Sequence[float] | None = (0.8, 1.2),
-                 augment_shift: float = 2.0, seed: int = 0, icp_threshold: float = 0.2, icp_iterations: int = 200,
-                 min_distance: float = 10.0, verbose: bool = False):
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "train",
+        sequences: Sequence[int] | None = None,
+        metadata_dir: str | Path | None = None,
+        use_metadata: bool = True,
+        refine: str = "icp",
+        cache_path: str | Path | None = None,
+        calibration: str = "fixed",
+        voxel_size: float = 0.3,
+        point_limit: int | None = -1,
+        augment: bool | None = None,
+        augment_noise: float = 0.01,
+        augment_rotation: bool = True,
+        augment_scale: Sequence[float] | None = (0.8, 1.2),
+        augment_shift: float = 2.0,
+        seed: int = 0,
+        icp_threshold: float = 0.2,
+        icp_iterations: int = 200,
+        min_distance: float = 10.0,
+        verbose: bool = False,
+    ):
         func = "KittiOdometry"
         if split not in SPLIT_SEQUENCES:
             raise ValueError(f"{func}: split expected one of {tuple(SPLIT_SEQUENCES)}, got {split!r}")
@@ -128,8 +149,10 @@ class KittiOdometry(PairDataset):
         if calibration not in ("fixed", "file"):
             raise ValueError(f"{func}: calibration expected 'fixed' or 'file', got {calibration!r}")
         if root is None or not Path(root).is_dir():
-            raise FileNotFoundError(f"{func}: expected the dataset root {root} to be a directory holding "
-                                    f"sequences/ and poses/ (or metadata/<split>.pkl), but it does not exist")
+            raise FileNotFoundError(
+                f"{func}: expected the dataset root {root} to be a directory holding "
+                f"sequences/ and poses/ (or metadata/<split>.pkl), but it does not exist"
+            )
         self.root = Path(root)
         self.split = split
         self.sequences = tuple(int(s) for s in (sequences if sequences is not None else SPLIT_SEQUENCES[split]))
@@ -163,8 +186,9 @@ class KittiOdometry(PairDataset):
     def _frames(self, seq: int) -> list[int]:
         vdir = self.seq_dir / f"{seq:02d}" / "velodyne"
         if not vdir.is_dir():
-            raise FileNotFoundError(f"KittiOdometry: expected the scans of sequence {seq:02d} in {vdir} "
-                                    f"(NNNNNN.bin), but it does not exist")
+            raise FileNotFoundError(
+                f"KittiOdometry: expected the scans of sequence {seq:02d} in {vdir} (NNNNNN.bin), but it does not exist"
+            )
         frames = sorted(int(p.stem) for p in vdir.glob("*.bin") if re.fullmatch(r"\d+", p.stem))
         if not frames:
             raise FileNotFoundError(f"KittiOdometry: expected NNNNNN.bin scans in {vdir}, found none")
@@ -183,8 +207,9 @@ class KittiOdometry(PairDataset):
         path = self.seq_dir / f"{seq:02d}" / "calib.txt"
         calib = read_kitti_calib(path)
         if "Tr" not in calib:
-            raise ValueError(f"KittiOdometry: {path}: expected a 'Tr:' line (velodyne -> camera0), got keys "
-                             f"{sorted(calib)}")
+            raise ValueError(
+                f"KittiOdometry: {path}: expected a 'Tr:' line (velodyne -> camera0), got keys {sorted(calib)}"
+            )
         return calib["Tr"]
 
     def _walk(self, min_distance: float) -> list[dict]:
@@ -193,15 +218,24 @@ class KittiOdometry(PairDataset):
             frames = self._frames(seq)
             poses = self._poses(seq)
             if frames[-1] >= len(poses):
-                raise ValueError(f"KittiOdometry: {self.poses_dir / f'{seq:02d}.txt'}: expected a pose for every "
-                                 f"scan (frame {frames[-1]}), got {len(poses)} poses")
+                raise ValueError(
+                    f"KittiOdometry: {self.poses_dir / f'{seq:02d}.txt'}: expected a pose for every "
+                    f"scan (frame {frames[-1]}), got {len(poses)} poses"
+                )
             tr = self._tr(seq)
             for src, ref in kitti_pair_walk(poses[:, :3, 3], frames, min_distance):
                 if (seq, src, ref) in _DROPPED.get(self.split, ()):
                     continue
-                out.append(dict(seq=seq, ref_frame=ref, src_frame=src,
-                                transform=relative_velodyne_pose(poses[src], poses[ref], tr),
-                                ref_path="", src_path=""))
+                out.append(
+                    dict(
+                        seq=seq,
+                        ref_frame=ref,
+                        src_frame=src,
+                        transform=relative_velodyne_pose(poses[src], poses[ref], tr),
+                        ref_path="",
+                        src_path="",
+                    )
+                )
         return out
 
     def _refined(self, walked: list[dict], cache: Path) -> list[dict]:
@@ -214,15 +248,20 @@ class KittiOdometry(PairDataset):
             try:
                 cache.parent.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
-                raise OSError(f"KittiOdometry: cannot create the ICP cache folder {cache.parent} ({exc}); pass "
-                              f"cache_path=<writable file>") from None
+                raise OSError(
+                    f"KittiOdometry: cannot create the ICP cache folder {cache.parent} ({exc}); pass "
+                    f"cache_path=<writable file>"
+                ) from None
             for k, r in enumerate(todo):
                 if self.verbose:
-                    print(f"KittiOdometry: ICP {k + 1}/{len(todo)} seq {r['seq']:02d} {r['src_frame']}->{r['ref_frame']}")
+                    print(
+                        f"KittiOdometry: ICP {k + 1}/{len(todo)} seq {r['seq']:02d} {r['src_frame']}->{r['ref_frame']}"
+                    )
                 src = read_velodyne_bin(self._bin(r["seq"], r["src_frame"]))
                 ref = read_velodyne_bin(self._bin(r["seq"], r["ref_frame"]))
                 stored[(r["seq"], r["src_frame"], r["ref_frame"])] = dict(
-                    r, transform=icp_refine(src, ref, r["transform"], self.icp_threshold, self.icp_iterations))
+                    r, transform=icp_refine(src, ref, r["transform"], self.icp_threshold, self.icp_iterations)
+                )
             write_geotr_kitti_pkl(cache, list(stored.values()))
         return [dict(r, transform=stored[(r["seq"], r["src_frame"], r["ref_frame"])]["transform"]) for r in walked]
 
@@ -247,10 +286,13 @@ class KittiOdometry(PairDataset):
                 return load_fragment(c)
         raw = self._bin(seq, frame)
         if not raw.is_file():
-            raise FileNotFoundError(f"KittiOdometry[{index}]: expected {' or '.join(str(c) for c in candidates)} "
-                                    f"(voxelised scan) or {raw} (raw scan) for sequence {seq:02d} frame {frame}, "
-                                    f"but none exists")
+            raise FileNotFoundError(
+                f"KittiOdometry[{index}]: expected {' or '.join(str(c) for c in candidates)} "
+                f"(voxelised scan) or {raw} (raw scan) for sequence {seq:02d} frame {frame}, "
+                f"but none exists"
+            )
         from oaaformer.ops import grid_subsample
+
         pts = read_velodyne_bin(raw)
         return np.ascontiguousarray(grid_subsample(pts, np.array([len(pts)]), self.voxel_size)[0], np.float32)
 
@@ -265,19 +307,36 @@ class KittiOdometry(PairDataset):
             ref = aug.random_subset(ref, self.point_limit, rng)
             src = aug.random_subset(src, self.point_limit, rng)
             if self.augment:
-                ref, src, T = aug.augment_kitti(ref, src, T, rng, noise=self.augment_noise,
-                                                rotation=self.augment_rotation, scale=self.augment_scale,
-                                                shift=self.augment_shift)
-        return dict(ref_points=np.ascontiguousarray(ref, np.float32), src_points=np.ascontiguousarray(src, np.float32),
-                    transform=T, seq_id=r["seq"], ref_frame=r["ref_frame"], src_frame=r["src_frame"], index=index)
+                ref, src, T = aug.augment_kitti(
+                    ref,
+                    src,
+                    T,
+                    rng,
+                    noise=self.augment_noise,
+                    rotation=self.augment_rotation,
+                    scale=self.augment_scale,
+                    shift=self.augment_shift,
+                )
+        return dict(
+            ref_points=np.ascontiguousarray(ref, np.float32),
+            src_points=np.ascontiguousarray(src, np.float32),
+            transform=T,
+            seq_id=r["seq"],
+            ref_frame=r["ref_frame"],
+            src_frame=r["src_frame"],
+            index=index,
+        )
 
     def __repr__(self) -> str:
-        return (f"KittiOdometry(split={self.split!r}, sequences={self.sequences}, pairs={len(self)}, "
-                f"root={str(self.root)!r})")
+        return (
+            f"KittiOdometry(split={self.split!r}, sequences={self.sequences}, pairs={len(self)}, "
+            f"root={str(self.root)!r})"
+        )
 
 
-def icp_refine(src: np.ndarray, ref: np.ndarray, init: np.ndarray, threshold: float = 0.2,
-               iterations: int = 200) -> np.ndarray:
+def icp_refine(
+    src: np.ndarray, ref: np.ndarray, init: np.ndarray, threshold: float = 0.2, iterations: int = 200
+) -> np.ndarray:
     """Refine ``init`` (src -> ref) by Open3D point-to-point ICP on the raw points:
     ``T_icp`` aligns ``init(src)`` to ``ref`` and the result is ``T_icp @ init`` (points are column
     vectors; Predator's ``init @ T_icp`` composes the other way round)."""
@@ -290,7 +349,11 @@ def icp_refine(src: np.ndarray, ref: np.ndarray, init: np.ndarray, threshold: fl
 
     src_t = aug.apply_rigid(np.asarray(src, np.float64), np.asarray(init, np.float64))
     reg = o3d.pipelines.registration.registration_icp(
-        cloud(src_t), cloud(ref), threshold, np.eye(4),
+        cloud(src_t),
+        cloud(ref),
+        threshold,
+        np.eye(4),
         o3d.pipelines.registration.TransformationEstimationPointToPoint(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations))
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
+    )
     return np.asarray(reg.transformation, np.float64) @ np.asarray(init, np.float64)

@@ -1,4 +1,5 @@
 """A training stream of real pairs with a fraction of generated ``synthetic-scenes`` pairs mixed in."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,7 +30,7 @@ class MixedPairs(Dataset):
         if self.num_extra > len(extra):
             raise ValueError(f"MixedPairs: extra expected at least {self.num_extra} pairs, got {len(extra)}")
         self.real, self.extra, self.fraction, self.seed = real, extra, float(fraction), int(seed)
-        self.order = np.random.default_rng([self.seed, 0x6d6978]).permutation(total)
+        self.order = np.random.default_rng([self.seed, 0x6D6978]).permutation(total)
 
     def __len__(self) -> int:
         return len(self.order)

@@ -13,6 +13,7 @@ jitter (sigma 0.01, clip 0.05) src then ref; shuffle ref then src. At val/test t
 numpy RNG is reseeded with the sample index before the crop, the transform and the resampling
 (the jitter and shuffle continue the stream), which reproduces the reference benchmark.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -28,9 +29,16 @@ __all__ = ["ModelNet", "modelnet_sample", "P_KEEP"]
 P_KEEP = {"normal": 0.7, "lo": 0.5}
 
 
-def modelnet_sample(raw: np.ndarray, p_keep: float, index: int | None = None, rs=None,
-                    num_points: int = 717, rot_mag: float = 45.0, trans_mag: float = 0.5,
-                    noise: bool = True) -> dict:
+def modelnet_sample(
+    raw: np.ndarray,
+    p_keep: float,
+    index: int | None = None,
+    rs=None,
+    num_points: int = 717,
+    rot_mag: float = 45.0,
+    trans_mag: float = 0.5,
+    noise: bool = True,
+) -> dict:
     """One pair from one raw model ``raw (n,3) float32`` by the protocol above.
 
     ``index`` given: deterministic (legacy ``RandomState(index)`` at the three reseed points,
@@ -69,8 +77,13 @@ def modelnet_sample(raw: np.ndarray, p_keep: float, index: int | None = None, rs
     src = src[r.permutation(len(src))]
     T = np.eye(4)
     T[:3, :] = gt.astype(np.float64)
-    return dict(src_points=np.ascontiguousarray(src, np.float32), ref_points=np.ascontiguousarray(ref, np.float32),
-                transform=T, overlap=overlap, raw_points=raw)
+    return dict(
+        src_points=np.ascontiguousarray(src, np.float32),
+        ref_points=np.ascontiguousarray(ref, np.float32),
+        transform=T,
+        overlap=overlap,
+        raw_points=raw,
+    )
 
 
 def _read_list(func: str, path: Path, what: str) -> list[str]:
@@ -81,15 +94,19 @@ def _read_list(func: str, path: Path, what: str) -> list[str]:
 
 def _read_h5(func: str, path: Path, keep_labels: np.ndarray):
     import h5py  # lazily: only ModelNet needs it
+
     if not path.is_file():
-        raise FileNotFoundError(f"{func}: expected the h5 file {path} (listed in the split's *_files.txt), "
-                                f"but it does not exist")
+        raise FileNotFoundError(
+            f"{func}: expected the h5 file {path} (listed in the split's *_files.txt), but it does not exist"
+        )
     try:
         with h5py.File(path, "r") as f:
             missing = [k for k in ("data", "label") if k not in f]
             if missing:
-                raise ValueError(f"{func}: {path}: expected h5 datasets 'data' (B,N,3) and 'label' (B,1), "
-                                 f"missing {missing} (found {sorted(f.keys())})")
+                raise ValueError(
+                    f"{func}: {path}: expected h5 datasets 'data' (B,N,3) and 'label' (B,1), "
+                    f"missing {missing} (found {sorted(f.keys())})"
+                )
             data = np.asarray(f["data"][:], np.float32)
             labels = np.asarray(f["label"][:]).reshape(-1).astype(np.int64)
     except ValueError:
@@ -97,8 +114,10 @@ def _read_h5(func: str, path: Path, keep_labels: np.ndarray):
     except OSError as exc:
         raise ValueError(f"{func}: {path} is not a readable HDF5 file ({exc})") from None
     if data.ndim != 3 or data.shape[2] < 3 or len(labels) != len(data):
-        raise ValueError(f"{func}: {path}: expected 'data' (B,N,3) and 'label' (B,1) with the same B, got "
-                         f"{data.shape} and {len(labels)} labels")
+        raise ValueError(
+            f"{func}: {path}: expected 'data' (B,N,3) and 'label' (B,1) with the same B, got "
+            f"{data.shape} and {len(labels)} labels"
+        )
     mask = np.isin(labels, keep_labels)
     return data[mask, :, :3], labels[mask]
 
@@ -120,18 +139,30 @@ class ModelNet(PairDataset):
     ``label``, ``category``, ``overlap``, ``index``.
     """
 
-    def __init__(self, root: str | Path, split: str = "train", overlap: str = "normal",
-                 categories: Sequence[str] | None = None, deterministic: bool | None = None,
-                 p_keep: float | None = None, num_points: int = 717, rot_mag: float = 45.0,
-                 trans_mag: float = 0.5, noise: bool = True, seed: int = 0):
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "train",
+        overlap: str = "normal",
+        categories: Sequence[str] | None = None,
+        deterministic: bool | None = None,
+        p_keep: float | None = None,
+        num_points: int = 717,
+        rot_mag: float = 45.0,
+        trans_mag: float = 0.5,
+        noise: bool = True,
+        seed: int = 0,
+    ):
         func = "ModelNet"
         if split not in ("train", "val", "test"):
             raise ValueError(f"{func}: split expected 'train', 'val' or 'test', got {split!r}")
         if overlap not in P_KEEP:
             raise ValueError(f"{func}: overlap expected one of {tuple(P_KEEP)}, got {overlap!r}")
         if root is None or not Path(root).is_dir():
-            raise FileNotFoundError(f"{func}: expected the modelnet40_ply_hdf5_2048 folder {root} (shape_names.txt, "
-                                    f"train_files.txt, test_files.txt, ply_data_*.h5), but it does not exist")
+            raise FileNotFoundError(
+                f"{func}: expected the modelnet40_ply_hdf5_2048 folder {root} (shape_names.txt, "
+                f"train_files.txt, test_files.txt, ply_data_*.h5), but it does not exist"
+            )
         self.root = Path(root)
         self.split, self.overlap = split, overlap
         self.p_keep = float(P_KEEP[overlap] if p_keep is None else p_keep)
@@ -141,11 +172,12 @@ class ModelNet(PairDataset):
         self.classes = _read_list(func, self.root / "shape_names.txt", "the category list shape_names.txt")
         if categories is None:
             names = sorted(self.classes)
-            categories = names[:len(names) // 2] if split in ("train", "val") else names[len(names) // 2:]
+            categories = names[: len(names) // 2] if split in ("train", "val") else names[len(names) // 2 :]
         unknown = [c for c in categories if c not in self.classes]
         if unknown:
-            raise ValueError(f"{func}: categories expected names from {self.root / 'shape_names.txt'}, got unknown "
-                             f"{unknown}")
+            raise ValueError(
+                f"{func}: categories expected names from {self.root / 'shape_names.txt'}, got unknown {unknown}"
+            )
         self.categories = list(categories)
         keep = np.array([self.classes.index(c) for c in self.categories], np.int64)
         subset = "train" if split == "train" else "test"
@@ -172,13 +204,16 @@ class ModelNet(PairDataset):
         if self.deterministic:
             item = modelnet_sample(self.data[index], self.p_keep, index=index, **kwargs)
         else:
-            seq = aug.item_rng(self.seed, index, self.epoch).integers(0, 2 ** 32, size=4, dtype=np.uint64)
-            item = modelnet_sample(self.data[index], self.p_keep, rs=np.random.RandomState(seq.astype(np.uint32)),
-                                   **kwargs)
+            seq = aug.item_rng(self.seed, index, self.epoch).integers(0, 2**32, size=4, dtype=np.uint64)
+            item = modelnet_sample(
+                self.data[index], self.p_keep, rs=np.random.RandomState(seq.astype(np.uint32)), **kwargs
+            )
         label = int(self.labels[index])
         item.update(label=label, category=self.classes[label], index=index)
         return item
 
     def __repr__(self) -> str:
-        return (f"ModelNet(split={self.split!r}, overlap={self.overlap!r}, p_keep={self.p_keep}, models={len(self)}, "
-                f"root={str(self.root)!r})")
+        return (
+            f"ModelNet(split={self.split!r}, overlap={self.overlap!r}, p_keep={self.p_keep}, models={len(self)}, "
+            f"root={str(self.root)!r})"
+        )

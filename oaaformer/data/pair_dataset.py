@@ -1,4 +1,5 @@
 """Plumbing shared by the real-data pair datasets (3DMatch, KITTI, ModelNet)."""
+
 from __future__ import annotations
 
 from torch.utils.data import Dataset

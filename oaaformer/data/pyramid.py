@@ -10,6 +10,7 @@ points (grid-subsampled at ``v`` only when ``subsample_first_level``); level ``l
 
 Indices are global into the stacked support points of that call, padded with the support count.
 """
+
 from __future__ import annotations
 
 import math
@@ -42,9 +43,15 @@ def _check_positive(name: str, value) -> float:
     return value
 
 
-def build_pyramid(points: np.ndarray, lengths: np.ndarray, num_stages: int, voxel_size: float,
-                  radius: float, neighbor_limits: Sequence[int] | None = None,
-                  subsample_first_level: bool = False) -> dict[str, list[np.ndarray]]:
+def build_pyramid(
+    points: np.ndarray,
+    lengths: np.ndarray,
+    num_stages: int,
+    voxel_size: float,
+    radius: float,
+    neighbor_limits: Sequence[int] | None = None,
+    subsample_first_level: bool = False,
+) -> dict[str, list[np.ndarray]]:
     """Subsampling pyramid and neighbour indices for a stacked batch.
 
     Args:
@@ -73,21 +80,24 @@ def build_pyramid(points: np.ndarray, lengths: np.ndarray, num_stages: int, voxe
         neighbor_limits = default_neighbor_limits(num_stages, voxel_size, radius)
     neighbor_limits = [int(x) for x in neighbor_limits]
     if len(neighbor_limits) != num_stages:
-        raise ValueError(f"build_pyramid: neighbor_limits expected {num_stages} entries (one per level), "
-                         f"got {len(neighbor_limits)}: {neighbor_limits}")
+        raise ValueError(
+            f"build_pyramid: neighbor_limits expected {num_stages} entries (one per level), "
+            f"got {len(neighbor_limits)}: {neighbor_limits}"
+        )
     points = np.ascontiguousarray(np.asarray(points), dtype=np.float32)
     lengths = np.ascontiguousarray(np.asarray(lengths), dtype=np.int64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"build_pyramid: points expected shape (N, 3), got {points.shape}")
     if lengths.ndim != 1 or (lengths < 0).any() or int(lengths.sum()) != len(points):
-        raise ValueError(f"build_pyramid: lengths expected (C,) non-negative ints summing to "
-                         f"{len(points)}, got {lengths.tolist()}")
+        raise ValueError(
+            f"build_pyramid: lengths expected (C,) non-negative ints summing to {len(points)}, got {lengths.tolist()}"
+        )
 
     pts, lens = [], []
     cur, cur_len = points, lengths
     for level in range(num_stages):
         if level > 0 or subsample_first_level:
-            cur, cur_len = grid_subsample(cur, cur_len, voxel_size * 2 ** level)
+            cur, cur_len = grid_subsample(cur, cur_len, voxel_size * 2**level)
             cur = np.ascontiguousarray(cur, dtype=np.float32)
             cur_len = np.ascontiguousarray(cur_len, dtype=np.int64)
         pts.append(cur)
@@ -95,12 +105,15 @@ def build_pyramid(points: np.ndarray, lengths: np.ndarray, num_stages: int, voxe
 
     neighbors, subsampling, upsampling = [], [], []
     for level in range(num_stages):
-        r = radius * 2 ** level
-        neighbors.append(radius_neighbors(pts[level], pts[level], lens[level], lens[level], r,
-                                          neighbor_limits[level]))
+        r = radius * 2**level
+        neighbors.append(radius_neighbors(pts[level], pts[level], lens[level], lens[level], r, neighbor_limits[level]))
         if level < num_stages - 1:
-            subsampling.append(radius_neighbors(pts[level + 1], pts[level], lens[level + 1], lens[level], r,
-                                                neighbor_limits[level]))
-            upsampling.append(radius_neighbors(pts[level], pts[level + 1], lens[level], lens[level + 1], 2 * r,
-                                               neighbor_limits[level + 1]))
+            subsampling.append(
+                radius_neighbors(pts[level + 1], pts[level], lens[level + 1], lens[level], r, neighbor_limits[level])
+            )
+            upsampling.append(
+                radius_neighbors(
+                    pts[level], pts[level + 1], lens[level], lens[level + 1], 2 * r, neighbor_limits[level + 1]
+                )
+            )
     return dict(points=pts, lengths=lens, neighbors=neighbors, subsampling=subsampling, upsampling=upsampling)

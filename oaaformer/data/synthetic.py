@@ -17,6 +17,7 @@ shapes and scenes) and differ in cropping / camera placement.
 
 Fixed evaluation sets: ``benchmark_dataset(name)`` for the names in ``BENCHMARKS``.
 """
+
 from __future__ import annotations
 
 import operator
@@ -29,13 +30,13 @@ from .synthetic_objects import generate_object, modelnet_protocol
 from .synthetic_scenes import generate_scene_pair
 
 KINDS = ("objects", "scenes")
-OVERLAPS = ("normal", "lo", "all")                         # "all": both ranges (training)
+OVERLAPS = ("normal", "lo", "all")  # "all": both ranges (training)
 SPLITS = ("train", "val", "test")
-P_KEEP = {"normal": 0.7, "lo": 0.5}                       # objects: ModelNet's p_keep
-P_KEEP_ALL = (0.5, 0.7)                                    # objects "all": p_keep ~ U[0.5, 0.7]
+P_KEEP = {"normal": 0.7, "lo": 0.5}  # objects: ModelNet's p_keep
+P_KEEP_ALL = (0.5, 0.7)  # objects "all": p_keep ~ U[0.5, 0.7]
 SCENE_OVERLAP_RANGE = {"normal": (0.3, 0.7), "lo": (0.1, 0.3), "all": (0.1, 0.7)}
-AUGMENT_NOISE = {"objects": 0.0, "scenes": 0.005}          # default uniform noise amplitude (3DMatch's)
-VAL_PAIRS = {"objects": 200, "scenes": 100}                # from_config's validation set sizes
+AUGMENT_NOISE = {"objects": 0.0, "scenes": 0.005}  # default uniform noise amplitude (3DMatch's)
+VAL_PAIRS = {"objects": 200, "scenes": 100}  # from_config's validation set sizes
 
 # The fixed evaluation sets: everyone who evaluates on these names gets the same pairs.
 EVAL_SEED = 0
@@ -88,9 +89,19 @@ class SyntheticPairs(Dataset):
         (median ~20k).
     """
 
-    def __init__(self, kind: str = "objects", overlap: str = "normal", num_pairs: int = 1000, seed: int = 0,
-                 split: str = "train", augment: bool = False, augment_noise: float | None = None,
-                 point_limit: int | None = None, crops=None, crops_fraction: float = 0.0):
+    def __init__(
+        self,
+        kind: str = "objects",
+        overlap: str = "normal",
+        num_pairs: int = 1000,
+        seed: int = 0,
+        split: str = "train",
+        augment: bool = False,
+        augment_noise: float | None = None,
+        point_limit: int | None = None,
+        crops=None,
+        crops_fraction: float = 0.0,
+    ):
         _check_choice("kind", kind, KINDS)
         _check_choice("overlap", overlap, OVERLAPS)
         _check_choice("split", split, SPLITS)
@@ -107,15 +118,17 @@ class SyntheticPairs(Dataset):
         self.kind, self.overlap, self.split = kind, overlap, split
         self.num_pairs, self.seed, self.augment = int(num_pairs), int(seed), bool(augment)
         self.augment_noise = float(augment_noise)
-        if point_limit is not None and (isinstance(point_limit, bool) or not isinstance(point_limit, (int, np.integer))
-                                        or point_limit < 3):
+        if point_limit is not None and (
+            isinstance(point_limit, bool) or not isinstance(point_limit, (int, np.integer)) or point_limit < 3
+        ):
             raise ValueError(f"SyntheticPairs: point_limit expected None or an int >= 3, got {point_limit!r}")
         self.point_limit = None if point_limit is None else int(point_limit)
         if crops is not None and kind != "scenes":
             raise ValueError(f"SyntheticPairs: crops (real fragment crops) mix into scenes only, got kind {kind!r}")
         if not 0.0 <= crops_fraction <= 1.0 or (crops is None and crops_fraction > 0):
-            raise ValueError(f"SyntheticPairs: crops_fraction expected in [0, 1] (and crops given when > 0), "
-                             f"got {crops_fraction!r}")
+            raise ValueError(
+                f"SyntheticPairs: crops_fraction expected in [0, 1] (and crops given when > 0), got {crops_fraction!r}"
+            )
         self.crops, self.crops_fraction = crops, float(crops_fraction)
         self.epoch = 0
 
@@ -136,8 +149,9 @@ class SyntheticPairs(Dataset):
         """
         name = cfg.data.dataset
         if name not in ("synthetic", "synthetic-scenes"):
-            raise ValueError(f"SyntheticPairs.from_config: cfg.data.dataset expected 'synthetic' or "
-                             f"'synthetic-scenes', got {name!r}")
+            raise ValueError(
+                f"SyntheticPairs.from_config: cfg.data.dataset expected 'synthetic' or 'synthetic-scenes', got {name!r}"
+            )
         _check_choice("split", split, SPLITS)
         kind = "objects" if name == "synthetic" else "scenes"
         if split == "test":
@@ -151,17 +165,32 @@ class SyntheticPairs(Dataset):
         crops = None
         if cfg.data.fragment_crops:
             if kind != "scenes":
-                raise ValueError("SyntheticPairs.from_config: data.fragment_crops mixes real fragment crops into "
-                                 f"synthetic-scenes training only, got dataset {name!r}")
+                raise ValueError(
+                    "SyntheticPairs.from_config: data.fragment_crops mixes real fragment crops into "
+                    f"synthetic-scenes training only, got dataset {name!r}"
+                )
             from .fragment_crops import FragmentCrops, fragments_in
-            crops = FragmentCrops(fragments_in(cfg.data.fragment_crops), num_pairs=num_pairs, seed=cfg.data.seed,
-                                  voxel_size=cfg.backbone.init_voxel_size)
+
+            crops = FragmentCrops(
+                fragments_in(cfg.data.fragment_crops),
+                num_pairs=num_pairs,
+                seed=cfg.data.seed,
+                voxel_size=cfg.backbone.init_voxel_size,
+            )
         overlap = cfg.data.train_overlap or ("normal" if kind == "objects" else "all")
         _check_choice("data.train_overlap", overlap, OVERLAPS)
-        return cls(kind, overlap, num_pairs=num_pairs,
-                   seed=cfg.data.seed, split="train", augment=cfg.data.augment_rotation == "full",
-                   augment_noise=cfg.data.augment_noise, point_limit=cfg.data.point_limit,
-                   crops=crops, crops_fraction=cfg.data.fragment_crops_fraction if crops is not None else 0.0)
+        return cls(
+            kind,
+            overlap,
+            num_pairs=num_pairs,
+            seed=cfg.data.seed,
+            split="train",
+            augment=cfg.data.augment_rotation == "full",
+            augment_noise=cfg.data.augment_noise,
+            point_limit=cfg.data.point_limit,
+            crops=crops,
+            crops_fraction=cfg.data.fragment_crops_fraction if crops is not None else 0.0,
+        )
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch's pairs: item ``i`` of epoch ``e`` depends on ``(seed, e, i, ...)``, so
@@ -177,8 +206,10 @@ class SyntheticPairs(Dataset):
         return self.num_pairs
 
     def __repr__(self) -> str:
-        return (f"SyntheticPairs(kind={self.kind!r}, overlap={self.overlap!r}, num_pairs={self.num_pairs}, "
-                f"seed={self.seed}, split={self.split!r}, augment={self.augment})")
+        return (
+            f"SyntheticPairs(kind={self.kind!r}, overlap={self.overlap!r}, num_pairs={self.num_pairs}, "
+            f"seed={self.seed}, split={self.split!r}, augment={self.augment})"
+        )
 
     def _rng(self, index: int, stream: int, *extra: int) -> np.random.Generator:
         key = [self.seed, SPLITS.index(self.split), KINDS.index(self.kind), index, stream, *extra]
@@ -211,8 +242,16 @@ class SyntheticPairs(Dataset):
             item["raw_points"] = np.ascontiguousarray(item["raw_points"], dtype=np.float32)
         epoch = f"-e{self.epoch}" if self.epoch else ""
         scene = item.pop("scene") if from_crops else f"synthetic-{self.kind}-{self.split}-s{self.seed}{epoch}-{i:06d}"
-        item.update(kind=self.kind, setting=self.overlap, split=self.split, seed=self.seed, index=i,
-                    scene=scene, ref_frame=0, src_frame=1)
+        item.update(
+            kind=self.kind,
+            setting=self.overlap,
+            split=self.split,
+            seed=self.seed,
+            index=i,
+            scene=scene,
+            ref_frame=0,
+            src_frame=1,
+        )
         return item
 
     def _objects(self, i: int) -> dict:
@@ -222,14 +261,23 @@ class SyntheticPairs(Dataset):
         else:
             p_keep = P_KEEP[self.overlap]
         pair = modelnet_protocol(raw, p_keep, self._rng(i, _STREAM_PROTOCOL))
-        return {"src_points": pair["src_points"], "ref_points": pair["ref_points"],
-                "transform": pair["transform"], "overlap": pair["overlap"], "raw_points": raw}
+        return {
+            "src_points": pair["src_points"],
+            "ref_points": pair["ref_points"],
+            "transform": pair["transform"],
+            "overlap": pair["overlap"],
+            "raw_points": raw,
+        }
 
     def _scenes(self, i: int) -> dict:
         rng = self._rng(i, _STREAM_PROTOCOL, OVERLAPS.index(self.overlap))
         pair = generate_scene_pair(rng, SCENE_OVERLAP_RANGE[self.overlap], room_rng=self._rng(i, _STREAM_SHAPE))
-        return {"src_points": pair.src_points, "ref_points": pair.ref_points,
-                "transform": pair.transform, "overlap": pair.overlap}
+        return {
+            "src_points": pair.src_points,
+            "ref_points": pair.ref_points,
+            "transform": pair.transform,
+            "overlap": pair.overlap,
+        }
 
     def _limit(self, item: dict, i: int) -> None:
         """A random subset of ``point_limit`` points of a larger cloud (own RNG stream,
@@ -238,7 +286,7 @@ class SyntheticPairs(Dataset):
         for key in ("ref_points", "src_points"):
             pts = item[key]
             if len(pts) > self.point_limit:
-                item[key] = pts[np.sort(rng.permutation(len(pts))[:self.point_limit])]
+                item[key] = pts[np.sort(rng.permutation(len(pts))[: self.point_limit])]
 
     def _augment(self, item: dict, i: int) -> None:
         rng = self._rng(i, _STREAM_AUGMENT, OVERLAPS.index(self.overlap))

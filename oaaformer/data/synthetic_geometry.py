@@ -2,6 +2,7 @@
 
 Everything takes an explicit ``np.random.Generator`` so that outputs depend only on its seed.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,11 +19,13 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` -> ``(3, 3) float64`` rotation matrix."""
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -90,8 +93,9 @@ def voxel_barycentres(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return out / counts[:, None]
 
 
-def overlap_ratio(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, radius: float,
-                  ref_tree: cKDTree | None = None) -> float:
+def overlap_ratio(
+    src: np.ndarray, ref: np.ndarray, transform: np.ndarray, radius: float, ref_tree: cKDTree | None = None
+) -> float:
     """Fraction of the points of the *smaller* cloud that have a neighbour in the other within
     ``radius`` once ``src (N, 3)`` is mapped by ``transform`` onto ``ref (M, 3)``. ``ref_tree``: a
     ``cKDTree`` of ``ref`` to reuse."""

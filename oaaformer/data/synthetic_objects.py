@@ -16,6 +16,7 @@ rejected too. This also catches compositions whose small parts vanished inside a
 Rejected compositions are redrawn from the same stream. At most one sphere is used
 (two spheres are always axially symmetric).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,19 +27,20 @@ from scipy.spatial import cKDTree
 from .synthetic_geometry import axis_angle_to_matrix, make_transform, random_rotation, rot_x, rot_y, rot_z
 
 PRIMITIVE_TYPES = ("box", "sphere", "cylinder", "cone", "torus", "prism")
-NUM_RAW_POINTS = 2048          # ModelNet40 hdf5 clouds
-NUM_PROTOCOL_POINTS = 717      # ModelNet protocol's resampling size (hard-coded in the reference)
+NUM_RAW_POINTS = 2048  # ModelNet40 hdf5 clouds
+NUM_PROTOCOL_POINTS = 717  # ModelNet protocol's resampling size (hard-coded in the reference)
 # Asymmetry test (see is_asymmetric). Symmetric clouds score a ratio of ~1.0-1.2.
-MIN_EIGEN_GAP = 0.15           # reject nearly isotropic clouds (principal axes undefined;
-                               # sampling noise alone gives gaps up to ~0.07)
-DEGENERATE_GAP = 0.15          # eigenvalue pairs closer than this get an in-plane axis sweep
-MIN_SYMMETRY_RATIO = 1.5       # turned-cloud distance / own point spacing
+MIN_EIGEN_GAP = 0.15  # reject nearly isotropic clouds (principal axes undefined;
+# sampling noise alone gives gaps up to ~0.07)
+DEGENERATE_GAP = 0.15  # eigenvalue pairs closer than this get an in-plane axis sweep
+MIN_SYMMETRY_RATIO = 1.5  # turned-cloud distance / own point spacing
 
 
 @dataclass
 class Primitive:
     """One placed primitive: ``kind`` in PRIMITIVE_TYPES, ``params`` (local sizes),
     ``rotation (3, 3)`` and ``centre (3,)`` (local -> object frame: ``x @ R.T + c``)."""
+
     kind: str
     params: tuple
     rotation: np.ndarray
@@ -69,7 +71,7 @@ def primitive_area(p: Primitive) -> float:
         return np.pi * r * np.hypot(r, h) + np.pi * r * r
     if k == "torus":
         big, small = a
-        return 4 * np.pi ** 2 * big * small
+        return 4 * np.pi**2 * big * small
     if k == "prism":
         tri, h = _prism_triangle(a), a[1]
         e = np.roll(tri, -1, axis=0) - tri
@@ -345,10 +347,16 @@ def crop_mask(points: np.ndarray, p_keep: float, rng: np.random.Generator) -> np
     return d > np.percentile(d, 100 * (1 - p_keep))
 
 
-def modelnet_protocol(raw: np.ndarray, p_keep: float, rng: np.random.Generator,
-                      rot_mag_deg: float = 45.0, trans_mag: float = 0.5,
-                      num_points: int = NUM_PROTOCOL_POINTS, noise_std: float = 0.01,
-                      noise_clip: float = 0.05) -> dict:
+def modelnet_protocol(
+    raw: np.ndarray,
+    p_keep: float,
+    rng: np.random.Generator,
+    rot_mag_deg: float = 45.0,
+    trans_mag: float = 0.5,
+    num_points: int = NUM_PROTOCOL_POINTS,
+    noise_std: float = 0.01,
+    noise_clip: float = 0.05,
+) -> dict:
     """Turn one raw cloud ``(K, 3)`` into a pair. Returns a dict with ``src_points``,
     ``ref_points`` ``(num_points, 3) float64``, ``transform (4, 4) float64`` (src -> ref),
     ``overlap`` (crop overlap: ``|A ∩ B| / min(|A|, |B|)`` over the raw points kept by the two
@@ -369,7 +377,10 @@ def modelnet_protocol(raw: np.ndarray, p_keep: float, rng: np.random.Generator,
     ref_perm = rng.permutation(len(ref))
     src_perm = rng.permutation(len(src))
     return {
-        "src_points": src[src_perm], "ref_points": ref[ref_perm],
-        "transform": make_transform(rot.T, -rot.T @ t), "overlap": overlap,
-        "src_index": src_idx[src_perm], "ref_index": ref_idx[ref_perm],
+        "src_points": src[src_perm],
+        "ref_points": ref[ref_perm],
+        "transform": make_transform(rot.T, -rot.T @ t),
+        "overlap": overlap,
+        "src_index": src_idx[src_perm],
+        "ref_index": ref_idx[ref_perm],
     }

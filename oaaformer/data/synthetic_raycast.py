@@ -9,6 +9,7 @@ yaw-rotated boxes, vertical cylinders (with caps), spheres and arbitrarily orien
 (cushions, bags, plants, lamp shades: the curved, non-axis-aligned clutter of real rooms). All
 arrays are float64.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ class Room:
     ``boxes (B, 7)``: centre xyz, half extents xyz, yaw; ``cylinders (C, 5)``: centre xy, z0, z1,
     radius; ``spheres (S, 4)``: centre xyz, radius; ``ellipsoids (E, 10)``: centre xyz, semi-axes
     xyz, unit quaternion wxyz of the body -> world rotation."""
+
     size: np.ndarray
     ceiling: bool
     boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
@@ -38,6 +40,7 @@ class Room:
 class Camera:
     """Pinhole depth camera: ``width x height`` rays, focal lengths from ``hfov_deg``, valid depth
     range ``[min_depth, max_depth]`` metres."""
+
     width: int = 160
     height: int = 120
     hfov_deg: float = 58.0
@@ -89,8 +92,8 @@ def _boxes_hit(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> np.nd
     Per-axis ``(B, R)`` arrays: reductions over a length-3 axis are slow in numpy."""
     if len(boxes) == 0:
         return np.full(len(dirs), np.inf)
-    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])           # (B, 1)
-    rx, ry, rz = (origin[k] - boxes[:, k:k + 1] for k in range(3))
+    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])  # (B, 1)
+    rx, ry, rz = (origin[k] - boxes[:, k : k + 1] for k in range(3))
     dx, dy, dz = dirs[None, :, 0], dirs[None, :, 1], dirs[None, :, 2]
     # world -> box frame: rotate by -yaw about z
     locs = ((c * rx + s * ry, c * dx + s * dy), (c * ry - s * rx, c * dy - s * dx), (rz, dz + 0 * c))
@@ -99,7 +102,7 @@ def _boxes_hit(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> np.nd
     for k, (o_k, d_k) in enumerate(locs):
         d_k = np.where(np.abs(d_k) < _EPS, _EPS, d_k)
         inv = 1.0 / d_k
-        half = boxes[:, 3 + k:4 + k]
+        half = boxes[:, 3 + k : 4 + k]
         t1, t2 = (-half - o_k) * inv, (half - o_k) * inv
         np.maximum(t_near, np.minimum(t1, t2), out=t_near)
         np.minimum(t_far, np.maximum(t1, t2), out=t_far)
@@ -111,7 +114,7 @@ def _cylinders_hit(origin: np.ndarray, dirs: np.ndarray, cyl: np.ndarray) -> np.
     """Nearest hit over vertical capped cylinders; inf on miss."""
     if len(cyl) == 0:
         return np.full(len(dirs), np.inf)
-    ox = origin[0] - cyl[:, 0:1]                                   # (C, 1)
+    ox = origin[0] - cyl[:, 0:1]  # (C, 1)
     oy = origin[1] - cyl[:, 1:2]
     z0, z1, r = cyl[:, 2:3], cyl[:, 3:4], cyl[:, 4:5]
     dx, dy, dz = dirs[None, :, 0], dirs[None, :, 1], dirs[None, :, 2]
@@ -136,9 +139,9 @@ def _cylinders_hit(origin: np.ndarray, dirs: np.ndarray, cyl: np.ndarray) -> np.
 def _spheres_hit(origin: np.ndarray, dirs: np.ndarray, sph: np.ndarray) -> np.ndarray:
     if len(sph) == 0:
         return np.full(len(dirs), np.inf)
-    oc = origin[None, :] - sph[:, :3]                              # (S, 3)
+    oc = origin[None, :] - sph[:, :3]  # (S, 3)
     a = np.einsum("rk,rk->r", dirs, dirs)[None, :]
-    b = 2 * oc @ dirs.T                                            # (S, R)
+    b = 2 * oc @ dirs.T  # (S, R)
     cc = (oc * oc).sum(1)[:, None] - sph[:, 3:4] ** 2
     disc = b * b - 4 * a * cc
     with np.errstate(invalid="ignore"):
@@ -158,13 +161,13 @@ def _ellipsoids_hit(origin: np.ndarray, dirs: np.ndarray, ell: np.ndarray) -> np
     body axis), and ``|o' + t d'| = 1`` is a quadratic in ``t``; inf on miss."""
     if len(ell) == 0:
         return np.full(len(dirs), np.inf)
-    rot = ellipsoid_rotations(ell)                                   # (E, 3, 3), columns = body axes
+    rot = ellipsoid_rotations(ell)  # (E, 3, 3), columns = body axes
     qa = qb = 0.0
     qc = -1.0
     for k in range(3):
-        axis = rot[:, :, k] / ell[:, 3 + k:4 + k]                    # (E, 3)
+        axis = rot[:, :, k] / ell[:, 3 + k : 4 + k]  # (E, 3)
         o_k = (axis @ origin - (axis * ell[:, :3]).sum(1))[:, None]  # (E, 1)
-        d_k = axis @ dirs.T                                          # (E, R)
+        d_k = axis @ dirs.T  # (E, R)
         qa = qa + d_k * d_k
         qb = qb + 2 * o_k * d_k
         qc = qc + o_k * o_k
@@ -178,7 +181,7 @@ def _frustum_keep(centres: np.ndarray, radii: np.ndarray, pose: np.ndarray, came
     """Bounding spheres ``(P, 3), (P,)`` that may be seen: in front of the camera, within the
     maximum depth (a hit deeper than that is invalid whatever lies behind it) and not fully
     outside a side plane of the view frustum."""
-    p = (centres - pose[:3, 3]) @ pose[:3, :3]                     # camera frame
+    p = (centres - pose[:3, 3]) @ pose[:3, :3]  # camera frame
     tx = 0.5 * camera.width / camera.focal
     ty = 0.5 * camera.height / camera.focal
     keep = (p[:, 2] > -radii) & (p[:, 2] - radii < camera.max_depth)
@@ -215,8 +218,9 @@ def cast(room: Room, pose: np.ndarray, camera: Camera, dirs_cam: np.ndarray | No
     return np.minimum(t, _ellipsoids_hit(origin, dirs, ell))
 
 
-def scan(room: Room, pose: np.ndarray, camera: Camera, rng: np.random.Generator | None = None,
-         noise_rel: float = 0.0) -> np.ndarray:
+def scan(
+    room: Room, pose: np.ndarray, camera: Camera, rng: np.random.Generator | None = None, noise_rel: float = 0.0
+) -> np.ndarray:
     """One depth frame as camera-frame points ``(n, 3) float64`` (valid depths only).
 
     Sensor noise: the depth of each point is scaled by ``1 + noise_rel * N(0, 1)`` (a Gaussian with
@@ -239,11 +243,12 @@ def obstacle_mask(room: Room, points: np.ndarray, margin: float) -> np.ndarray:
     if len(room.boxes):
         b = room.boxes
         c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-        rel = p[:, None, :] - b[None, :, :3]                                   # (n, B, 3)
+        rel = p[:, None, :] - b[None, :, :3]  # (n, B, 3)
         lx = c * rel[..., 0] + s * rel[..., 1]
         ly = -s * rel[..., 0] + c * rel[..., 1]
-        inside = (np.abs(lx) < b[:, 3] + margin) & (np.abs(ly) < b[:, 4] + margin) & \
-            (np.abs(rel[..., 2]) < b[:, 5] + margin)
+        inside = (
+            (np.abs(lx) < b[:, 3] + margin) & (np.abs(ly) < b[:, 4] + margin) & (np.abs(rel[..., 2]) < b[:, 5] + margin)
+        )
         bad |= inside.any(axis=1)
     if len(room.cylinders):
         cyl = room.cylinders

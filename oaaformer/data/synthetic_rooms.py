@@ -13,6 +13,7 @@ The clutter and wall details matter for learning: without them most 10 cm neighb
 fragment are planar (62-68 % against ~20 % on the real 3DMatch fragments)
 and superpoint features have nothing to tell apart. Every draw comes from the generator passed in.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -76,8 +77,12 @@ class _RoomBuilder:
         """World ``(x, y, yaw)`` of a point ``out`` from ``wall``, ``along`` it; the yaw turns a
         box's local x axis onto the wall normal (its depth) and local y along the wall."""
         sx, sy = self.size[0], self.size[1]
-        return {0: (out, along, 0.0), 1: (along, out, np.pi / 2), 2: (sx - out, along, np.pi),
-                3: (along, sy - out, -np.pi / 2)}[wall]
+        return {
+            0: (out, along, 0.0),
+            1: (along, out, np.pi / 2),
+            2: (sx - out, along, np.pi),
+            3: (along, sy - out, -np.pi / 2),
+        }[wall]
 
     def place(self, radius: float, against_wall: bool):
         """A free floor position for an item of footprint ``radius`` (None after 20 tries)."""
@@ -93,7 +98,10 @@ class _RoomBuilder:
             else:
                 if min(size[:2]) <= 2 * radius + 0.2:
                     return None
-                xy = (rng.uniform(radius + 0.1, size[0] - radius - 0.1), rng.uniform(radius + 0.1, size[1] - radius - 0.1))
+                xy = (
+                    rng.uniform(radius + 0.1, size[0] - radius - 0.1),
+                    rng.uniform(radius + 0.1, size[1] - radius - 0.1),
+                )
             if all(np.hypot(xy[0] - x, xy[1] - y) > radius + r for x, y, r in self.footprints):
                 self.footprints.append((xy[0], xy[1], radius))
                 return np.array(xy)
@@ -143,9 +151,13 @@ class _RoomBuilder:
         if rng.random() < 0.35:  # a sofa / bed: cushions lying on it
             for _ in range(int(rng.integers(1, 4))):
                 u = rng.uniform(-0.6, 0.6, 2) * half[:2]
-                self.resting_ellipsoid(xy[0] + u[0], xy[1] + u[1], 2 * half[2],
-                                       np.array([rng.uniform(0.15, 0.3), rng.uniform(0.15, 0.3), rng.uniform(0.05, 0.1)]),
-                                       _yaw_quat(rng.uniform(0, 2 * np.pi)) + rng.normal(0, 0.15, 4))
+                self.resting_ellipsoid(
+                    xy[0] + u[0],
+                    xy[1] + u[1],
+                    2 * half[2],
+                    np.array([rng.uniform(0.15, 0.3), rng.uniform(0.15, 0.3), rng.uniform(0.05, 0.1)]),
+                    _yaw_quat(rng.uniform(0, 2 * np.pi)) + rng.normal(0, 0.15, 4),
+                )
         else:
             self.clutter_on(np.array([xy[0], xy[1], half[2]]), half, yaw)
 
@@ -194,8 +206,12 @@ class _RoomBuilder:
         if rng.random() < 0.5:  # four legs, else a pedestal
             for sx in (-1, 1):
                 for sy in (-1, 1):
-                    self.local_box(xy, yaw, (sx * (w - 0.02), sy * (w - 0.02), (seat_h - 0.06) / 2),
-                                   (0.02, 0.02, (seat_h - 0.06) / 2))
+                    self.local_box(
+                        xy,
+                        yaw,
+                        (sx * (w - 0.02), sy * (w - 0.02), (seat_h - 0.06) / 2),
+                        (0.02, 0.02, (seat_h - 0.06) / 2),
+                    )
         else:
             self.cylinder(xy[0], xy[1], 0.0, seat_h - 0.06, rng.uniform(0.03, 0.06))
 
@@ -229,8 +245,17 @@ class _RoomBuilder:
         for _ in range(int(rng.integers(4, 13))):
             d = rng.normal(0, 0.12, 2)
             z = pot_h + rng.uniform(0.3, 1.0) * stem
-            self.ells.append([xy[0] + d[0], xy[1] + d[1], z, rng.uniform(0.06, 0.18), rng.uniform(0.03, 0.07),
-                              rng.uniform(0.005, 0.015), *self.random_quat()])
+            self.ells.append(
+                [
+                    xy[0] + d[0],
+                    xy[1] + d[1],
+                    z,
+                    rng.uniform(0.06, 0.18),
+                    rng.uniform(0.03, 0.07),
+                    rng.uniform(0.005, 0.015),
+                    *self.random_quat(),
+                ]
+            )
 
     def bookshelf(self) -> None:
         """Against a wall: two sides, 2-6 boards and rows of books of random thickness and height."""
@@ -314,7 +339,11 @@ class _RoomBuilder:
                     half_door, post = rng.uniform(0.4, 0.5), rng.uniform(0.03, 0.05)
                     if length <= 2 * half_door + 0.4:
                         continue
-                    along, top, t = rng.uniform(half_door + 0.2, length - half_door - 0.2), rng.uniform(2.0, min(2.2, H - 0.1)), 0.02
+                    along, top, t = (
+                        rng.uniform(half_door + 0.2, length - half_door - 0.2),
+                        rng.uniform(2.0, min(2.2, H - 0.1)),
+                        0.02,
+                    )
                     for side in (-1, 1):
                         x, y, yaw = self.on_wall(wall, along + side * (half_door + post), t)
                         self.box((x, y, top / 2), (t, post, top / 2), yaw)
@@ -331,11 +360,14 @@ class _RoomBuilder:
             self.ells.append([x, y, H - drop, shade, shade, rng.uniform(0.05, 0.15), 1.0, 0.0, 0.0, 0.0])
 
     def room(self, ceiling: bool) -> Room:
-        return Room(size=self.size, ceiling=ceiling,
-                    boxes=np.asarray(self.boxes, dtype=np.float64).reshape(-1, 7),
-                    cylinders=np.asarray(self.cyls, dtype=np.float64).reshape(-1, 5),
-                    spheres=np.asarray(self.sphs, dtype=np.float64).reshape(-1, 4),
-                    ellipsoids=np.asarray(self.ells, dtype=np.float64).reshape(-1, 10))
+        return Room(
+            size=self.size,
+            ceiling=ceiling,
+            boxes=np.asarray(self.boxes, dtype=np.float64).reshape(-1, 7),
+            cylinders=np.asarray(self.cyls, dtype=np.float64).reshape(-1, 5),
+            spheres=np.asarray(self.sphs, dtype=np.float64).reshape(-1, 4),
+            ellipsoids=np.asarray(self.ells, dtype=np.float64).reshape(-1, 10),
+        )
 
 
 FURNITURE = ("cabinet", "table", "chair", "column", "bookshelf", "wall_shelf", "plant", "ball")

@@ -15,6 +15,7 @@ Train/val pairs come from the pkl, or - with ``scenes`` - from the fragment pose
 ``min_overlap``); test pairs from the official ``gt.log`` (with ``gt.info`` information matrices
 and ``gt_overlap.log`` overlaps).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -79,27 +80,43 @@ class ThreeDMatch(PairDataset):
 
     coverage: dict | None = None  # test split / scenes: scene -> (pairs kept, pairs listed or None)
 
-    def __init__(self, root: str | Path | None, split: str = "train", benchmark: str = "3DMatch",
-                 rotated: bool = False, data_dir: str | Path | None = None,
-                 metadata_dir: str | Path | None = None, point_limit: int | None = -1,
-                 augment: bool | None = None, augment_noise: float = 0.005, augment_rotation: bool = True,
-                 min_overlap: float | None = None, seed: int = 0, rotation_seed: int = 0,
-                 scenes: Sequence[str] | None = None, pair_cache_dir: str | Path | None = None,
-                 benchmarks_dir: str | Path | None = None, skip_missing: bool = False):
+    def __init__(
+        self,
+        root: str | Path | None,
+        split: str = "train",
+        benchmark: str = "3DMatch",
+        rotated: bool = False,
+        data_dir: str | Path | None = None,
+        metadata_dir: str | Path | None = None,
+        point_limit: int | None = -1,
+        augment: bool | None = None,
+        augment_noise: float = 0.005,
+        augment_rotation: bool = True,
+        min_overlap: float | None = None,
+        seed: int = 0,
+        rotation_seed: int = 0,
+        scenes: Sequence[str] | None = None,
+        pair_cache_dir: str | Path | None = None,
+        benchmarks_dir: str | Path | None = None,
+        skip_missing: bool = False,
+    ):
         func = "ThreeDMatch"
         if split not in _SPLITS:
             raise ValueError(f"{func}: split expected one of {_SPLITS}, got {split!r}")
         if benchmark not in _BENCHMARKS:
             raise ValueError(f"{func}: benchmark expected one of {_BENCHMARKS}, got {benchmark!r}")
-        if scenes is not None and (isinstance(scenes, str) or not all(isinstance(x, str) for x in scenes)
-                                   or not scenes):
+        if scenes is not None and (
+            isinstance(scenes, str) or not all(isinstance(x, str) for x in scenes) or not scenes
+        ):
             raise ValueError(f"{func}: scenes expected a non-empty list of scene names, got {scenes!r}")
         need_metadata = scenes is None or split == "test"
         if root is None and (data_dir is None or (need_metadata and metadata_dir is None and benchmarks_dir is None)):
             raise ValueError(f"{func}: root expected a directory (or both data_dir and metadata_dir), got None")
         if root is not None and not Path(root).is_dir():
-            raise FileNotFoundError(f"{func}: expected the dataset root {root} to be a directory holding "
-                                    f"data/ and metadata/ (GeoTransformer) or test/ (Predator), but it does not exist")
+            raise FileNotFoundError(
+                f"{func}: expected the dataset root {root} to be a directory holding "
+                f"data/ and metadata/ (GeoTransformer) or test/ (Predator), but it does not exist"
+            )
         self.root = Path(root) if root is not None else None
         self.data_dir = Path(data_dir) if data_dir is not None else self._default_data_dir()
         if metadata_dir is not None:
@@ -147,14 +164,17 @@ class ThreeDMatch(PairDataset):
     # ------------------------------------------------------------------ metadata
     def _read_pose_pairs(self, min_overlap) -> list[dict]:
         from .threedmatch_pairs import find_scene_dir, scene_pairs
+
         records = []
         self.scene_dirs = {}
         for scene in self.scenes:
             scene_dir = find_scene_dir(self.data_dir, scene)
             pairs = scene_pairs(scene_dir, cache_dir=self.pair_cache_dir)
             if not pairs:
-                raise FileNotFoundError(f"ThreeDMatch: expected fragments cloud_bin_N.pth with cloud_bin_N.info.txt "
-                                        f"in {scene_dir} (scene {scene!r}), found fewer than two")
+                raise FileNotFoundError(
+                    f"ThreeDMatch: expected fragments cloud_bin_N.pth with cloud_bin_N.info.txt "
+                    f"in {scene_dir} (scene {scene!r}), found fewer than two"
+                )
             self.scene_dirs[scene] = scene_dir
             for r in pairs:
                 if min_overlap is None or r["overlap"] > min_overlap:
@@ -166,9 +186,11 @@ class ThreeDMatch(PairDataset):
         candidates = [self.metadata_dir / f"{self.split}.pkl", self.metadata_dir / f"{self.split}_info.pkl"]
         path = next((p for p in candidates if p.is_file()), None)
         if path is None:
-            raise FileNotFoundError(f"ThreeDMatch: expected the {self.split} pair list at "
-                                    f"{candidates[0]} (GeoTransformer) or {candidates[1]} (Predator), "
-                                    f"but neither exists")
+            raise FileNotFoundError(
+                f"ThreeDMatch: expected the {self.split} pair list at "
+                f"{candidates[0]} (GeoTransformer) or {candidates[1]} (Predator), "
+                f"but neither exists"
+            )
         records = read_3dmatch_metadata(path)
         if min_overlap is not None:
             records = [r for r in records if r["overlap"] > min_overlap]
@@ -184,19 +206,26 @@ class ThreeDMatch(PairDataset):
             for c in candidates:
                 if c.is_dir() and any((d / "gt.log").is_file() for d in c.iterdir() if d.is_dir()):
                     return c
-            raise FileNotFoundError(f"ThreeDMatch: expected the {self.benchmark} benchmark folder "
-                                    f"(<scene>/gt.log, gt.info, gt_overlap.log) at {candidates[0]}, but it does "
-                                    f"not exist; point benchmarks_dir at the folder holding 3DMatch/ and 3DLoMatch/")
-        candidates = [self.metadata_dir / "benchmarks" / self.benchmark, self.metadata_dir / self.benchmark,
-                      self.metadata_dir.parent / "benchmarks" / self.benchmark]
+            raise FileNotFoundError(
+                f"ThreeDMatch: expected the {self.benchmark} benchmark folder "
+                f"(<scene>/gt.log, gt.info, gt_overlap.log) at {candidates[0]}, but it does "
+                f"not exist; point benchmarks_dir at the folder holding 3DMatch/ and 3DLoMatch/"
+            )
+        candidates = [
+            self.metadata_dir / "benchmarks" / self.benchmark,
+            self.metadata_dir / self.benchmark,
+            self.metadata_dir.parent / "benchmarks" / self.benchmark,
+        ]
         if self.root is not None:
             candidates.append(self.root / "benchmarks" / self.benchmark)
         for c in candidates:
             if c.is_dir():
                 return c
-        raise FileNotFoundError(f"ThreeDMatch: expected the {self.benchmark} benchmark folder "
-                                f"(<scene>/gt.log, gt.info, gt_overlap.log) at {candidates[0]}, but it does not "
-                                f"exist (also tried {', '.join(str(c) for c in candidates[1:])})")
+        raise FileNotFoundError(
+            f"ThreeDMatch: expected the {self.benchmark} benchmark folder "
+            f"(<scene>/gt.log, gt.info, gt_overlap.log) at {candidates[0]}, but it does not "
+            f"exist (also tried {', '.join(str(c) for c in candidates[1:])})"
+        )
 
     def _benchmark_file(self, bdir: Path, scene: str, name: str) -> Path:
         """``<bdir>/<scene>/<name>``, or GeoTransformer's copy of it when one sits beside the
@@ -214,11 +243,13 @@ class ThreeDMatch(PairDataset):
         if self.scenes is not None:
             unknown = [x for x in self.scenes if x not in scenes]
             if unknown:
-                raise ValueError(f"ThreeDMatch: scenes {unknown} are not scenes of {self.benchmark} (in {bdir}); "
-                                 f"expected some of {scenes}")
+                raise ValueError(
+                    f"ThreeDMatch: scenes {unknown} are not scenes of {self.benchmark} (in {bdir}); "
+                    f"expected some of {scenes}"
+                )
             scenes = [x for x in scenes if x in self.scenes]
         records = []
-        self.coverage = {}      # scene -> (pairs kept, pairs listed in gt.log)
+        self.coverage = {}  # scene -> (pairs kept, pairs listed in gt.log)
         self.benchmark_files = {}
         for scene in scenes:
             files = {n: self._benchmark_file(bdir, scene, n) for n in ("gt.log", "gt.info", "gt_overlap.log")}
@@ -234,8 +265,10 @@ class ThreeDMatch(PairDataset):
             for k, (i, j) in enumerate(log.pairs):
                 i, j = int(i), int(j)
                 if (i, j) not in info_at:
-                    raise ValueError(f"ThreeDMatch: {files['gt.info']}: expected an entry for pair "
-                                     f"{i} {j} listed in {files['gt.log']}, found none")
+                    raise ValueError(
+                        f"ThreeDMatch: {files['gt.info']}: expected an entry for pair "
+                        f"{i} {j} listed in {files['gt.log']}, found none"
+                    )
                 ref_path = scene_dir / f"cloud_bin_{i}.pth"
                 src_path = scene_dir / f"cloud_bin_{j}.pth"
                 if self.skip_missing and not (ref_path.is_file() and src_path.is_file()):
@@ -244,16 +277,27 @@ class ThreeDMatch(PairDataset):
                 m = info.matrices[info_at[(i, j)]]
                 if m[0, 0] <= 0:
                     zero.append((i, j))
-                records.append(dict(scene=scene, ref_frame=i, src_frame=j, transform=log.matrices[k],
-                                    overlap=ov_at.get((i, j), float("nan")), info=m,
-                                    num_fragments=int(log.num_fragments[k]),
-                                    ref_path=ref_path, src_path=src_path))
+                records.append(
+                    dict(
+                        scene=scene,
+                        ref_frame=i,
+                        src_frame=j,
+                        transform=log.matrices[k],
+                        overlap=ov_at.get((i, j), float("nan")),
+                        info=m,
+                        num_fragments=int(log.num_fragments[k]),
+                        ref_path=ref_path,
+                        src_path=src_path,
+                    )
+                )
             self.coverage[scene] = (kept, len(log.pairs))
             if zero:
-                warnings.warn(f"ThreeDMatch: {files['gt.info']} has information matrices with "
-                              f"Sigma_00 = 0 for pairs {zero} (the Predator/RegTR copy's known defect); use "
-                              f"GeoTransformer's copy of the benchmark files, or score these pairs as failures",
-                              stacklevel=3)
+                warnings.warn(
+                    f"ThreeDMatch: {files['gt.info']} has information matrices with "
+                    f"Sigma_00 = 0 for pairs {zero} (the Predator/RegTR copy's known defect); use "
+                    f"GeoTransformer's copy of the benchmark files, or score these pairs as failures",
+                    stacklevel=3,
+                )
         return records
 
     # ------------------------------------------------------------------ dataset API
@@ -270,8 +314,10 @@ class ThreeDMatch(PairDataset):
         for k, r in enumerate(self.pairs):
             if r["scene"] == scene and r["ref_frame"] == ref_frame and r["src_frame"] == src_frame:
                 return k
-        raise KeyError(f"ThreeDMatch: no pair ({scene!r}, ref {ref_frame}, src {src_frame}) in the "
-                       f"{self.split} split ({self.benchmark})")
+        raise KeyError(
+            f"ThreeDMatch: no pair ({scene!r}, ref {ref_frame}, src {src_frame}) in the "
+            f"{self.split} split ({self.benchmark})"
+        )
 
     def pair_rotations(self, index: int) -> tuple:
         """The rotated benchmark's ``(A_ref, A_src)`` of pair ``index``: two Haar-uniform ``(3,3)``
@@ -282,8 +328,10 @@ class ThreeDMatch(PairDataset):
     def _load(self, path: Path, index: int, role: str) -> np.ndarray:
         r = self.pairs[index]
         if not path.is_file():
-            raise FileNotFoundError(f"ThreeDMatch[{index}]: expected {path} ({role} fragment of "
-                                    f"{r['scene']} pair {r['ref_frame']}-{r['src_frame']}), but it does not exist")
+            raise FileNotFoundError(
+                f"ThreeDMatch[{index}]: expected {path} ({role} fragment of "
+                f"{r['scene']} pair {r['ref_frame']}-{r['src_frame']}), but it does not exist"
+            )
         return load_fragment(path)
 
     def __getitem__(self, index: int) -> dict:
@@ -292,28 +340,38 @@ class ThreeDMatch(PairDataset):
         ref = self._load(Path(r["ref_path"]), index, "reference")
         src = self._load(Path(r["src_path"]), index, "source")
         T = np.array(r["transform"], np.float64)
-        item = dict(scene=r["scene"], ref_frame=r["ref_frame"], src_frame=r["src_frame"],
-                    overlap=r["overlap"], index=index)
+        item = dict(
+            scene=r["scene"], ref_frame=r["ref_frame"], src_frame=r["src_frame"], overlap=r["overlap"], index=index
+        )
         if self.split == "test":
-            item.update(info=np.array(r["info"], np.float64), num_fragments=r["num_fragments"],
-                        consecutive=r["src_frame"] == r["ref_frame"] + 1)
+            item.update(
+                info=np.array(r["info"], np.float64),
+                num_fragments=r["num_fragments"],
+                consecutive=r["src_frame"] == r["ref_frame"] + 1,
+            )
         if self.point_limit is not None or self.augment:
             rng = aug.item_rng(self.seed, index, self.epoch)
             ref = aug.random_subset(ref, self.point_limit, rng)
             src = aug.random_subset(src, self.point_limit, rng)
             if self.augment:
-                ref, src, T = aug.augment_3dmatch(ref, src, T, rng, noise=self.augment_noise,
-                                                  rotation=self.augment_rotation)
+                ref, src, T = aug.augment_3dmatch(
+                    ref, src, T, rng, noise=self.augment_noise, rotation=self.augment_rotation
+                )
         if self.rotated:
             A_ref, A_src = self.pair_rotations(index)
             ref = aug.apply_rigid(ref, aug.rigid(A_ref))
             src = aug.apply_rigid(src, aug.rigid(A_src))
             item.update(ref_rotation=A_ref, src_rotation=A_src, transform_benchmark=T)
             T = aug.transform_rotated_pair(T, A_ref, A_src)
-        item.update(ref_points=np.ascontiguousarray(ref, np.float32), src_points=np.ascontiguousarray(src, np.float32),
-                    transform=T)
+        item.update(
+            ref_points=np.ascontiguousarray(ref, np.float32),
+            src_points=np.ascontiguousarray(src, np.float32),
+            transform=T,
+        )
         return item
 
     def __repr__(self) -> str:
-        return (f"ThreeDMatch(split={self.split!r}, benchmark={self.benchmark!r}, rotated={self.rotated}, "
-                f"pairs={len(self)}, data_dir={str(self.data_dir)!r})")
+        return (
+            f"ThreeDMatch(split={self.split!r}, benchmark={self.benchmark!r}, rotated={self.rotated}, "
+            f"pairs={len(self)}, data_dir={str(self.data_dir)!r})"
+        )

@@ -16,6 +16,7 @@ listed pairs of five test scenes).
 :func:`scene_pairs` computes all pairs of a scene once and caches them as JSON (keyed by the
 sizes and mtimes of the scene's fragment files) under a cache folder.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -27,12 +28,20 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["OVERLAP_RADIUS", "read_fragment_pose", "scene_fragments", "pair_overlap", "scene_pairs",
-           "default_cache_dir", "read_scene_list", "find_scene_dir"]
+__all__ = [
+    "OVERLAP_RADIUS",
+    "read_fragment_pose",
+    "scene_fragments",
+    "pair_overlap",
+    "scene_pairs",
+    "default_cache_dir",
+    "read_scene_list",
+    "find_scene_dir",
+]
 
 PathLike = str | Path
 
-OVERLAP_RADIUS = 0.035   # metres, on the 2.5 cm fragments (see the module docstring)
+OVERLAP_RADIUS = 0.035  # metres, on the 2.5 cm fragments (see the module docstring)
 _CACHE_VERSION = 1
 _FRAGMENT = re.compile(r"^cloud_bin_(\d+)\.pth$")
 
@@ -45,8 +54,10 @@ def read_fragment_pose(path: PathLike) -> np.ndarray:
         raise FileNotFoundError(f"{func}: expected the fragment pose file {path}, but it does not exist")
     lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
     if len(lines) < 5:
-        raise ValueError(f"{func}: {path}: expected a header line '<scene> <seq> <first> <last>' and 4 rows "
-                         f"of the 4x4 pose, got {len(lines)} non-blank lines")
+        raise ValueError(
+            f"{func}: {path}: expected a header line '<scene> <seq> <first> <last>' and 4 rows "
+            f"of the 4x4 pose, got {len(lines)} non-blank lines"
+        )
     rows = []
     for k, ln in enumerate(lines[1:5]):
         try:
@@ -72,17 +83,25 @@ def scene_fragments(scene_dir: PathLike) -> dict[int, Path]:
 
 def _world_points(path: Path) -> np.ndarray:
     from .formats import load_fragment
-    pose = read_fragment_pose(path.with_name(path.name[:-len(".pth")] + ".info.txt"))
+
+    pose = read_fragment_pose(path.with_name(path.name[: -len(".pth")] + ".info.txt"))
     pts = np.asarray(load_fragment(path), np.float64)
     return pts @ pose[:3, :3].T + pose[:3, 3]
 
 
-def pair_overlap(ref_world: np.ndarray, src_world: np.ndarray, radius: float = OVERLAP_RADIUS,
-                 src_tree=None, ref_bounds=None, src_bounds=None) -> float:
+def pair_overlap(
+    ref_world: np.ndarray,
+    src_world: np.ndarray,
+    radius: float = OVERLAP_RADIUS,
+    src_tree=None,
+    ref_bounds=None,
+    src_bounds=None,
+) -> float:
     """Fraction of ``ref_world`` points with a ``src_world`` point within ``radius`` (both ``(N,3)``
     in one frame); ``src_tree`` (a ``cKDTree`` of ``src_world``) and the clouds' ``(min, max)``
     corners may be given precomputed."""
     from scipy.spatial import cKDTree
+
     ref_world = np.asarray(ref_world, np.float64)
     if len(ref_world) == 0 or len(src_world) == 0:
         return 0.0
@@ -118,8 +137,13 @@ def _scene_key(scene_dir: Path, fragments: dict[int, Path], radius: float) -> st
     return h.hexdigest()[:20]
 
 
-def scene_pairs(scene_dir: PathLike, radius: float = OVERLAP_RADIUS, cache_dir: PathLike | None = None,
-                use_cache: bool = True, overlaps: bool = True) -> list[dict]:
+def scene_pairs(
+    scene_dir: PathLike,
+    radius: float = OVERLAP_RADIUS,
+    cache_dir: PathLike | None = None,
+    use_cache: bool = True,
+    overlaps: bool = True,
+) -> list[dict]:
     """Every pair ``i < j`` of the scene's fragments as ``{ref_frame: i, src_frame: j, overlap,
     transform (4,4) float64 = inv(P_i) @ P_j}``, sorted by ``(i, j)``.
 
@@ -129,6 +153,7 @@ def scene_pairs(scene_dir: PathLike, radius: float = OVERLAP_RADIUS, cache_dir: 
     ``overlaps=False`` skips the overlaps (``overlap`` is NaN): the pair list and GT only.
     """
     from scipy.spatial import cKDTree
+
     scene_dir = Path(scene_dir)
     fragments = scene_fragments(scene_dir)
     poses = {k: read_fragment_pose(p.with_name(f"cloud_bin_{k}.info.txt")) for k, p in fragments.items()}
@@ -137,7 +162,7 @@ def scene_pairs(scene_dir: PathLike, radius: float = OVERLAP_RADIUS, cache_dir: 
     cache_file = None
     overlaps = None
     if not want_overlaps:
-        overlaps = {(i, j): float("nan") for a, i in enumerate(ids) for j in ids[a + 1:]}
+        overlaps = {(i, j): float("nan") for a, i in enumerate(ids) for j in ids[a + 1 :]}
     elif use_cache:
         cache_root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         cache_file = cache_root / f"{scene_dir.name}-{_scene_key(scene_dir, fragments, radius)}.json"
@@ -153,25 +178,39 @@ def scene_pairs(scene_dir: PathLike, radius: float = OVERLAP_RADIUS, cache_dir: 
         bounds = {k: (w.min(0), w.max(0)) for k, w in world.items()}
         overlaps = {}
         for a, i in enumerate(ids):
-            for j in ids[a + 1:]:
-                overlaps[(i, j)] = pair_overlap(world[i], world[j], radius, src_tree=trees[j],
-                                                ref_bounds=bounds[i], src_bounds=bounds[j])
+            for j in ids[a + 1 :]:
+                overlaps[(i, j)] = pair_overlap(
+                    world[i], world[j], radius, src_tree=trees[j], ref_bounds=bounds[i], src_bounds=bounds[j]
+                )
         if cache_file is not None:
             _write_cache(cache_file, scene_dir, radius, overlaps)
     out = []
     for a, i in enumerate(ids):
         inv_i = np.linalg.inv(poses[i])
-        for j in ids[a + 1:]:
-            out.append(dict(ref_frame=i, src_frame=j, overlap=overlaps[(i, j)], transform=inv_i @ poses[j],
-                            ref_path=fragments[i], src_path=fragments[j]))
+        for j in ids[a + 1 :]:
+            out.append(
+                dict(
+                    ref_frame=i,
+                    src_frame=j,
+                    overlap=overlaps[(i, j)],
+                    transform=inv_i @ poses[j],
+                    ref_path=fragments[i],
+                    src_path=fragments[j],
+                )
+            )
     return out
 
 
 def _write_cache(cache_file: Path, scene_dir: Path, radius: float, overlaps: dict) -> None:
     from ..io.atomic import atomic_write
-    payload = {"scene": scene_dir.name, "scene_dir": str(scene_dir.resolve()), "radius": radius,
-               "definition": "fraction of ref (i) points with a src (j) point within radius, world frame",
-               "pairs": [[i, j, round(v, 6)] for (i, j), v in sorted(overlaps.items())]}
+
+    payload = {
+        "scene": scene_dir.name,
+        "scene_dir": str(scene_dir.resolve()),
+        "radius": radius,
+        "definition": "fraction of ref (i) points with a src (j) point within radius, world frame",
+        "pairs": [[i, j, round(v, 6)] for (i, j), v in sorted(overlaps.items())],
+    }
     try:
         cache_file.parent.mkdir(parents=True, exist_ok=True)
         with atomic_write(cache_file, "w") as fh:
@@ -185,8 +224,9 @@ def read_scene_list(path: PathLike, what: str = "data.split_file") -> list[str]:
     ``split/train_3dmatch.txt``."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{what}: expected a text file of scene names (one per line) at {path}, "
-                                f"but it does not exist")
+        raise FileNotFoundError(
+            f"{what}: expected a text file of scene names (one per line) at {path}, but it does not exist"
+        )
     names = [ln.split("#", 1)[0].strip() for ln in path.read_text().splitlines()]
     names = [n for n in names if n]
     if not names:
@@ -201,6 +241,8 @@ def find_scene_dir(data_dir: PathLike, scene: str, splits: Sequence[str] = ("tra
     for c in tried:
         if c.is_dir():
             return c
-    raise FileNotFoundError(f"3dmatch: scene {scene!r} not found: expected its fragments "
-                            f"(cloud_bin_N.pth + cloud_bin_N.info.txt) in {' or '.join(str(c) for c in tried)}; "
-                            f"check the scene name in data.train_scenes / data.val_scenes and data.root")
+    raise FileNotFoundError(
+        f"3dmatch: scene {scene!r} not found: expected its fragments "
+        f"(cloud_bin_N.pth + cloud_bin_N.info.txt) in {' or '.join(str(c) for c in tried)}; "
+        f"check the scene name in data.train_scenes / data.val_scenes and data.root"
+    )

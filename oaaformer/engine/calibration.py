@@ -1,4 +1,5 @@
 """Neighbour-limit calibration for training runs (datasets come from oaaformer.data.build_dataset)."""
+
 from __future__ import annotations
 
 import json

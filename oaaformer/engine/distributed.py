@@ -1,4 +1,5 @@
 """Process-group helpers: one code path for single-process, torchrun/gloo (CPU) and torchrun/NCCL."""
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Run logging: a plain-text log file, TensorBoard scalars and a JSON-lines history in the run folder."""
+
 from __future__ import annotations
 
 import json
@@ -19,6 +20,7 @@ class RunLogger:
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
+
                 self._tb = SummaryWriter(str(self.run_dir / "tb"))
             except Exception as exc:  # tensorboard missing: keep the text logs
                 self.info(f"TensorBoard disabled ({exc.__class__.__name__}: {exc})")
@@ -34,7 +36,8 @@ class RunLogger:
             try:
                 record = json.loads(line)
                 late = int(record.get("step", 0)) > step or (
-                    record.get("tag") == "val" and int(record.get("epoch", -1)) >= epoch)
+                    record.get("tag") == "val" and int(record.get("epoch", -1)) >= epoch
+                )
             except (ValueError, TypeError, AttributeError):
                 late = True
             if late:
@@ -43,6 +46,7 @@ class RunLogger:
                 kept.append(line)
         if dropped:
             from ..io.atomic import atomic_write
+
             with atomic_write(path, "w") as fh:
                 fh.write("".join(line + "\n" for line in kept))
         self._history = open(path, "a", buffering=1)

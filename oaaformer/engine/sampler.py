@@ -1,5 +1,6 @@
 """A resumable, rank-aware epoch sampler: the order depends only on (seed, epoch), so a resumed
 run continues with exactly the indices an uninterrupted run would have used."""
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -45,10 +46,10 @@ class ResumableSampler(Sampler[int]):
         per_rank = -(-self.num_items // self.world_size)
         total = per_rank * self.world_size
         order = (order * (total // len(order) + 1))[:total]
-        return order[self.rank:total:self.world_size]
+        return order[self.rank : total : self.world_size]
 
     def __iter__(self) -> Iterator[int]:
-        return iter(self._indices()[self.start:])
+        return iter(self._indices()[self.start :])
 
     def __len__(self) -> int:
         return -(-self.num_items // self.world_size) - self.start

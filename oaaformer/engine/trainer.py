@@ -1,4 +1,5 @@
 """Device-agnostic, seeded, resumable training loop (single process or torchrun DDP)."""
+
 from __future__ import annotations
 
 import contextlib
@@ -39,7 +40,7 @@ _STOP_SIGNALS = ("SIGINT", "SIGTERM")
 
 def seed_everything(seed: int) -> None:
     random.seed(seed)
-    np.random.seed(seed % (2 ** 32))
+    np.random.seed(seed % (2**32))
     torch.manual_seed(seed)
 
 
@@ -70,6 +71,7 @@ def schedule_as_trained(ckpt, stored: Config):
     schedule); resuming it with one would cut the lr of a run past its early phase (to 0.29x at step
     2,135). Such a config comes back with ``warmup_steps=0`` and the old value; others unchanged, 0."""
     from ..config import apply_overrides
+
     version = int((ckpt.get("extra") or {}).get("lr_schedule", 1))
     if version >= LR_SCHEDULE_VERSION or stored.train.scheduler != "step" or stored.train.warmup_steps == 0:
         return stored, 0
@@ -89,8 +91,10 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg: Config, steps_per_epo
     t = cfg.train
     total = t.max_iterations or t.epochs * steps_per_epoch
     if t.warmup_steps < 0 or not 0.0 < t.warmup_factor <= 1.0:
-        raise ValueError(f"train.warmup_steps must be >= 0 and train.warmup_factor in (0, 1], got "
-                         f"{t.warmup_steps} and {t.warmup_factor}")
+        raise ValueError(
+            f"train.warmup_steps must be >= 0 and train.warmup_factor in (0, 1], got "
+            f"{t.warmup_steps} and {t.warmup_factor}"
+        )
 
     def warmup(it: int) -> float:
         if it >= t.warmup_steps:
@@ -98,10 +102,12 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg: Config, steps_per_epo
         return t.warmup_factor + (1.0 - t.warmup_factor) * it / t.warmup_steps
 
     if t.scheduler == "step":
+
         def factor(it: int) -> float:
             epoch = it // max(1, steps_per_epoch)
             return warmup(it) * t.lr_decay ** (epoch // max(1, t.lr_decay_steps))
     elif t.scheduler == "cosine_warmup":
+
         def factor(it: int) -> float:
             if it < t.warmup_steps:
                 return warmup(it)
@@ -148,11 +154,24 @@ class Trainer:
     once without saving that step (``last.pth`` then keeps the previous save).
     """
 
-    def __init__(self, cfg: Config, run_dir: Path, device: str = "cpu", data_root: str | None = None,
-                 resume: bool = False, dist_info: DistInfo = DistInfo(), max_steps: int | None = None,
-                 checkpoint_every: int = 200, log_every: int = 10, progress: bool = True,
-                 train_dataset=None, val_dataset=None, time_limit: float | None = None,
-                 init_weights: str | None = None, resume_weights: str | None = None):
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: Path,
+        device: str = "cpu",
+        data_root: str | None = None,
+        resume: bool = False,
+        dist_info: DistInfo = DistInfo(),
+        max_steps: int | None = None,
+        checkpoint_every: int = 200,
+        log_every: int = 10,
+        progress: bool = True,
+        train_dataset=None,
+        val_dataset=None,
+        time_limit: float | None = None,
+        init_weights: str | None = None,
+        resume_weights: str | None = None,
+    ):
         from ..data import build_dataset
         from ..losses import compute_loss
         from ..models import build_model
@@ -185,18 +204,20 @@ class Trainer:
         if resume_ckpt is None and init_weights is not None:
             init_source = self._read_weights(init_weights, "train --init-weights")
             from ..io.geotransformer_weights import init_config, is_geotransformer_import
+
             if is_geotransformer_import(init_source[1]):  # its trained weights keep their kernel points
                 cfg = init_config(cfg)
         stale = remove_stale_temp_files(self.run_dir) if dist_info.is_main else []
         self.logger = RunLogger(self.run_dir) if dist_info.is_main else None
         if self.logger and stale:
-            self._notes.append("removed temporary files of an interrupted checkpoint write: "
-                               + ", ".join(p.name for p in stale))
+            self._notes.append(
+                "removed temporary files of an interrupted checkpoint write: " + ", ".join(p.name for p in stale)
+            )
         for note in self._notes if self.logger else ():
             self.logger.info(note)
-        self._committed = None      # (TrainState, raw RNG states) of the last completed step
-        self._in_step = False       # a signal now is held until the step completes
-        self._mutating = False      # weights/optimiser partly updated: the step cannot be saved
+        self._committed = None  # (TrainState, raw RNG states) of the last completed step
+        self._in_step = False  # a signal now is held until the step completes
+        self._mutating = False  # weights/optimiser partly updated: the step cannot be saved
         self._pending_signal = None
         self.interrupt_checkpoint: Path | None = None  # what an interrupted fit() saved
 
@@ -204,21 +225,28 @@ class Trainer:
             cfg = calibrated_config(cfg, data_root, self.run_dir, dist_info)
         self.cfg = cfg
 
-        self.train_dataset = train_dataset if train_dataset is not None else build_dataset(cfg, "train", root=data_root,
-                                                                                  world_size=dist_info.world_size)
+        self.train_dataset = (
+            train_dataset
+            if train_dataset is not None
+            else build_dataset(cfg, "train", root=data_root, world_size=dist_info.world_size)
+        )
         self.val_dataset = val_dataset if val_dataset is not None else build_dataset(cfg, "val", root=data_root)
-        self.sampler = ResumableSampler(len(self.train_dataset), cfg.train.seed, dist_info.rank,
-                                        dist_info.world_size, shuffle=True)
+        self.sampler = ResumableSampler(
+            len(self.train_dataset), cfg.train.seed, dist_info.rank, dist_info.world_size, shuffle=True
+        )
         self.steps_per_epoch = steps_per_epoch(len(self.train_dataset), cfg.train.batch_size, dist_info.world_size)
         if self.steps_per_epoch == 0:
-            raise ValueError(f"train: the training set ({len(self.train_dataset)} pairs) is smaller than one "
-                             f"batch per rank (batch_size={cfg.train.batch_size}, world_size={dist_info.world_size})")
+            raise ValueError(
+                f"train: the training set ({len(self.train_dataset)} pairs) is smaller than one "
+                f"batch per rank (batch_size={cfg.train.batch_size}, world_size={dist_info.world_size})"
+            )
 
         model = build_model(cfg).to(self.device)
         self.model = model
         self.ddp_model = model
         if dist_info.enabled:
             from torch.nn.parallel import DistributedDataParallel
+
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.ddp_model = DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
@@ -230,17 +258,23 @@ class Trainer:
             if self.logger:
                 dropped = self.logger.drop_history_after(self.state.global_step, self.state.epoch)
                 if dropped:
-                    self.logger.info(f"resuming at step {self.state.global_step}: dropped {dropped} history "
-                                     f"record(s) of steps after it (they are run again)")
+                    self.logger.info(
+                        f"resuming at step {self.state.global_step}: dropped {dropped} history "
+                        f"record(s) of steps after it (they are run again)"
+                    )
         elif init_source is not None:
             self.init_weights = self._load_init_weights(init_source)
         if self.logger:
             self.logger.info(f"config {cfg.name}: {json.dumps(config_to_dict(cfg))}")
-            self.logger.info(f"parameters: {sum(p.numel() for p in model.parameters())}; device {self.device}; "
-                             f"world_size {dist_info.world_size}; steps/epoch {self.steps_per_epoch}")
+            self.logger.info(
+                f"parameters: {sum(p.numel() for p in model.parameters())}; device {self.device}; "
+                f"world_size {dist_info.world_size}; steps/epoch {self.steps_per_epoch}"
+            )
             if resume_weights is not None and not resume:
-                self.logger.info(f"continuing from compact weights {resume_weights} at step "
-                                 f"{self.state.global_step} (optimiser moments start afresh)")
+                self.logger.info(
+                    f"continuing from compact weights {resume_weights} at step "
+                    f"{self.state.global_step} (optimiser moments start afresh)"
+                )
 
     def _set_determinism(self, cfg: Config) -> None:
         # CPU scatter/index_add backward is order-dependent with several threads; the
@@ -258,18 +292,22 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def _read_resume_checkpoint(self):
         from ..io.checkpoint import load_checkpoint
+
         path = self.run_dir / "last.pth"
         if not path.is_file():
             raise FileNotFoundError(f"train --resume: no checkpoint at {path}; start without --resume")
         ckpt = load_checkpoint(path, map_location="cpu")
         extra = ckpt.get("extra") if isinstance(ckpt.get("extra"), dict) else {}
         if ckpt.get("config") is None or not isinstance(extra.get("train_state"), dict):
-            raise ValueError(f"train --resume: {path} holds no training state (config and extra.train_state; "
-                             f"e.g. exported or bare weights); fine-tune from it with --init-weights in a new "
-                             f"--out folder instead")
+            raise ValueError(
+                f"train --resume: {path} holds no training state (config and extra.train_state; "
+                f"e.g. exported or bare weights); fine-tune from it with --init-weights in a new "
+                f"--out folder instead"
+            )
         if ckpt.get("optimizer") is not None and ckpt.get("scheduler") is None:
-            raise ValueError(f"train --resume: {path} holds an optimiser state but no scheduler state "
-                             f"(an incomplete checkpoint)")
+            raise ValueError(
+                f"train --resume: {path} holds an optimiser state but no scheduler state (an incomplete checkpoint)"
+            )
         return ckpt
 
     def _config_of(self, ckpt, cfg: Config) -> Config:
@@ -277,18 +315,21 @@ class Trainer:
         workers, and the per-rank batch, which splits the stored pairs per step over this run's
         ranks (so the data order, the epoch length and the schedule carry on unchanged)."""
         from ..config import apply_overrides, config_from_dict
+
         try:
             stored = config_from_dict(ckpt["config"])
         except (ValueError, TypeError) as exc:
-            raise ValueError(f"train --resume: the checkpoint stores an invalid config: "
-                             f"{' '.join(str(exc).split())}") from None
+            raise ValueError(
+                f"train --resume: the checkpoint stores an invalid config: {' '.join(str(exc).split())}"
+            ) from None
         if stored.name != cfg.name:
             raise ValueError(f"train --resume: the run folder holds a '{stored.name}' run, not '{cfg.name}'")
         stored, legacy = schedule_as_trained(ckpt, stored)
         if legacy:  # logged once the run's logger exists
             getattr(self, "_notes", []).append(
                 f"the checkpoint predates warm-ups in the step schedule: it trained without one, and "
-                f"continues so (train.warmup_steps {legacy} -> 0)")
+                f"continues so (train.warmup_steps {legacy} -> 0)"
+            )
         world = self.dist.world_size
         if "world_size" not in ckpt.get("extra", {}):
             # written before checkpoints recorded their rank count: keep the per-rank batch
@@ -296,17 +337,21 @@ class Trainer:
         stored_world = int(ckpt["extra"]["world_size"])
         per_step = stored.train.batch_size * stored_world
         if per_step % world:
-            raise ValueError(f"train --resume: the run was trained on {per_step} pairs per step ({stored_world} "
-                             f"rank(s) x batch {stored.train.batch_size}), which {world} ranks cannot split "
-                             f"evenly; resume with a number of ranks that divides {per_step}")
-        return apply_overrides(stored, [f"train.batch_size={per_step // world}",
-                                        f"train.num_workers={cfg.train.num_workers}"])
+            raise ValueError(
+                f"train --resume: the run was trained on {per_step} pairs per step ({stored_world} "
+                f"rank(s) x batch {stored.train.batch_size}), which {world} ranks cannot split "
+                f"evenly; resume with a number of ranks that divides {per_step}"
+            )
+        return apply_overrides(
+            stored, [f"train.batch_size={per_step // world}", f"train.num_workers={cfg.train.num_workers}"]
+        )
 
     @staticmethod
     def _read_weights(weights: str, caller: str):
         """``(path, checkpoint)`` of a checkpoint path or bundled weights name."""
         from ..io.checkpoint import load_checkpoint
         from ..pretrained import weights_path
+
         path = weights_path(str(weights), caller=caller)
         return path, load_checkpoint(path, map_location="cpu")
 
@@ -316,14 +361,17 @@ class Trainer:
         what survives a trip between machines when the full last.pth is too large to move."""
         path, ckpt = cls._read_weights(weights, "train --resume-weights")
         if not (ckpt.get("extra") or {}).get("train_state"):
-            raise ValueError(f"train --resume-weights: {path} records no training position (extra.train_state); "
-                             f"use --init-weights to fine-tune from it instead")
+            raise ValueError(
+                f"train --resume-weights: {path} records no training position (extra.train_state); "
+                f"use --init-weights to fine-tune from it instead"
+            )
         if ckpt.get("config") is None:
             raise ValueError(f"train --resume-weights: {path} stores no config")
         return ckpt
 
     def _restore(self, ckpt) -> None:
         from ..io.checkpoint import load_state_checked
+
         load_state_checked(self.model, ckpt["model"], checkpoint_config=ckpt.get("config"))
         extra = ckpt.get("extra", {})
         if ckpt.get("optimizer") is not None:
@@ -333,8 +381,9 @@ class Trainer:
             # compact weights: same position and learning rate, Adam's moments start afresh (its
             # bias correction re-estimates them within a few hundred steps)
             step = int(extra["train_state"]["global_step"])
-            for group, base, factor in zip(self.optimizer.param_groups, self.scheduler.base_lrs,
-                                           self.scheduler.lr_lambdas):
+            for group, base, factor in zip(
+                self.optimizer.param_groups, self.scheduler.base_lrs, self.scheduler.lr_lambdas
+            ):
                 group["lr"] = base * factor(step)
             self.scheduler.last_epoch = step
             self.scheduler._last_lr = [group["lr"] for group in self.optimizer.param_groups]
@@ -342,12 +391,15 @@ class Trainer:
         st = extra.get("train_state", {})
         known = {f for f in TrainState.__dataclass_fields__}
         if not isinstance(st, dict) or set(st) - known:
-            raise ValueError(f"train --resume: the checkpoint's extra.train_state has unknown fields "
-                             f"{sorted(set(st) - known) if isinstance(st, dict) else type(st).__name__}")
+            raise ValueError(
+                f"train --resume: the checkpoint's extra.train_state has unknown fields "
+                f"{sorted(set(st) - known) if isinstance(st, dict) else type(st).__name__}"
+            )
         self.state = TrainState(**st)
         rng = extra.get("rng")
         if rng is not None:
             from ..io.rng_state import restore_rng_state
+
             restore_rng_state(rng, self.device)
 
     def _load_init_weights(self, source) -> dict[str, Any]:
@@ -355,8 +407,10 @@ class Trainer:
         a bundled name) with a fresh optimiser, schedule and step count. The architecture must match
         (a readable key listing otherwise); loss, data and training settings may differ."""
         from ..io.checkpoint import load_state_checked
+
         path, ckpt = source  # from _read_weights
         from ..io.geotransformer_weights import is_geotransformer_import, load_shared_weights
+
         if is_geotransformer_import(ckpt):  # GeoTransformer's modules loaded, OAAFormer's start fresh
             fresh = load_shared_weights(self.model, ckpt)
             if self.logger:
@@ -370,8 +424,12 @@ class Trainer:
         return source
 
     def _raw_rng(self):
-        return (random.getstate(), np.random.get_state(), torch.get_rng_state(),
-                torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None)
+        return (
+            random.getstate(),
+            np.random.get_state(),
+            torch.get_rng_state(),
+            torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
+        )
 
     def _commit(self) -> None:
         """Record the position and RNG states after a completed step (or epoch end): what an
@@ -386,28 +444,47 @@ class Trainer:
             return None
         from ..io.checkpoint import save_checkpoint
         from ..io.rng_state import plain_rng_state
+
         if committed and self._committed is not None:
             state, raw = self._committed
         else:
             state, raw = self.state, self._raw_rng()
         rng = plain_rng_state(dict(zip(("python", "numpy", "torch", "cuda"), raw)))
         path = self.run_dir / f"{name}.pth"
-        save_checkpoint(path, self.model, self.cfg, step=state.global_step, optimizer=self.optimizer,
-                        scheduler=self.scheduler,
-                        extra={"train_state": copy.deepcopy(state.__dict__), "rng": rng,
-                               "init_weights": self.init_weights, "world_size": self.dist.world_size,
-                               "lr_schedule": LR_SCHEDULE_VERSION})
+        save_checkpoint(
+            path,
+            self.model,
+            self.cfg,
+            step=state.global_step,
+            optimizer=self.optimizer,
+            scheduler=self.scheduler,
+            extra={
+                "train_state": copy.deepcopy(state.__dict__),
+                "rng": rng,
+                "init_weights": self.init_weights,
+                "world_size": self.dist.world_size,
+                "lr_schedule": LR_SCHEDULE_VERSION,
+            },
+        )
         return path
 
     # ------------------------------------------------------------------ loops
     def _loader(self, dataset, sampler, batch_size: int, workers: int) -> DataLoader:
         from ..data import collate, worker_init_fn
+
         g = torch.Generator()
         g.manual_seed(self.cfg.train.seed)  # keeps DataLoader seeding off the global RNG
-        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
-                          collate_fn=partial(collate, cfg=self.cfg), generator=g,
-                          worker_init_fn=worker_init_fn if workers > 0 else None,
-                          persistent_workers=False, drop_last=True)
+        return DataLoader(
+            dataset,
+            batch_size=batch_size,
+            sampler=sampler,
+            num_workers=workers,
+            collate_fn=partial(collate, cfg=self.cfg),
+            generator=g,
+            worker_init_fn=worker_init_fn if workers > 0 else None,
+            persistent_workers=False,
+            drop_last=True,
+        )
 
     def _autocast(self):
         enabled = self.cfg.train.amp and self.device.type == "cuda"
@@ -455,15 +532,24 @@ class Trainer:
         try:
             held.enter_context(self._held_signals())
             # an epoch whose last step completed before a stop still owes its validation
-            while (self.state.global_step < total_steps or self.state.step_in_epoch >= self.steps_per_epoch) \
-                    and self.state.epoch < epochs and not out_of_time:
+            while (
+                (self.state.global_step < total_steps or self.state.step_in_epoch >= self.steps_per_epoch)
+                and self.state.epoch < epochs
+                and not out_of_time
+            ):
                 self.sampler.set_epoch(self.state.epoch, self.state.step_in_epoch * self.cfg.train.batch_size)
                 if hasattr(self.train_dataset, "set_epoch"):  # fresh synthetic pairs / augmentation per epoch
                     self.train_dataset.set_epoch(self.state.epoch)
-                loader = self._loader(self.train_dataset, self.sampler, self.cfg.train.batch_size,
-                                      self.cfg.train.num_workers)
-                bar = tqdm(total=self.steps_per_epoch, initial=self.state.step_in_epoch,
-                           desc=f"epoch {self.state.epoch}", disable=not self.progress, dynamic_ncols=True)
+                loader = self._loader(
+                    self.train_dataset, self.sampler, self.cfg.train.batch_size, self.cfg.train.num_workers
+                )
+                bar = tqdm(
+                    total=self.steps_per_epoch,
+                    initial=self.state.step_in_epoch,
+                    desc=f"epoch {self.state.epoch}",
+                    disable=not self.progress,
+                    dynamic_ncols=True,
+                )
                 t0 = time.perf_counter()
                 for batch in loader:
                     waited = time.perf_counter() - t0  # input-bound when this is a large part of the step
@@ -481,28 +567,43 @@ class Trainer:
                     bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()} | {"pairs/s": f"{pairs_per_s:.1f}"})
                     if self.logger and (self.state.global_step % self.log_every == 0 or self.state.global_step == 1):
                         lr = self.optimizer.param_groups[0]["lr"]
-                        self.logger.scalars("train", {**values, "lr": lr, "pairs_per_s": pairs_per_s,
-                                                      "data_wait_fraction": waited / step_s},
-                                            self.state.global_step, {"epoch": self.state.epoch})
-                        self.logger.info(f"step {self.state.global_step} epoch {self.state.epoch} "
-                                         + " ".join(f"{k}={v:.4f}" for k, v in values.items()) + f" lr={lr:.2e}")
-                        warning = (collapse_message(values["coarse_spread"], lr, self.cfg.train.warmup_steps)
-                                   if "coarse_spread" in values else None)
+                        self.logger.scalars(
+                            "train",
+                            {**values, "lr": lr, "pairs_per_s": pairs_per_s, "data_wait_fraction": waited / step_s},
+                            self.state.global_step,
+                            {"epoch": self.state.epoch},
+                        )
+                        self.logger.info(
+                            f"step {self.state.global_step} epoch {self.state.epoch} "
+                            + " ".join(f"{k}={v:.4f}" for k, v in values.items())
+                            + f" lr={lr:.2e}"
+                        )
+                        warning = (
+                            collapse_message(values["coarse_spread"], lr, self.cfg.train.warmup_steps)
+                            if "coarse_spread" in values
+                            else None
+                        )
                         if warning and not self._warned_collapse:  # once per process
                             self._warned_collapse = True
                             self.logger.info(f"WARNING step {self.state.global_step}: {warning}")
-                            print(f"oaaformer.train: WARNING at step {self.state.global_step}: {warning}",
-                                  file=sys.stderr, flush=True)
+                            print(
+                                f"oaaformer.train: WARNING at step {self.state.global_step}: {warning}",
+                                file=sys.stderr,
+                                flush=True,
+                            )
                     if self.state.global_step % self.checkpoint_every == 0:
                         self.save("last")
                     self._end_step()
                     if self.state.global_step >= total_steps or self.state.step_in_epoch >= self.steps_per_epoch:
                         break
                     if self.time_limit is not None and self._all_ranks_agree(
-                            time.perf_counter() - started > self.time_limit):
+                        time.perf_counter() - started > self.time_limit
+                    ):
                         out_of_time = True
                         if self.logger:
-                            self.logger.info(f"time limit {self.time_limit:.0f} s reached at step {self.state.global_step}")
+                            self.logger.info(
+                                f"time limit {self.time_limit:.0f} s reached at step {self.state.global_step}"
+                            )
                         break
                 bar.close()
                 if self.state.step_in_epoch >= self.steps_per_epoch:
@@ -520,11 +621,17 @@ class Trainer:
                 # a second signal inside optimizer.step(): these weights belong to no step
                 self._in_step = self._mutating = False
                 if self.logger:
-                    self.logger.info(f"interrupted twice during step {self.state.global_step + 1}: not saved; "
-                                     f"last.pth keeps the previous save")
+                    self.logger.info(
+                        f"interrupted twice during step {self.state.global_step + 1}: not saved; "
+                        f"last.pth keeps the previous save"
+                    )
                 if self.dist.is_main:
-                    print("oaaformer.train: interrupted during an optimiser update; not saved (last.pth keeps "
-                          "the previous save)", file=sys.stderr, flush=True)
+                    print(
+                        "oaaformer.train: interrupted during an optimiser update; not saved (last.pth keeps "
+                        "the previous save)",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 raise
             self._in_step = False
             path = self.save("last", committed=True)
@@ -549,9 +656,12 @@ class Trainer:
         if self._in_step and self._pending_signal is None:
             self._pending_signal = signum
             if self.dist.is_main:
-                print(f"oaaformer.train: {signal.Signals(signum).name}: stopping after step "
-                      f"{self.state.global_step + 1} completes (send it again to stop at once)",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"oaaformer.train: {signal.Signals(signum).name}: stopping after step "
+                    f"{self.state.global_step + 1} completes (send it again to stop at once)",
+                    file=sys.stderr,
+                    flush=True,
+                )
             return
         raise KeyboardInterrupt(f"signal {signum}")
 
@@ -582,8 +692,10 @@ class Trainer:
         if not self.dist.enabled:
             return flag
         import torch.distributed as dist
-        t = torch.tensor([1.0 if flag else 0.0],
-                         device=self.device if self.dist.backend == "nccl" else torch.device("cpu"))
+
+        t = torch.tensor(
+            [1.0 if flag else 0.0], device=self.device if self.dist.backend == "nccl" else torch.device("cpu")
+        )
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return bool(t.item())
 
@@ -596,11 +708,15 @@ class Trainer:
         digests = [digest]
         if self.dist.enabled:
             import torch.distributed as dist
+
             digests = [None] * self.dist.world_size
             dist.all_gather_object(digests, digest)
         if self.dist.is_main:
-            (self.run_dir / "rank_digests.json").write_text(json.dumps(
-                {"world_size": self.dist.world_size, "global_step": self.state.global_step, "digests": digests}))
+            (self.run_dir / "rank_digests.json").write_text(
+                json.dumps(
+                    {"world_size": self.dist.world_size, "global_step": self.state.global_step, "digests": digests}
+                )
+            )
 
     def _end_of_epoch(self, metrics: dict[str, float]) -> None:
         self.state.history.append({"epoch": self.state.epoch - 1, **metrics})
@@ -613,8 +729,9 @@ class Trainer:
         self.save("last")
         if self.logger:
             self.logger.scalars("val", metrics, self.state.global_step, {"epoch": self.state.epoch - 1})
-            self.logger.info(f"validation epoch {self.state.epoch - 1}: "
-                             + " ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
+            self.logger.info(
+                f"validation epoch {self.state.epoch - 1}: " + " ".join(f"{k}={v:.4f}" for k, v in metrics.items())
+            )
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:

@@ -1,4 +1,5 @@
 """Per-pair validation metrics during training (IR, FMR, RRE, RTE, RR) from model outputs."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,8 +25,7 @@ def pair_metrics(out: dict, batch: dict, cfg) -> dict[str, float]:
     ir = inlier_ratio(src, ref, T_gt, radius=cfg.eval.inlier_radius) if len(src) else 0.0
     rre, rte = transform_errors(T_est, T_gt)
     rr = float(rre < cfg.eval.rre_threshold and rte < cfg.eval.rte_threshold)
-    return {"IR": float(ir), "RRE": float(rre), "RTE": float(rte), "RR": rr,
-            "num_corr": float(len(src))}
+    return {"IR": float(ir), "RRE": float(rre), "RTE": float(rte), "RR": rr, "num_corr": float(len(src))}
 
 
 def summarize(records: list[dict[str, float]]) -> dict[str, float]:

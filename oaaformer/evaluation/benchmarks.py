@@ -1,4 +1,5 @@
 """Benchmark registry: CLI name -> config preset, metric protocol and dataset factory."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -19,28 +20,32 @@ class BenchmarkSpec:
     the GT overlap points, :func:`oaaformer.metrics.overlap_information_matrix`, since the
     synthetic fragments have no gt.info).
     """
+
     name: str
     config: str
     protocol: str
     title: str
     needs_data: bool
-    overlap: str = "normal"    # normal | lo
-    rotatable: bool = False    # --rotated allowed
+    overlap: str = "normal"  # normal | lo
+    rotatable: bool = False  # --rotated allowed
 
 
-BENCHMARKS: dict[str, BenchmarkSpec] = {s.name: s for s in [
-    BenchmarkSpec("3dmatch", "3dmatch", "3dmatch", "3DMatch", True, "normal", True),
-    BenchmarkSpec("3dlomatch", "3dmatch", "3dmatch", "3DLoMatch", True, "lo", True),
-    BenchmarkSpec("kitti", "kitti", "kitti", "KITTI", True),
-    BenchmarkSpec("modelnet", "modelnet", "modelnet", "ModelNet", True, "normal"),
-    BenchmarkSpec("modellonet", "modelnet", "modelnet", "ModelLoNet", True, "lo"),
-    BenchmarkSpec("synthetic", "synthetic", "synthetic-objects", "Synthetic", False, "normal"),
-    BenchmarkSpec("synthetic-lo", "synthetic", "synthetic-objects", "Synthetic-Lo", False, "lo"),
-    BenchmarkSpec("synthetic-scenes", "synthetic-scenes", "synthetic-scenes", "Synthetic-Scenes", False,
-                  "normal"),
-    BenchmarkSpec("synthetic-scenes-lo", "synthetic-scenes", "synthetic-scenes", "Synthetic-Scenes-Lo",
-                  False, "lo"),
-]}
+BENCHMARKS: dict[str, BenchmarkSpec] = {
+    s.name: s
+    for s in [
+        BenchmarkSpec("3dmatch", "3dmatch", "3dmatch", "3DMatch", True, "normal", True),
+        BenchmarkSpec("3dlomatch", "3dmatch", "3dmatch", "3DLoMatch", True, "lo", True),
+        BenchmarkSpec("kitti", "kitti", "kitti", "KITTI", True),
+        BenchmarkSpec("modelnet", "modelnet", "modelnet", "ModelNet", True, "normal"),
+        BenchmarkSpec("modellonet", "modelnet", "modelnet", "ModelLoNet", True, "lo"),
+        BenchmarkSpec("synthetic", "synthetic", "synthetic-objects", "Synthetic", False, "normal"),
+        BenchmarkSpec("synthetic-lo", "synthetic", "synthetic-objects", "Synthetic-Lo", False, "lo"),
+        BenchmarkSpec("synthetic-scenes", "synthetic-scenes", "synthetic-scenes", "Synthetic-Scenes", False, "normal"),
+        BenchmarkSpec(
+            "synthetic-scenes-lo", "synthetic-scenes", "synthetic-scenes", "Synthetic-Scenes-Lo", False, "lo"
+        ),
+    ]
+}
 
 
 def get_benchmark(name: str) -> BenchmarkSpec:
@@ -49,8 +54,14 @@ def get_benchmark(name: str) -> BenchmarkSpec:
     return BENCHMARKS[name]
 
 
-def build_dataset(spec: BenchmarkSpec, data_root: str | None, rotated: bool = False, data_cfg=None,
-                  scenes: Sequence[str] | None = None, benchmarks_dir: str | None = None):
+def build_dataset(
+    spec: BenchmarkSpec,
+    data_root: str | None,
+    rotated: bool = False,
+    data_cfg=None,
+    scenes: Sequence[str] | None = None,
+    benchmarks_dir: str | None = None,
+):
     """The benchmark's fixed test set (a map-style dataset of pair dicts, deterministic order).
 
     Real benchmarks read ``data_root`` in the layouts of :mod:`oaaformer.data` (``data_cfg``:
@@ -64,14 +75,26 @@ def build_dataset(spec: BenchmarkSpec, data_root: str | None, rotated: bool = Fa
     metadata_dir = getattr(data_cfg, "metadata_dir", None)
     if spec.protocol == "3dmatch":
         from oaaformer.data.threedmatch import ThreeDMatch
-        return ThreeDMatch(data_root, split="test", benchmark=spec.title, rotated=rotated, data_dir=data_dir,
-                           metadata_dir=metadata_dir, benchmarks_dir=benchmarks_dir,
-                           scenes=list(scenes) if scenes else None, skip_missing=True)
+
+        return ThreeDMatch(
+            data_root,
+            split="test",
+            benchmark=spec.title,
+            rotated=rotated,
+            data_dir=data_dir,
+            metadata_dir=metadata_dir,
+            benchmarks_dir=benchmarks_dir,
+            scenes=list(scenes) if scenes else None,
+            skip_missing=True,
+        )
     if spec.protocol == "kitti":
         from oaaformer.data.kitti import KittiOdometry
+
         return KittiOdometry(data_root, split="test", metadata_dir=metadata_dir)
     if spec.protocol == "modelnet":
         from oaaformer.data.modelnet import ModelNet
+
         return ModelNet(data_root, split="test", overlap=spec.overlap)
     from oaaformer.data.synthetic import benchmark_dataset
+
     return benchmark_dataset(spec.name)  # the fixed, seeded synthetic test sets

@@ -9,6 +9,7 @@ cached ground truth must follow a replaced ``gt.info``), the method, the package
 fingerprint of the code that computes the outputs (:func:`code_fingerprint`). Writes are atomic
 (temporary file + rename), so an interrupted run leaves only complete entries.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -80,6 +81,7 @@ def code_fingerprint(parts=("models", "modules", "data", "ops", "config")) -> st
     """SHA-256 over the package sources that determine the network's outputs (and the compiled
     core), so that a cache filled by older code is never reused after the code changes."""
     import oaaformer
+
     pkg = Path(oaaformer.__file__).resolve().parent
     h = hashlib.sha256()
     for part in parts:
@@ -88,6 +90,7 @@ def code_fingerprint(parts=("models", "modules", "data", "ops", "config")) -> st
             h.update(f.read_bytes())
     try:
         from oaaformer import _ext
+
         h.update(file_sha256(_ext.__file__).encode())
     except ImportError:
         pass
@@ -159,8 +162,14 @@ class OutputCache:
         self.writes += 1
 
     def stats(self) -> dict[str, Any]:
-        return {"dir": str(self.dir), "key": self.key, "enabled": self.enabled, "hits": self.hits,
-                "misses": self.misses, "writes": self.writes}
+        return {
+            "dir": str(self.dir),
+            "key": self.key,
+            "enabled": self.enabled,
+            "hits": self.hits,
+            "misses": self.misses,
+            "writes": self.writes,
+        }
 
 
 def _json_default(obj):
@@ -171,4 +180,3 @@ def _json_default(obj):
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"OutputCache.store: meta value of type {type(obj).__name__} is not JSON-able")
-

@@ -1,4 +1,5 @@
 """The #samples protocol and the pose stage: top-N correspondences by score, then an estimator."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -67,15 +68,16 @@ def estimate(method: str, sel: Mapping[str, np.ndarray], pose_cfg, use_scores: b
     ref = np.ascontiguousarray(sel["ref_corr_points"], dtype=np.float64)
     if len(src) < 3:
         return np.eye(4)
-    scores: np.ndarray | None = (np.ascontiguousarray(sel["corr_scores"], dtype=np.float64)
-                                    if use_scores else None)
+    scores: np.ndarray | None = np.ascontiguousarray(sel["corr_scores"], dtype=np.float64) if use_scores else None
     src_f = ref_f = None
     if "corr_feat_sqdist" in sel:
         src_f, ref_f = surrogate_features(sel["corr_feat_sqdist"])
     patch = sel.get("corr_patch")
     if method == "lgr" and patch is None:
-        raise ValueError("estimate: the lgr estimator needs corr_patch (the coarse match of each "
-                         "correspondence), which this method's outputs do not have; use ransac or fsr")
+        raise ValueError(
+            "estimate: the lgr estimator needs corr_patch (the coarse match of each "
+            "correspondence), which this method's outputs do not have; use ransac or fsr"
+        )
     from oaaformer import registration as reg
 
     result = reg.estimate_transform(method, src, ref, scores, src_f, ref_f, patch, pose_cfg)

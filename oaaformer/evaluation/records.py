@@ -17,6 +17,7 @@ metrics need), ``meta`` JSON-able values (pair identity, GT, timings). Stored pe
   ``info (6,6)`` when the benchmark has one;
 * object benchmarks (CD): ``src_points, ref_points, raw_points``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -24,12 +25,32 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["to_numpy", "unwrap_pair_output", "model_record", "fpfh_record", "item_record",
-           "feature_sqdist", "META_KEYS"]
+__all__ = [
+    "to_numpy",
+    "unwrap_pair_output",
+    "model_record",
+    "fpfh_record",
+    "item_record",
+    "feature_sqdist",
+    "META_KEYS",
+]
 
 # item keys copied into meta when present (identity of the pair)
-META_KEYS = ("scene", "scene_name", "seq_id", "src_frame", "ref_frame", "frag_id0", "frag_id1", "frame0",
-             "frame1", "overlap", "index", "name", "pair_id")
+META_KEYS = (
+    "scene",
+    "scene_name",
+    "seq_id",
+    "src_frame",
+    "ref_frame",
+    "frag_id0",
+    "frag_id1",
+    "frame0",
+    "frame1",
+    "overlap",
+    "index",
+    "name",
+    "pair_id",
+)
 
 # item keys that may hold the clean raw cloud X (ModelNet CD)
 _RAW_KEYS = ("raw_points", "points_raw", "clean_points", "ref_clean_points")
@@ -62,15 +83,17 @@ def feature_sqdist(src_feats, ref_feats) -> np.ndarray:
     a = to_numpy(src_feats).astype(np.float64)
     b = to_numpy(ref_feats).astype(np.float64)
     if a.shape != b.shape or a.ndim != 2:
-        raise ValueError(f"feature_sqdist: src_feats and ref_feats expected equal (K, D) shapes, "
-                         f"got {a.shape} and {b.shape}")
+        raise ValueError(
+            f"feature_sqdist: src_feats and ref_feats expected equal (K, D) shapes, got {a.shape} and {b.shape}"
+        )
     return np.sum((a - b) ** 2, axis=1).astype(np.float32)
 
 
 def _req(out: Mapping[str, Any], key: str, func: str) -> Any:
     if key not in out:
-        raise KeyError(f"{func}: model output lacks {key!r} (docs/design.md, Model output contract); "
-                       f"got keys {sorted(out)}")
+        raise KeyError(
+            f"{func}: model output lacks {key!r} (docs/design.md, Model output contract); got keys {sorted(out)}"
+        )
     return out[key]
 
 

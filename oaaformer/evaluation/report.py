@@ -1,4 +1,5 @@
 """Printed tables in the paper's layouts (its Tables 1-6) and the JSON / CSV writers."""
+
 from __future__ import annotations
 
 import csv
@@ -27,11 +28,17 @@ def _num(v, fmt: str) -> str:
 def _columns(protocol: str, s: Mapping[str, Any]) -> list[tuple[str, str]]:
     """(header, formatted value) pairs, in the paper's column order for the protocol."""
     if protocol == "kitti":
-        return [("RTE (cm)", _num(s.get("rte_cm"), ".1f")), ("RRE (deg)", _num(s.get("rre"), ".2f")),
-                ("RR (%)", _pct(s.get("rr")))]
+        return [
+            ("RTE (cm)", _num(s.get("rte_cm"), ".1f")),
+            ("RRE (deg)", _num(s.get("rre"), ".2f")),
+            ("RR (%)", _pct(s.get("rr"))),
+        ]
     if protocol in ("modelnet", "synthetic-objects"):
-        cols = [("RRE (deg)", _num(s.get("rre_iso"), ".3f")), ("RTE", _num(s.get("rte_iso"), ".3f")),
-                ("CD", _num(s.get("cd"), ".5f"))]
+        cols = [
+            ("RRE (deg)", _num(s.get("rre_iso"), ".3f")),
+            ("RTE", _num(s.get("rte_iso"), ".3f")),
+            ("CD", _num(s.get("cd"), ".5f")),
+        ]
         if protocol == "synthetic-objects":
             cols += [("FMR (%)", _pct(s.get("fmr"))), ("IR (%)", _pct(s.get("ir"))), ("RR (%)", _pct(s.get("rr")))]
         return cols
@@ -45,8 +52,9 @@ def _columns(protocol: str, s: Mapping[str, Any]) -> list[tuple[str, str]]:
 
 def _grid(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
-    fmt = lambda cells: "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w)
-                                  for i, (c, w) in enumerate(zip(cells, widths)))
+    fmt = lambda cells: "  ".join(
+        str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(cells, widths))
+    )
     lines = [fmt(header), "  ".join("-" * w for w in widths)]
     return lines + [fmt(r) for r in rows]
 
@@ -58,9 +66,11 @@ def format_table(result: Mapping[str, Any]) -> str:
     lines: list[str] = []
     if result.get("untrained"):
         lines.append(f"*** {UNTRAINED_LABEL}: freshly initialised model, numbers are meaningless ***")
-    lines.append(f"{result['method_label']}  |  {result['benchmark_title']}  |  estimator {result['estimator']}"
-                 f"  |  #samples {result['samples']}  |  {s.get('num_pairs', 0)} pairs"
-                 + ("  (partial: --max-pairs)" if result.get("partial") else ""))
+    lines.append(
+        f"{result['method_label']}  |  {result['benchmark_title']}  |  estimator {result['estimator']}"
+        f"  |  #samples {result['samples']}  |  {s.get('num_pairs', 0)} pairs"
+        + ("  (partial: --max-pairs)" if result.get("partial") else "")
+    )
     cols = _columns(protocol, s)
     if protocol in ("3dmatch", "synthetic-scenes"):
         # T-main layout: metric rows, one benchmark column
@@ -69,8 +79,10 @@ def format_table(result: Mapping[str, Any]) -> str:
         if len(per) > 1:
             keys = [k for k in ("fmr", "ir", "rr", "pir", "pop") if any(k in d for d in per.values())]
             lines.append("")
-            lines += _grid(["Scene"] + [k.upper() + " (%)" for k in keys],
-                           [[sc] + [_pct(d.get(k)) for k in keys] for sc, d in per.items()])
+            lines += _grid(
+                ["Scene"] + [k.upper() + " (%)" for k in keys],
+                [[sc] + [_pct(d.get(k)) for k in keys] for sc, d in per.items()],
+            )
     else:
         # KITTI / ModelNet layout: one row per method
         lines += _grid(["Method"] + [h for h, _ in cols], [[result["method_label"]] + [v for _, v in cols]])
@@ -80,20 +92,38 @@ def format_table(result: Mapping[str, Any]) -> str:
         lines += coverage_lines(coverage)
     bands = s.get("rr_by_overlap")
     if bands:
-        lines.append("RR by GT overlap:  " + "  |  ".join(
-            f"[{b['low']:.1f}, {b['high']:.1f}{']' if b['high'] >= 1.0 else ')'} "  # the last band is closed
-            f"{b['pairs']} pairs {_pct(b['rr'])} %" for b in bands))
+        lines.append(
+            "RR by GT overlap:  "
+            + "  |  ".join(
+                f"[{b['low']:.1f}, {b['high']:.1f}{']' if b['high'] >= 1.0 else ')'} "  # the last band is closed
+                f"{b['pairs']} pairs {_pct(b['rr'])} %"
+                for b in bands
+            )
+        )
     if result.get("errors"):
-        lines.append(f"!!! {len(result['errors'])} pair(s) failed with an error and count as failed registrations "
-                     f"(see 'errors' in the JSON)")
+        lines.append(
+            f"!!! {len(result['errors'])} pair(s) failed with an error and count as failed registrations "
+            f"(see 'errors' in the JSON)"
+        )
     t = result["timing"]
     lines.append("")
     stage = "FPFH" if result.get("method") == "fpfh" else "model"
-    lines.append("Time per pair (s, mean):  data %s  |  %s %s  |  pose %s   (%s cache: %d hits, %d runs)" % (
-        _num(t.get("data_s"), ".3f"), stage, _num(t.get("model_s"), ".3f"), _num(t.get("pose_s"), ".4f"), stage,
-        result["cache"]["hits"], result["cache"]["model_runs"]))
+    lines.append(
+        "Time per pair (s, mean):  data %s  |  %s %s  |  pose %s   (%s cache: %d hits, %d runs)"
+        % (
+            _num(t.get("data_s"), ".3f"),
+            stage,
+            _num(t.get("model_s"), ".3f"),
+            _num(t.get("pose_s"), ".4f"),
+            stage,
+            result["cache"]["hits"],
+            result["cache"]["model_runs"],
+        )
+    )
     if t.get("cached_model_s") is not None and result["cache"]["hits"]:
-        lines.append("  ({} time of the run that filled the cache: {} s/pair)".format(stage, _num(t["cached_model_s"], ".3f")))
+        lines.append(
+            "  ({} time of the run that filled the cache: {} s/pair)".format(stage, _num(t["cached_model_s"], ".3f"))
+        )
     return "\n".join(lines)
 
 
@@ -152,6 +182,7 @@ def csv_paths(json_path: os.PathLike) -> tuple[Path, Path, Path]:
 
 def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
     import io
+
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=header, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
@@ -165,8 +196,21 @@ def write_csv(json_path: os.PathLike, result: Mapping[str, Any]) -> tuple[Path, 
     metric and the estimate) and per-scene CSV (the per-scene values the means are taken over)."""
     summary_path, pairs_path, scenes_path = csv_paths(json_path)
     s = {k: v for k, v in result["summary"].items() if k not in ("per_scene", "rr_by_overlap")}
-    ident = {k: result[k] for k in ("benchmark", "rotated", "method", "estimator", "samples", "config_name",
-                                    "weights", "untrained", "version", "git_sha")}
+    ident = {
+        k: result[k]
+        for k in (
+            "benchmark",
+            "rotated",
+            "method",
+            "estimator",
+            "samples",
+            "config_name",
+            "weights",
+            "untrained",
+            "version",
+            "git_sha",
+        )
+    }
     t = {f"time_{k}": v for k, v in result["timing"].items()}
     row = {**ident, **s, **t}
     _atomic_write(summary_path, _csv_text(list(row), [row]))
@@ -176,9 +220,16 @@ def write_csv(json_path: os.PathLike, result: Mapping[str, Any]) -> tuple[Path, 
         for k in r:
             if k not in header:
                 header.append(k)
-    flat = [{**r, "key3": " ".join(map(str, r["key3"])) if "key3" in r else "",
-             "transform_est": " ".join(f"{v:.9g}" for row in r["transform_est"] for v in row)
-             if r.get("transform_est") is not None else ""} for r in pairs]
+    flat = [
+        {
+            **r,
+            "key3": " ".join(map(str, r["key3"])) if "key3" in r else "",
+            "transform_est": " ".join(f"{v:.9g}" for row in r["transform_est"] for v in row)
+            if r.get("transform_est") is not None
+            else "",
+        }
+        for r in pairs
+    ]
     _atomic_write(pairs_path, _csv_text(header, flat))
     per_scene = result["summary"].get("per_scene", {})
     scene_rows = [{"scene": sc, **vals} for sc, vals in per_scene.items()]
@@ -198,6 +249,7 @@ def format_combined(results: Sequence[Mapping[str, Any]]) -> str:
         groups.setdefault(r["protocol"], []).append(r)
     blocks: list[str] = []
     for protocol, rs in groups.items():
+
         def vary(key):
             return len({str(r.get(key)) for r in rs}) > 1
 
@@ -225,8 +277,14 @@ def format_combined(results: Sequence[Mapping[str, Any]]) -> str:
             lines += _grid(["Metric"] + [name(r) for r in rs], table)
         else:
             cols = [_columns(protocol, r["summary"]) for r in rs]
-            lines += _grid(["Method", "Benchmark"] + [h for h, _ in cols[0]] + ["Pose time (s)"],
-                           [[r["method_label"], r["benchmark_title"]] + [v for _, v in c]
-                            + [_num(r["timing"].get("pose_s"), ".4f")] for r, c in zip(rs, cols)])
+            lines += _grid(
+                ["Method", "Benchmark"] + [h for h, _ in cols[0]] + ["Pose time (s)"],
+                [
+                    [r["method_label"], r["benchmark_title"]]
+                    + [v for _, v in c]
+                    + [_num(r["timing"].get("pose_s"), ".4f")]
+                    for r, c in zip(rs, cols)
+                ],
+            )
         blocks.append("\n".join(ln for ln in lines if ln != ""))
     return "\n\n".join(blocks)

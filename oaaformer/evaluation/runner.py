@@ -1,4 +1,5 @@
 """The evaluation loop: data -> model (cached) -> top-N -> estimator -> metrics -> summary."""
+
 from __future__ import annotations
 
 import math
@@ -43,24 +44,25 @@ def estimator_label(estimator: str, pose_cfg) -> str:
 @dataclass
 class EvalOptions:
     """Everything ``python -m oaaformer.eval`` accepts (see its ``--help``)."""
+
     benchmark: str
-    estimator: str | None = None          # None: cfg.pose.method
+    estimator: str | None = None  # None: cfg.pose.method
     samples: int = 5000
     rotated: bool = False
     data_root: str | None = None
     weights: str | None = None
-    device: str | None = None             # None: cuda when available, else cpu
+    device: str | None = None  # None: cuda when available, else cpu
     max_pairs: int | None = None
     out: str | None = None
     cache_dir: str | None = None
     use_cache: bool = True
     method: str = "oaaformer"
-    config: str | None = None             # preset name or YAML path; None: the benchmark's preset
+    config: str | None = None  # preset name or YAML path; None: the benchmark's preset
     overrides: Sequence[str] = field(default_factory=tuple)
     progress: bool = True
     write_files: bool = True
-    scenes: Sequence[str] | None = None   # 3dmatch / 3dlomatch: evaluate these scenes only
-    benchmarks_dir: str | None = None     # 3dmatch / 3dlomatch: folder holding 3DMatch/ and 3DLoMatch/
+    scenes: Sequence[str] | None = None  # 3dmatch / 3dlomatch: evaluate these scenes only
+    benchmarks_dir: str | None = None  # 3dmatch / 3dlomatch: folder holding 3DMatch/ and 3DLoMatch/
 
 
 def default_out_path(opts: EvalOptions, estimator: str) -> Path:
@@ -79,16 +81,20 @@ def _validate(opts: EvalOptions) -> BenchmarkSpec:
     if opts.method not in METHODS:
         raise EvalError(f"unknown method {opts.method!r}; expected one of {', '.join(METHODS)}")
     if opts.method == "fpfh" and opts.estimator not in (None, "ransac", "fsr"):
-        raise EvalError(f"--method fpfh runs with --estimator ransac or fsr, got {opts.estimator!r} "
-                        f"(FPFH correspondences have no patches for lgr and no confidences for svd)")
+        raise EvalError(
+            f"--method fpfh runs with --estimator ransac or fsr, got {opts.estimator!r} "
+            f"(FPFH correspondences have no patches for lgr and no confidences for svd)"
+        )
     if opts.rotated and not spec.rotatable:
         raise EvalError(f"--rotated applies to 3dmatch and 3dlomatch only, got benchmark {opts.benchmark!r}")
     if (opts.scenes or opts.benchmarks_dir) and spec.protocol != "3dmatch":
         flag = "--scenes" if opts.scenes else "--benchmarks-dir"
         raise EvalError(f"{flag} applies to 3dmatch and 3dlomatch only, got benchmark {opts.benchmark!r}")
     if opts.benchmarks_dir and not Path(opts.benchmarks_dir).is_dir():
-        raise EvalError(f"--benchmarks-dir {opts.benchmarks_dir!r} does not exist or is not a folder; pass the "
-                        f"folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/<scene>/gt.log")
+        raise EvalError(
+            f"--benchmarks-dir {opts.benchmarks_dir!r} does not exist or is not a folder; pass the "
+            f"folder holding 3DMatch/<scene>/gt.log and 3DLoMatch/<scene>/gt.log"
+        )
     if opts.max_pairs is not None and opts.max_pairs < 1:
         raise EvalError(f"--max-pairs expected a positive integer, got {opts.max_pairs}")
     if spec.needs_data:
@@ -101,6 +107,7 @@ def _validate(opts: EvalOptions) -> BenchmarkSpec:
 
 def _load_config(opts: EvalOptions, spec: BenchmarkSpec):
     from oaaformer.config import load_config
+
     try:
         return load_config(opts.config or spec.config, *opts.overrides)
     except (ValueError, FileNotFoundError) as exc:
@@ -119,13 +126,16 @@ def _move(obj, device):
 
 def _progress(total: int, desc: str, enabled: bool):
     from tqdm import tqdm
-    return tqdm(total=total, desc=desc, unit="pair", file=sys.stderr, disable=not enabled, dynamic_ncols=True,
-                smoothing=0.1)
+
+    return tqdm(
+        total=total, desc=desc, unit="pair", file=sys.stderr, disable=not enabled, dynamic_ncols=True, smoothing=0.1
+    )
 
 
 def _git_sha() -> str | None:
     try:
         from oaaformer.io.checkpoint import git_sha
+
         return git_sha()
     except Exception:
         return None
@@ -146,6 +156,7 @@ class _ModelStage:
         if self.model is not None:
             return 0.0
         from .weights import build_eval_model
+
         t0 = time.perf_counter()
         self.model = (self.builder or build_eval_model)(self.choice, self.device)
         self.build_s = time.perf_counter() - t0
@@ -169,12 +180,16 @@ class _ModelStage:
 
 
 def _empty_record() -> dict[str, np.ndarray]:
-    return {"src_corr_points": np.zeros((0, 3), np.float32), "ref_corr_points": np.zeros((0, 3), np.float32),
-            "corr_scores": np.zeros((0,), np.float32)}
+    return {
+        "src_corr_points": np.zeros((0, 3), np.float32),
+        "ref_corr_points": np.zeros((0, 3), np.float32),
+        "corr_scores": np.zeros((0,), np.float32),
+    }
 
 
 def _fpfh_stage(item, cfg) -> dict[str, np.ndarray]:
     from oaaformer.registration import fpfh_correspondences
+
     out = fpfh_correspondences(item["src_points"], item["ref_points"], cfg.backbone.init_voxel_size)
     src_corr, ref_corr, src_feats, ref_feats = out[:4]
     return fpfh_record(src_corr, ref_corr, src_feats, ref_feats)
@@ -187,6 +202,7 @@ def _pair_list_key(dataset) -> str | None:
     if not isinstance(pairs, list) or not pairs or not isinstance(pairs[0], dict) or "scene" not in pairs[0]:
         return None
     import hashlib
+
     text = ";".join(f"{r['scene']}/{r['ref_frame']}/{r['src_frame']}" for r in pairs)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -206,13 +222,16 @@ def _coverage_rows(coverage: dict[str, tuple], rows: list[dict[str, Any]]) -> li
     done: dict[str, int] = {}
     for r in rows:
         done[r["scene"]] = done.get(r["scene"], 0) + 1
-    return [{"scene": sc, "listed": listed, "available": kept, "evaluated": done.get(sc, 0)}
-            for sc, (kept, listed) in coverage.items()]
+    return [
+        {"scene": sc, "listed": listed, "available": kept, "evaluated": done.get(sc, 0)}
+        for sc, (kept, listed) in coverage.items()
+    ]
 
 
 def _check_output_locations(opts: EvalOptions, out_path: Path, cache_root: Path) -> None:
     """Fail at once, not after the network ran, when the results or the cache cannot be written."""
     from oaaformer.io.outputs import OutputLocationError, check_writable_dir
+
     try:
         if getattr(opts, "write_files", True):
             if out_path.is_dir():
@@ -248,6 +267,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Callable | None = None) -> 
         # the classical baseline: Open3D-style RANSAC with the edge-length and distance checkers
         # (--set pose.ransac_checkers=false for plain RANSAC)
         from oaaformer.config import apply_overrides
+
         cfg = apply_overrides(cfg, ["pose.ransac_checkers=true"])
     estimator = opts.estimator or cfg.pose.method
     if estimator not in ESTIMATORS:
@@ -256,24 +276,38 @@ def run_evaluation(opts: EvalOptions, model_builder: Callable | None = None) -> 
         estimator = "ransac"
     is_synthetic = not spec.needs_data
     if opts.method == "oaaformer":
-        choice = choose_weights(opts.weights, cfg, opts.benchmark, allow_untrained=is_synthetic,
-                                config_explicit=opts.config is not None, overrides=opts.overrides)
+        choice = choose_weights(
+            opts.weights,
+            cfg,
+            opts.benchmark,
+            allow_untrained=is_synthetic,
+            config_explicit=opts.config is not None,
+            overrides=opts.overrides,
+        )
         model_cfg = choice.model_cfg
     else:
         choice, model_cfg = None, cfg
     untrained = choice is not None and choice.untrained
 
     try:
-        dataset = build_dataset(spec, opts.data_root, rotated=opts.rotated, data_cfg=cfg.data, scenes=opts.scenes,
-                                benchmarks_dir=opts.benchmarks_dir)
+        dataset = build_dataset(
+            spec,
+            opts.data_root,
+            rotated=opts.rotated,
+            data_cfg=cfg.data,
+            scenes=opts.scenes,
+            benchmarks_dir=opts.benchmarks_dir,
+        )
     except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
         raise EvalError(f"cannot open benchmark {opts.benchmark} under {opts.data_root!r}: {exc}") from None
     coverage = getattr(dataset, "coverage", None)
     if spec.protocol == "3dmatch" and len(dataset) == 0:
         where = Path(dataset.data_dir) / "test"
-        raise EvalError(f"no {spec.title} pair has both fragments under {where} (expected "
-                        f"{where}/<scene>/cloud_bin_N.pth for the pairs of gt.log); pass --data-root (or "
-                        f"--set data.data_dir=...) pointing at the folder that holds test/<scene>/")
+        raise EvalError(
+            f"no {spec.title} pair has both fragments under {where} (expected "
+            f"{where}/<scene>/cloud_bin_N.pth for the pairs of gt.log); pass --data-root (or "
+            f"--set data.data_dir=...) pointing at the folder that holds test/<scene>/"
+        )
     total = len(dataset)
     n = total if opts.max_pairs is None else min(total, opts.max_pairs)
 
@@ -282,9 +316,13 @@ def run_evaluation(opts: EvalOptions, model_builder: Callable | None = None) -> 
     _check_output_locations(opts, out_path, cache_root)
     model_dict = {k: v for k, v in config_to_dict(model_cfg).items() if k not in _NON_MODEL_SECTIONS}
     material = {
-        "method": opts.method, "benchmark": opts.benchmark, "rotated": opts.rotated,
+        "method": opts.method,
+        "benchmark": opts.benchmark,
+        "rotated": opts.rotated,
         "data_root": str(Path(opts.data_root).resolve()) if (opts.data_root and spec.needs_data) else None,
-        "data_files": data_fingerprint(opts.data_root) if (opts.data_root and spec.needs_data and opts.use_cache) else None,
+        "data_files": data_fingerprint(opts.data_root)
+        if (opts.data_root and spec.needs_data and opts.use_cache)
+        else None,
         "data_dirs": _extra_data_dirs(opts, cfg, spec) if opts.use_cache else None,
         "weights_sha256": None if choice is None else choice.sha256,
         "untrained_seed": model_cfg.train.seed if untrained else None,
@@ -316,8 +354,11 @@ def run_evaluation(opts: EvalOptions, model_builder: Callable | None = None) -> 
                     if spec.protocol == "synthetic-scenes" and "info" not in gt_arrays:
                         # no gt.info: build one from the GT overlap, so the 3DMatch RR protocol applies
                         gt_arrays["info"] = overlap_information_matrix(
-                            item["src_points"], item["ref_points"], gt_arrays["transform_gt"],
-                            model_cfg.data.matching_radius)
+                            item["src_points"],
+                            item["ref_points"],
+                            gt_arrays["transform_gt"],
+                            model_cfg.data.matching_radius,
+                        )
                 except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
                     raise EvalError(f"cannot read pair {i} of {opts.benchmark}: {exc}") from None
                 if model_stage is not None:
@@ -378,39 +419,61 @@ def run_evaluation(opts: EvalOptions, model_builder: Callable | None = None) -> 
         label = f"FPFH + {estimator_label(estimator, model_cfg.pose)}"
     else:
         sw = model_cfg.model
-        family = ("GeoTransformer" if not (sw.soft_matching or sw.overlap_detection or sw.linear_transformer)
-                  else "OAAFormer")  # all three modules off is the GeoTr baseline
+        family = (
+            "GeoTransformer" if not (sw.soft_matching or sw.overlap_detection or sw.linear_transformer) else "OAAFormer"
+        )  # all three modules off is the GeoTr baseline
         label = f"{family} ({model_cfg.name}), {estimator_label(estimator, model_cfg.pose)}"
         if untrained:
             label += " [UNTRAINED (smoke mode)]"
     result: dict[str, Any] = {
-        "benchmark": opts.benchmark, "benchmark_title": spec.title + ("-rot" if opts.rotated else ""),
-        "protocol": spec.protocol, "rotated": opts.rotated, "method": opts.method, "method_label": label,
-        "estimator": estimator, "samples": opts.samples, "device": device,
+        "benchmark": opts.benchmark,
+        "benchmark_title": spec.title + ("-rot" if opts.rotated else ""),
+        "protocol": spec.protocol,
+        "rotated": opts.rotated,
+        "method": opts.method,
+        "method_label": label,
+        "estimator": estimator,
+        "samples": opts.samples,
+        "device": device,
         "weights": None if choice is None else (str(choice.path) if choice.path else "UNTRAINED (smoke mode)"),
         "weights_source": None if choice is None else choice.source,
         "weights_sha256": None if choice is None else choice.sha256,
-        "untrained": untrained, "config_name": model_cfg.name, "config": config_to_dict(model_cfg),
-        "data_root": opts.data_root, "num_pairs_total": total, "partial": n < total,
-        "max_pairs": opts.max_pairs, "version": oaaformer.__version__, "git_sha": _git_sha(),
+        "untrained": untrained,
+        "config_name": model_cfg.name,
+        "config": config_to_dict(model_cfg),
+        "data_root": opts.data_root,
+        "num_pairs_total": total,
+        "partial": n < total,
+        "max_pairs": opts.max_pairs,
+        "version": oaaformer.__version__,
+        "git_sha": _git_sha(),
         "scenes": list(opts.scenes) if opts.scenes else None,
         "coverage": _coverage_rows(coverage, rows) if coverage is not None else None,
         "summary": summary,
-        "timing": {"data_s": mean(t_data), "model_s": mean(t_model), "pose_s": mean(t_pose),
-                   "cached_model_s": mean(cached_model_times),
-                   "model_build_s": model_stage.build_s if model_stage else None,
-                   "pose_total_s": float(np.sum(t_pose)) if t_pose else 0.0},
+        "timing": {
+            "data_s": mean(t_data),
+            "model_s": mean(t_model),
+            "pose_s": mean(t_pose),
+            "cached_model_s": mean(cached_model_times),
+            "model_build_s": model_stage.build_s if model_stage else None,
+            "pose_total_s": float(np.sum(t_pose)) if t_pose else 0.0,
+        },
         "errors": [{"index": i, "error": e} for i, e in errors],
         "cache": {**cache.stats(), "model_runs": model_stage.runs if model_stage else len(t_model)},
         "pairs": rows,
     }
     if opts.write_files:
         from .report import write_csv, write_json
+
         try:
             write_json(out_path, result)
             summary_csv, pairs_csv, scenes_csv = write_csv(out_path, result)
         except OSError as exc:
             raise EvalError(f"cannot write results to {str(out_path)!r}: {exc.strerror or exc}") from None
-        result["outputs"] = {"json": str(out_path), "csv": str(summary_csv), "pairs_csv": str(pairs_csv),
-                             "scenes_csv": str(scenes_csv)}
+        result["outputs"] = {
+            "json": str(out_path),
+            "csv": str(summary_csv),
+            "pairs_csv": str(pairs_csv),
+            "scenes_csv": str(scenes_csv),
+        }
     return result

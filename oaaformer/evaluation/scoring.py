@@ -1,4 +1,5 @@
 """Per-pair metrics and the per-benchmark summary from cached records."""
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,14 @@ def pair_key3(meta: Mapping[str, Any], index: int, protocol: str = "3dmatch"):
     return (pair_scene(meta, protocol), int(id0), int(id1))
 
 
-def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: Mapping[str, np.ndarray],
-               T_est: np.ndarray, protocol: str, cfg) -> dict[str, Any]:
+def score_pair(
+    arrays: Mapping[str, np.ndarray],
+    meta: Mapping[str, Any],
+    sel: Mapping[str, np.ndarray],
+    T_est: np.ndarray,
+    protocol: str,
+    cfg,
+) -> dict[str, Any]:
     """Every metric of one pair that its record supports.
 
     Args:
@@ -73,7 +80,7 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
             T_b = unrotate(T_est, arrays["rotation_ref"], arrays["rotation_src"])
         e2 = M.info_rmse_squared(T_b, T_gt_b, arrays["info"])
         row["rmse"] = math.sqrt(e2) if math.isfinite(e2) else float("inf")
-        row["rr"] = float(e2 < ev.rmse_threshold ** 2)
+        row["rr"] = float(e2 < ev.rmse_threshold**2)
     elif protocol == "kitti":
         row["rr"] = float(M.kitti_success(rre, rte, ev.rre_threshold, ev.rte_threshold))
     else:
@@ -81,19 +88,26 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
     iso_rre, iso_rte = M.isotropic_errors(T_est, T_gt)
     row["rre_iso"], row["rte_iso"] = iso_rre, iso_rte
     if "raw_points" in arrays and "src_points" in arrays:
-        row["cd"] = M.modified_chamfer_distance(arrays["src_points"], arrays["ref_points"],
-                                                arrays["raw_points"], T_est, T_gt)
+        row["cd"] = M.modified_chamfer_distance(
+            arrays["src_points"], arrays["ref_points"], arrays["raw_points"], T_est, T_gt
+        )
     if "coarse_matches" in arrays and "gt_node_corr" in arrays:
-        row["pir"] = M.patch_inlier_ratio(arrays["coarse_matches"], arrays["gt_node_corr"],
-                                          arrays.get("gt_node_overlaps"))
+        row["pir"] = M.patch_inlier_ratio(
+            arrays["coarse_matches"], arrays["gt_node_corr"], arrays.get("gt_node_overlaps")
+        )
         if {"ref_overlap", "src_overlap"} <= set(arrays):
             if {"ref_overlap_labels", "src_overlap_labels"} <= set(arrays):  # the model's overlap labels
                 ref_l, src_l = arrays["ref_overlap_labels"], arrays["src_overlap_labels"]
             else:
-                ref_l, src_l = M.overlap_labels_from_corr(arrays["gt_node_corr"], len(arrays["ref_overlap"]),
-                                                          len(arrays["src_overlap"]), arrays.get("gt_node_overlaps"))
-            row["pop"] = M.patch_overlap_precision(arrays["ref_overlap"], ref_l, arrays["src_overlap"], src_l,
-                                                   cfg.overlap.theta_o)
+                ref_l, src_l = M.overlap_labels_from_corr(
+                    arrays["gt_node_corr"],
+                    len(arrays["ref_overlap"]),
+                    len(arrays["src_overlap"]),
+                    arrays.get("gt_node_overlaps"),
+                )
+            row["pop"] = M.patch_overlap_precision(
+                arrays["ref_overlap"], ref_l, arrays["src_overlap"], src_l, cfg.overlap.theta_o
+            )
     if "coarse_matches" in arrays:
         row["num_coarse"] = int(len(arrays["coarse_matches"]))
     return row
@@ -120,8 +134,9 @@ def summarize(rows: list[dict[str, Any]], protocol: str, cfg) -> dict[str, Any]:
     ir = M.per_scene_mean([r["ir"] for r in rows], scenes)
     fmr = M.per_scene_mean([r["fmr"] for r in rows], scenes)
     out["ir"], out["fmr"] = ir["mean"], fmr["mean"]
-    per_scene: dict[str, dict[str, float]] = {s: {"ir": ir["per_scene"][s], "fmr": fmr["per_scene"][s]}
-                                               for s in ir["per_scene"]}
+    per_scene: dict[str, dict[str, float]] = {
+        s: {"ir": ir["per_scene"][s], "fmr": fmr["per_scene"][s]} for s in ir["per_scene"]
+    }
     for key in ("pir", "pop"):
         if any(key in r for r in rows):
             agg = M.per_scene_mean([r.get(key, float("nan")) for r in rows], scenes)
@@ -145,8 +160,9 @@ def summarize(rows: list[dict[str, Any]], protocol: str, cfg) -> dict[str, Any]:
         out["rte_success"] = _mean([r["rte"] for r in ok])
         out["rr_protocol"] = f"info-matrix RMSE < {cfg.eval.rmse_threshold:.2f} (id1 > id0 + 1)"
     elif protocol == "kitti":
-        k = M.kitti_metrics([r["rre"] for r in rows], [r["rte"] for r in rows], cfg.eval.rre_threshold,
-                            cfg.eval.rte_threshold)
+        k = M.kitti_metrics(
+            [r["rre"] for r in rows], [r["rte"] for r in rows], cfg.eval.rre_threshold, cfg.eval.rte_threshold
+        )
         out.update({"rr": k["rr"], "rre": k["rre"], "rte_cm": k["rte_cm"], "num_rr_pairs": k["num_pairs"]})
         out["rr_protocol"] = f"RRE < {cfg.eval.rre_threshold} deg and RTE < {cfg.eval.rte_threshold} m"
     else:

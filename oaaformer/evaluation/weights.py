@@ -13,6 +13,7 @@ plus ``--set``), so that every checkpoint is scored the same way however old it 
 trained at another scale (voxel size / units) than the benchmark's are refused unless ``--config``
 names the preset explicitly.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,8 +22,14 @@ from typing import Any
 
 from .errors import EvalError
 
-__all__ = ["WeightsChoice", "DEFAULT_BUNDLED", "bundled_weights_path", "resolve_weights_argument",
-           "choose_weights", "build_eval_model"]
+__all__ = [
+    "WeightsChoice",
+    "DEFAULT_BUNDLED",
+    "bundled_weights_path",
+    "resolve_weights_argument",
+    "choose_weights",
+    "build_eval_model",
+]
 
 # Evaluation config -> the bundled weights it uses when --weights is not given. 3DMatch / 3DLoMatch
 # (config "3dmatch"): the best bundled indoor model; switch to "indoor" once oaaformer/weights/indoor.pth ships.
@@ -33,11 +40,12 @@ _PATH_SUFFIXES = (".pth", ".pt", ".ckpt", ".tar", ".bin")
 @dataclass
 class WeightsChoice:
     """``path`` None means untrained; ``checkpoint`` is the loaded dict (None when untrained)."""
+
     path: Path | None
-    source: str                      # "argument" | "bundled" | "untrained"
+    source: str  # "argument" | "bundled" | "untrained"
     sha256: str | None
     checkpoint: dict[str, Any] | None
-    model_cfg: Any                   # the Config the model is built from
+    model_cfg: Any  # the Config the model is built from
 
     @property
     def untrained(self) -> bool:
@@ -48,6 +56,7 @@ def bundled_weights_path(config_name: str) -> Path:
     """The bundled weights trained with preset ``config_name`` (``oaaformer.pretrained.BUNDLED`` names
     them: ``objects`` <- synthetic, ``scenes`` <- synthetic-scenes), else ``<config_name>.pth``."""
     from ..pretrained import BUNDLED, WEIGHTS_DIR
+
     if config_name in DEFAULT_BUNDLED:
         return WEIGHTS_DIR / f"{DEFAULT_BUNDLED[config_name]}.pth"
     for name, preset in BUNDLED.items():
@@ -58,6 +67,7 @@ def bundled_weights_path(config_name: str) -> Path:
 
 def _bundled_names() -> list:
     from ..pretrained import WEIGHTS_DIR
+
     return sorted(p.stem for p in WEIGHTS_DIR.glob("*.pth")) if WEIGHTS_DIR.is_dir() else []
 
 
@@ -65,19 +75,24 @@ def resolve_weights_argument(weights: str) -> tuple:
     """``--weights`` value -> ``(path, source)``: an existing file (``"argument"``), else a bundled
     name such as ``scenes`` / ``indoor`` (``"bundled"``: ``oaaformer/weights/<name>.pth``)."""
     from ..pretrained import WEIGHTS_DIR
+
     path = Path(weights)
     if path.is_file():
         return path, "argument"
-    looks_like_name = ("/" not in weights and "\\" not in weights and not weights.lower().endswith(_PATH_SUFFIXES))
+    looks_like_name = "/" not in weights and "\\" not in weights and not weights.lower().endswith(_PATH_SUFFIXES)
     if looks_like_name:
         bundled = WEIGHTS_DIR / f"{weights}.pth"
         if bundled.is_file():
             return bundled, "bundled"
         have = ", ".join(_bundled_names()) or "none"
-        raise EvalError(f"--weights {weights!r} is neither a file nor a bundled name ({bundled} does not exist; "
-                        f"bundled: {have}); pass --weights PATH to a checkpoint or one of the bundled names")
-    raise EvalError(f"weights file {str(path)!r} does not exist; pass --weights PATH to a checkpoint "
-                    f"or a bundled name ({', '.join(_bundled_names()) or 'none'})")
+        raise EvalError(
+            f"--weights {weights!r} is neither a file nor a bundled name ({bundled} does not exist; "
+            f"bundled: {have}); pass --weights PATH to a checkpoint or one of the bundled names"
+        )
+    raise EvalError(
+        f"weights file {str(path)!r} does not exist; pass --weights PATH to a checkpoint "
+        f"or a bundled name ({', '.join(_bundled_names()) or 'none'})"
+    )
 
 
 def _scale(cfg_dict: dict[str, Any]) -> tuple:
@@ -95,6 +110,7 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
         except (FileNotFoundError, ValueError) as exc:
             raise EvalError(str(exc)) from None
     import torch
+
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
@@ -102,8 +118,9 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
     return obj if isinstance(obj, dict) and "model" in obj else {"model": obj, "config": None}
 
 
-def choose_weights(weights: str | None, cfg, benchmark: str, allow_untrained: bool, config_explicit: bool,
-                   overrides=()) -> WeightsChoice:
+def choose_weights(
+    weights: str | None, cfg, benchmark: str, allow_untrained: bool, config_explicit: bool, overrides=()
+) -> WeightsChoice:
     """Resolve the weights and the model's Config (see the module docstring).
 
     Raises:
@@ -122,7 +139,8 @@ def choose_weights(weights: str | None, cfg, benchmark: str, allow_untrained: bo
             if not allow_untrained:
                 raise EvalError(
                     f"no --weights given and the package has no bundled weights for config {cfg.name!r} "
-                    f"(looked for {path}); pass --weights PATH (only the synthetic benchmarks run untrained)")
+                    f"(looked for {path}); pass --weights PATH (only the synthetic benchmarks run untrained)"
+                )
             return WeightsChoice(None, "untrained", None, None, cfg)
     ckpt = _load_checkpoint(path)
     ck_cfg = ckpt.get("config") if isinstance(ckpt.get("config"), dict) else None
@@ -130,13 +148,16 @@ def choose_weights(weights: str | None, cfg, benchmark: str, allow_untrained: bo
     if ck_name is not None and ck_name != cfg.name and not config_explicit:
         # the network comes from the checkpoint's own config; only a different scale is refused
         from oaaformer.config import config_to_dict
+
         ck_scale = _scale(ck_cfg) if ck_cfg is not None else None
         ev_scale = _scale(config_to_dict(cfg))
         if ck_scale != ev_scale:
-            got = (f"voxel {ck_scale[0]:g} {ck_scale[1]}" if ck_scale is not None else "an unrecorded scale")
-            raise EvalError(f"weights {str(path)!r} were trained with config {ck_name!r} ({got}), but benchmark "
-                            f"{benchmark} is at voxel {ev_scale[0]:g} {ev_scale[1]}; pass weights trained at that "
-                            f"scale, or --config {ck_name} to evaluate them on {benchmark} anyway")
+            got = f"voxel {ck_scale[0]:g} {ck_scale[1]}" if ck_scale is not None else "an unrecorded scale"
+            raise EvalError(
+                f"weights {str(path)!r} were trained with config {ck_name!r} ({got}), but benchmark "
+                f"{benchmark} is at voxel {ev_scale[0]:g} {ev_scale[1]}; pass weights trained at that "
+                f"scale, or --config {ck_name} to evaluate them on {benchmark} anyway"
+            )
     model_cfg = cfg
     if ck_cfg is not None:
         try:
@@ -163,13 +184,15 @@ def build_eval_model(choice: WeightsChoice, device: str):
     if not choice.untrained:
         try:
             from oaaformer.io.checkpoint import load_state_checked
+
             load_state_checked(model, choice.checkpoint, model_config=cfg)
         except ImportError:  # pragma: no cover
             try:
                 model.load_state_dict(choice.checkpoint["model"], strict=True)
             except RuntimeError as exc:
-                raise EvalError(f"weights {str(choice.path)!r} do not fit config {cfg.name!r}: "
-                                f"{str(exc).splitlines()[0]}") from None
+                raise EvalError(
+                    f"weights {str(choice.path)!r} do not fit config {cfg.name!r}: {str(exc).splitlines()[0]}"
+                ) from None
         except ValueError as exc:  # CheckpointMismatchError: weights of another architecture
             raise EvalError(str(exc)) from None
     return model.to(device).eval()

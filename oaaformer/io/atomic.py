@@ -1,4 +1,5 @@
 """Atomic file replacement: write a temporary file in the target's folder, then ``os.replace``."""
+
 from __future__ import annotations
 
 import contextlib
@@ -18,9 +19,16 @@ def _umask_mode() -> int:
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike, mode: str = "wb", *, prefix: str | None = None,
-                 suffix: str = ".tmp", newline: str | None = None, fsync: bool = False,
-                 chmod: int | None = None) -> Iterator[IO]:
+def atomic_write(
+    path: str | os.PathLike,
+    mode: str = "wb",
+    *,
+    prefix: str | None = None,
+    suffix: str = ".tmp",
+    newline: str | None = None,
+    fsync: bool = False,
+    chmod: int | None = None,
+) -> Iterator[IO]:
     """Open a temporary file next to ``path``; a clean exit moves it onto ``path``.
 
     Readers see the old file or the new one, never a partial one (``os.replace`` is atomic on
@@ -30,8 +38,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", *, prefix: str | Non
     disk before the rename.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}." if prefix is None else prefix, suffix=suffix,
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}." if prefix is None else prefix, suffix=suffix, dir=path.parent)
     try:
         with os.fdopen(fd, mode, newline=newline) as fh:
             yield fh

@@ -17,6 +17,7 @@ that names another global is refused, whatever wrote it. The one exception allow
 numeric array pickle (through :mod:`.safe_pickle`), which format-1 checkpoints used for numpy's
 RNG state. Format-1 checkpoints have no content hash and load without that check.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -64,8 +65,9 @@ def git_sha() -> str | None:
     """Commit of the source tree the package runs from, or None (installed wheel, no git)."""
     here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                             timeout=5, check=False)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=False
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     sha = out.stdout.strip()
@@ -81,7 +83,7 @@ def _unwrap(model) -> torch.nn.Module:
 
 def _strip_prefix(state: Mapping[str, Any], prefix: str = "module.") -> dict[str, Any]:
     if state and all(k.startswith(prefix) for k in state):
-        return {k[len(prefix):]: v for k, v in state.items()}
+        return {k[len(prefix) :]: v for k, v in state.items()}
     return dict(state)
 
 
@@ -103,17 +105,26 @@ def parameter_hash(state: Mapping[str, Any]) -> str:
 
 
 def _all_finite(t: torch.Tensor) -> bool:
-    if t.device.type == "cpu" and t.dtype in (torch.float16, torch.float32, torch.float64, torch.complex64,
-                                              torch.complex128):
+    if t.device.type == "cpu" and t.dtype in (
+        torch.float16,
+        torch.float32,
+        torch.float64,
+        torch.complex64,
+        torch.complex128,
+    ):
         import numpy as np
+
         return bool(np.isfinite(t.detach().numpy()).all())  # one thread: no pool start-up per tensor
     return bool(torch.isfinite(t).all())
 
 
 def non_finite_entries(state: Mapping[str, Any]) -> list:
     """Names of the floating-point tensors in ``state`` holding NaN or Inf, in state order."""
-    return [name for name, v in state.items()
-            if isinstance(v, torch.Tensor) and (v.is_floating_point() or v.is_complex()) and not _all_finite(v)]
+    return [
+        name
+        for name, v in state.items()
+        if isinstance(v, torch.Tensor) and (v.is_floating_point() or v.is_complex()) and not _all_finite(v)
+    ]
 
 
 _PLAIN = (str, bytes, int, float, complex, bool, type(None), torch.Tensor, torch.dtype, torch.device, torch.Size)
@@ -139,14 +150,24 @@ def _plain(obj, where: str):
         for k, v in obj.items():
             out[_plain(k, f"{where} key {k!r}")] = _plain(v, f"{where}[{k!r}]")
         return out
-    raise TypeError(f"save_checkpoint: {where} is a {type(obj).__module__}.{type(obj).__qualname__}; a "
-                    f"checkpoint stores only tensors, numbers, strings, lists, tuples and dicts "
-                    f"(and numeric numpy arrays, stored as tensors)")
+    raise TypeError(
+        f"save_checkpoint: {where} is a {type(obj).__module__}.{type(obj).__qualname__}; a "
+        f"checkpoint stores only tensors, numbers, strings, lists, tuples and dicts "
+        f"(and numeric numpy arrays, stored as tensors)"
+    )
 
 
-def save_checkpoint(path: PathLike, model, cfg, *, step: int | None = None, optimizer=None,
-                    scheduler=None, extra: Mapping[str, Any] | None = None,
-                    neighbor_limits: Sequence[int] | None = None) -> Path:
+def save_checkpoint(
+    path: PathLike,
+    model,
+    cfg,
+    *,
+    step: int | None = None,
+    optimizer=None,
+    scheduler=None,
+    extra: Mapping[str, Any] | None = None,
+    neighbor_limits: Sequence[int] | None = None,
+) -> Path:
     """Write a self-describing checkpoint atomically (temporary file in the same folder + rename).
 
     Args:
@@ -211,13 +232,15 @@ def write_checkpoint(path: PathLike, ckpt: Mapping[str, Any]) -> Path:
         The path written.
     """
     if not isinstance(ckpt, Mapping) or not isinstance(ckpt.get("model"), Mapping):
-        raise TypeError(f"write_checkpoint: ckpt must be a checkpoint dict with a 'model' state dict, "
-                        f"got {type(ckpt).__name__}")
+        raise TypeError(
+            f"write_checkpoint: ckpt must be a checkpoint dict with a 'model' state dict, got {type(ckpt).__name__}"
+        )
     out = {k: v for k, v in ckpt.items() if k != HASH_KEY}
     out["format"], out["format_version"] = FORMAT, FORMAT_VERSION
     out["extra"] = dict(out.get("extra") or {})
-    out = {k: _plain(v, k if k in ("model", "optimizer", "scheduler", "extra") else f"ckpt[{k!r}]")
-           for k, v in out.items()}
+    out = {
+        k: _plain(v, k if k in ("model", "optimizer", "scheduler", "extra") else f"ckpt[{k!r}]") for k, v in out.items()
+    }
     out[HASH_KEY] = parameter_hash(out["model"])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -251,8 +274,7 @@ def load_checkpoint(path: PathLike, map_location: str | torch.device | None = "c
     if path.stat().st_size == 0:
         raise CheckpointError(f"load_checkpoint: weights file {str(path)!r} is empty (0 bytes)")
     try:
-        obj = torch_load(path, caller="load_checkpoint", what="a checkpoint", map_location=map_location,
-                         plain=False)
+        obj = torch_load(path, caller="load_checkpoint", what="a checkpoint", map_location=map_location, plain=False)
     except UnsafeFileError as exc:
         raise UnsafeCheckpointError(str(exc)) from None
     except ValueError as exc:  # corrupt zip, truncated pickle, a foreign file, ...
@@ -271,7 +293,8 @@ def load_checkpoint(path: PathLike, map_location: str | torch.device | None = "c
     else:
         raise CheckpointError(
             f"load_checkpoint: {str(path)!r} is not an oaaformer checkpoint (found a {type(obj).__name__}"
-            f"{' with keys ' + str(sorted(map(str, obj))[:6]) if isinstance(obj, Mapping) else ''})")
+            f"{' with keys ' + str(sorted(map(str, obj))[:6]) if isinstance(obj, Mapping) else ''})"
+        )
     bad = non_finite_entries(out["model"])
     if bad:
         shown = ", ".join(bad[:8]) + (f", ... ({len(bad) - 8} more)" if len(bad) > 8 else "")
@@ -283,13 +306,16 @@ def _check_hash(path: Path, ckpt: Mapping[str, Any]) -> None:
     stored = ckpt.get(HASH_KEY)
     if stored is None:
         if int(ckpt.get("format_version") or 0) >= 2:
-            raise CheckpointError(f"load_checkpoint: checkpoint {str(path)!r} is corrupted: its content hash "
-                                  f"({HASH_KEY}) is missing")
+            raise CheckpointError(
+                f"load_checkpoint: checkpoint {str(path)!r} is corrupted: its content hash ({HASH_KEY}) is missing"
+            )
         return  # format 1 predates the hash
     actual = parameter_hash(ckpt["model"])
     if not isinstance(stored, str) or stored != actual:
-        raise CheckpointError(f"load_checkpoint: checkpoint {str(path)!r} is corrupted: content hash mismatch "
-                              f"(stored {str(stored)[:16]}..., parameters give {actual[:16]}...)")
+        raise CheckpointError(
+            f"load_checkpoint: checkpoint {str(path)!r} is corrupted: content hash mismatch "
+            f"(stored {str(stored)[:16]}..., parameters give {actual[:16]}...)"
+        )
 
 
 def describe_config(ckpt_or_cfg) -> str:
@@ -297,8 +323,12 @@ def describe_config(ckpt_or_cfg) -> str:
     if ckpt_or_cfg is None:
         return "unknown"
     if hasattr(ckpt_or_cfg, "backbone"):  # a Config
-        name, voxel, units, stages = (ckpt_or_cfg.name, ckpt_or_cfg.backbone.init_voxel_size,
-                                      ckpt_or_cfg.data.units, ckpt_or_cfg.backbone.num_stages)
+        name, voxel, units, stages = (
+            ckpt_or_cfg.name,
+            ckpt_or_cfg.backbone.init_voxel_size,
+            ckpt_or_cfg.data.units,
+            ckpt_or_cfg.backbone.num_stages,
+        )
     else:
         cfg = ckpt_or_cfg.get("config") or {}
         if not cfg:
@@ -310,8 +340,9 @@ def describe_config(ckpt_or_cfg) -> str:
     return f"{name!r} (voxel {voxel} {units}, {stages} stages)"
 
 
-def load_state_checked(model: torch.nn.Module, state: Mapping[str, Any], *, model_config=None,
-                       checkpoint_config=None, max_listed: int = 8) -> None:
+def load_state_checked(
+    model: torch.nn.Module, state: Mapping[str, Any], *, model_config=None, checkpoint_config=None, max_listed: int = 8
+) -> None:
     """Load weights into ``model`` strictly; on any mismatch raise a readable error.
 
     Args:
@@ -332,8 +363,10 @@ def load_state_checked(model: torch.nn.Module, state: Mapping[str, Any], *, mode
     missing = sorted(k for k in own if k not in weights)
     unexpected = sorted(k for k in weights if k not in own)
     mismatched = sorted(
-        (k, tuple(weights[k].shape), tuple(own[k].shape)) for k in own
-        if k in weights and hasattr(weights[k], "shape") and tuple(weights[k].shape) != tuple(own[k].shape))
+        (k, tuple(weights[k].shape), tuple(own[k].shape))
+        for k in own
+        if k in weights and hasattr(weights[k], "shape") and tuple(weights[k].shape) != tuple(own[k].shape)
+    )
     if missing or unexpected or mismatched:
         if model_config is None:
             model_config = getattr(target, "cfg", None)
@@ -351,11 +384,17 @@ def load_state_checked(model: torch.nn.Module, state: Mapping[str, Any], *, mode
         if unexpected:
             parts.append(f"{len(unexpected)} unexpected key(s) [{listing(unexpected)}]")
         if mismatched:
-            parts.append(f"{len(mismatched)} shape mismatch(es) "
-                         f"[{listing(mismatched, lambda m: f'{m[0]}: checkpoint {m[1]} vs model {m[2]}')}]")
+            parts.append(
+                f"{len(mismatched)} shape mismatch(es) "
+                f"[{listing(mismatched, lambda m: f'{m[0]}: checkpoint {m[1]} vs model {m[2]}')}]"
+            )
         raise CheckpointMismatchError(
             f"load_state_checked: the checkpoint (config {describe_config(ckpt_cfg)}) does not fit the "
-            f"model (config {describe_config(model_config)}): " + "; ".join(parts)
+            f"model (config {describe_config(model_config)}): "
+            + "; ".join(parts)
             + ". Build the model from the checkpoint's own config (oaaformer.load_model(weights=...) does).",
-            missing, unexpected, [m[0] for m in mismatched])
+            missing,
+            unexpected,
+            [m[0] for m in mismatched],
+        )
     target.load_state_dict(weights, strict=True)

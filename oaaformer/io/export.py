@@ -13,6 +13,7 @@ sections always stay the run's.
     oaaformer export-weights --join out/objects oaaformer/weights/objects.pth
     oaaformer export-weights runs/scenes/last.pth scenes.pth --set coarse_matching.tau=0.03
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -36,16 +37,24 @@ class ExportError(ValueError):
 def with_inference_overrides(cfg, overrides: Sequence[str]):
     """``cfg`` with ``KEY=VALUE`` overrides applied, refusing keys outside :data:`INFERENCE_SECTIONS`."""
     from oaaformer.config.loader import apply_overrides
+
     for item in overrides:
         section = item.split("=", 1)[0].split(".", 1)[0]
         if section not in INFERENCE_SECTIONS:
-            raise ExportError(f"export-weights: --set {item!r}: only inference settings can change after "
-                              f"training (sections {', '.join(INFERENCE_SECTIONS)}), got section {section!r}")
+            raise ExportError(
+                f"export-weights: --set {item!r}: only inference settings can change after "
+                f"training (sections {', '.join(INFERENCE_SECTIONS)}), got section {section!r}"
+            )
     return apply_overrides(cfg, list(overrides))
 
 
-def export_weights(src: PathLike, dest: PathLike, split_mb: float | None = None, protocol: str | None = None,
-                   overrides: Sequence[str] = ()) -> Path:
+def export_weights(
+    src: PathLike,
+    dest: PathLike,
+    split_mb: float | None = None,
+    protocol: str | None = None,
+    overrides: Sequence[str] = (),
+) -> Path:
     """Write the fp16 inference weights of checkpoint ``src`` to ``dest`` (``.pth`` added if missing).
 
     Args:
@@ -71,8 +80,10 @@ def export_weights(src: PathLike, dest: PathLike, split_mb: float | None = None,
     src, dest = Path(src), Path(dest)
     ckpt = load_checkpoint(src, map_location="cpu")
     if ckpt.get("config") is None:
-        raise ExportError(f"export-weights: {str(src)!r} stores no config (a bare state dict); only "
-                          f"oaaformer checkpoints can be exported")
+        raise ExportError(
+            f"export-weights: {str(src)!r} stores no config (a bare state dict); only "
+            f"oaaformer checkpoints can be exported"
+        )
     cfg = config_from_dict(ckpt["config"])
     if protocol:
         cfg = with_protocol_of(cfg, load_config(protocol))
@@ -85,9 +96,14 @@ def export_weights(src: PathLike, dest: PathLike, split_mb: float | None = None,
     # on another machine (only the optimiser state, 2x the model's size, stays behind)
     stored = ckpt.get("extra") or {}
     rng = plain_rng_state(stored["rng"]) if stored.get("rng") is not None else None  # older layouts too
-    extra = {"exported_from": str(src), "train_state": stored.get("train_state"), "rng": rng,
-             "init_weights": stored.get("init_weights"), "world_size": stored.get("world_size", 1),
-             "dtype": "float16"}
+    extra = {
+        "exported_from": str(src),
+        "train_state": stored.get("train_state"),
+        "rng": rng,
+        "init_weights": stored.get("init_weights"),
+        "world_size": stored.get("world_size", 1),
+        "dtype": "float16",
+    }
     if "lr_schedule" in stored:  # absent: an older run whose schedule resumes the old way (trainer.py)
         extra["lr_schedule"] = stored["lr_schedule"]
     target = dest if dest.suffix == ".pth" else dest.with_name(dest.name + ".pth")
@@ -98,8 +114,8 @@ def export_weights(src: PathLike, dest: PathLike, split_mb: float | None = None,
     print(f"wrote {target} ({len(data) / 2**20:.1f} MiB, sha256 {digest[:16]}...)")
     if not split_mb:
         return target
-    size = int(split_mb * 2 ** 20)
-    parts = [data[i:i + size] for i in range(0, len(data), size)]
+    size = int(split_mb * 2**20)
+    parts = [data[i : i + size] for i in range(0, len(data), size)]
     for k, part in enumerate(parts):
         target.with_name(f"{target.name}.part{k}").write_bytes(part)
     meta = target.with_name(f"{target.name}.json")

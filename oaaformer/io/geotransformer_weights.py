@@ -31,6 +31,7 @@ checkpoint keeps them: its config sets ``backbone.kernel_points = "stored"`` (ev
 Loading is safe: ``torch.load(weights_only=True)`` (no code from the file runs); the official
 files hold only tensors, numbers and dicts, so no extra global is allowed.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -92,7 +93,8 @@ def _num_stages(state: Mapping[str, Any]) -> int:
     if not levels:
         raise GeoTransformerWeightsError(
             "geotransformer_weights: the state dict has no 'backbone.encoder<l>_<j>.' keys; expected the "
-            f"model of an official {SOURCE} experiment")
+            f"model of an official {SOURCE} experiment"
+        )
     return max(levels)
 
 
@@ -107,7 +109,8 @@ def detect_preset(state: Mapping[str, Any]) -> str:
     if stages not in table or width != table[stages][1]:
         raise GeoTransformerWeightsError(
             f"detect_preset: a {stages}-level backbone with coarse width {width} matches no official "
-            f"experiment (3DMatch: 4 levels / 1024, KITTI: 5 / 2048, ModelNet: 3 / 512); pass the preset")
+            f"experiment (3DMatch: 4 levels / 1024, KITTI: 5 / 2048, ModelNet: 3 / 512); pass the preset"
+        )
     return table[stages][0]
 
 
@@ -118,8 +121,13 @@ def all_off_config(preset: str):
 
     if preset not in PRESETS:
         raise GeoTransformerWeightsError(f"all_off_config: preset must be one of {PRESETS}, got {preset!r}")
-    return load_config(preset, "model.soft_matching=false", "model.overlap_detection=false",
-                       "model.linear_transformer=false", "backbone.kernel_points=stored")
+    return load_config(
+        preset,
+        "model.soft_matching=false",
+        "model.overlap_detection=false",
+        "model.linear_transformer=false",
+        "backbone.kernel_points=stored",
+    )
 
 
 def _check_div_term(value: torch.Tensor, preset: str) -> None:
@@ -128,11 +136,13 @@ def _check_div_term(value: torch.Tensor, preset: str) -> None:
     if value.shape != want.shape or not torch.allclose(value.float(), want, rtol=1e-6, atol=0):
         raise GeoTransformerWeightsError(
             f"convert_state_dict: transformer.embedding.embedding.div_term is not the sinusoidal "
-            f"frequencies 10000^(-2i/d) that the {preset} model computes (d = {d})")
+            f"frequencies 10000^(-2i/d) that the {preset} model computes (d = {d})"
+        )
 
 
-def convert_state_dict(state: Mapping[str, Any], preset: str | None = None,
-                       cfg=None) -> tuple[dict[str, torch.Tensor], Any]:
+def convert_state_dict(
+    state: Mapping[str, Any], preset: str | None = None, cfg=None
+) -> tuple[dict[str, torch.Tensor], Any]:
     """Map an official GeoTransformer state dict onto the all-modules-off OAAFormer model.
 
     Args:
@@ -149,10 +159,11 @@ def convert_state_dict(state: Mapping[str, Any], preset: str | None = None,
     from oaaformer.models import build_model
 
     if not isinstance(state, Mapping) or not state:
-        raise GeoTransformerWeightsError(f"convert_state_dict: state must be a non-empty state dict, "
-                                         f"got {type(state).__name__}")
+        raise GeoTransformerWeightsError(
+            f"convert_state_dict: state must be a non-empty state dict, got {type(state).__name__}"
+        )
     if all(k.startswith("module.") for k in state):
-        state = {k[len("module."):]: v for k, v in state.items()}
+        state = {k[len("module.") :]: v for k, v in state.items()}
     if preset is None:
         preset = detect_preset(state)
     if cfg is None:
@@ -161,7 +172,8 @@ def convert_state_dict(state: Mapping[str, Any], preset: str | None = None,
     if _num_stages(state) != num_stages:
         raise GeoTransformerWeightsError(
             f"convert_state_dict: the checkpoint's backbone has {_num_stages(state)} levels, the {preset} "
-            f"preset has {num_stages}; pass the right --preset (detected: {_safe_detect(state)})")
+            f"preset has {num_stages}; pass the right --preset (detected: {_safe_detect(state)})"
+        )
     with torch.random.fork_rng(devices=[]):
         target = build_model(cfg).state_dict()
     out: dict[str, torch.Tensor] = {}
@@ -183,14 +195,18 @@ def convert_state_dict(state: Mapping[str, Any], preset: str | None = None,
     missing = sorted(set(target) - set(out) - mismatched_targets)
     if unexpected or mismatched or missing:
         parts = []
-        for what, items in (("unknown key(s)", unexpected), ("shape mismatch(es)", mismatched),
-                            ("missing key(s)", missing)):
+        for what, items in (
+            ("unknown key(s)", unexpected),
+            ("shape mismatch(es)", mismatched),
+            ("missing key(s)", missing),
+        ):
             if items:
                 shown = ", ".join(items[:6]) + (f", ... ({len(items) - 6} more)" if len(items) > 6 else "")
                 parts.append(f"{len(items)} {what} [{shown}]")
         raise GeoTransformerWeightsError(
             f"convert_state_dict: the checkpoint is not the official {SOURCE} {preset} model "
-            f"(detected preset: {_safe_detect(state)}): " + "; ".join(parts))
+            f"(detected preset: {_safe_detect(state)}): " + "; ".join(parts)
+        )
     return out, cfg
 
 
@@ -220,18 +236,22 @@ def read_official_checkpoint(path: PathLike) -> dict[str, Any]:
         first = named[0] if named else (text.splitlines()[0] if text else type(exc).__name__)
         raise GeoTransformerWeightsError(
             f"read_official_checkpoint: {str(path)!r} cannot be read safely (torch.load with "
-            f"weights_only=True): {first}") from None
+            f"weights_only=True): {first}"
+        ) from None
     if isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping):
         return dict(obj["model"])
     if isinstance(obj, Mapping) and obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
         return dict(obj)
     keys = sorted(obj)[:8] if isinstance(obj, Mapping) else type(obj).__name__
-    raise GeoTransformerWeightsError(f"read_official_checkpoint: {str(path)!r} holds no 'model' state dict "
-                                     f"(got {keys}); expected an official {SOURCE} checkpoint")
+    raise GeoTransformerWeightsError(
+        f"read_official_checkpoint: {str(path)!r} holds no 'model' state dict "
+        f"(got {keys}); expected an official {SOURCE} checkpoint"
+    )
 
 
-def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: str | None = None,
-                                  neighbor_limits: list[int] | None = None) -> Path:
+def import_geotransformer_weights(
+    src: PathLike, dst: PathLike, preset: str | None = None, neighbor_limits: list[int] | None = None
+) -> Path:
     """Convert the official checkpoint ``src`` into an OAAFormer checkpoint ``dst`` (the
     all-modules-off config of ``preset``, detected when None), written with
     :func:`oaaformer.io.checkpoint.save_checkpoint`. ``extra["imported_from"]`` records the source
@@ -248,11 +268,17 @@ def import_geotransformer_weights(src: PathLike, dst: PathLike, preset: str | No
     official = read_official_checkpoint(src)
     state, cfg = convert_state_dict(official, preset)
     if neighbor_limits is not None:
-        cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone,
-                                                                    neighbor_limits=[int(x) for x in neighbor_limits]))
+        cfg = dataclasses.replace(
+            cfg, backbone=dataclasses.replace(cfg.backbone, neighbor_limits=[int(x) for x in neighbor_limits])
+        )
     meta = torch.load(src, map_location="cpu", weights_only=True)
-    info = {"source": SOURCE, "file": src.name, "sha256": hashlib.sha256(src.read_bytes()).hexdigest(),
-            "preset": cfg.name, "key_map": "oaaformer.io.geotransformer_weights.KEY_RULES"}
+    info = {
+        "source": SOURCE,
+        "file": src.name,
+        "sha256": hashlib.sha256(src.read_bytes()).hexdigest(),
+        "preset": cfg.name,
+        "key_map": "oaaformer.io.geotransformer_weights.KEY_RULES",
+    }
     if isinstance(meta, Mapping):
         for k in ("epoch", "iteration"):
             if isinstance(meta.get(k), (int, float)):
@@ -294,19 +320,33 @@ def load_shared_weights(model: torch.nn.Module, ckpt: Mapping[str, Any]) -> list
     state = ckpt["model"] if isinstance(ckpt, Mapping) and isinstance(ckpt.get("model"), Mapping) else ckpt
     own = model.state_dict()
     unexpected = sorted(k for k in state if k not in own)
-    mismatched = sorted(f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-                        for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape))
+    mismatched = sorted(
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in state
+        if k in own and tuple(state[k].shape) != tuple(own[k].shape)
+    )
     fresh = sorted(k for k in own if k not in state)
     foreign = [k for k in fresh if not k.startswith(FRESH_MODULES)]
     if unexpected or mismatched or foreign:
-        parts = [f"{len(v)} {what} [{', '.join(v[:6])}{', ...' if len(v) > 6 else ''}]"
-                 for what, v in (("key(s) the model lacks", unexpected), ("shape mismatch(es)", mismatched),
-                                 ("missing shared key(s)", foreign)) if v]
+        parts = [
+            f"{len(v)} {what} [{', '.join(v[:6])}{', ...' if len(v) > 6 else ''}]"
+            for what, v in (
+                ("key(s) the model lacks", unexpected),
+                ("shape mismatch(es)", mismatched),
+                ("missing shared key(s)", foreign),
+            )
+            if v
+        ]
         preset = ckpt.get("config_name") if isinstance(ckpt, Mapping) else None
         raise GeoTransformerWeightsError(
             f"load_shared_weights: the imported GeoTransformer weights (preset {preset}) do not fit this model "
-            f"(config {getattr(getattr(model, 'cfg', None), 'name', '?')}): " + "; ".join(parts)
-            + (" (kernel points: build the model from init_config(cfg))"
-               if any(k.endswith("kernel_points") for k in unexpected) else ""))
+            f"(config {getattr(getattr(model, 'cfg', None), 'name', '?')}): "
+            + "; ".join(parts)
+            + (
+                " (kernel points: build the model from init_config(cfg))"
+                if any(k.endswith("kernel_points") for k in unexpected)
+                else ""
+            )
+        )
     model.load_state_dict(state, strict=False)
     return fresh

@@ -1,5 +1,6 @@
 """Output locations checked before any work: a run that fails to write its result only after
 minutes of computing has wasted them (e.g. ``--out /proc/T.txt``)."""
+
 from __future__ import annotations
 
 import errno
@@ -14,8 +15,7 @@ class OutputLocationError(OSError):
     """An output folder that cannot be created or written."""
 
 
-def check_writable_dir(folder: str | os.PathLike, what: str, create: bool = False,
-                       may_create: bool = False) -> Path:
+def check_writable_dir(folder: str | os.PathLike, what: str, create: bool = False, may_create: bool = False) -> Path:
     """Make sure files can be created in ``folder``.
 
     ``create`` makes the folder (parents included) first; ``may_create`` accepts a missing folder
@@ -31,15 +31,15 @@ def check_writable_dir(folder: str | os.PathLike, what: str, create: bool = Fals
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise OutputLocationError(f"{what}: cannot create folder {str(folder)!r} "
-                                      f"({exc.strerror or exc})") from None
+            raise OutputLocationError(f"{what}: cannot create folder {str(folder)!r} ({exc.strerror or exc})") from None
     if not folder.exists() and may_create:
         ancestor = folder
         while not ancestor.exists() and ancestor != ancestor.parent:
             ancestor = ancestor.parent
         if not ancestor.is_dir():
-            raise OutputLocationError(f"{what}: cannot create folder {str(folder)!r} ({str(ancestor)!r} "
-                                      f"is not a folder)")
+            raise OutputLocationError(
+                f"{what}: cannot create folder {str(folder)!r} ({str(ancestor)!r} is not a folder)"
+            )
         _probe(ancestor, f"{what}: cannot create folder {str(folder)!r} in {str(ancestor)!r}")
         return folder
     if not folder.exists():

@@ -5,6 +5,7 @@ uninitialised memory), so a truncated file is caught here, before Open3D reads i
 returns the declared point count and raises :class:`PointCloudFileError` naming the file, the
 declared count and the count the file has data for.
 """
+
 from __future__ import annotations
 
 import struct
@@ -15,9 +16,24 @@ from .points import PointCloudFileError
 __all__ = ["check_ply", "check_pcd"]
 
 _HEAD_BYTES = 65536
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
-              "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
-              "double": 8, "float64": 8}
+_PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def _data_rows(data: bytes) -> list[bytes]:
@@ -62,13 +78,14 @@ def check_ply(path: Path) -> int:
     names = [line.split()[-1] for line in header if line.startswith("property")]
     if not {"x", "y", "z"} <= set(names):
         raise PointCloudFileError(
-            f"read_points: {str(path)!r} PLY vertices lack x, y, z properties (found {names[:8]})")
+            f"read_points: {str(path)!r} PLY vertices lack x, y, z properties (found {names[:8]})"
+        )
     offset = end + len(b"end_header")
-    offset += 2 if head[offset:offset + 2] == b"\r\n" else 1
+    offset += 2 if head[offset : offset + 2] == b"\r\n" else 1
     fmt = next((line.split()[1] for line in header if line.startswith("format") and len(line.split()) > 1), "")
     elements = _ply_elements(header)
     names_in_order = [e[0] for e in elements]
-    before = elements[:names_in_order.index("vertex")] if "vertex" in names_in_order else []
+    before = elements[: names_in_order.index("vertex")] if "vertex" in names_in_order else []
     vertex = elements[names_in_order.index("vertex")] if "vertex" in names_in_order else None
     if vertex is None or any(t is None for _, _, props in before + [vertex] for t in props):
         return declared  # list properties before the vertices: their size is not known up front
@@ -89,7 +106,8 @@ def check_ply(path: Path) -> int:
     if rows < declared:
         raise PointCloudFileError(
             f"read_points: {str(path)!r} is truncated or corrupt: its header declares {declared} vertices, "
-            f"but the file holds only {max(rows, 0)} {unit}")
+            f"but the file holds only {max(rows, 0)} {unit}"
+        )
     return declared
 
 
@@ -118,8 +136,9 @@ def _pcd_ints(path: Path, fields: dict, key: str, default=None) -> list[int]:
     try:
         return [int(v) for v in values]
     except ValueError:
-        raise PointCloudFileError(f"read_points: {str(path)!r} PCD header line {key} must hold integers, "
-                                  f"got {' '.join(values)[:60]!r}") from None
+        raise PointCloudFileError(
+            f"read_points: {str(path)!r} PCD header line {key} must hold integers, got {' '.join(values)[:60]!r}"
+        ) from None
 
 
 def check_pcd(path: Path) -> int | None:
@@ -143,8 +162,10 @@ def check_pcd(path: Path) -> int | None:
     sizes = _pcd_ints(path, fields, "SIZE")
     counts = _pcd_ints(path, fields, "COUNT", ["1"] * len(names))
     if not (len(sizes) == len(counts) == len(names)):
-        raise PointCloudFileError(f"read_points: {str(path)!r} PCD header lists {len(names)} FIELDS but "
-                                  f"{len(sizes)} SIZE and {len(counts)} COUNT values")
+        raise PointCloudFileError(
+            f"read_points: {str(path)!r} PCD header lists {len(names)} FIELDS but "
+            f"{len(sizes)} SIZE and {len(counts)} COUNT values"
+        )
     if "POINTS" in fields:
         declared = _pcd_ints(path, fields, "POINTS")[0] if fields["POINTS"] else -1
     else:
@@ -163,36 +184,43 @@ def check_pcd(path: Path) -> int | None:
         if len(rows) < declared:
             raise PointCloudFileError(
                 f"read_points: {str(path)!r} is truncated: its header declares POINTS {declared}, but it "
-                f"holds only {len(rows)} data rows")
+                f"holds only {len(rows)} data rows"
+            )
         short = next((i for i, row in enumerate(rows[:declared]) if len(row.split()) < width), None)
         if short is not None:
             raise PointCloudFileError(
                 f"read_points: {str(path)!r} is truncated or corrupt: data row {short + 1} of {declared} has "
-                f"{len(rows[short].split())} values, the header declares {width} per point")
+                f"{len(rows[short].split())} values, the header declares {width} per point"
+            )
     elif kind == "binary":
         need, have = declared * point_bytes, size - offset
         if have < need:
             raise PointCloudFileError(
                 f"read_points: {str(path)!r} is truncated: its header declares POINTS {declared} "
-                f"({need} bytes of binary data), but it holds {have} bytes ({have // point_bytes} points)")
+                f"({need} bytes of binary data), but it holds {have} bytes ({have // point_bytes} points)"
+            )
     elif kind == "binary_compressed":
         with open(path, "rb") as fh:
             fh.seek(offset)
             sizes_raw = fh.read(8)
         if len(sizes_raw) < 8:
-            raise PointCloudFileError(f"read_points: {str(path)!r} is truncated: its compressed data has no "
-                                      f"size fields")
+            raise PointCloudFileError(
+                f"read_points: {str(path)!r} is truncated: its compressed data has no size fields"
+            )
         packed, unpacked = struct.unpack("<II", sizes_raw)
         if unpacked != declared * point_bytes:
             raise PointCloudFileError(
                 f"read_points: {str(path)!r} is corrupt: its header declares POINTS {declared} "
                 f"({declared * point_bytes} bytes), its compressed data unpacks to {unpacked} bytes "
-                f"({unpacked // point_bytes} points)")
+                f"({unpacked // point_bytes} points)"
+            )
         if size - offset - 8 < packed:
             raise PointCloudFileError(
                 f"read_points: {str(path)!r} is truncated: its compressed data should be {packed} bytes, "
-                f"the file holds {size - offset - 8}")
+                f"the file holds {size - offset - 8}"
+            )
     else:
-        raise PointCloudFileError(f"read_points: {str(path)!r} PCD header has DATA {kind!r}; expected ascii, "
-                                  f"binary or binary_compressed")
+        raise PointCloudFileError(
+            f"read_points: {str(path)!r} PCD header has DATA {kind!r}; expected ascii, binary or binary_compressed"
+        )
     return declared

@@ -15,6 +15,7 @@ float32 later, after the API has centred the coordinates). Supported:
 Every problem raises :class:`PointCloudFileError` (a ``ValueError``) or ``FileNotFoundError`` with
 one readable line naming the file, what was expected and what was found.
 """
+
 from __future__ import annotations
 
 import os
@@ -74,14 +75,20 @@ def read_points(path: PathLike, *, columns: int = 3) -> np.ndarray:
     if ext not in READ_EXTENSIONS:
         raise PointCloudFileError(
             f"read_points: unsupported file extension {ext or '(none)'!r} of {str(path)!r}; "
-            f"expected one of {', '.join(READ_EXTENSIONS)}")
+            f"expected one of {', '.join(READ_EXTENSIONS)}"
+        )
     if path.stat().st_size == 0:
         raise PointCloudFileError(f"read_points: {str(path)!r} is empty (0 bytes)")
     reader = {
-        ".ply": _read_open3d, ".pcd": _read_open3d,
-        ".xyz": _read_text, ".txt": _read_text, ".csv": _read_text,
-        ".npy": _read_npy, ".npz": _read_npz,
-        ".pth": _read_torch, ".pt": _read_torch,
+        ".ply": _read_open3d,
+        ".pcd": _read_open3d,
+        ".xyz": _read_text,
+        ".txt": _read_text,
+        ".csv": _read_text,
+        ".npy": _read_npy,
+        ".npz": _read_npz,
+        ".pth": _read_torch,
+        ".pt": _read_torch,
         ".bin": _read_kitti_bin,
     }[ext]
     points = reader(path)
@@ -110,8 +117,7 @@ def check_points(points, what: str = "points", *, columns: int = 3) -> np.ndarra
     if arr.ndim != 2:
         raise PointCloudError(f"{what} must be an (N, 3) array of points, got shape {tuple(arr.shape)}")
     if arr.shape[1] < columns:
-        raise PointCloudError(
-            f"{what} has {arr.shape[1]} column(s), expected at least {columns} (x y z)")
+        raise PointCloudError(f"{what} has {arr.shape[1]} column(s), expected at least {columns} (x y z)")
     if arr.shape[0] == 0:
         raise PointCloudError(f"{what} holds no points")
     arr = np.ascontiguousarray(arr[:, :columns], dtype=np.float64)
@@ -120,8 +126,8 @@ def check_points(points, what: str = "points", *, columns: int = 3) -> np.ndarra
         bad = int((~finite.all(axis=1)).sum())
         first = int(np.flatnonzero(~finite.all(axis=1))[0])
         raise PointCloudError(
-            f"{what} has {bad} point(s) with NaN/Inf coordinates (first at row {first}); "
-            f"remove them first")
+            f"{what} has {bad} point(s) with NaN/Inf coordinates (first at row {first}); remove them first"
+        )
     return arr
 
 
@@ -130,8 +136,10 @@ def _read_open3d(path: Path) -> np.ndarray:
         import open3d as o3d  # lazy: Open3D is only needed for .ply/.pcd
     except ImportError as exc:  # pragma: no cover - open3d is a declared dependency
         raise PointCloudFileError(
-            f"read_points: reading {path.suffix} files needs Open3D (pip install open3d): {exc}") from None
+            f"read_points: reading {path.suffix} files needs Open3D (pip install open3d): {exc}"
+        ) from None
     from .point_headers import check_pcd, check_ply
+
     expected = check_ply(path) if path.suffix.lower() == ".ply" else check_pcd(path)
     # Open3D logs warnings and its PLY parser (RPly) prints to the C stderr; keep both out of the
     # user's terminal and report problems as one error instead.
@@ -144,12 +152,14 @@ def _read_open3d(path: Path) -> np.ndarray:
     if (expected is not None and points.size and len(points) != expected) or (points.size and "failed" in text.lower()):
         raise PointCloudFileError(
             f"read_points: {str(path)!r} is truncated or corrupt: its header declares {expected} points, "
-            f"Open3D read {len(points)}" + (f" ({text[:160]})" if text else ""))
+            f"Open3D read {len(points)}" + (f" ({text[:160]})" if text else "")
+        )
     if points.size == 0:
         # Open3D only logs a warning for unreadable files; tell a bad header from an empty cloud.
         raise PointCloudFileError(
             f"read_points: {str(path)!r} could not be read as {path.suffix} or holds no points "
-            f"(Open3D found 0 vertices)")
+            f"(Open3D found 0 vertices)"
+        )
     return points
 
 
@@ -161,6 +171,7 @@ class _captured_output:
     def __enter__(self):
         import io
         import tempfile
+
         self._buf = tempfile.TemporaryFile()
         self._py = io.StringIO()
         self._saved = []
@@ -208,13 +219,14 @@ def _read_text(path: Path) -> np.ndarray:
             if not rows:  # allow one header line such as "x y z"
                 continue
             raise PointCloudFileError(
-                f"read_points: {str(path)!r} line {lineno} is not numeric: {line[:60]!r}") from None
+                f"read_points: {str(path)!r} line {lineno} is not numeric: {line[:60]!r}"
+            ) from None
         if width is None:
             width = len(values)
         elif len(values) != width:
             raise PointCloudFileError(
-                f"read_points: {str(path)!r} line {lineno} has {len(values)} column(s), "
-                f"the first data line has {width}")
+                f"read_points: {str(path)!r} line {lineno} has {len(values)} column(s), the first data line has {width}"
+            )
         rows.append(values)
     if not rows:
         raise PointCloudFileError(f"read_points: {str(path)!r} holds no numeric rows")
@@ -240,13 +252,15 @@ def _read_npz(path: Path) -> np.ndarray:
     except (ValueError, OSError, EOFError) as exc:
         raise PointCloudFileError(f"read_points: {str(path)!r} is not a readable .npz archive ({exc})") from None
     raise PointCloudFileError(
-        f"read_points: {str(path)!r} holds arrays {keys}; expected one named {' or '.join(_NPZ_KEYS[:3])}")
+        f"read_points: {str(path)!r} holds arrays {keys}; expected one named {' or '.join(_NPZ_KEYS[:3])}"
+    )
 
 
 def _read_torch(path: Path) -> np.ndarray:
     import torch  # torch is a core dependency; imported here to keep `oaaformer.io` light
 
     from .safe_pickle import UnreadableFileError, torch_load
+
     try:
         obj = torch_load(path, caller="read_points", what="a torch-saved point array")
     except UnsafeFileError as exc:  # names the file and what was refused; nothing from it ran
@@ -261,12 +275,14 @@ def _read_torch(path: Path) -> np.ndarray:
         else:
             raise PointCloudFileError(
                 f"read_points: {str(path)!r} holds a dict with keys {sorted(map(str, obj))[:8]}; "
-                f"expected an (N, 3) array or a dict with key 'points'")
+                f"expected an (N, 3) array or a dict with key 'points'"
+            )
     if isinstance(obj, torch.Tensor):
         obj = obj.detach().cpu().numpy()
     if not isinstance(obj, np.ndarray):
         raise PointCloudFileError(
-            f"read_points: {str(path)!r} holds a {type(obj).__name__}, expected an (N, 3) array or tensor")
+            f"read_points: {str(path)!r} holds a {type(obj).__name__}, expected an (N, 3) array or tensor"
+        )
     return obj
 
 
@@ -275,7 +291,8 @@ def _read_kitti_bin(path: Path) -> np.ndarray:
     if size % 16 != 0:
         raise PointCloudFileError(
             f"read_points: {str(path)!r} has {size} bytes, not a multiple of 16; expected a KITTI "
-            f"Velodyne scan (float32 x, y, z, reflectance per point)")
+            f"Velodyne scan (float32 x, y, z, reflectance per point)"
+        )
     return np.fromfile(path, dtype="<f4").reshape(-1, 4)[:, :3]
 
 
@@ -295,7 +312,8 @@ def write_points(path: PathLike, points, *, overwrite: bool = False) -> Path:
     if ext not in WRITE_EXTENSIONS:
         raise PointCloudFileError(
             f"write_points: unsupported output extension {ext or '(none)'!r} of {str(path)!r}; "
-            f"expected one of {', '.join(WRITE_EXTENSIONS)}")
+            f"expected one of {', '.join(WRITE_EXTENSIONS)}"
+        )
     if hasattr(points, "detach"):
         points = points.detach().cpu().numpy()
     arr = check_points(points, "write_points: points")
@@ -308,9 +326,11 @@ def write_points(path: PathLike, points, *, overwrite: bool = False) -> Path:
                 np.save(fh, arr)
             else:
                 xyz = np.ascontiguousarray(arr, dtype="<f4")
-                header = ("ply\nformat binary_little_endian 1.0\ncomment written by oaaformer\n"
-                          f"element vertex {len(xyz)}\nproperty float x\nproperty float y\n"
-                          "property float z\nend_header\n")
+                header = (
+                    "ply\nformat binary_little_endian 1.0\ncomment written by oaaformer\n"
+                    f"element vertex {len(xyz)}\nproperty float x\nproperty float y\n"
+                    "property float z\nend_header\n"
+                )
                 fh.write(header.encode("ascii"))
                 fh.write(xyz.tobytes())
         os.replace(tmp, path)

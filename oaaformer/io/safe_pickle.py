@@ -14,6 +14,7 @@ bytes with ``np.frombuffer``; numpy's own ``__setstate__`` is never called on fi
 Refusals raise :class:`UnsafeFileError` (a ``ValueError``) naming the file and the global it
 wanted; unreadable files raise ``ValueError`` naming the file.
 """
+
 from __future__ import annotations
 
 import io
@@ -28,9 +29,17 @@ import numpy as np
 
 PathLike = str | os.PathLike
 
-__all__ = ["UnsafeFileError", "UnreadableFileError", "load_pickle", "torch_load", "torch_safe_globals",
-           "resolve_arrays",
-           "check_plain_data", "refusal_reason", "NUMERIC_KINDS"]
+__all__ = [
+    "UnsafeFileError",
+    "UnreadableFileError",
+    "load_pickle",
+    "torch_load",
+    "torch_safe_globals",
+    "resolve_arrays",
+    "check_plain_data",
+    "refusal_reason",
+    "NUMERIC_KINDS",
+]
 
 NUMERIC_KINDS = "biufc"  # numpy dtype kinds admitted: bool, int, uint, float, complex
 ALLOWED_DATA = "numbers, strings, lists, tuples, dicts and numeric arrays"
@@ -90,8 +99,12 @@ class _DtypeSpec:
 
     def __setstate__(self, state):
         # (version, byteorder, subarray, names, fields, elsize, alignment, flags)
-        if (not isinstance(state, tuple) or len(state) < 5 or state[1] not in ("<", ">", "=", "|")
-                or any(x is not None for x in state[2:5])):
+        if (
+            not isinstance(state, tuple)
+            or len(state) < 5
+            or state[1] not in ("<", ">", "=", "|")
+            or any(x is not None for x in state[2:5])
+        ):
             _fail("numpy dtype state describes more than a plain numeric dtype")
         if state[1] in ("<", ">") and self.dtype.itemsize > 1:
             self.dtype = self.dtype.newbyteorder(state[1])
@@ -326,7 +339,8 @@ def refusal_reason(exc: BaseException) -> str | None:
 def _refused(caller: str, path: Path, what: str, reason: str) -> UnsafeFileError:
     return UnsafeFileError(
         f"{caller}: refused to load {str(path)!r} ({what}): {reason}; only {ALLOWED_DATA} are "
-        f"allowed, because unpickling anything else can run code from the file")
+        f"allowed, because unpickling anything else can run code from the file"
+    )
 
 
 def _unreadable(caller: str, path: Path, what: str, exc: BaseException) -> UnreadableFileError:
@@ -335,8 +349,9 @@ def _unreadable(caller: str, path: Path, what: str, exc: BaseException) -> Unrea
         text = text.split("WeightsUnpickler error:", 1)[1]
     first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     detail = f"{type(exc).__name__}: {first[:160]}"
-    return UnreadableFileError(f"{caller}: {str(path)!r} is corrupt or truncated and cannot be read as {what} "
-                               f"({detail})", detail)
+    return UnreadableFileError(
+        f"{caller}: {str(path)!r} is corrupt or truncated and cannot be read as {what} ({detail})", detail
+    )
 
 
 def load_pickle(path: PathLike, *, caller: str, what: str) -> Any:

@@ -14,6 +14,7 @@ Usage::
     loss = point_matching_loss(out["matching_scores"], ref_pts, src_pts, ref_masks, src_masks,
                                T_gt, positive_radius=cfg.loss.positive_radius)
 """
+
 from __future__ import annotations
 
 import torch
@@ -22,25 +23,43 @@ from torch import Tensor
 __all__ = ["fine_gt_map", "point_matching_labels", "point_matching_loss"]
 
 
-def _check(ref_points: Tensor, src_points: Tensor, ref_masks: Tensor, src_masks: Tensor,
-           transform: Tensor, fn: str) -> None:
-    if ref_points.dim() != 3 or ref_points.shape[2] != 3 or src_points.dim() != 3 \
-            or src_points.shape[2] != 3 or src_points.shape[0] != ref_points.shape[0]:
-        raise ValueError(f"{fn}: ref_points/src_points must be (M, K, 3)/(M, L, 3), got "
-                         f"{tuple(ref_points.shape)} and {tuple(src_points.shape)}")
+def _check(
+    ref_points: Tensor, src_points: Tensor, ref_masks: Tensor, src_masks: Tensor, transform: Tensor, fn: str
+) -> None:
+    if (
+        ref_points.dim() != 3
+        or ref_points.shape[2] != 3
+        or src_points.dim() != 3
+        or src_points.shape[2] != 3
+        or src_points.shape[0] != ref_points.shape[0]
+    ):
+        raise ValueError(
+            f"{fn}: ref_points/src_points must be (M, K, 3)/(M, L, 3), got "
+            f"{tuple(ref_points.shape)} and {tuple(src_points.shape)}"
+        )
     if ref_masks.shape != ref_points.shape[:2] or ref_masks.dtype != torch.bool:
-        raise ValueError(f"{fn}: ref_masks must be {tuple(ref_points.shape[:2])} bool, got "
-                         f"{tuple(ref_masks.shape)} {ref_masks.dtype}")
+        raise ValueError(
+            f"{fn}: ref_masks must be {tuple(ref_points.shape[:2])} bool, got "
+            f"{tuple(ref_masks.shape)} {ref_masks.dtype}"
+        )
     if src_masks.shape != src_points.shape[:2] or src_masks.dtype != torch.bool:
-        raise ValueError(f"{fn}: src_masks must be {tuple(src_points.shape[:2])} bool, got "
-                         f"{tuple(src_masks.shape)} {src_masks.dtype}")
+        raise ValueError(
+            f"{fn}: src_masks must be {tuple(src_points.shape[:2])} bool, got "
+            f"{tuple(src_masks.shape)} {src_masks.dtype}"
+        )
     if transform.shape != (4, 4):
         raise ValueError(f"{fn}: transform must be (4, 4) (src -> ref), got {tuple(transform.shape)}")
 
 
 @torch.no_grad()
-def fine_gt_map(ref_points: Tensor, src_points: Tensor, ref_masks: Tensor, src_masks: Tensor,
-                transform: Tensor, positive_radius: float) -> Tensor:
+def fine_gt_map(
+    ref_points: Tensor,
+    src_points: Tensor,
+    ref_masks: Tensor,
+    src_masks: Tensor,
+    transform: Tensor,
+    positive_radius: float,
+) -> Tensor:
     """Fine GT correspondences per patch pair.
 
     Args:
@@ -60,8 +79,14 @@ def fine_gt_map(ref_points: Tensor, src_points: Tensor, ref_masks: Tensor, src_m
 
 
 @torch.no_grad()
-def point_matching_labels(ref_points: Tensor, src_points: Tensor, ref_masks: Tensor,
-                          src_masks: Tensor, transform: Tensor, positive_radius: float) -> Tensor:
+def point_matching_labels(
+    ref_points: Tensor,
+    src_points: Tensor,
+    ref_masks: Tensor,
+    src_masks: Tensor,
+    transform: Tensor,
+    positive_radius: float,
+) -> Tensor:
     """Labelled entries of the ``(M, K+1, L+1)`` log-assignment (GT map + dustbin labels), bool."""
     gt = fine_gt_map(ref_points, src_points, ref_masks, src_masks, transform, positive_radius)
     M, K, L = gt.shape
@@ -72,9 +97,15 @@ def point_matching_labels(ref_points: Tensor, src_points: Tensor, ref_masks: Ten
     return labels
 
 
-def point_matching_loss(matching_scores: Tensor, ref_points: Tensor, src_points: Tensor,
-                        ref_masks: Tensor, src_masks: Tensor, transform: Tensor,
-                        positive_radius: float) -> Tensor:
+def point_matching_loss(
+    matching_scores: Tensor,
+    ref_points: Tensor,
+    src_points: Tensor,
+    ref_masks: Tensor,
+    src_masks: Tensor,
+    transform: Tensor,
+    positive_radius: float,
+) -> Tensor:
     """``L_f``: mean negative log-assignment over the labelled entries.
 
     Args:
@@ -87,10 +118,10 @@ def point_matching_loss(matching_scores: Tensor, ref_points: Tensor, src_points:
     """
     M, K, L = ref_points.shape[0], ref_points.shape[1], src_points.shape[1]
     if matching_scores.shape != (M, K + 1, L + 1):
-        raise ValueError(f"point_matching_loss: matching_scores must be ({M}, {K + 1}, {L + 1}), got "
-                         f"{tuple(matching_scores.shape)}")
-    labels = point_matching_labels(ref_points, src_points, ref_masks, src_masks, transform,
-                                   positive_radius)
+        raise ValueError(
+            f"point_matching_loss: matching_scores must be ({M}, {K + 1}, {L + 1}), got {tuple(matching_scores.shape)}"
+        )
+    labels = point_matching_labels(ref_points, src_points, ref_masks, src_masks, transform, positive_radius)
     if not bool(labels.any()):
         return matching_scores.sum() * 0.0
     return -matching_scores[labels].mean()

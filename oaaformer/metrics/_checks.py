@@ -1,4 +1,5 @@
 """Input validation shared by the metric functions (float64 numpy views of arrays or tensors)."""
+
 from __future__ import annotations
 
 from typing import Any

@@ -1,4 +1,5 @@
 """Correspondence metrics: Inlier Ratio and Feature Matching Recall."""
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -22,8 +23,9 @@ def inlier_ratio(src_corr_points, ref_corr_points, transform_gt, radius: float =
     p = as_f64(src_corr_points, "inlier_ratio", "src_corr_points", (None, 3))
     q = as_f64(ref_corr_points, "inlier_ratio", "ref_corr_points", (None, 3))
     if len(p) != len(q):
-        raise ValueError(f"inlier_ratio: src_corr_points and ref_corr_points expected the same length, "
-                         f"got {len(p)} and {len(q)}")
+        raise ValueError(
+            f"inlier_ratio: src_corr_points and ref_corr_points expected the same length, got {len(p)} and {len(q)}"
+        )
     if not radius > 0:
         raise ValueError(f"inlier_ratio: radius expected > 0, got {radius}")
     T = as_transform(transform_gt, "inlier_ratio", "transform_gt")

@@ -1,5 +1,6 @@
 """KITTI odometry registration metrics: RR with RRE < 5° and RTE < 2 m; RRE and RTE
 averaged over the successful pairs only; RTE reported in centimetres."""
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -7,14 +8,14 @@ from collections.abc import Iterable
 import numpy as np
 
 
-def kitti_success(rre_deg: float, rte_m: float, rre_threshold: float = 5.0,
-                  rte_threshold: float = 2.0) -> bool:
+def kitti_success(rre_deg: float, rte_m: float, rre_threshold: float = 5.0, rte_threshold: float = 2.0) -> bool:
     """One pair's RR indicator: ``RRE < rre_threshold`` (degrees) and ``RTE < rte_threshold`` (m)."""
     return bool(rre_deg < rre_threshold and rte_m < rte_threshold)
 
 
-def kitti_metrics(rre_deg: Iterable[float], rte_m: Iterable[float], rre_threshold: float = 5.0,
-                  rte_threshold: float = 2.0) -> dict[str, float]:
+def kitti_metrics(
+    rre_deg: Iterable[float], rte_m: Iterable[float], rre_threshold: float = 5.0, rte_threshold: float = 2.0
+) -> dict[str, float]:
     """KITTI table row from per-pair errors.
 
     Args:
@@ -28,8 +29,10 @@ def kitti_metrics(rre_deg: Iterable[float], rte_m: Iterable[float], rre_threshol
     rre = np.asarray(list(rre_deg), dtype=np.float64)
     rte = np.asarray(list(rte_m), dtype=np.float64)
     if rre.shape != rte.shape or rre.ndim != 1:
-        raise ValueError(f"kitti_metrics: rre_deg and rte_m expected equal-length 1-D sequences, "
-                         f"got shapes {rre.shape} and {rte.shape}")
+        raise ValueError(
+            f"kitti_metrics: rre_deg and rte_m expected equal-length 1-D sequences, "
+            f"got shapes {rre.shape} and {rte.shape}"
+        )
     ok = (rre < rre_threshold) & (rte < rte_threshold)
     n_ok = int(ok.sum())
     return {

@@ -1,5 +1,6 @@
 """ModelNet / ModelLoNet metrics (RPM-Net definitions): isotropic RRE / RTE (see
 :func:`oaaformer.metrics.rotation.isotropic_errors`) and the modified Chamfer distance."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,7 +11,7 @@ from ._checks import apply_transform, as_f64, as_transform
 
 def _mean_sq_nn(query: np.ndarray, support: np.ndarray) -> float:
     d, _ = cKDTree(support).query(query, k=1)
-    return float(np.mean(d ** 2))
+    return float(np.mean(d**2))
 
 
 def modified_chamfer_distance(src_points, ref_points, raw_points, T_est, T_gt) -> float:

@@ -1,4 +1,5 @@
 """Coarse-level ablation metrics (paper Table 3): Patch Inlier Ratio and Patch Overlap Precision."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -50,12 +51,12 @@ def overlap_precision(scores, labels, theta_o: float = 0.5) -> float:
     return float(np.mean(y[pred]))
 
 
-def patch_overlap_precision(ref_scores, ref_labels, src_scores, src_labels,
-                            theta_o: float = 0.5) -> float:
+def patch_overlap_precision(ref_scores, ref_labels, src_scores, src_labels, theta_o: float = 0.5) -> float:
     """POP (docs/design.md, Design decisions): :func:`overlap_precision` averaged over the two
     clouds (P and Q) of a pair."""
-    return 0.5 * (overlap_precision(ref_scores, ref_labels, theta_o)
-                  + overlap_precision(src_scores, src_labels, theta_o))
+    return 0.5 * (
+        overlap_precision(ref_scores, ref_labels, theta_o) + overlap_precision(src_scores, src_labels, theta_o)
+    )
 
 
 def overlap_labels_from_corr(gt_node_corr, num_ref: int, num_src: int, gt_node_overlaps=None):
@@ -69,8 +70,10 @@ def overlap_labels_from_corr(gt_node_corr, num_ref: int, num_src: int, gt_node_o
     if gt_node_overlaps is not None:
         A = A[as_f64(gt_node_overlaps, f, "gt_node_overlaps", (len(A),)) > 0]
     if len(A) and (A[:, 0].max() >= num_ref or A[:, 1].max() >= num_src or A.min() < 0):
-        raise ValueError(f"{f}: gt_node_corr expected indices within ({num_ref}, {num_src}), "
-                         f"got max ({A[:, 0].max()}, {A[:, 1].max()})")
+        raise ValueError(
+            f"{f}: gt_node_corr expected indices within ({num_ref}, {num_src}), "
+            f"got max ({A[:, 0].max()}, {A[:, 1].max()})"
+        )
     ref = np.zeros(num_ref, dtype=bool)
     src = np.zeros(num_src, dtype=bool)
     ref[A[:, 0]] = True

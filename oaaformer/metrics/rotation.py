@@ -2,6 +2,7 @@
 
 All inputs are float64 (converted); transforms map source onto reference (docs/design.md, Conventions).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,12 +25,17 @@ def mat2quat(R) -> np.ndarray:
     M = as_f64(R, "mat2quat", "R", (3, 3))
     qxx, qyx, qzx, qxy, qyy, qzy, qxz, qyz, qzz = M.flat
     # Only the lower triangle is read by eigh (as in nibabel).
-    K = np.array([
-        [qxx - qyy - qzz, 0.0, 0.0, 0.0],
-        [qyx + qxy, qyy - qxx - qzz, 0.0, 0.0],
-        [qzx + qxz, qzy + qyz, qzz - qxx - qyy, 0.0],
-        [qyz - qzy, qzx - qxz, qxy - qyx, qxx + qyy + qzz],
-    ]) / 3.0
+    K = (
+        np.array(
+            [
+                [qxx - qyy - qzz, 0.0, 0.0, 0.0],
+                [qyx + qxy, qyy - qxx - qzz, 0.0, 0.0],
+                [qzx + qxz, qzy + qyz, qzz - qxx - qyy, 0.0],
+                [qyz - qzy, qzx - qxz, qxy - qyx, qxx + qyy + qzz],
+            ]
+        )
+        / 3.0
+    )
     vals, vecs = np.linalg.eigh(K)
     q = vecs[[3, 0, 1, 2], np.argmax(vals)]
     if q[0] < 0:
@@ -60,8 +66,7 @@ def transform_errors(T_est, T_gt) -> tuple[float, float]:
     """``(RRE degrees, RTE)`` of two ``(4, 4)`` transforms (3DMatch / KITTI definitions)."""
     a = as_transform(T_est, "transform_errors", "T_est")
     b = as_transform(T_gt, "transform_errors", "T_gt")
-    return (relative_rotation_error(a[:3, :3], b[:3, :3]),
-            relative_translation_error(a[:3, 3], b[:3, 3]))
+    return (relative_rotation_error(a[:3, :3], b[:3, :3]), relative_translation_error(a[:3, 3], b[:3, 3]))
 
 
 def isotropic_errors(T_est, T_gt) -> tuple[float, float]:

@@ -4,6 +4,7 @@ Convention: ``T_gt`` (gt.log) maps fragment id1 (source) into fragment id0 (refe
 estimate ``T_est`` has the same direction. ``info`` is the 6x6 gt.info matrix Σ in the order
 ``(t_x, t_y, t_z, q_x, q_y, q_z)``; ``Σ[0][0]`` (the number of points used) is the normaliser.
 """
+
 from __future__ import annotations
 
 from collections.abc import Hashable, Mapping
@@ -34,6 +35,7 @@ def overlap_information_matrix(src_points, ref_points, T_gt, radius: float) -> n
     ``radius`` under the ground truth (the overlap), for benchmarks without a gt.info (the
     synthetic scenes). All-zero when nothing overlaps (the pair then fails, as a zero gt.info)."""
     from scipy.spatial import cKDTree
+
     f = "overlap_information_matrix"
     src = as_f64(src_points, f, "src_points", (None, 3))
     ref = as_f64(ref_points, f, "ref_points", (None, 3))
@@ -75,7 +77,7 @@ def info_rmse_squared(T_est, T_gt, info) -> float:
 
 def info_registration_success(T_est, T_gt, info, rmse_threshold: float = 0.2) -> bool:
     """One pair's RR indicator: ``RMSE² < rmse_threshold²`` (strict)."""
-    return bool(info_rmse_squared(T_est, T_gt, info) < rmse_threshold ** 2)
+    return bool(info_rmse_squared(T_est, T_gt, info) < rmse_threshold**2)
 
 
 def registration_recall_3dmatch(
@@ -109,12 +111,11 @@ def registration_recall_3dmatch(
             continue
         T_est = estimates.get(key)
         e = float("inf") if T_est is None else info_rmse_squared(T_est, T_gt, info)
-        ok = e < rmse_threshold ** 2
+        ok = e < rmse_threshold**2
         success[key] = ok
         rmse2[key] = e
         per_scene_n[scene] = per_scene_n.get(scene, 0) + 1
         per_scene_hits[scene] = per_scene_hits.get(scene, 0) + int(ok)
     per_scene = {s: per_scene_hits[s] / per_scene_n[s] for s in per_scene_n}
     rr = float(np.mean(list(per_scene.values()))) if per_scene else float("nan")
-    return {"rr": rr, "per_scene": per_scene, "num_pairs": per_scene_n, "success": success,
-            "rmse2": rmse2}
+    return {"rr": rr, "per_scene": per_scene, "num_pairs": per_scene_n, "success": success, "rmse2": rmse2}

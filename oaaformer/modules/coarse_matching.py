@@ -5,6 +5,7 @@ GeoTransformer's dual-normalised global top-k, with a cap and an empty-set fallb
 Matrices are laid out ``[ref, src]``: ``D2[j, i] = |h^Q_j - h^P_i|^2 = 2 - 2 h^Q_j . h^P_i`` for
 L2-normalised features. Only superpoints with non-empty patches take part.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -17,6 +18,7 @@ from .geotransformer.embedding import angle_knn
 class CoarseMatches(NamedTuple):
     """``matches (M, 2) int64 [ref_node, src_node]``, ``scores (M,)``, ``fallback``: the SMM produced
     nothing and the top-k fallback was used; ``num_raw``: |C^| before the cap (SMM) or M (top-k)."""
+
     matches: torch.Tensor
     scores: torch.Tensor
     fallback: bool
@@ -24,8 +26,9 @@ class CoarseMatches(NamedTuple):
 
 
 def _empty(device, dtype) -> CoarseMatches:
-    return CoarseMatches(torch.zeros((0, 2), dtype=torch.long, device=device),
-                         torch.zeros((0,), dtype=dtype, device=device), False, 0)
+    return CoarseMatches(
+        torch.zeros((0, 2), dtype=torch.long, device=device), torch.zeros((0,), dtype=dtype, device=device), False, 0
+    )
 
 
 def feature_sqdist(ref_feats: torch.Tensor, src_feats: torch.Tensor) -> torch.Tensor:
@@ -34,9 +37,16 @@ def feature_sqdist(ref_feats: torch.Tensor, src_feats: torch.Tensor) -> torch.Te
 
 
 @torch.no_grad()
-def dual_topk_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_masks: torch.Tensor,
-                       src_masks: torch.Tensor, k: int, ref_overlap: torch.Tensor | None = None,
-                       src_overlap: torch.Tensor | None = None, theta_o: float = 0.5) -> CoarseMatches:
+def dual_topk_matching(
+    ref_feats: torch.Tensor,
+    src_feats: torch.Tensor,
+    ref_masks: torch.Tensor,
+    src_masks: torch.Tensor,
+    k: int,
+    ref_overlap: torch.Tensor | None = None,
+    src_overlap: torch.Tensor | None = None,
+    theta_o: float = 0.5,
+) -> CoarseMatches:
     """GeoTr matching: ``S = exp(-D2)``, ``S~ = (S / sum_src S) * (S / sum_ref S)``, global top-k.
 
     With overlap scores given, pairs where either ``O <= theta_o`` are excluded before the top-k
@@ -72,11 +82,23 @@ def dual_topk_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_mas
 
 
 @torch.no_grad()
-def soft_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_points: torch.Tensor,
-                  src_points: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
-                  ref_overlap: torch.Tensor | None = None, src_overlap: torch.Tensor | None = None, *,
-                  tau: float = 0.1, theta_m: float = 0.05, k_s: int = 3, theta_o: float = 0.5,
-                  max_coarse: int = 1024, fallback_k: int = 256) -> CoarseMatches:
+def soft_matching(
+    ref_feats: torch.Tensor,
+    src_feats: torch.Tensor,
+    ref_points: torch.Tensor,
+    src_points: torch.Tensor,
+    ref_masks: torch.Tensor,
+    src_masks: torch.Tensor,
+    ref_overlap: torch.Tensor | None = None,
+    src_overlap: torch.Tensor | None = None,
+    *,
+    tau: float = 0.1,
+    theta_m: float = 0.05,
+    k_s: int = 3,
+    theta_o: float = 0.5,
+    max_coarse: int = 1024,
+    fallback_k: int = 256,
+) -> CoarseMatches:
     """Soft matching module (paper Section 3.2, Eqs. 5-6).
 
     ``S_0 = softmax over ref of -D2/tau`` (per src column), ``S_1 = softmax over src`` (per ref row).
@@ -101,24 +123,24 @@ def soft_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_points: 
     if ri.numel() == 0 or si.numel() == 0:
         return _empty(ref_feats.device, ref_feats.dtype)
     na, nb = ri.numel(), si.numel()
-    logits = -feature_sqdist(ref_feats[ri], src_feats[si]) / tau               # (na, nb)
-    s0 = torch.softmax(logits, dim=0)                                          # sums to 1 over ref
-    s1 = torch.softmax(logits, dim=1)                                          # sums to 1 over src
-    knn_ref = angle_knn(ref_points[ri], k_s)                                   # (na, k')
-    knn_src = angle_knn(src_points[si], k_s)                                   # (nb, k')
+    logits = -feature_sqdist(ref_feats[ri], src_feats[si]) / tau  # (na, nb)
+    s0 = torch.softmax(logits, dim=0)  # sums to 1 over ref
+    s1 = torch.softmax(logits, dim=1)  # sums to 1 over src
+    knn_ref = angle_knn(ref_points[ri], k_s)  # (na, k')
+    knn_src = angle_knn(src_points[si], k_s)  # (nb, k')
     # source side: candidates {j*} U kNN_Q(j*) for every src column i
-    j_star = logits.argmax(dim=0)                                              # (nb,)
-    cand_r = torch.cat([j_star.unsqueeze(1), knn_ref[j_star]], 1)              # (nb, 1+k')
+    j_star = logits.argmax(dim=0)  # (nb,)
+    cand_r = torch.cat([j_star.unsqueeze(1), knn_ref[j_star]], 1)  # (nb, 1+k')
     cand_s = torch.arange(nb, device=ri.device).unsqueeze(1).expand_as(cand_r)
     keep0 = s0[cand_r, cand_s] >= theta_m
     keys0 = cand_r[keep0] * nb + cand_s[keep0]
     # target side: candidates {i*} U kNN_P(i*) for every ref row j
-    i_star = logits.argmax(dim=1)                                              # (na,)
-    cand_s1 = torch.cat([i_star.unsqueeze(1), knn_src[i_star]], 1)             # (na, 1+k')
+    i_star = logits.argmax(dim=1)  # (na,)
+    cand_s1 = torch.cat([i_star.unsqueeze(1), knn_src[i_star]], 1)  # (na, 1+k')
     cand_r1 = torch.arange(na, device=ri.device).unsqueeze(1).expand_as(cand_s1)
     keep1 = s1[cand_r1, cand_s1] >= theta_m
     keys1 = cand_r1[keep1] * nb + cand_s1[keep1]
-    keys = torch.unique(torch.cat([keys0, keys1]))                             # sorted (ref, src)
+    keys = torch.unique(torch.cat([keys0, keys1]))  # sorted (ref, src)
     r, c = keys // nb, keys % nb
     if ref_overlap is not None and src_overlap is not None:
         ok = (ref_overlap[ri[r]] > theta_o) & (src_overlap[si[c]] > theta_o)

@@ -5,6 +5,7 @@ with the fewest ops wins (one padded batch for all clouds, fused log-sum-exps). 
 bound by arithmetic and memory traffic, so there the cache-friendly form wins (per-cloud
 embeddings without padding, Sinkhorn rounds in place). Both forms compute the same numbers.
 """
+
 from __future__ import annotations
 
 import torch

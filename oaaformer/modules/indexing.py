@@ -6,6 +6,7 @@ pooling, where every row is gathered tens of times, that sort dominated a whole 
 ``index_select`` gives the same forward values and accumulates its gradient with ``index_add_``
 (atomic adds on CUDA).
 """
+
 from __future__ import annotations
 
 import torch

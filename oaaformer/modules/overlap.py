@@ -3,6 +3,7 @@
 Both heads map the coarse features ``H^Q (a, d)``, ``H^P (b, d)`` to overlap-aware features
 ``H_o`` and per-superpoint overlap scores ``O`` in ``[0, 1]``.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,18 +41,19 @@ class OverlapRegionDetection(nn.Module):
         self.score = nn.Linear(d_model, 1)
         self.logit_scale = float(logit_scale) if logit_scale is not None else 1.0 / math.sqrt(d_model)
 
-    def forward(self, ref_feats: torch.Tensor, src_feats: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, ref_feats: torch.Tensor, src_feats: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Args:
             ref_feats: ``H^Q (a, d)``; src_feats: ``H^P (b, d)``.
 
         Returns:
             ``H_o^Q (a, d)``, ``H_o^P (b, d)``, ``O^Q (a,)``, ``O^P (b,)``.
         """
-        ref_token = self.token_layer(ref_feats.max(dim=0, keepdim=True)[0], ref_feats)   # G_o^Q (1, d)
-        src_token = self.token_layer(src_feats.max(dim=0, keepdim=True)[0], src_feats)   # G_o^P (1, d)
-        ref_o = self.feature_layer(ref_feats, src_token)                                 # H_o^Q
-        src_o = self.feature_layer(src_feats, ref_token)                                 # H_o^P
+        ref_token = self.token_layer(ref_feats.max(dim=0, keepdim=True)[0], ref_feats)  # G_o^Q (1, d)
+        src_token = self.token_layer(src_feats.max(dim=0, keepdim=True)[0], src_feats)  # G_o^P (1, d)
+        ref_o = self.feature_layer(ref_feats, src_token)  # H_o^Q
+        src_o = self.feature_layer(src_feats, ref_token)  # H_o^P
         return ref_o, src_o, self._scores(ref_o, ref_token), self._scores(src_o, src_token)
 
     def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> list[tuple]:
@@ -65,13 +67,13 @@ class OverlapRegionDetection(nn.Module):
         feats = list(ref_feats) + list(src_feats)
         sizes = [f.shape[0] for f in feats]
         mask = sequence_mask(sizes, feats[0].device)
-        x = pad_rows(torch.cat(feats), mask)                                             # (2B, L, d)
+        x = pad_rows(torch.cat(feats), mask)  # (2B, L, d)
         pooled = x.masked_fill(~mask.unsqueeze(-1), float("-inf")).max(dim=1, keepdim=True)[0]
-        tokens = self.token_layer.forward_padded(pooled, x, mask)                        # (2B, 1, d)
-        other = torch.cat([tokens[num_pairs:], tokens[:num_pairs]])                      # the other cloud's token
+        tokens = self.token_layer.forward_padded(pooled, x, mask)  # (2B, 1, d)
+        other = torch.cat([tokens[num_pairs:], tokens[:num_pairs]])  # the other cloud's token
         one_key = mask.new_ones(len(feats), 1)
-        feats_o = self.feature_layer.forward_padded(x, other, one_key)                   # (2B, L, d)
-        own = tokens.expand(-1, x.shape[1], -1)[mask]                                    # (sum n, d)
+        feats_o = self.feature_layer.forward_padded(x, other, one_key)  # (2B, L, d)
+        own = tokens.expand(-1, x.shape[1], -1)[mask]  # (sum n, d)
         flat_o = feats_o[mask]
         h, o = flat_o.split(sizes), self._scores(flat_o, own).split(sizes)
         return [(h[b], h[num_pairs + b], o[b], o[num_pairs + b]) for b in range(num_pairs)]
@@ -95,13 +97,16 @@ class OverlapMLPHead(nn.Module):
         self.hidden = nn.Linear(d_model, d_model)
         self.out = nn.Linear(d_model, 1)
 
-    def forward(self, ref_feats: torch.Tensor, src_feats: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, ref_feats: torch.Tensor, src_feats: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Same signature as :class:`OverlapRegionDetection`."""
+
         def score(h):
             hidden = F.relu(self.hidden(h))
             with float32_region(hidden.device):  # as in OverlapRegionDetection._scores
                 return torch.sigmoid(self.out(at_least_float32(hidden))).squeeze(-1)
+
         return ref_feats, src_feats, score(ref_feats), score(src_feats)
 
     def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> list[tuple]:

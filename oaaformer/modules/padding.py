@@ -1,5 +1,6 @@
 """Zero-padded batches of variable-length sequences (the clouds or regions of a training batch),
 so that a layer runs once per batch instead of once per cloud."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence

@@ -1,4 +1,5 @@
 """Point-to-node partition without any (points x nodes) table beyond a chunk."""
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -18,6 +19,7 @@ class Partition(NamedTuple):
     columns that would be padding in every patch (e.g. ModelNet's K = 128 for patches of at most
     ~20 points): everything downstream masks pads, so only the cost changes.
     """
+
     point_to_node: torch.Tensor
     node_masks: torch.Tensor
     patch_idx: torch.Tensor
@@ -38,7 +40,7 @@ def nearest_node(points: torch.Tensor, nodes: torch.Tensor, chunk_elements: int 
     chunk = max(1, chunk_elements // max(1, 3 * a))
     idx, dist = [], []
     for s in range(0, m, chunk):
-        d2 = ((points[s:s + chunk, None, :] - nodes[None, :, :]) ** 2).sum(-1)  # (c, a)
+        d2 = ((points[s : s + chunk, None, :] - nodes[None, :, :]) ** 2).sum(-1)  # (c, a)
         v, i = d2.min(dim=1)
         idx.append(i)
         dist.append(v)
@@ -66,8 +68,12 @@ def point_to_node_partition(points: torch.Tensor, nodes: torch.Tensor, k: int) -
     dev = points.device
     if a == 0 or m == 0:
         # one pad column (like the trimmed tables), so an empty cloud does not widen a batch's patches
-        return Partition(torch.zeros((m,), dtype=torch.long, device=dev), torch.zeros((a,), dtype=torch.bool, device=dev),
-                         torch.full((a, 1), m, dtype=torch.long, device=dev), torch.zeros((a, 1), dtype=torch.bool, device=dev))
+        return Partition(
+            torch.zeros((m,), dtype=torch.long, device=dev),
+            torch.zeros((a,), dtype=torch.bool, device=dev),
+            torch.full((a, 1), m, dtype=torch.long, device=dev),
+            torch.zeros((a, 1), dtype=torch.bool, device=dev),
+        )
     p2n, d2 = nearest_node(points, nodes)
     # order points by (node, distance, index): stable sort by distance, then stable sort by node
     o1 = torch.sort(d2, stable=True)[1]

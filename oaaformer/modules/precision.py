@@ -1,4 +1,5 @@
 """Float32 islands inside a bf16 autocast (the trainer's GPU path)."""
+
 from __future__ import annotations
 
 import torch

@@ -11,10 +11,18 @@ the kind of the first point argument. The GIL is released while the kernels run.
   all cores; a count above the hardware's is capped at it with a ``ThreadCountWarning``);
   results are identical for every thread count.
 """
+
 from ._threads import ThreadCountWarning, get_num_threads, set_num_threads
 from .grid_subsample import GridSubsampleResult, grid_subsample
 from .neighbors import KnnResult, knn, radius_neighbors
 
-__all__ = ["grid_subsample", "radius_neighbors", "knn", "set_num_threads", "get_num_threads",
-           "ThreadCountWarning",
-           "GridSubsampleResult", "KnnResult"]
+__all__ = [
+    "grid_subsample",
+    "radius_neighbors",
+    "knn",
+    "set_num_threads",
+    "get_num_threads",
+    "ThreadCountWarning",
+    "GridSubsampleResult",
+    "KnnResult",
+]

@@ -17,6 +17,7 @@ Typical use (also by ``oaaformer.registration``)::
 Finiteness of coordinates is checked by the C++ core (without the GIL); ``check_finite=True``
 checks here instead for arrays that never reach a C++ check.
 """
+
 from __future__ import annotations
 
 import numbers
@@ -26,8 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["array_kind", "as_float_array", "as_points", "as_lengths", "as_real", "as_int",
-           "to_kind", "is_torch"]
+__all__ = ["array_kind", "as_float_array", "as_points", "as_lengths", "as_real", "as_int", "to_kind", "is_torch"]
 
 
 def is_torch(x: Any) -> bool:
@@ -42,11 +42,11 @@ def array_kind(x: Any, func: str, arg: str) -> str:
         return "numpy"
     if is_torch(x):
         if x.device.type != "cpu":
-            raise ValueError(f"{func}: {arg} must be a CPU tensor or numpy array, got a tensor on "
-                             f"{x.device}; call .cpu() first")
+            raise ValueError(
+                f"{func}: {arg} must be a CPU tensor or numpy array, got a tensor on {x.device}; call .cpu() first"
+            )
         return "torch"
-    raise TypeError(f"{func}: {arg} must be a numpy array or CPU torch tensor, got "
-                    f"{type(x).__name__}")
+    raise TypeError(f"{func}: {arg} must be a numpy array or CPU torch tensor, got {type(x).__name__}")
 
 
 def _to_numpy(x: Any, func: str, arg: str) -> np.ndarray:
@@ -61,12 +61,17 @@ def _to_numpy(x: Any, func: str, arg: str) -> np.ndarray:
 
 def _shape_str(shape: Sequence[int | None]) -> str:
     names = iter("NMKLPQ")
-    return "(" + ", ".join(next(names) if s is None else str(s) for s in shape) + \
-        ("," if len(shape) == 1 else "") + ")"
+    return "(" + ", ".join(next(names) if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
 
 
-def as_float_array(x: Any, func: str, arg: str, shape: Sequence[int | None] = (None, 3),
-                   check_finite: bool = False, dtype: Any = np.float32) -> np.ndarray:
+def as_float_array(
+    x: Any,
+    func: str,
+    arg: str,
+    shape: Sequence[int | None] = (None, 3),
+    check_finite: bool = False,
+    dtype: Any = np.float32,
+) -> np.ndarray:
     """Contiguous ``dtype`` (float32 unless given, e.g. float64 for the pose estimators)
     copy-or-view of ``x`` with the given shape (None = any size).
 
@@ -77,8 +82,9 @@ def as_float_array(x: Any, func: str, arg: str, shape: Sequence[int | None] = (N
     if a.dtype not in (np.float32, np.float64):
         raise TypeError(f"{func}: {arg} must be float32 or float64, got {a.dtype}")
     if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
-        raise ValueError(f"{func}: {arg} must be {_shape_str(shape)} {np.dtype(dtype).name}, "
-                         f"got shape {tuple(a.shape)} {a.dtype}")
+        raise ValueError(
+            f"{func}: {arg} must be {_shape_str(shape)} {np.dtype(dtype).name}, got shape {tuple(a.shape)} {a.dtype}"
+        )
     a = np.ascontiguousarray(a, dtype=dtype)
     if check_finite and not np.isfinite(a).all():
         raise ValueError(f"{func}: {arg} must have finite values, got NaN or Inf")
@@ -107,11 +113,9 @@ def as_lengths(x: Any, func: str, arg: str, total: int | None = None) -> np.ndar
         raise ValueError(f"{func}: {arg} must be (B,) int64, got shape {tuple(a.shape)}")
     a = np.ascontiguousarray(a, dtype=np.int64)
     if (a < 0).any():
-        raise ValueError(f"{func}: {arg} entries must be >= 0, got {a[a < 0][0]} at index "
-                         f"{int(np.argmax(a < 0))}")
+        raise ValueError(f"{func}: {arg} entries must be >= 0, got {a[a < 0][0]} at index {int(np.argmax(a < 0))}")
     if total is not None and int(a.sum()) != total:
-        raise ValueError(f"{func}: {arg} must sum to {total} (the number of points), got "
-                         f"sum {int(a.sum())}")
+        raise ValueError(f"{func}: {arg} must sum to {total} (the number of points), got sum {int(a.sum())}")
     return a
 
 
@@ -125,8 +129,7 @@ def as_real(x: Any, func: str, arg: str, positive: bool = True) -> float:
         raise TypeError(f"{func}: {arg} must be a real number, got {type(x).__name__}")
     v = float(x)
     if not np.isfinite(v) or (positive and v <= 0):
-        raise ValueError(f"{func}: {arg} must be a finite number{' > 0' if positive else ''}, "
-                         f"got {v}")
+        raise ValueError(f"{func}: {arg} must be a finite number{' > 0' if positive else ''}, got {v}")
     return v
 
 
@@ -148,5 +151,6 @@ def to_kind(out: Any, kind: str) -> Any:
         return type(out)(*conv) if hasattr(out, "_fields") else tuple(conv)
     if kind == "torch" and isinstance(out, np.ndarray):
         import torch
+
         return torch.from_numpy(out)
     return out

@@ -6,6 +6,7 @@ GeoTransformer grid in float32 (origin ``floor(min * float(1 / v)) * v``, voxel 
 ``d2 = (dx*dx + dy*dy) + dz*dz`` in float32, radius test ``float64(d2) < r*r``, order by
 ``(d2, index)`` via ``np.lexsort``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,7 +27,7 @@ def grid_subsample_ref(points: np.ndarray, lengths: np.ndarray, voxel_size: floa
     inv = np.float32(1.0 / np.float64(v))
     out, out_len, start = [], [], 0
     for n in np.asarray(lengths, dtype=np.int64):
-        p = points[start:start + n]
+        p = points[start : start + n]
         start += n
         if n == 0:
             out_len.append(0)
@@ -66,15 +67,14 @@ def _offsets(lengths) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(np.asarray(lengths, dtype=np.int64))])
 
 
-def radius_neighbors_ref(queries, supports, query_lengths, support_lengths, radius,
-                         max_neighbors=0) -> np.ndarray:
+def radius_neighbors_ref(queries, supports, query_lengths, support_lengths, radius, max_neighbors=0) -> np.ndarray:
     """``(Nq, K)`` int64, padded with ``Ns``; see ``oaaformer.ops.radius_neighbors``."""
     q = np.asarray(queries, dtype=np.float32)
     s = np.asarray(supports, dtype=np.float32)
     qo, so = _offsets(query_lengths), _offsets(support_lengths)
     rows = [None] * len(q)
     for b in range(len(qo) - 1):
-        qb, sb = q[qo[b]:qo[b + 1]], s[so[b]:so[b + 1]]
+        qb, sb = q[qo[b] : qo[b + 1]], s[so[b] : so[b + 1]]
         d2 = _sq_dist(qb, sb)
         mask = d2.astype(np.float64) < float(radius) * float(radius)
         for i, cols in enumerate(_sorted_rows(d2, mask)):
@@ -85,7 +85,7 @@ def radius_neighbors_ref(queries, supports, query_lengths, support_lengths, radi
     out = np.full((len(q), k), len(s), dtype=np.int64)
     for i, r in enumerate(rows):
         r = r[:k]
-        out[i, :len(r)] = r
+        out[i, : len(r)] = r
     return out
 
 
@@ -99,10 +99,10 @@ def knn_ref(queries, supports, k, query_lengths=None, support_lengths=None):
     idx = np.full((len(q), k), len(s), dtype=np.int64)
     dist = np.full((len(q), k), np.inf, dtype=np.float32)
     for b in range(len(qo) - 1):
-        qb, sb = q[qo[b]:qo[b + 1]], s[so[b]:so[b + 1]]
+        qb, sb = q[qo[b] : qo[b + 1]], s[so[b] : so[b + 1]]
         d2 = _sq_dist(qb, sb)
         for i, cols in enumerate(_sorted_rows(d2, np.ones_like(d2, dtype=bool))):
             cols = cols[:k]
-            idx[qo[b] + i, :len(cols)] = cols + so[b]
-            dist[qo[b] + i, :len(cols)] = d2[i, cols]
+            idx[qo[b] + i, : len(cols)] = cols + so[b]
+            dist[qo[b] + i, : len(cols)] = d2[i, cols]
     return idx, dist

@@ -4,6 +4,7 @@ hardware threads. Results never depend on it (every query/voxel is computed inde
 A count above the hardware's thread count is capped at it with a :class:`ThreadCountWarning`
 (OpenMP would try to start that many threads; tens of thousands exhaust the process). The C++
 core caps it again for callers that bypass Python."""
+
 from __future__ import annotations
 
 import os
@@ -23,6 +24,7 @@ class ThreadCountWarning(UserWarning):
 
 def _hardware_threads() -> int:
     from oaaformer import _ext
+
     return max(1, int(_ext.hardware_threads()))
 
 
@@ -39,8 +41,11 @@ def cap_threads(n: int, what: str) -> int:
     """``n`` capped at the hardware thread count, warning (naming ``what``) when it was above."""
     hw = _hardware_threads()
     if n > hw:
-        warnings.warn(f"{what}={n} is more than the {hw} hardware thread(s); using {hw}",
-                      ThreadCountWarning, stacklevel=_caller_stacklevel())
+        warnings.warn(
+            f"{what}={n} is more than the {hw} hardware thread(s); using {hw}",
+            ThreadCountWarning,
+            stacklevel=_caller_stacklevel(),
+        )
         return hw
     return n
 
@@ -49,8 +54,7 @@ def set_num_threads(n: int | None) -> None:
     """Use ``n >= 1`` threads in every op (capped at the hardware's count, with a warning);
     ``None`` restores the default (env var, else all)."""
     global _requested
-    _requested = None if n is None else cap_threads(
-        as_int(n, "set_num_threads", "n", minimum=1), "set_num_threads: n")
+    _requested = None if n is None else cap_threads(as_int(n, "set_num_threads", "n", minimum=1), "set_num_threads: n")
 
 
 def get_num_threads() -> int:
@@ -65,15 +69,16 @@ def get_num_threads() -> int:
         except ValueError:
             n = 0
         if n < 1:
-            raise ValueError(f"get_num_threads: environment variable {ENV_VAR} must be an int "
-                             f">= 1, got {env!r}")
+            raise ValueError(f"get_num_threads: environment variable {ENV_VAR} must be an int >= 1, got {env!r}")
         hw = _hardware_threads()
         if n > hw:
             if _warned_env != env:  # once per value, not once per op call
                 _warned_env = env
-                warnings.warn(f"environment variable {ENV_VAR}={n} is more than the {hw} hardware "
-                              f"thread(s); using {hw}", ThreadCountWarning,
-                              stacklevel=_caller_stacklevel())
+                warnings.warn(
+                    f"environment variable {ENV_VAR}={n} is more than the {hw} hardware thread(s); using {hw}",
+                    ThreadCountWarning,
+                    stacklevel=_caller_stacklevel(),
+                )
             return hw
         return n
     return _hardware_threads()

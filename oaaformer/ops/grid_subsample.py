@@ -1,4 +1,5 @@
 """Voxel-grid subsampling of packed point-cloud batches (C++ core)."""
+
 from __future__ import annotations
 
 from typing import Any, NamedTuple
@@ -9,7 +10,7 @@ from ._threads import get_num_threads
 
 
 class GridSubsampleResult(NamedTuple):
-    points: Any   # (M, 3) float32 barycentres
+    points: Any  # (M, 3) float32 barycentres
     lengths: Any  # (B,) int64 voxels per cloud
 
 

@@ -1,5 +1,6 @@
 """Exact radius and k-nearest-neighbour search on packed batches (C++ core: a cell grid per cloud,
 with the nanoflann kd-tree where the grid does not suit or cannot prove a kNN answer exact)."""
+
 from __future__ import annotations
 
 from typing import Any, NamedTuple
@@ -12,12 +13,13 @@ from ._threads import get_num_threads
 
 
 class KnnResult(NamedTuple):
-    indices: Any       # (Nq, k) int64, padded with Ns
+    indices: Any  # (Nq, k) int64, padded with Ns
     sq_distances: Any  # (Nq, k) float32, padded with +inf
 
 
-def radius_neighbors(queries: Any, supports: Any, query_lengths: Any, support_lengths: Any,
-                     radius: float, max_neighbors: int = 0) -> Any:
+def radius_neighbors(
+    queries: Any, supports: Any, query_lengths: Any, support_lengths: Any, radius: float, max_neighbors: int = 0
+) -> Any:
     """Supports of the same cloud strictly within ``radius`` of each query.
 
     A support ``s`` qualifies for query ``q`` when ``d2 < radius**2`` with
@@ -57,8 +59,9 @@ def radius_neighbors(queries: Any, supports: Any, query_lengths: Any, support_le
     return to_kind(out, kind)
 
 
-def knn(queries: Any, supports: Any, k: int, query_lengths: Any | None = None,
-        support_lengths: Any | None = None) -> KnnResult:
+def knn(
+    queries: Any, supports: Any, k: int, query_lengths: Any | None = None, support_lengths: Any | None = None
+) -> KnnResult:
     """The ``k`` nearest supports of each query (same cloud only when lengths are given).
 
     Exact search; rows sorted by increasing float32 ``d2 = (dx*dx + dy*dy) + dz*dz``, ties to
@@ -86,8 +89,10 @@ def knn(queries: Any, supports: Any, k: int, query_lengths: Any | None = None,
     s = as_points(supports, f, "supports")
     kk = as_int(k, f, "k", minimum=1)
     if (query_lengths is None) != (support_lengths is None):
-        raise ValueError(f"{f}: query_lengths and support_lengths must be given together, got "
-                         f"only {'query_lengths' if support_lengths is None else 'support_lengths'}")
+        raise ValueError(
+            f"{f}: query_lengths and support_lengths must be given together, got "
+            f"only {'query_lengths' if support_lengths is None else 'support_lengths'}"
+        )
     if query_lengths is None:
         ql = np.array([len(q)], dtype=np.int64)
         sl = np.array([len(s)], dtype=np.int64)
@@ -101,5 +106,6 @@ def knn(queries: Any, supports: Any, k: int, query_lengths: Any | None = None,
 
 def _check_same_batch(f: str, ql: np.ndarray, sl: np.ndarray) -> None:
     if len(ql) != len(sl):
-        raise ValueError(f"{f}: query_lengths and support_lengths must have the same length B, "
-                         f"got {len(ql)} and {len(sl)}")
+        raise ValueError(
+            f"{f}: query_lengths and support_lengths must have the same length B, got {len(ql)} and {len(sl)}"
+        )

@@ -11,6 +11,7 @@
 Every estimator returns a :class:`RegistrationResult` (LGR and the SVDs return transforms);
 transforms map source onto reference: ``ref ~= src @ R.T + t``.
 """
+
 from .estimate import ESTIMATORS, estimate_transform
 from .fpfh import fpfh_correspondences, fpfh_features
 from .fsr import fsr
@@ -19,5 +20,15 @@ from .ransac import ransac
 from .result import RegistrationResult
 from .svd import weighted_svd, weighted_svd_torch
 
-__all__ = ["RegistrationResult", "fsr", "ransac", "weighted_svd", "weighted_svd_torch", "lgr",
-           "fpfh_correspondences", "fpfh_features", "estimate_transform", "ESTIMATORS"]
+__all__ = [
+    "RegistrationResult",
+    "fsr",
+    "ransac",
+    "weighted_svd",
+    "weighted_svd_torch",
+    "lgr",
+    "fpfh_correspondences",
+    "fpfh_features",
+    "estimate_transform",
+    "ESTIMATORS",
+]

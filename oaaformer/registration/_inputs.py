@@ -4,6 +4,7 @@ Estimators take numpy arrays or CPU torch tensors (float32/float64); points go t
 C-contiguous float64, features as float32. ``to_host`` also accepts CUDA tensors (the model's
 outputs) and copies them to the CPU.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -13,8 +14,18 @@ import numpy as np
 
 from oaaformer.ops._convert import array_kind, as_float_array, as_int, as_real, is_torch
 
-__all__ = ["array_kind", "as_float_array", "as_int", "as_real", "f64", "f32_opt", "f64_opt",
-           "to_host", "is_torch", "num_threads_arg"]
+__all__ = [
+    "array_kind",
+    "as_float_array",
+    "as_int",
+    "as_real",
+    "f64",
+    "f32_opt",
+    "f64_opt",
+    "to_host",
+    "is_torch",
+    "num_threads_arg",
+]
 
 
 def f64(x: Any, func: str, arg: str, shape: Sequence[int | None]) -> np.ndarray:
@@ -42,6 +53,8 @@ def num_threads_arg(n: int | None, func: str) -> int:
     hardware thread count (with a warning)."""
     if n is None:
         from oaaformer.ops import get_num_threads
+
         return int(get_num_threads())
     from oaaformer.ops._threads import cap_threads
+
     return cap_threads(as_int(n, func, "num_threads", minimum=1), f"{func}: num_threads")

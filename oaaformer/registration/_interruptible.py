@@ -1,4 +1,5 @@
 """Keep long Open3D calls interruptible with Ctrl-C."""
+
 from __future__ import annotations
 
 import threading
@@ -27,8 +28,7 @@ def call_interruptibly(fn: Callable[..., Any], *args: Any, poll_s: float = 0.1, 
         except BaseException as exc:  # re-raised in the caller's thread
             box["error"] = exc
 
-    worker = threading.Thread(target=work, name=f"oaaformer-{getattr(fn, '__name__', 'call')}",
-                              daemon=True)
+    worker = threading.Thread(target=work, name=f"oaaformer-{getattr(fn, '__name__', 'call')}", daemon=True)
     worker.start()
     while worker.is_alive():
         worker.join(poll_s)

@@ -10,19 +10,28 @@ success flag uses (docs/benchmarks.md, "A success signal"): the inlier ratio alo
 separate successes from failures, because it depends on how many correspondences a cloud's
 density yields.
 """
+
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SupportMargin", "residuals", "support_margin", "success_signal", "MIN_INLIERS",
-           "MIN_SUPPORT_MARGIN", "SUPPORT_EXCLUSION", "MIN_EST_OVERLAP"]
+__all__ = [
+    "SupportMargin",
+    "residuals",
+    "support_margin",
+    "success_signal",
+    "MIN_INLIERS",
+    "MIN_SUPPORT_MARGIN",
+    "SUPPORT_EXCLUSION",
+    "MIN_EST_OVERLAP",
+]
 
 MIN_CORRESPONDENCES = 3  # below this no second pose can be estimated: it has no support
 # the success signal of the register API (RegisterResult.success)
 MIN_INLIERS = 20
-MIN_SUPPORT_MARGIN = 2.0   # inliers of the pose / of the best competing pose
-SUPPORT_EXCLUSION = 2.0    # the competing pose may not use correspondences within 2x the inlier radius
+MIN_SUPPORT_MARGIN = 2.0  # inliers of the pose / of the best competing pose
+SUPPORT_EXCLUSION = 2.0  # the competing pose may not use correspondences within 2x the inlier radius
 MIN_EST_OVERLAP = 0.10
 
 
@@ -31,6 +40,7 @@ class SupportMargin:
     """``num_inliers``: correspondences within ``radius`` of the pose; ``num_competing``: the
     inliers of the best pose found among those farther than ``exclusion x radius``;
     ``margin = num_inliers / max(1, num_competing)``."""
+
     num_inliers: int
     num_competing: int
     margin: float
@@ -42,9 +52,14 @@ def residuals(src: np.ndarray, ref: np.ndarray, transform: np.ndarray) -> np.nda
     return np.linalg.norm(np.asarray(src, np.float64) @ T[:3, :3].T + T[:3, 3] - np.asarray(ref, np.float64), axis=1)
 
 
-def support_margin(src: np.ndarray, ref: np.ndarray, transform: np.ndarray,
-                   solve: Callable[[np.ndarray], np.ndarray | None], radius: float,
-                   exclusion: float = 2.0) -> SupportMargin:
+def support_margin(
+    src: np.ndarray,
+    ref: np.ndarray,
+    transform: np.ndarray,
+    solve: Callable[[np.ndarray], np.ndarray | None],
+    radius: float,
+    exclusion: float = 2.0,
+) -> SupportMargin:
     """Support of ``transform`` against the best competing pose.
 
     Args:
@@ -91,10 +106,14 @@ def success_signal(num_inliers: int, margin: float, overlap: float) -> tuple[boo
         three terms, each relative to a comfortable value (50 inliers, margin 3, 30 % overlap; a
         margin of 1, a tie, gives 0); ``status`` is ``"ok"`` or says which checks failed.
     """
-    checks = [(num_inliers >= MIN_INLIERS, f"only {num_inliers} inliers (< {MIN_INLIERS})"),
-              (margin >= MIN_SUPPORT_MARGIN, f"support margin {margin:.2f} (< {MIN_SUPPORT_MARGIN:g}): another "
-                                             f"pose is almost as well supported"),
-              (overlap >= MIN_EST_OVERLAP, f"estimated overlap {overlap:.1%} (< {MIN_EST_OVERLAP:.0%})")]
+    checks = [
+        (num_inliers >= MIN_INLIERS, f"only {num_inliers} inliers (< {MIN_INLIERS})"),
+        (
+            margin >= MIN_SUPPORT_MARGIN,
+            f"support margin {margin:.2f} (< {MIN_SUPPORT_MARGIN:g}): another pose is almost as well supported",
+        ),
+        (overlap >= MIN_EST_OVERLAP, f"estimated overlap {overlap:.1%} (< {MIN_EST_OVERLAP:.0%})"),
+    ]
     failed = [msg for ok, msg in checks if not ok]
     # margin 1 (a tie) gives 0, margin 3 or more gives 1
     terms = [min(1.0, num_inliers / 50.0), float(np.clip((margin - 1.0) / 2.0, 0.0, 1.0)), min(1.0, overlap / 0.3)]

@@ -1,5 +1,6 @@
 """Hand-crafted correspondences: Open3D FPFH descriptors + mutual nearest neighbours in feature
 space, so FSR / RANSAC can run with no learned model. Open3D is imported lazily."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,9 @@ from ._inputs import as_real, f64
 __all__ = ["fpfh_correspondences", "fpfh_features"]
 
 
-def fpfh_features(points, voxel_size: float, normal_radius_factor: float = 2.0,
-                  feature_radius_factor: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+def fpfh_features(
+    points, voxel_size: float, normal_radius_factor: float = 2.0, feature_radius_factor: float = 5.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Voxel-downsample ``points (N, 3)`` at ``voxel_size`` and compute FPFH (Open3D's
     registration-tutorial settings: normals within 2 v (30 nn), FPFH within 5 v (100 nn)).
 
@@ -18,15 +20,16 @@ def fpfh_features(points, voxel_size: float, normal_radius_factor: float = 2.0,
         ``(points (M, 3) float64, feats (M, 33) float32)``, features L2-normalised.
     """
     import open3d as o3d
+
     v = as_real(voxel_size, "fpfh_features", "voxel_size")
     pts = f64(points, "fpfh_features", "points", (None, 3))
     if not np.isfinite(pts).all():
         raise ValueError("fpfh_features: points must have finite values, got NaN or Inf")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(v)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_factor * v,
-                                                              max_nn=30))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_factor * v, max_nn=30))
     f = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius_factor * v, max_nn=100))
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius_factor * v, max_nn=100)
+    )
     feats = np.array(f.data, dtype=np.float64).T  # a copy: Open3D's buffer is read-only
     feats /= np.maximum(np.linalg.norm(feats, axis=1, keepdims=True), 1e-12)
     return np.asarray(pcd.points, dtype=np.float64), feats.astype(np.float32)
@@ -48,6 +51,7 @@ def fpfh_correspondences(src_points, ref_points, voxel_size: float, mutual: bool
         ref_feats (K,33) float32)``, features L2-normalised, ordered by source point.
     """
     from scipy.spatial import cKDTree
+
     sp, sf = fpfh_features(src_points, voxel_size)
     rp, rf = fpfh_features(ref_points, voxel_size)
     if len(sp) == 0 or len(rp) == 0:

@@ -20,6 +20,7 @@ hypotheses are counted with float32 residuals (final mask float64).
 Without ``scores`` the confidence is ``v / max v`` (spectral matching on the correspondences);
 without features ``CM`` is the length term alone.
 """
+
 from __future__ import annotations
 
 import math
@@ -59,15 +60,32 @@ def _choice(value: Any, options, arg: str) -> str:
     return value
 
 
-def fsr(src_corr, ref_corr, scores=None, src_feats=None, ref_feats=None, *,
-        acceptance_radius: float = 0.1, compat_radius: float | None = None,
-        max_corr: int | None = 5000, seed_ratio: float = 0.3,
-        nms_radius: float | None = None, k: int = 20, sigma_s: float = 10.0,
-        refine_steps: int = 5, seed_score: str = "eig_conf", knn_space: str = "compat",
-        spectral_max: int = 1000, cm_length: bool = True, cm_zero_diag: bool = False,
-        power_iterations: int = 10, power_tol: float = 1e-6, svd_eps: float = 1e-5,
-        num_threads: int | None = None, return_hypotheses: bool = False
-        ) -> RegistrationResult:
+def fsr(
+    src_corr,
+    ref_corr,
+    scores=None,
+    src_feats=None,
+    ref_feats=None,
+    *,
+    acceptance_radius: float = 0.1,
+    compat_radius: float | None = None,
+    max_corr: int | None = 5000,
+    seed_ratio: float = 0.3,
+    nms_radius: float | None = None,
+    k: int = 20,
+    sigma_s: float = 10.0,
+    refine_steps: int = 5,
+    seed_score: str = "eig_conf",
+    knn_space: str = "compat",
+    spectral_max: int = 1000,
+    cm_length: bool = True,
+    cm_zero_diag: bool = False,
+    power_iterations: int = 10,
+    power_tol: float = 1e-6,
+    svd_eps: float = 1e-5,
+    num_threads: int | None = None,
+    return_hypotheses: bool = False,
+) -> RegistrationResult:
     """Robust rigid transform from putative correspondences with FSR.
 
     Args:
@@ -133,7 +151,9 @@ def fsr(src_corr, ref_corr, scores=None, src_feats=None, ref_feats=None, *,
             raise ValueError(f"fsr: nms_radius must be >= 0 or None, got {R}")
     mc = 0 if max_corr is None else as_int(max_corr, func, "max_corr", minimum=0)
     opts = dict(
-        acceptance_radius=tau, compat_radius=dc, nms_radius=R,
+        acceptance_radius=tau,
+        compat_radius=dc,
+        nms_radius=R,
         seed_ratio=as_real(seed_ratio, func, "seed_ratio"),
         k=as_int(k, func, "k", minimum=3),
         sigma_s=as_real(sigma_s, func, "sigma_s", positive=False),
@@ -142,22 +162,45 @@ def fsr(src_corr, ref_corr, scores=None, src_feats=None, ref_feats=None, *,
         knn_space=_choice(knn_space, KNN_SPACES, "knn_space"),
         power_iterations=as_int(power_iterations, func, "power_iterations", minimum=1),
         power_tol=as_real(power_tol, func, "power_tol", positive=False),
-        cm_zero_diag=bool(cm_zero_diag), cm_length=bool(cm_length), max_corr=mc,
+        cm_zero_diag=bool(cm_zero_diag),
+        cm_length=bool(cm_length),
+        max_corr=mc,
         spectral_max=as_int(spectral_max, func, "spectral_max", minimum=0),
         svd_eps=as_real(svd_eps, func, "svd_eps", positive=False),
         num_threads=_threads(num_threads, n, mc, seed_ratio, spectral_max, func),
-        return_hypotheses=bool(return_hypotheses))
+        return_hypotheses=bool(return_hypotheses),
+    )
     from oaaformer.ops._ext_loader import ext
+
     out = ext().fsr_register(src, ref, z, fs, fr, **opts)
-    details = {key: out[key] for key in ("seed_idx", "hyp_inliers", "best_seed", "used_idx",
-                                         "confidence", "spectral", "refine_iterations",
-                                         "k_used", "num_used")}
+    details = {
+        key: out[key]
+        for key in (
+            "seed_idx",
+            "hyp_inliers",
+            "best_seed",
+            "used_idx",
+            "confidence",
+            "spectral",
+            "refine_iterations",
+            "k_used",
+            "num_used",
+        )
+    }
     if return_hypotheses:
         for key in ("hypotheses", "hypothesis_ok", "consensus", "consensus_weights"):
             details[key] = out[key]
     status = int(out["status"])
     return RegistrationResult(
-        transform=out["transform"], num_inliers=out["num_inliers"],
-        inlier_mask=out["inlier_mask"], num_hypotheses=len(out["seed_idx"]),
-        num_correspondences=n, success=status != STATUS_FAILED, status=status,
-        time_s=time.perf_counter() - t0, method="fsr", message=out["message"], details=details)
+        transform=out["transform"],
+        num_inliers=out["num_inliers"],
+        inlier_mask=out["inlier_mask"],
+        num_hypotheses=len(out["seed_idx"]),
+        num_correspondences=n,
+        success=status != STATUS_FAILED,
+        status=status,
+        time_s=time.perf_counter() - t0,
+        method="fsr",
+        message=out["message"],
+        details=details,
+    )

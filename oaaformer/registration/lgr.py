@@ -8,6 +8,7 @@
    ``scores * [residual < acceptance_radius]``, the first with the winner's inlier mask;
 4. no patch with enough correspondences: start from a weighted SVD on all of them.
 """
+
 from __future__ import annotations
 
 __all__ = ["lgr"]
@@ -19,8 +20,15 @@ def _residuals(T, src, ref):
     return (moved - ref[None]).norm(dim=-1)
 
 
-def lgr(ref_corr_points, src_corr_points, corr_scores, corr_patch, acceptance_radius: float = 0.1,
-        refine_steps: int = 5, min_local_correspondences: int = 3):
+def lgr(
+    ref_corr_points,
+    src_corr_points,
+    corr_scores,
+    corr_patch,
+    acceptance_radius: float = 0.1,
+    refine_steps: int = 5,
+    min_local_correspondences: int = 3,
+):
     """Local-to-global registration.
 
     Args:
@@ -40,22 +48,29 @@ def lgr(ref_corr_points, src_corr_points, corr_scores, corr_patch, acceptance_ra
     from .svd import weighted_svd_torch
 
     func = "lgr"
-    for name, x in (("ref_corr_points", ref_corr_points), ("src_corr_points", src_corr_points),
-                    ("corr_scores", corr_scores), ("corr_patch", corr_patch)):
+    for name, x in (
+        ("ref_corr_points", ref_corr_points),
+        ("src_corr_points", src_corr_points),
+        ("corr_scores", corr_scores),
+        ("corr_patch", corr_patch),
+    ):
         if not isinstance(x, torch.Tensor):
             raise TypeError(f"{func}: {name} must be a torch tensor, got {type(x).__name__}")
     ref, src = ref_corr_points, src_corr_points
     K = src.shape[0] if src.dim() == 2 else -1
     if src.dim() != 2 or src.shape[1] != 3 or ref.shape != src.shape:
-        raise ValueError(f"{func}: src_corr_points and ref_corr_points must both be (K, 3), got "
-                         f"{tuple(src.shape)} and {tuple(ref.shape)}")
+        raise ValueError(
+            f"{func}: src_corr_points and ref_corr_points must both be (K, 3), got "
+            f"{tuple(src.shape)} and {tuple(ref.shape)}"
+        )
     if corr_scores.shape != (K,) or corr_patch.shape != (K,):
-        raise ValueError(f"{func}: corr_scores and corr_patch must be (K,) = ({K},), got "
-                         f"{tuple(corr_scores.shape)} and {tuple(corr_patch.shape)}")
+        raise ValueError(
+            f"{func}: corr_scores and corr_patch must be (K,) = ({K},), got "
+            f"{tuple(corr_scores.shape)} and {tuple(corr_patch.shape)}"
+        )
     if corr_patch.dtype not in (torch.int64, torch.int32):
         raise TypeError(f"{func}: corr_patch must be int64, got {corr_patch.dtype}")
-    if not (torch.isfinite(src).all() and torch.isfinite(ref).all()
-            and torch.isfinite(corr_scores).all()):
+    if not (torch.isfinite(src).all() and torch.isfinite(ref).all() and torch.isfinite(corr_scores).all()):
         raise ValueError(f"{func}: points and scores must have finite values, got NaN or Inf")
     if not acceptance_radius > 0:
         raise ValueError(f"{func}: acceptance_radius must be > 0, got {acceptance_radius}")
@@ -82,7 +97,7 @@ def lgr(ref_corr_points, src_corr_points, corr_scores, corr_patch, acceptance_ra
         ref_b[group, slot] = ref[order]
         w_b[group, slot] = scores[order]
         T_loc, ok = weighted_svd_torch(src_b[valid], ref_b[valid], w_b[valid], return_ok=True)
-        inl = _residuals(T_loc, src, ref) < acceptance_radius          # (P', K)
+        inl = _residuals(T_loc, src, ref) < acceptance_radius  # (P', K)
         count = torch.where(ok, inl.sum(dim=1), torch.full_like(ok, -1, dtype=torch.long))
         if int(count.max()) >= 0:
             best = int(torch.argmax(count))  # first maximum: the lowest patch id

@@ -1,5 +1,6 @@
 """RANSAC baseline: a thin wrapper over Open3D's ``registration_ransac_based_on_correspondence``.
 Open3D is imported lazily."""
+
 from __future__ import annotations
 
 import time
@@ -14,9 +15,18 @@ from .svd import weighted_svd
 __all__ = ["ransac"]
 
 
-def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50000,
-           confidence: float = 0.999, seed: int | None = None, *, ransac_n: int = 3,
-           checkers: bool = False, edge_length: float = 0.9) -> RegistrationResult:
+def ransac(
+    src_corr,
+    ref_corr,
+    inlier_threshold: float,
+    max_iterations: int = 50000,
+    confidence: float = 0.999,
+    seed: int | None = None,
+    *,
+    ransac_n: int = 3,
+    checkers: bool = False,
+    edge_length: float = 0.9,
+) -> RegistrationResult:
     """Open3D RANSAC on given correspondences ``(i, i)``.
 
     Args:
@@ -58,37 +68,51 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
             raise ValueError(f"ransac: {name} must have finite values, got NaN or Inf")
 
     def failed(msg: str) -> RegistrationResult:
-        return RegistrationResult(np.eye(4), 0, np.zeros(n, bool), 0, n, False, STATUS_FAILED,
-                                  time.perf_counter() - t0, "ransac", msg)
+        return RegistrationResult(
+            np.eye(4), 0, np.zeros(n, bool), 0, n, False, STATUS_FAILED, time.perf_counter() - t0, "ransac", msg
+        )
 
     if n < rn:
         return failed(f"fewer than ransac_n={rn} correspondences (got {n})")
     if not _well_posed(src, ref):
-        return failed("degenerate input: the correspondences are collinear or coincident (the "
-                      "rotation is undetermined)")
+        return failed(
+            "degenerate input: the correspondences are collinear or coincident (the rotation is undetermined)"
+        )
     import open3d as o3d
+
     reg = o3d.pipelines.registration
     if seed is not None:
         o3d.utility.random.seed(as_int(seed, func, "seed", minimum=0))
     ps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
     pr = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
     corr = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
-    check = ([reg.CorrespondenceCheckerBasedOnEdgeLength(el),
-              reg.CorrespondenceCheckerBasedOnDistance(thr)] if checkers else [])
+    check = (
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(el), reg.CorrespondenceCheckerBasedOnDistance(thr)]
+        if checkers
+        else []
+    )
     # in a worker thread, so that Ctrl-C stops a minutes-long RANSAC-50k at once
     res = call_interruptibly(
-        reg.registration_ransac_based_on_correspondence, ps, pr, corr, thr,
-        reg.TransformationEstimationPointToPoint(False), rn, check,
-        reg.RANSACConvergenceCriteria(iters, conf))
+        reg.registration_ransac_based_on_correspondence,
+        ps,
+        pr,
+        corr,
+        thr,
+        reg.TransformationEstimationPointToPoint(False),
+        rn,
+        check,
+        reg.RANSACConvergenceCriteria(iters, conf),
+    )
     if len(res.correspondence_set) < rn:
         return failed("no hypothesis reached ransac_n inliers")
     T = np.asarray(res.transformation, dtype=np.float64)
     mask = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < thr
     if mask.sum() < rn or not _well_posed(src[mask], ref[mask]):
-        return failed(f"degenerate consensus: the {int(mask.sum())} inliers of the best hypothesis are "
-                      f"collinear or coincident (the rotation is undetermined)")
-    return RegistrationResult(T, int(mask.sum()), mask, iters, n, True, STATUS_OK,
-                              time.perf_counter() - t0, "ransac")
+        return failed(
+            f"degenerate consensus: the {int(mask.sum())} inliers of the best hypothesis are "
+            f"collinear or coincident (the rotation is undetermined)"
+        )
+    return RegistrationResult(T, int(mask.sum()), mask, iters, n, True, STATUS_OK, time.perf_counter() - t0, "ransac")
 
 
 def _well_posed(src: np.ndarray, ref: np.ndarray) -> bool:

@@ -1,4 +1,5 @@
 """``RegistrationResult``: what every pose estimator of ``oaaformer.registration`` returns."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -9,9 +10,9 @@ import numpy as np
 
 __all__ = ["RegistrationResult", "STATUS_OK", "STATUS_FALLBACK", "STATUS_FAILED"]
 
-STATUS_OK = 0        # the estimator's own answer
+STATUS_OK = 0  # the estimator's own answer
 STATUS_FALLBACK = 1  # FSR: every hypothesis degenerate, weighted SVD on all correspondences
-STATUS_FAILED = 2    # nothing usable (too few / degenerate correspondences): identity
+STATUS_FAILED = 2  # nothing usable (too few / degenerate correspondences): identity
 _STATUS_NAMES = {STATUS_OK: "ok", STATUS_FALLBACK: "fallback", STATUS_FAILED: "failed"}
 
 
@@ -95,11 +96,13 @@ class RegistrationResult:
     def __repr__(self) -> str:
         t = ", ".join(f"{x:+.4f}" for x in self.translation)
         angle = np.degrees(np.arccos(np.clip((np.trace(self.rotation) - 1.0) / 2.0, -1.0, 1.0)))
-        s = (f"RegistrationResult(method={self.method!r}, success={self.success}, "
-             f"status={self.status} ({self.status_name}), "
-             f"inliers={self.num_inliers}/{self.num_correspondences} "
-             f"({100.0 * self.inlier_ratio:.1f}%), hypotheses={self.num_hypotheses}, "
-             f"time={1e3 * self.time_s:.2f} ms, rotation={angle:.2f} deg, translation=[{t}]")
+        s = (
+            f"RegistrationResult(method={self.method!r}, success={self.success}, "
+            f"status={self.status} ({self.status_name}), "
+            f"inliers={self.num_inliers}/{self.num_correspondences} "
+            f"({100.0 * self.inlier_ratio:.1f}%), hypotheses={self.num_hypotheses}, "
+            f"time={1e3 * self.time_s:.2f} ms, rotation={angle:.2f} deg, translation=[{t}]"
+        )
         if self.message:
             s += f", message={self.message!r}"
         return s + ")"

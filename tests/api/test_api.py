@@ -7,6 +7,7 @@ answer), diagnostics recomputed independently, warnings and errors. Accuracy che
 weights: they are in the ``needs bundled weights`` tests below, which skip with that reason while
 ``oaaformer/weights/`` holds no file and run as soon as one is shipped.
 """
+
 from __future__ import annotations
 
 import json
@@ -52,11 +53,14 @@ def _similar(T: np.ndarray, k: float, c: np.ndarray) -> np.ndarray:
 
 def _needs_bundled(name: str):
     if name not in api.bundled_weights():
-        pytest.skip(f"needs bundled weights oaaformer/weights/{name}.pth (absent from this checkout): "
-                    f"this accuracy check runs once they exist")
+        pytest.skip(
+            f"needs bundled weights oaaformer/weights/{name}.pth (absent from this checkout): "
+            f"this accuracy check runs once they exist"
+        )
 
 
 # ------------------------------------------------------------------------------- the result
+
 
 def test_result_shapes_and_values(result, pair):
     r = result
@@ -80,6 +84,7 @@ def test_result_shapes_and_values(result, pair):
     assert r.src_points.shape == (717, 3) and r.preprocessing["src"]["num_used"] == 717
     # the correspondences are points of the clouds the network saw (input frames and units)
     from scipy.spatial import cKDTree
+
     assert cKDTree(r.src_points).query(r.src_corr_points)[0].max() < 1e-5
     assert cKDTree(r.ref_points).query(r.ref_corr_points)[0].max() < 1e-5
     json.dumps(r.to_dict(arrays=True))  # JSON-ready
@@ -116,15 +121,20 @@ def test_diagnostics_recomputed_independently(result):
 
 def test_every_input_kind_gives_the_same_answer(tiny, pair, result, tmp_path):
     import open3d as o3d
+
     src, ref = pair["src_points"], pair["ref_points"]
     np.save(tmp_path / "src.npy", src)
     torch.save(torch.from_numpy(ref), tmp_path / "ref.pth")
     o3d_ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
     o3d_t_src = o3d.t.geometry.PointCloud(o3d.core.Tensor(src))
-    kinds = [(o3d_t_src, o3d_ref),                                   # Open3D (tensor and legacy)
-             (str(tmp_path / "src.npy"), tmp_path / "ref.pth"),          # file paths (str, Path)
-             (np.hstack([src, np.ones((len(src), 2))]).tolist(),         # lists, extra columns dropped
-              torch.from_numpy(ref).float())]                            # a float32 tensor
+    kinds = [
+        (o3d_t_src, o3d_ref),  # Open3D (tensor and legacy)
+        (str(tmp_path / "src.npy"), tmp_path / "ref.pth"),  # file paths (str, Path)
+        (
+            np.hstack([src, np.ones((len(src), 2))]).tolist(),  # lists, extra columns dropped
+            torch.from_numpy(ref).float(),
+        ),
+    ]  # a float32 tensor
     for s, r in kinds:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", OAAFormerWarning)
@@ -140,8 +150,9 @@ def test_similarity_equivariance_units_and_offsets(tiny, pair, result):
     with warnings.catch_warnings():
         warnings.simplefilter("error", OAAFormerWarning)  # correct units: no units warning
         warnings.filterwarnings("ignore", "the model is UNTRAINED", OAAFormerWarning)
-        mm = oaaformer.register(src * k + c, ref * k + c, model=tiny, estimator="svd",
-                                voxel_size=k * tiny.cfg.backbone.init_voxel_size)
+        mm = oaaformer.register(
+            src * k + c, ref * k + c, model=tiny, estimator="svd", voxel_size=k * tiny.cfg.backbone.init_voxel_size
+        )
     expected = _similar(result.transform, k, c)
     np.testing.assert_allclose(mm.transform[:3, :3], expected[:3, :3], atol=1e-5)
     np.testing.assert_allclose(mm.transform[:3, 3], expected[:3, 3], rtol=0, atol=1e-4 * k)
@@ -165,7 +176,7 @@ def test_units_warning_names_the_fix(tiny, pair):
 def test_large_inputs_are_downsampled_with_a_warning(tiny, rng):
     dense = rng.normal(size=(60000, 3))
     dense /= np.linalg.norm(dense, axis=1, keepdims=True)  # 60k points on the unit sphere
-    other = dense[: 40000] @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T
+    other = dense[:40000] @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T
     with pytest.warns(OAAFormerWarning, match="more than max_points=1500; downsampled"):
         r = oaaformer.register(dense, other, model=tiny, estimator="svd", max_points=1500)
     pre = r.preprocessing["src"]
@@ -173,10 +184,17 @@ def test_large_inputs_are_downsampled_with_a_warning(tiny, rng):
     assert len(r.src_points) == 1500
     # capped points are a subset of the grid barycentres of the input (grid at the model voxel)
     from oaaformer.ops import grid_subsample
+
     centre = np.asarray(r.preprocessing["centre"])
-    grid = np.asarray(grid_subsample(dense - centre, np.array([len(dense)]), tiny.cfg.backbone.init_voxel_size).points,
-                      dtype=np.float64) + centre
+    grid = (
+        np.asarray(
+            grid_subsample(dense - centre, np.array([len(dense)]), tiny.cfg.backbone.init_voxel_size).points,
+            dtype=np.float64,
+        )
+        + centre
+    )
     from scipy.spatial import cKDTree
+
     assert cKDTree(grid).query(r.src_points)[0].max() < 1e-5
 
 
@@ -232,9 +250,11 @@ def test_register_many_matches_register(tiny, pair, result):
 
 # ----------------------------------------------------------------------------- model loading
 
+
 def test_load_model_from_checkpoint(tmp_path, tiny):
     from oaaformer.config import load_config
     from oaaformer.io import CheckpointMismatchError, save_checkpoint
+
     cfg = load_config("tiny", "backbone.neighbor_limits=[30, 30, 30]")
     path = save_checkpoint(tmp_path / "t.pth", tiny, cfg, step=123)
     m = api.load_model(path, device="cpu")
@@ -256,6 +276,7 @@ def test_bundled_weights_missing_message(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------ real data
 
+
 def _real_pair(shared_data):
     d = shared_data / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
     gt = json.loads((d / "gt.json").read_text())
@@ -276,8 +297,10 @@ def test_real_3dmatch_pair_runs(shared_data, tiny):
     assert pre["num_input"] == 19084 and pre["downsampled"] and 200 < pre["num_used"] < 19084 / 10
     assert 0.005 < pre["spacing"] < 0.02  # ~1.2 cm, in metres
     from scipy.spatial import cKDTree  # grid at 10 cm: no two used points closer than ~a voxel apart
+
     assert np.median(cKDTree(r.src_points).query(r.src_points, k=2)[0][:, 1]) > 0.05
     from oaaformer.metrics import transform_errors
+
     rre, rte = transform_errors(r.transform, T_gt)
     assert np.isfinite(rre) and np.isfinite(rte)  # accuracy: see test_real_3dmatch_pair_accuracy
 
@@ -287,6 +310,7 @@ def test_real_3dmatch_pair_accuracy(shared_data):
     src_path, ref_path, T_gt = _real_pair(shared_data)
     r = oaaformer.register(src_path, ref_path, weights="scenes", device="cpu")
     from oaaformer.metrics import transform_errors
+
     rre, rte = transform_errors(r.transform, T_gt)
     assert rre < 15.0 and rte < 0.3, (rre, rte)  # the generic RR thresholds (cfg.eval)
     assert r.success

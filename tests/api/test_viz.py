@@ -1,4 +1,5 @@
 """oaaformer.viz: headless PNGs that really show the registration (colours checked pixel-wise)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,11 +40,23 @@ def test_png_with_inliers_outliers_and_overlap(tmp_path, scene, rng):
     idx = rng.choice(len(src), k, replace=False)
     src_c, ref_c = src[idx], ref[idx].copy()
     ref_c[:40] += rng.normal(scale=0.5, size=(40, 3))  # 40 outliers
-    path = render_registration(tmp_path / "fig.png", src, ref, T, gt_transform=T, src_corr=src_c, ref_corr=ref_c,
-                               corr_scores=rng.random(k), src_overlap_points=src[::20],
-                               src_overlap=np.linspace(0, 1, len(src[::20])), ref_overlap_points=ref[::20],
-                               ref_overlap=np.linspace(1, 0, len(ref[::20])), inlier_radius=0.05,
-                               title="test", max_lines=k)
+    path = render_registration(
+        tmp_path / "fig.png",
+        src,
+        ref,
+        T,
+        gt_transform=T,
+        src_corr=src_c,
+        ref_corr=ref_c,
+        corr_scores=rng.random(k),
+        src_overlap_points=src[::20],
+        src_overlap=np.linspace(0, 1, len(src[::20])),
+        ref_overlap_points=ref[::20],
+        ref_overlap=np.linspace(1, 0, len(ref[::20])),
+        inlier_radius=0.05,
+        title="test",
+        max_lines=k,
+    )
     assert is_png(path)
     img = mimage.imread(path)
     assert img.shape[0] > 300 and img.shape[1] > 1000
@@ -59,8 +72,17 @@ def test_png_with_inliers_outliers_and_overlap(tmp_path, scene, rng):
 def test_all_inliers_draw_no_red(tmp_path, scene, rng):
     src, ref, T = scene
     idx = rng.choice(len(src), 60, replace=False)
-    path = render_registration(tmp_path / "ok.png", src, ref, T, gt_transform=T, src_corr=src[idx],
-                               corr_scores=np.ones(60), ref_corr=ref[idx], inlier_radius=0.05)
+    path = render_registration(
+        tmp_path / "ok.png",
+        src,
+        ref,
+        T,
+        gt_transform=T,
+        src_corr=src[idx],
+        corr_scores=np.ones(60),
+        ref_corr=ref[idx],
+        inlier_radius=0.05,
+    )
     img = mimage.imread(path)
     panels = img[: int(0.88 * img.shape[0])]  # above the legend, which always names both colours
     assert _pixels_near(panels, INLIER_COLOR) > 50

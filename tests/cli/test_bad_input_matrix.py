@@ -5,6 +5,7 @@ CLI and the ops. Each case must give a clean one-line error (the CLIs: exit code
 The CLIs are called in-process (``main([...])``); every case runs in well under a second or two
 except the few that load a model or read a checkpoint.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,8 +27,11 @@ TIME_LIMIT_S = 30  # a case that takes longer is doing the work it should have r
 
 def _tree(folder: Path) -> dict:
     """Every file under ``folder`` with its content hash and mtime (what a case must not change)."""
-    return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +41,7 @@ def inputs(tmp_path_factory):
     from oaaformer.config import load_config
     from oaaformer.io.checkpoint import save_checkpoint
     from oaaformer.models import build_model
+
     d = tmp_path_factory.mktemp("inputs")
     pair = api.demo_pair(0)
     np.save(d / "src.npy", pair["src_points"])
@@ -49,8 +54,13 @@ def inputs(tmp_path_factory):
     model = build_model(cfg)
     bad = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, init_voxel_size=-0.05))
     save_checkpoint(d / "negative_voxel.pth", model, bad, step=10)
-    save_checkpoint(d / "negative_voxel_run.pth", model, bad, step=1,
-                    extra={"train_state": {"epoch": 0, "step_in_epoch": 1, "global_step": 1}})
+    save_checkpoint(
+        d / "negative_voxel_run.pth",
+        model,
+        bad,
+        step=1,
+        extra={"train_state": {"epoch": 0, "step_in_epoch": 1, "global_step": 1}},
+    )
     save_checkpoint(d / "weights_only.pth", model, cfg, step=10)
     (d / "existing.txt").write_text("the user's file\n")
     return d
@@ -77,6 +87,7 @@ def _one_line_error(text: str, *fragments: str) -> str:
 
 # --------------------------------------------------------------------------- register CLI
 
+
 def _register_cases(inp: Path):
     src, ref, mm_s, mm_r = (str(inp / n) for n in ("src.npy", "ref.npy", "mm_src.npy", "mm_ref.npy"))
     untrained = ["--weights", "untrained", "--device", "cpu"]
@@ -86,20 +97,27 @@ def _register_cases(inp: Path):
         "out_missing_folder": ([src, ref, *untrained, "--out", "{out}/no/such/T.txt"], ["does not exist"]),
         "out_exists": ([src, ref, *untrained, "--out", str(inp / "existing.txt")], ["exists", "--force"]),
         "out_bad_extension": ([src, ref, *untrained, "--out", "{out}/T.csv"], ["must end in .txt or .npy"]),
-        "same_output_twice": ([src, ref, *untrained, "--out", "{out}/T.npy", "--save-aligned", "{out}/T.npy"],
-                              ["name the same file"]),
+        "same_output_twice": (
+            [src, ref, *untrained, "--out", "{out}/T.npy", "--save-aligned", "{out}/T.npy"],
+            ["name the same file"],
+        ),
         "voxel_negative": ([src, ref, *untrained, "--voxel-size", "-1"], ["--voxel-size must be a positive"]),
         "voxel_nan": ([src, ref, *untrained, "--voxel-size", "nan"], ["--voxel-size must be a positive"]),
-        "voxel_tiny": ([src, ref, *untrained, "--voxel-size", "1e-12", "--out", "{out}/T.txt"],
-                       ["voxels at voxel_size=1e-12", "pass a voxel_size"]),
-        "millimetres": ([mm_s, mm_r, *untrained, "--out", "{out}/T.txt"],
-                        ["superpoints without voxel_size", "Pass voxel_size="]),
+        "voxel_tiny": (
+            [src, ref, *untrained, "--voxel-size", "1e-12", "--out", "{out}/T.txt"],
+            ["voxels at voxel_size=1e-12", "pass a voxel_size"],
+        ),
+        "millimetres": (
+            [mm_s, mm_r, *untrained, "--out", "{out}/T.txt"],
+            ["superpoints without voxel_size", "Pass voxel_size="],
+        ),
         "missing_input": ([str(inp / "nope.ply"), ref, *untrained], ["nope.ply"]),
         "estimator": ([src, ref, *untrained, "--estimator", "icp"], ["invalid choice: 'icp'"]),
         "weights_missing": ([src, ref, "--weights", str(inp / "nope.pth"), "--device", "cpu"], ["does not exist"]),
-        "weights_bad_config": ([src, ref, "--weights", str(inp / "negative_voxel.pth"), "--device", "cpu",
-                                "--out", "{out}/T.txt"],
-                               ["invalid config", "backbone.init_voxel_size must be a positive number"]),
+        "weights_bad_config": (
+            [src, ref, "--weights", str(inp / "negative_voxel.pth"), "--device", "cpu", "--out", "{out}/T.txt"],
+            ["invalid config", "backbone.init_voxel_size must be a positive number"],
+        ),
     }
 
 
@@ -109,6 +127,7 @@ REGISTER_CASES = sorted(_register_cases(Path("/")))
 @pytest.mark.parametrize("case", REGISTER_CASES)
 def test_register_cli(case, inputs, out_dir, capsys):
     from oaaformer.cli import main
+
     argv, fragments = _register_cases(inputs)[case]
     argv = [a.replace("{out}", str(out_dir)) for a in argv]
     before = _tree(inputs)
@@ -125,6 +144,7 @@ def test_register_cli(case, inputs, out_dir, capsys):
 
 def test_register_cli_help_lists_the_exit_codes(capsys):
     from oaaformer import cli
+
     with pytest.raises(SystemExit) as info:
         cli.main(["--help"])
     assert info.value.code == 0
@@ -138,19 +158,33 @@ def test_register_cli_prints_warnings_before_the_work(inputs, out_dir, capsys, m
     """A units warning is on stderr before the network runs, not after it."""
     from oaaformer import cli
     from oaaformer.models.oaaformer import OAAFormer
+
     seen = {}
     forward = OAAFormer.forward
 
     def spy(self, *args, **kwargs):
         seen["stderr_at_forward"] = capsys.readouterr().err
         return forward(self, *args, **kwargs)
+
     monkeypatch.setattr(OAAFormer, "forward", spy)
     src = np.load(inputs / "src.npy")
-    np.save(out_dir / "small_src.npy", src * 0.05)   # an object far smaller than the model's voxels
+    np.save(out_dir / "small_src.npy", src * 0.05)  # an object far smaller than the model's voxels
     np.save(out_dir / "small_ref.npy", np.load(inputs / "ref.npy") * 0.05)
     out_dir_files = _tree(out_dir)
-    code = cli.main(["register", str(out_dir / "small_src.npy"), str(out_dir / "small_ref.npy"),
-                     "--weights", "untrained", "--device", "cpu", "--estimator", "svd", "--json"])
+    code = cli.main(
+        [
+            "register",
+            str(out_dir / "small_src.npy"),
+            str(out_dir / "small_ref.npy"),
+            "--weights",
+            "untrained",
+            "--device",
+            "cpu",
+            "--estimator",
+            "svd",
+            "--json",
+        ]
+    )
     assert code == 0
     assert "warning: src: the cloud spans" in seen["stderr_at_forward"]
     assert _tree(out_dir) == out_dir_files
@@ -159,6 +193,7 @@ def test_register_cli_prints_warnings_before_the_work(inputs, out_dir, capsys, m
 
 
 # ------------------------------------------------------------------------------ python API
+
 
 @pytest.fixture(scope="module")
 def tiny():
@@ -187,15 +222,34 @@ def _api_cases(inp: Path):
         "estimator": (lambda m: reg(s, r, model=m, estimator="icp"), "estimator must be one of"),
         "batch_size": (lambda m: api.register_many([(s, r)], model=m, batch_size=0), "batch_size must be an int >= 1"),
         "one_point": (lambda m: reg(s[:1], r, model=m), "src has 1 point(s), need at least 3"),
-        "bad_config_checkpoint": (lambda m: api.load_model(inp / "negative_voxel.pth", device="cpu"),
-                                  "stores an invalid config: config: backbone.init_voxel_size must be a positive"),
+        "bad_config_checkpoint": (
+            lambda m: api.load_model(inp / "negative_voxel.pth", device="cpu"),
+            "stores an invalid config: config: backbone.init_voxel_size must be a positive",
+        ),
     }
 
 
-API_CASES = sorted([
-    "max_points_0", "max_points_neg", "max_points_float", "max_points_bool", "seed_str", "seed_negative",
-    "max_superpoints_0", "voxel_zero", "voxel_inf", "voxel_str", "voxel_1e-12", "voxel_1e-6_mm", "millimetres",
-    "estimator", "batch_size", "one_point", "bad_config_checkpoint"])
+API_CASES = sorted(
+    [
+        "max_points_0",
+        "max_points_neg",
+        "max_points_float",
+        "max_points_bool",
+        "seed_str",
+        "seed_negative",
+        "max_superpoints_0",
+        "voxel_zero",
+        "voxel_inf",
+        "voxel_str",
+        "voxel_1e-12",
+        "voxel_1e-6_mm",
+        "millimetres",
+        "estimator",
+        "batch_size",
+        "one_point",
+        "bad_config_checkpoint",
+    ]
+)
 
 
 @pytest.mark.parametrize("case", API_CASES)
@@ -219,6 +273,7 @@ def test_build_model_and_collate_refuse_bad_arguments():
     from oaaformer.config import load_config
     from oaaformer.data import collate
     from oaaformer.models import build_model
+
     with pytest.raises(TypeError, match=r"^build_model: cfg must be an oaaformer Config .*got NoneType$"):
         build_model(None)
     with pytest.raises(TypeError, match="got int"):
@@ -259,19 +314,23 @@ EVAL_CASES = {
     "samples": (["--out", "{out}/r.json", "--samples", "7"], ["--samples expected one of"]),
     "max_pairs": (["--out", "{out}/r.json", "--max-pairs", "0"], ["max-pairs"]),
     "estimator": (["--out", "{out}/r.json", "--estimator", "icp"], ["unknown estimator 'icp'"]),
-    "weights_bad_config": (["--out", "{out}/r.json", "--weights", "{inputs}/negative_voxel.pth"],
-                           ["backbone.init_voxel_size must be a positive number"]),
+    "weights_bad_config": (
+        ["--out", "{out}/r.json", "--weights", "{inputs}/negative_voxel.pth"],
+        ["backbone.init_voxel_size must be a positive number"],
+    ),
 }
 
 
 @pytest.mark.parametrize("case", sorted(EVAL_CASES))
 def test_eval_cli(case, inputs, out_dir, capsys):
     from oaaformer.eval import main
+
     extra, fragments = EVAL_CASES[case]
     extra = [a.replace("{out}", str(out_dir)).replace("{inputs}", str(inputs)) for a in extra]
     t0 = time.perf_counter()
-    code = main(["--benchmark", "synthetic", "--config", "tiny", "--device", "cpu", "--no-progress",
-                 "--max-pairs", "1", *extra])
+    code = main(
+        ["--benchmark", "synthetic", "--config", "tiny", "--device", "cpu", "--no-progress", "--max-pairs", "1", *extra]
+    )
     assert time.perf_counter() - t0 < TIME_LIMIT_S
     err = capsys.readouterr().err
     assert code == 2, err
@@ -280,11 +339,13 @@ def test_eval_cli(case, inputs, out_dir, capsys):
 
 def test_eval_cli_bad_benchmark(capsys):
     from oaaformer.eval import main
+
     assert main(["--benchmark", "nope"]) == 2
     _one_line_error(capsys.readouterr().err, "unknown benchmark 'nope'")
 
 
 # ------------------------------------------------------------------------------ train CLI
+
 
 @pytest.fixture
 def keep_signal_handlers():
@@ -302,20 +363,27 @@ def _train_cases():
         "out_in_proc": ([*base, "--out", "/proc/run"], ["--out", "cannot create folder '/proc/run'"]),
         "out_is_a_file": ([*base, "--out", "{out}/keep.txt"], ["is a file"]),
         "log_every_0": ([*base, "--out", "{out}/run", "--log-every", "0"], ["--log-every must be >= 1"]),
-        "checkpoint_every_0": ([*base, "--out", "{out}/run", "--checkpoint-every", "0"],
-                               ["--checkpoint-every must be >= 1"]),
+        "checkpoint_every_0": (
+            [*base, "--out", "{out}/run", "--checkpoint-every", "0"],
+            ["--checkpoint-every must be >= 1"],
+        ),
         "max_steps_0": ([*base, "--out", "{out}/run", "--max-steps", "0"], ["--max-steps must be >= 1"]),
         "time_limit": ([*base, "--out", "{out}/run", "--time-limit", "-5"], ["--time-limit must be a positive"]),
-        "negative_voxel_override": ([*base, "--out", "{out}/run", "backbone.init_voxel_size=-0.1"],
-                                    ["config: backbone.init_voxel_size must be a positive number, got -0.1"]),
+        "negative_voxel_override": (
+            [*base, "--out", "{out}/run", "backbone.init_voxel_size=-0.1"],
+            ["config: backbone.init_voxel_size must be a positive number, got -0.1"],
+        ),
         "unknown_preset": (["--config", "nope", "--out", "{out}/run"], ["unknown preset 'nope'"]),
         "resume_nothing": ([*base, "--out", "{out}/run", "--resume"], ["no checkpoint at"]),
-        "resume_weights_only": ([*base, "--out", "{out}/ckpt", "--resume"],
-                                ["holds no training state", "--init-weights"]),
-        "resume_bad_config": ([*base, "--out", "{out}/bad", "--resume"],
-                              ["invalid config", "backbone.init_voxel_size must be a positive number"]),
-        "init_weights_missing": ([*base, "--out", "{out}/run", "--init-weights", "{out}/none.pth"],
-                                 ["does not exist"]),
+        "resume_weights_only": (
+            [*base, "--out", "{out}/ckpt", "--resume"],
+            ["holds no training state", "--init-weights"],
+        ),
+        "resume_bad_config": (
+            [*base, "--out", "{out}/bad", "--resume"],
+            ["invalid config", "backbone.init_voxel_size must be a positive number"],
+        ),
+        "init_weights_missing": ([*base, "--out", "{out}/run", "--init-weights", "{out}/none.pth"], ["does not exist"]),
     }
 
 
@@ -324,6 +392,7 @@ def test_train_cli(case, inputs, tmp_path, capsys, keep_signal_handlers):
     import shutil
 
     from oaaformer.train import main
+
     (tmp_path / "keep.txt").write_text("mine\n")
     (tmp_path / "ckpt").mkdir()
     shutil.copy(inputs / "weights_only.pth", tmp_path / "ckpt" / "last.pth")
@@ -349,10 +418,18 @@ OPS_CASES = {
     "set_threads_str": (lambda: ops.set_num_threads("x"), TypeError, "^set_num_threads: n must be an int"),
     "set_threads_float": (lambda: ops.set_num_threads(1.5), TypeError, "^set_num_threads: n must be an int"),
     "knn_k0": (lambda: ops.knn(np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32), 0), ValueError, "k"),
-    "grid_voxel_neg": (lambda: ops.grid_subsample(np.zeros((4, 3), np.float32), np.array([4]), -1.0),
-                       ValueError, "voxel_size"),
-    "radius_nan": (lambda: ops.radius_neighbors(np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32),
-                                                np.array([4]), np.array([4]), float("nan"), 4), ValueError, "radius"),
+    "grid_voxel_neg": (
+        lambda: ops.grid_subsample(np.zeros((4, 3), np.float32), np.array([4]), -1.0),
+        ValueError,
+        "voxel_size",
+    ),
+    "radius_nan": (
+        lambda: ops.radius_neighbors(
+            np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32), np.array([4]), np.array([4]), float("nan"), 4
+        ),
+        ValueError,
+        "radius",
+    ),
     "fsr_threads_0": (lambda: _fsr(num_threads=0), ValueError, "^fsr: num_threads must be >= 1, got 0"),
     "fsr_threads_str": (lambda: _fsr(num_threads="4"), TypeError, "^fsr: num_threads must be an int"),
 }
@@ -360,6 +437,7 @@ OPS_CASES = {
 
 def _fsr(**kw):
     from oaaformer.registration import fsr
+
     p = np.random.default_rng(0).random((20, 3))
     return fsr(p, p + 1.0, **kw)
 
@@ -379,6 +457,7 @@ def test_ops_thread_env_var(monkeypatch):
     monkeypatch.setenv("OAAFORMER_NUM_THREADS", "100000")
     monkeypatch.setattr(ops._threads, "_warned_env", None)  # the warning comes once per value and process
     from oaaformer import _ext
+
     with pytest.warns(ops.ThreadCountWarning, match="using"):
         assert ops.get_num_threads() == _ext.hardware_threads()
     pts = np.random.default_rng(0).random((3000, 3), dtype=np.float32)

@@ -1,5 +1,6 @@
 """The ``oaaformer`` console script: info, argument handling, one-line errors for bad input (exit
 code 2, no traceback), outputs that are never overwritten without --force, and real runs."""
+
 from __future__ import annotations
 
 import json
@@ -51,6 +52,7 @@ def tiny_weights(tmp_path_factory):
     from oaaformer.config import load_config
     from oaaformer.io import save_checkpoint
     from oaaformer.models import build_model
+
     cfg = load_config("tiny")
     torch.manual_seed(0)
     return save_checkpoint(tmp_path_factory.mktemp("w") / "tiny.pth", build_model(cfg), cfg, step=0)
@@ -58,14 +60,23 @@ def tiny_weights(tmp_path_factory):
 
 # ------------------------------------------------------------------------------------- info/help
 
+
 def test_info(capfd):
     code, out, err = run_cli(capfd, "info")
     import oaaformer
+
     assert code == 0 and err == ""
     assert f"oaaformer {oaaformer.__version__}" in out
     assert f"torch      {torch.__version__}" in out
-    for word in ("build      Release" if "Release" in out else "build", "OpenMP", "threads", "cuda", "open3d",
-                 "weights", "presets"):
+    for word in (
+        "build      Release" if "Release" in out else "build",
+        "OpenMP",
+        "threads",
+        "cuda",
+        "open3d",
+        "weights",
+        "presets",
+    ):
         assert word in out
 
 
@@ -74,14 +85,25 @@ def test_help_and_no_command(capfd):
         main(["register", "--help"])
     assert info.value.code == 0
     out, _ = capfd.readouterr()
-    for flag in ("--weights", "--estimator", "--voxel-size", "--device", "--out", "--save-aligned", "--viz",
-                 "--json", "--force", "{fsr,lgr,svd,ransac}"):
+    for flag in (
+        "--weights",
+        "--estimator",
+        "--voxel-size",
+        "--device",
+        "--out",
+        "--save-aligned",
+        "--viz",
+        "--json",
+        "--force",
+        "{fsr,lgr,svd,ransac}",
+    ):
         assert flag in out
     code, out, _ = run_cli(capfd)
     assert code == 2 and "register" in out and "demo" in out and "info" in out
 
 
 # ---------------------------------------------------------------------------------- bad input
+
 
 def test_missing_file(capfd, clouds, tmp_path):
     src, _ = clouds
@@ -123,8 +145,10 @@ def test_nan(capfd, clouds, tmp_path):
 def test_corrupt_ply_prints_nothing_else(capfd, clouds, tmp_path):
     # Open3D's C parser prints to the process stderr on a broken file; the user sees one line
     src, _ = clouds
-    (tmp_path / "cut.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 9\nproperty float x\n"
-                                       b"property float y\nproperty float z\nend_header\n1 2 3\n")
+    (tmp_path / "cut.ply").write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 9\nproperty float x\n"
+        b"property float y\nproperty float z\nend_header\n1 2 3\n"
+    )
     code, _, err = run_cli(capfd, "register", src, tmp_path / "cut.ply")
     assert_one_line_error(code, err, "cut.ply", "truncated or corrupt")
 
@@ -153,22 +177,26 @@ def test_corrupt_and_missing_weights(capfd, clouds, tmp_path, tiny_weights):
 
 def test_bundled_weights_not_available(capfd, clouds, tmp_path, monkeypatch):
     from oaaformer import pretrained
+
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)  # an installation without bundled weights
     src, ref = clouds
     code, _, err = run_cli(capfd, "register", src, ref)
     assert_one_line_error(code, err, "bundled weights 'indoor' are not available", "--weights")
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--estimator", "icp"], "invalid choice: 'icp'"),
-    (["--voxel-size", "-1"], "--voxel-size must be a positive number"),
-    (["--voxel-size", "abc"], "invalid float value"),
-    (["--device", "tpu"], "--device must be cpu, cuda or cuda:N, got 'tpu'"),
-    (["--out", "T.csv"], "--out 'T.csv' must end in .txt or .npy"),
-    (["--save-aligned", "A.xyz"], "--save-aligned 'A.xyz' must end in .ply or .npy"),
-    (["--viz", "fig.jpg"], "--viz 'fig.jpg' must end in .png"),
-    (["--bogus"], "unrecognized arguments: --bogus"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--estimator", "icp"], "invalid choice: 'icp'"),
+        (["--voxel-size", "-1"], "--voxel-size must be a positive number"),
+        (["--voxel-size", "abc"], "invalid float value"),
+        (["--device", "tpu"], "--device must be cpu, cuda or cuda:N, got 'tpu'"),
+        (["--out", "T.csv"], "--out 'T.csv' must end in .txt or .npy"),
+        (["--save-aligned", "A.xyz"], "--save-aligned 'A.xyz' must end in .ply or .npy"),
+        (["--viz", "fig.jpg"], "--viz 'fig.jpg' must end in .png"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
 def test_bad_arguments(capfd, clouds, argv, needle):
     src, ref = clouds
     code, _, err = run_cli(capfd, "register", src, ref, *argv)
@@ -191,8 +219,13 @@ def test_console_script_subprocess(clouds, tmp_path):
     (tmp_path / "empty.pcd").write_bytes(b"")
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     env.pop("OAAFORMER_DEBUG", None)
-    proc = subprocess.run([sys.executable, "-m", "oaaformer.cli", "register", str(src), str(tmp_path / "empty.pcd")],
-                          capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "oaaformer.cli", "register", str(src), str(tmp_path / "empty.pcd")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
     assert "empty.pcd" in proc.stderr and proc.stdout == ""
@@ -200,12 +233,28 @@ def test_console_script_subprocess(clouds, tmp_path):
 
 # --------------------------------------------------------------------------------- real runs
 
+
 def test_register_writes_outputs(capfd, clouds, tmp_path, tiny_weights):
     src, ref = clouds
     out_t, out_a, out_v = tmp_path / "T.txt", tmp_path / "aligned.ply", tmp_path / "fig.png"
     out_t.write_text("old")
-    code, out, err = run_cli(capfd, "register", src, ref, "--weights", tiny_weights, "--estimator", "svd",
-                             "--out", out_t, "--save-aligned", out_a, "--viz", out_v, "--force")
+    code, out, err = run_cli(
+        capfd,
+        "register",
+        src,
+        ref,
+        "--weights",
+        tiny_weights,
+        "--estimator",
+        "svd",
+        "--out",
+        out_t,
+        "--save-aligned",
+        out_a,
+        "--viz",
+        out_v,
+        "--force",
+    )
     assert code == 0, err
     T = np.loadtxt(out_t)
     assert T.shape == (4, 4) and np.isfinite(T).all()
@@ -223,14 +272,35 @@ def test_register_writes_outputs(capfd, clouds, tmp_path, tiny_weights):
 
 def test_register_json_and_npy(capfd, clouds, tmp_path, tiny_weights):
     src, ref = clouds
-    code, out, err = run_cli(capfd, "register", src, ref, "--weights", tiny_weights, "--estimator", "svd",
-                             "--json", "--out", tmp_path / "T.npy")
+    code, out, err = run_cli(
+        capfd,
+        "register",
+        src,
+        ref,
+        "--weights",
+        tiny_weights,
+        "--estimator",
+        "svd",
+        "--json",
+        "--out",
+        tmp_path / "T.npy",
+    )
     assert code == 0, err
     doc = json.loads(out)
     T = np.load(tmp_path / "T.npy")
     np.testing.assert_allclose(np.array(doc["transform"]), T)
-    for key in ("num_inliers", "inlier_ratio", "num_competing_inliers", "support_margin", "estimated_overlap",
-                "confidence", "success", "timings", "predicted_overlap_src", "preprocessing"):
+    for key in (
+        "num_inliers",
+        "inlier_ratio",
+        "num_competing_inliers",
+        "support_margin",
+        "estimated_overlap",
+        "confidence",
+        "success",
+        "timings",
+        "predicted_overlap_src",
+        "preprocessing",
+    ):
         assert key in doc
     assert doc["inputs"] == {"src": str(src), "ref": str(ref)} and doc["trained"] is False
     assert set(doc["timings"]) >= {"load", "preprocess", "network", "pose", "total"}

@@ -1,5 +1,6 @@
 """``oaaformer demo`` end to end: built-in pair, bundled weights (or the UNTRAINED-labelled model
 until they exist), the estimate vs the ground truth, and a figure. One run, checked in place."""
+
 from __future__ import annotations
 
 import json
@@ -18,6 +19,7 @@ def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     import io
     from contextlib import redirect_stderr, redirect_stdout
+
     stdout, stderr = io.StringIO(), io.StringIO()
     with redirect_stdout(stdout), redirect_stderr(stderr):
         code = main(["demo", "--viz", str(out / "demo.png"), "--json"])
@@ -57,8 +59,10 @@ def test_demo_refuses_to_overwrite(demo_run, capfd):
 
 def test_demo_accuracy_with_bundled_weights(demo_run):
     if "objects" not in api.bundled_weights():
-        pytest.skip("needs bundled weights oaaformer/weights/objects.pth (absent from this checkout): "
-                    "the demo's accuracy check runs once they exist")
+        pytest.skip(
+            "needs bundled weights oaaformer/weights/objects.pth (absent from this checkout): "
+            "the demo's accuracy check runs once they exist"
+        )
     doc = json.loads(demo_run[1])
     assert doc["demo"]["registered"] and doc["success"], doc["demo"]
 

@@ -2,6 +2,7 @@
 arguments to ``oaaformer.eval`` / ``oaaformer.train`` unchanged, ``export-weights`` writes the
 inference weights of a checkpoint, ``bench`` times the ops and the network; the shared options
 (--device, --threads, --set) behave alike everywhere."""
+
 from __future__ import annotations
 
 import json
@@ -35,6 +36,7 @@ def tiny_checkpoint(tmp_path_factory):
     from oaaformer.config import load_config
     from oaaformer.io import save_checkpoint
     from oaaformer.models import build_model
+
     cfg = load_config("tiny")
     torch.manual_seed(0)
     return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "run.pth", build_model(cfg), cfg, step=7)
@@ -50,14 +52,25 @@ def test_top_level_help_lists_every_command(capfd):
 def test_eval_help_is_the_eval_parser_under_its_new_name(capfd):
     out = help_of(capfd, "eval")
     assert out.startswith("usage: oaaformer eval")
-    for flag in ("--benchmark", "--rotated", "--weights", "--estimator", "--samples", "--device", "--threads",
-                 "--set", "--combine"):
+    for flag in (
+        "--benchmark",
+        "--rotated",
+        "--weights",
+        "--estimator",
+        "--samples",
+        "--device",
+        "--threads",
+        "--set",
+        "--combine",
+    ):
         assert flag in out, flag
     assert "SPEC" not in out
     # the python -m form is the same parser under its own name
     from oaaformer.eval import build_parser
+
     def options(parser):
         return [(a.option_strings, a.dest, a.default, a.help) for a in parser._actions]
+
     assert options(build_parser()) == options(build_parser("oaaformer eval"))
 
 
@@ -71,8 +84,24 @@ def test_eval_errors_name_the_command(capfd):
 
 def test_eval_runs_through_the_command(capfd, tmp_path):
     out_json = tmp_path / "r.json"
-    code, out, err = run(capfd, "eval", "--benchmark", "synthetic", "--config", "tiny", "--max-pairs", "2",
-                         "--device", "cpu", "--no-progress", "--out", out_json, "--no-cache", "--estimator", "svd")
+    code, out, err = run(
+        capfd,
+        "eval",
+        "--benchmark",
+        "synthetic",
+        "--config",
+        "tiny",
+        "--max-pairs",
+        "2",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        out_json,
+        "--no-cache",
+        "--estimator",
+        "svd",
+    )
     assert code == 0, err
     result = json.loads(out_json.read_text())
     assert result["summary"]["num_pairs"] == len(result["pairs"]) == 2
@@ -106,6 +135,7 @@ def test_train_takes_overrides_as_set_and_as_positionals(capfd, tmp_path):
 
 def test_export_weights_writes_fp16_weights(capfd, tiny_checkpoint, tmp_path):
     from oaaformer.io import load_checkpoint
+
     code, out, err = run(capfd, "export-weights", tiny_checkpoint, tmp_path / "w", "--set", "coarse_matching.tau=0.03")
     assert code == 0, err
     w = load_checkpoint(tmp_path / "w.pth")
@@ -114,6 +144,7 @@ def test_export_weights_writes_fp16_weights(capfd, tiny_checkpoint, tmp_path):
     assert f"wrote {tmp_path / 'w.pth'}" in out
     # the exported weights load as a model
     import oaaformer
+
     model = oaaformer.load_model(tmp_path / "w.pth", device="cpu")
     assert model.cfg.coarse_matching.tau == 0.03 and model.oaaformer_info.step == 7
 
@@ -124,9 +155,11 @@ def test_export_weights_split_join_and_refusals(capfd, tiny_checkpoint, tmp_path
     code, _, err = run(capfd, "export-weights", "--join", tmp_path / "p" / "w", tmp_path / "joined.pth")
     assert code == 0, err
     assert (tmp_path / "joined.pth").is_file()
-    for argv, needle in ((["--set", "backbone.init_dim=32"], "only inference settings"),
-                         (["--set", "pose.bogus=1"], "unknown key(s) ['bogus'] in pose"),
-                         (["--split-mb", "0"], "--split-mb must be a positive number")):
+    for argv, needle in (
+        (["--set", "backbone.init_dim=32"], "only inference settings"),
+        (["--set", "pose.bogus=1"], "unknown key(s) ['bogus'] in pose"),
+        (["--split-mb", "0"], "--split-mb must be a positive number"),
+    ):
         code, _, err = run(capfd, "export-weights", tiny_checkpoint, tmp_path / "x.pth", *argv)
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)
         assert not (tmp_path / "x.pth").exists()
@@ -135,8 +168,12 @@ def test_export_weights_split_join_and_refusals(capfd, tiny_checkpoint, tmp_path
 
 
 def test_export_weights_tool_is_the_command(tiny_checkpoint, tmp_path):
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "export_weights.py"), str(tiny_checkpoint),
-                           str(tmp_path / "t.pth")], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "export_weights.py"), str(tiny_checkpoint), str(tmp_path / "t.pth")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "t.pth").is_file() and "wrote" in proc.stdout
 
@@ -146,9 +183,11 @@ def test_bench_help_and_a_short_run(capfd):
     for flag in ("--sections", "--repeats", "--points", "--pair", "--weights", "--device", "--threads", "--json"):
         assert flag in out, flag
     from oaaformer.ops import get_num_threads
+
     before = (torch.get_num_threads(), get_num_threads())
-    code, out, err = run(capfd, "bench", "--repeats", "1", "--points", "3000", "--weights", "untrained",
-                         "--threads", "1", "--json")
+    code, out, err = run(
+        capfd, "bench", "--repeats", "1", "--points", "3000", "--weights", "untrained", "--threads", "1", "--json"
+    )
     assert code == 0, err
     assert (torch.get_num_threads(), get_num_threads()) == before  # --threads holds for the command only
     doc = json.loads(out)
@@ -168,8 +207,12 @@ def test_bench_table_and_bad_arguments(capfd):
     code, out, err = run(capfd, "bench", "--sections", "ops", "--repeats", "1", "--points", "2000")
     assert code == 0, err
     assert "| op" in out and "grid_subsample" in out and "median (ms)" in out
-    for argv, needle in ((["--repeats", "0"], "--repeats must be >= 1"), (["--device", "tpu"], "cpu, cuda or cuda:N"),
-                         (["--threads", "0"], "--threads must be >= 1"), (["--pair", "moon"], "invalid choice")):
+    for argv, needle in (
+        (["--repeats", "0"], "--repeats must be >= 1"),
+        (["--device", "tpu"], "cpu, cuda or cuda:N"),
+        (["--threads", "0"], "--threads must be >= 1"),
+        (["--pair", "moon"], "invalid choice"),
+    ):
         code, _, err = run(capfd, "bench", *argv)
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)
 
@@ -181,8 +224,11 @@ def test_every_command_refuses_cuda_alike(capfd, tmp_path):
     np.save(tmp_path / "a.npy", np.random.default_rng(0).normal(size=(50, 3)))
     np.save(tmp_path / "b.npy", np.random.default_rng(1).normal(size=(50, 3)))
     messages = []
-    for argv in (["register", tmp_path / "a.npy", tmp_path / "b.npy"], ["bench", "--sections", "ops"],
-                 ["eval", "--benchmark", "synthetic"]):
+    for argv in (
+        ["register", tmp_path / "a.npy", tmp_path / "b.npy"],
+        ["bench", "--sections", "ops"],
+        ["eval", "--benchmark", "synthetic"],
+    ):
         code, _, err = run(capfd, *argv, "--device", "cuda")
         assert code == 2, err
         messages.append(err)

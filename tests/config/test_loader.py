@@ -25,8 +25,9 @@ def test_every_config_dataclass_has_resolvable_hints():
 
 
 def test_optional_fields_are_converted_like_their_inner_type():
-    cfg = load_config("3dmatch", "train.max_iterations=5.0", "train.grad_clip=1",
-                      "backbone.neighbor_limits=[3.0, 4.0, 5.0, 6.0]")
+    cfg = load_config(
+        "3dmatch", "train.max_iterations=5.0", "train.grad_clip=1", "backbone.neighbor_limits=[3.0, 4.0, 5.0, 6.0]"
+    )
     assert cfg.train.max_iterations == 5 and type(cfg.train.max_iterations) is int
     assert cfg.train.grad_clip == 1.0 and type(cfg.train.grad_clip) is float
     assert cfg.backbone.neighbor_limits == [3, 4, 5, 6]
@@ -38,12 +39,15 @@ def test_optional_fields_take_none():
     assert cfg.train.max_iterations is None and cfg.train.grad_clip is None
 
 
-@pytest.mark.parametrize("override, message", [
-    ("backbone.neighbor_limits=[1.5, 2, 3, 4]", "backbone.neighbor_limits expects an integer"),
-    ("backbone.neighbor_limits=7", "backbone.neighbor_limits expects a list"),
-    ("train.max_iterations=abc", "train.max_iterations expects an integer"),
-    ("train.grad_clip=abc", "train.grad_clip expects a number"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("backbone.neighbor_limits=[1.5, 2, 3, 4]", "backbone.neighbor_limits expects an integer"),
+        ("backbone.neighbor_limits=7", "backbone.neighbor_limits expects a list"),
+        ("train.max_iterations=abc", "train.max_iterations expects an integer"),
+        ("train.grad_clip=abc", "train.grad_clip expects a number"),
+    ],
+)
 def test_optional_fields_refuse_values_of_the_wrong_type(override, message):
     with pytest.raises(ValueError, match=message):
         load_config("3dmatch", override)

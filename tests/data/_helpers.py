@@ -1,4 +1,5 @@
 """Independent references for the data tests (numpy / scipy, float64 where it matters)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,7 +25,7 @@ def brute_grid_subsample(points, lengths, voxel):
 
 def sort_rows_per_cloud(points, lengths):
     o = offsets(lengths)
-    parts = [points[o[b]:o[b + 1]] for b in range(len(lengths))]
+    parts = [points[o[b] : o[b + 1]] for b in range(len(lengths))]
     return np.concatenate([p[np.lexsort(p.T[::-1])] for p in parts]) if parts else points
 
 
@@ -49,8 +50,8 @@ def brute_radius(queries, supports, q_lengths, s_lengths, radius, limit, rows_su
     qo, so = offsets(q_lengths), offsets(s_lengths)
     rows, cols = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for b in range(len(q_lengths)):
-        q = queries[qo[b]:qo[b + 1]]
-        s = supports[so[b]:so[b + 1]]
+        q = queries[qo[b] : qo[b + 1]]
+        s = supports[so[b] : so[b + 1]]
         if len(s) == 0 or len(q) == 0:
             continue
         cand = cKDTree(s.astype(np.float64)).query_ball_point(q.astype(np.float64), radius * (1 + 1e-4) + 1e-7)

@@ -1,4 +1,5 @@
 """Augmentations keep the ground truth consistent (exact correspondences, float64 references)."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -59,8 +60,9 @@ def test_augment_kitti_consistent(seed):
     s = np.linalg.norm(r2[1] - r2[0]) / np.linalg.norm(ref[1] - ref[0])
     assert 0.8 <= s <= 1.2
     # both clouds shifted independently within [-2, 2]^3 (centroids move differently)
-    r_plain, s_plain, _ = A.augment_kitti(ref, src, T, np.random.default_rng(seed), noise=0.0,
-                                          scale=(0.8, 1.2), shift=0.0)
+    r_plain, s_plain, _ = A.augment_kitti(
+        ref, src, T, np.random.default_rng(seed), noise=0.0, scale=(0.8, 1.2), shift=0.0
+    )
     d_ref, d_src = (r2 - r_plain).mean(0), (s2 - s_plain).mean(0)
     assert np.abs(d_ref).max() <= 2 and np.abs(d_src).max() <= 2 and not np.allclose(d_ref, d_src)
 

@@ -1,4 +1,5 @@
 """Neighbour-limit calibration against an independent count on brute-force neighbour lists."""
+
 import json
 
 import numpy as np
@@ -21,8 +22,13 @@ def test_limits_from_histogram_hand_case():
 class _Clouds:
     def __init__(self, n, seed=0):
         rng = np.random.default_rng(seed)
-        self.items = [dict(src_points=rng.uniform(-0.6, 0.6, (700, 3)).astype(np.float32),
-                           ref_points=rng.uniform(-0.6, 0.6, (650, 3)).astype(np.float32)) for _ in range(n)]
+        self.items = [
+            dict(
+                src_points=rng.uniform(-0.6, 0.6, (700, 3)).astype(np.float32),
+                ref_points=rng.uniform(-0.6, 0.6, (650, 3)).astype(np.float32),
+            )
+            for _ in range(n)
+        ]
         self.reads = 0
 
     def __len__(self):
@@ -43,7 +49,7 @@ def _brute_limits(items, cfg, keep, threshold):
         lens = np.array([len(it["ref_points"]), len(it["src_points"])])
         pyr = build_pyramid(pts, lens, bb.num_stages, bb.init_voxel_size, bb.init_radius, [0] * bb.num_stages)
         for l, (p, n) in enumerate(zip(pyr["points"], pyr["lengths"])):
-            nb = brute_radius(p, p, n, n, bb.init_radius * 2 ** l, 0)
+            nb = brute_radius(p, p, n, n, bb.init_radius * 2**l, 0)
             counts = np.minimum((nb < len(p)).sum(1), h)  # the search is capped at h
             for c in counts[counts < h]:
                 hist[l, c] += 1
@@ -54,7 +60,7 @@ def _brute_limits(items, cfg, keep, threshold):
     limits = []
     for row in hist:
         total = row.sum()
-        limits.append(int(sum(1 for c in range(h) if row[:c + 1].sum() < keep * total)))
+        limits.append(int(sum(1 for c in range(h) if row[: c + 1].sum() < keep * total)))
     return limits, used
 
 

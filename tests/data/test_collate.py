@@ -1,4 +1,5 @@
 """collate(items, cfg) produces the batch contract of docs/design.md, checked against brute force."""
+
 import numpy as np
 import pytest
 import torch
@@ -13,9 +14,13 @@ from ._helpers import brute_grid_subsample, brute_radius, offsets, sort_rows_per
 def _pair(rng, n_src, n_ref, scene="s"):
     T = np.eye(4)
     T[:3, 3] = rng.normal(size=3)
-    return dict(src_points=rng.uniform(-1, 1, (n_src, 3)).astype(np.float32),
-                ref_points=torch.from_numpy(rng.uniform(-1, 1, (n_ref, 3)).astype(np.float64)),
-                transform=T, scene=scene, overlap=0.5)
+    return dict(
+        src_points=rng.uniform(-1, 1, (n_src, 3)).astype(np.float32),
+        ref_points=torch.from_numpy(rng.uniform(-1, 1, (n_ref, 3)).astype(np.float64)),
+        transform=T,
+        scene=scene,
+        overlap=0.5,
+    )
 
 
 def _check_contract(batch, items, cfg, level0_rows=None):
@@ -27,8 +32,9 @@ def _check_contract(batch, items, cfg, level0_rows=None):
     assert len(batch["points"]) == len(batch["lengths"]) == len(batch["neighbors"]) == L
     assert len(batch["subsampling"]) == len(batch["upsampling"]) == L - 1
     # level 0: [ref_1..ref_B, src_1..src_B], the input points unchanged
-    clouds = [np.asarray(it["ref_points"], np.float32) for it in items] + \
-             [np.asarray(it["src_points"], np.float32) for it in items]
+    clouds = [np.asarray(it["ref_points"], np.float32) for it in items] + [
+        np.asarray(it["src_points"], np.float32) for it in items
+    ]
     np.testing.assert_array_equal(batch["points"][0].numpy(), np.concatenate(clouds))
     np.testing.assert_array_equal(batch["lengths"][0].numpy(), [len(c) for c in clouds])
     assert batch["features"].shape == (len(batch["points"][0]), 1) and batch["features"].dtype == torch.float32
@@ -38,8 +44,9 @@ def _check_contract(batch, items, cfg, level0_rows=None):
         assert pts.dtype == torch.float32 and lens.dtype == torch.int64 and lens.shape == (2 * B,)
         assert pts.shape == (int(lens.sum()), 3)
         if l > 0:
-            ref, ref_len = brute_grid_subsample(batch["points"][l - 1].numpy(), batch["lengths"][l - 1].numpy(),
-                                                v * 2 ** l)
+            ref, ref_len = brute_grid_subsample(
+                batch["points"][l - 1].numpy(), batch["lengths"][l - 1].numpy(), v * 2**l
+            )
             np.testing.assert_array_equal(lens.numpy(), ref_len)
             np.testing.assert_allclose(sort_rows_per_cloud(pts.numpy(), lens.numpy()), ref, atol=1e-6)
     P = [p.numpy() for p in batch["points"]]
@@ -51,16 +58,19 @@ def _check_contract(batch, items, cfg, level0_rows=None):
         nb = batch["neighbors"][l]
         assert nb.dtype == torch.int64 and nb.shape[0] == len(P[l])
         assert int(nb.min()) >= 0 and int(nb.max()) <= len(P[l])  # pad value == n_l
-        np.testing.assert_array_equal(nb.numpy()[rows], brute_radius(P[l], P[l], Ls[l], Ls[l], r * 2 ** l,
-                                                                     limits[l], subset))
+        np.testing.assert_array_equal(
+            nb.numpy()[rows], brute_radius(P[l], P[l], Ls[l], Ls[l], r * 2**l, limits[l], subset)
+        )
         if l < L - 1:
             sub, up = batch["subsampling"][l], batch["upsampling"][l]
             assert sub.shape[0] == len(P[l + 1]) and up.shape[0] == len(P[l])
             assert int(sub.max()) <= len(P[l]) and int(up.max()) <= len(P[l + 1])
-            np.testing.assert_array_equal(sub.numpy(), brute_radius(P[l + 1], P[l], Ls[l + 1], Ls[l], r * 2 ** l,
-                                                                    limits[l]))
-            np.testing.assert_array_equal(up.numpy()[rows], brute_radius(P[l], P[l + 1], Ls[l], Ls[l + 1],
-                                                                         2 * r * 2 ** l, limits[l + 1], subset))
+            np.testing.assert_array_equal(
+                sub.numpy(), brute_radius(P[l + 1], P[l], Ls[l + 1], Ls[l], r * 2**l, limits[l])
+            )
+            np.testing.assert_array_equal(
+                up.numpy()[rows], brute_radius(P[l], P[l + 1], Ls[l], Ls[l + 1], 2 * r * 2**l, limits[l + 1], subset)
+            )
     # every real neighbour lies in the query's own cloud
     for l in range(L):
         o = offsets(Ls[l])
@@ -112,11 +122,18 @@ def test_collate_real_3dmatch_pairs(shared_data):
     """Two real fragment pairs with the 3DMatch preset and GeoTr's demo limits [38,36,36,38]."""
     cfg = load_config("3dmatch", "backbone.neighbor_limits=[38,36,36,38]")
     d = shared_data / "3dmatch" / "pairs"
-    items = [dict(src_points=load_fragment(d / "regtr_redkitchen_0_5" / "cloud_bin_5.pth"),
-                  ref_points=load_fragment(d / "regtr_redkitchen_0_5" / "cloud_bin_0.pth"), transform=np.eye(4)),
-             dict(src_points=load_fragment(d / "predator_demo_redkitchen_21_34" / "cloud_bin_34.pth"),
-                  ref_points=load_fragment(d / "predator_demo_redkitchen_21_34" / "cloud_bin_21.pth"),
-                  transform=np.eye(4))]
+    items = [
+        dict(
+            src_points=load_fragment(d / "regtr_redkitchen_0_5" / "cloud_bin_5.pth"),
+            ref_points=load_fragment(d / "regtr_redkitchen_0_5" / "cloud_bin_0.pth"),
+            transform=np.eye(4),
+        ),
+        dict(
+            src_points=load_fragment(d / "predator_demo_redkitchen_21_34" / "cloud_bin_34.pth"),
+            ref_points=load_fragment(d / "predator_demo_redkitchen_21_34" / "cloud_bin_21.pth"),
+            transform=np.eye(4),
+        ),
+    ]
     batch = collate(items, cfg)
     assert batch["lengths"][0].tolist() == [18977, 25337, 19084, 14602]
     rows = np.sort(np.random.default_rng(0).choice(len(batch["points"][0]), 8000, replace=False))
@@ -151,12 +168,15 @@ def test_dataloader_two_workers_matches_direct_collate():
     assert isinstance(Collate(cfg)([ds[0]]), dict)
 
 
-@pytest.mark.parametrize("items,match", [
-    ([], "at least one pair"),
-    ([dict(src_points=np.zeros((5, 3)))], "'ref_points'"),
-    ([dict(src_points=np.zeros((5, 2)), ref_points=np.zeros((5, 3)))], r"\(N, 3\)"),
-    ([dict(src_points=np.zeros((5, 3)), ref_points=np.zeros((5, 3)), transform=np.eye(3))], r"\(4, 4\)"),
-])
+@pytest.mark.parametrize(
+    "items,match",
+    [
+        ([], "at least one pair"),
+        ([dict(src_points=np.zeros((5, 3)))], "'ref_points'"),
+        ([dict(src_points=np.zeros((5, 2)), ref_points=np.zeros((5, 3)))], r"\(N, 3\)"),
+        ([dict(src_points=np.zeros((5, 3)), ref_points=np.zeros((5, 3)), transform=np.eye(3))], r"\(4, 4\)"),
+    ],
+)
 def test_collate_bad_items(items, match):
     with pytest.raises(ValueError, match=match):
         collate(items, load_config("modelnet"))

@@ -1,4 +1,5 @@
 """build_dataset(cfg, split) picks the dataset and its options from cfg.data."""
+
 import numpy as np
 import pytest
 

@@ -1,4 +1,5 @@
 """gt.log / gt.info / gt_overlap.log and pkl metadata readers on the real files, and bad input."""
+
 import json
 import pickle
 
@@ -90,8 +91,10 @@ def test_pkl_formats_agree(shared_data):
         assert len(F.read_3dmatch_metadata(m / "predator" / pred_name)) == n
     # gt.log and the pkl describe the same motion (pkl rotations differ by <= 1.1e-3, README)
     log = F.read_gt_log(shared_data / "3dmatch/benchmarks/3DMatch/7-scenes-redkitchen/gt.log")
-    geo = {(r["scene"], r["ref_frame"], r["src_frame"]): r for r in
-           F.read_geotr_3dmatch_pkl(m / "geotransformer/3DMatch.pkl")}
+    geo = {
+        (r["scene"], r["ref_frame"], r["src_frame"]): r
+        for r in F.read_geotr_3dmatch_pkl(m / "geotransformer/3DMatch.pkl")
+    }
     for (i, j), T in zip(log.pairs[:20], log.matrices[:20]):
         np.testing.assert_allclose(geo[("7-scenes-redkitchen", i, j)]["transform"], T, atol=2e-3)
 
@@ -101,8 +104,9 @@ def test_kitti_pkl_and_text_files(shared_data, tmp_path):
     assert len(recs) == 555 and recs[0]["seq"] == 8 and recs[0]["ref_frame"] > recs[0]["src_frame"]
     F.write_geotr_kitti_pkl(tmp_path / "t.pkl", recs)
     back = F.read_geotr_kitti_pkl(tmp_path / "t.pkl")
-    assert [(r["seq"], r["ref_frame"], r["src_frame"]) for r in back] == \
-           [(r["seq"], r["ref_frame"], r["src_frame"]) for r in recs]
+    assert [(r["seq"], r["ref_frame"], r["src_frame"]) for r in back] == [
+        (r["seq"], r["ref_frame"], r["src_frame"]) for r in recs
+    ]
     np.testing.assert_array_equal(back[7]["transform"], recs[7]["transform"])
     poses = F.read_kitti_poses(shared_data / "kitti/metadata/poses/04.txt")
     assert poses.shape == (271, 4, 4) and (poses[:, 3] == [0, 0, 0, 1]).all()
@@ -126,13 +130,16 @@ def test_load_fragment_real_pth(shared_data):
 GOOD_LOG = "0\t1\t60\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n0 2 60\n1 0 0 0\n0 1 0 0\n0 0 1 0.5\n0 0 0 1\n"
 
 
-@pytest.mark.parametrize("text,line,what", [
-    (GOOD_LOG.replace("0 0 1 0.5", "0 0 1"), 9, "expected 4 finite numbers"),
-    (GOOD_LOG.replace("0 0 1 0.5", "0 0 x 0.5"), 9, "expected 4 finite numbers"),
-    (GOOD_LOG.replace("0 2 60", "0 2"), 6, "expected a header"),
-    (GOOD_LOG.replace("0 0 1 0.5", "0 0 1 nan"), 9, "finite"),
-    (GOOD_LOG + "3 4 60\n1 0 0 0\n", 12, "blocks of 5 lines"),
-])
+@pytest.mark.parametrize(
+    "text,line,what",
+    [
+        (GOOD_LOG.replace("0 0 1 0.5", "0 0 1"), 9, "expected 4 finite numbers"),
+        (GOOD_LOG.replace("0 0 1 0.5", "0 0 x 0.5"), 9, "expected 4 finite numbers"),
+        (GOOD_LOG.replace("0 2 60", "0 2"), 6, "expected a header"),
+        (GOOD_LOG.replace("0 0 1 0.5", "0 0 1 nan"), 9, "finite"),
+        (GOOD_LOG + "3 4 60\n1 0 0 0\n", 12, "blocks of 5 lines"),
+    ],
+)
 def test_gt_log_bad_line_names_file_and_line(tmp_path, text, line, what):
     path = tmp_path / "gt.log"
     path.write_text(text)
@@ -167,8 +174,9 @@ def test_bad_pickles(tmp_path):
     with pytest.raises(ValueError, match=r"entry 0: expected keys .* missing \['frag_id1'"):
         F.read_geotr_3dmatch_pkl(wrong)
     pred = tmp_path / "pred.pkl"
-    pred.write_bytes(pickle.dumps({"src": ["test/s/cloud_bin_1.pth"], "tgt": [], "rot": [np.eye(3)],
-                                   "trans": [np.zeros((3, 1))]}))
+    pred.write_bytes(
+        pickle.dumps({"src": ["test/s/cloud_bin_1.pth"], "tgt": [], "rot": [np.eye(3)], "trans": [np.zeros((3, 1))]})
+    )
     with pytest.raises(ValueError, match="expected 1 entries in 'tgt'"):
         F.read_predator_3dmatch_pkl(pred)
 

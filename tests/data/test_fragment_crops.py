@@ -1,6 +1,7 @@
 """FragmentCrops: overlapping crops of one fragment as training pairs - the ground truth maps the
 source onto the reference surface, the measured overlap is the GT one, the two clouds do not
 share their points, items are reproducible, bad input is refused; and the real fragments load."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -85,9 +86,15 @@ def test_config_mixes_crops_into_scene_training(fragment, tmp_path):
     the scenes' augmentation (full rotation) and point limit, and their GT stays exact."""
     from oaaformer.config import load_config
     from oaaformer.data import build_dataset
+
     np.save(tmp_path / "frag.npy", fragment)
-    cfg = load_config("tiny-scenes", f"data.fragment_crops={tmp_path}", "data.fragment_crops_fraction=0.5",
-                      "train.iterations_per_epoch=16", "data.point_limit=1500")
+    cfg = load_config(
+        "tiny-scenes",
+        f"data.fragment_crops={tmp_path}",
+        "data.fragment_crops_fraction=0.5",
+        "train.iterations_per_epoch=16",
+        "data.point_limit=1500",
+    )
     ds = build_dataset(cfg, "train")
     items = [ds[i] for i in range(16)]
     from_crops = [it["scene"].startswith("crops-frag.npy") for it in items]

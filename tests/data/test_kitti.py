@@ -1,5 +1,6 @@
 """KittiOdometry: the pair walk on the real poses, and tiny trees in the official layout built from
 synthetic scans of a synthetic world placed along the real sequence-00 trajectory."""
+
 import pickle
 
 import numpy as np
@@ -30,9 +31,9 @@ def test_pair_walk_reproduces_geotr_pairs(shared_data, split):
 
 def test_pair_walk_hand_case():
     pos = np.zeros((40, 3))
-    pos[:, 2] = np.arange(40) * 1.5          # 1.5 m per frame: > 10 m first at +7 frames
+    pos[:, 2] = np.arange(40) * 1.5  # 1.5 m per frame: > 10 m first at +7 frames
     assert kitti_pair_walk(pos, range(40)) == [(0, 6), (7, 13), (14, 20), (21, 27), (28, 34)]
-    assert kitti_pair_walk(pos, [0, 1, 2, 3]) == []   # partner 6 missing: advance, nothing found
+    assert kitti_pair_walk(pos, [0, 1, 2, 3]) == []  # partner 6 missing: advance, nothing found
     assert kitti_pair_walk(pos, [], 10) == []
 
 
@@ -106,8 +107,7 @@ def test_raw_poses_composed_src_onto_ref(shared_data, tmp_path):
         assert it["seq_id"] == 0 and it["src_frame"] < it["ref_frame"]
         assert _common_residual(it["transform"], tree["scans"], it["src_frame"], it["ref_frame"]) < 1e-4
         # the opposite composition does not align the scans
-        assert _common_residual(np.linalg.inv(it["transform"]), tree["scans"], it["src_frame"],
-                                it["ref_frame"]) > 1.0
+        assert _common_residual(np.linalg.inv(it["transform"]), tree["scans"], it["src_frame"], it["ref_frame"]) > 1.0
     # the fixed D3Feat/Predator Tr differs from sequence 00's calib.txt by ~0.4 deg
     fixed = KittiOdometry(tmp_path / "kitti", "train", sequences=[0], refine="none")
     assert 0.005 < _common_residual(fixed.pairs[0]["transform"], tree["scans"], 0, 11) < 0.5
@@ -146,6 +146,7 @@ def test_icp_refinement_cached_and_reused(shared_data, tmp_path, monkeypatch):
     np.testing.assert_array_equal(stored[0]["transform"], ds.pairs[0]["transform"])
     # a second build reads the cache and never runs ICP
     import oaaformer.data.kitti as kitti_mod
+
     monkeypatch.setattr(kitti_mod, "icp_refine", lambda *a, **k: pytest.fail("ICP ran again"))
     again = KittiOdometry(root, "train", sequences=[0], calibration="file", cache_path=cache)
     np.testing.assert_array_equal(again.pairs[1]["transform"], ds.pairs[1]["transform"])
@@ -172,8 +173,7 @@ def test_geotr_metadata_preferred(shared_data, tmp_path):
 
 def test_train_augmentation_and_point_limit(shared_data, tmp_path):
     make_kitti_tree(shared_data, tmp_path / "kitti")
-    ds = KittiOdometry(tmp_path / "kitti", "train", sequences=[0], refine="none", calibration="file",
-                       point_limit=500)
+    ds = KittiOdometry(tmp_path / "kitti", "train", sequences=[0], refine="none", calibration="file", point_limit=500)
     it1, it2 = ds[0], ds[0]
     assert len(it1["src_points"]) == len(it1["ref_points"]) == 500
     assert not np.allclose(it1["transform"], it2["transform"])

@@ -1,5 +1,6 @@
 """ModelNet on tiny h5 trees (real ModelNet40 meshes sampled to 2048 points), the RPM-Net/Predator
 crop protocol against a transcription of the reference's legacy-RNG pipeline, and bad input."""
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -19,7 +20,7 @@ def read_off(path):
         counts, body = head[3:], lines[1:]
     nv, nf = (int(x) for x in counts.split()[:2])
     V = np.array([[float(x) for x in ln.split()[:3]] for ln in body[:nv]])
-    F = np.array([[int(x) for x in ln.split()[1:4]] for ln in body[nv:nv + nf]])
+    F = np.array([[int(x) for x in ln.split()[1:4]] for ln in body[nv : nv + nf]])
     return V, F
 
 
@@ -57,8 +58,7 @@ def make_modelnet_tree(shared, root, drop_key=None):
                 f["normal"] = np.zeros_like(data)
                 if drop_key != "label":
                     f["label"] = labels
-        (root / f"{subset}_files.txt").write_text(
-            "".join(f"data/modelnet40_ply_hdf5_2048/{fn}\n" for fn in fnames))
+        (root / f"{subset}_files.txt").write_text("".join(f"data/modelnet40_ply_hdf5_2048/{fn}\n" for fn in fnames))
     return names, content, files
 
 
@@ -106,7 +106,9 @@ def reference_pipeline(raw, idx, p_keep, num_points=717):
 
 @pytest.fixture
 def mn_tree(shared_data, tmp_path):
-    return (tmp_path / "modelnet40_ply_hdf5_2048",) + make_modelnet_tree(shared_data, tmp_path / "modelnet40_ply_hdf5_2048")
+    return (tmp_path / "modelnet40_ply_hdf5_2048",) + make_modelnet_tree(
+        shared_data, tmp_path / "modelnet40_ply_hdf5_2048"
+    )
 
 
 def test_category_split(shared_data, mn_tree):
@@ -177,8 +179,11 @@ def test_bad_inputs(shared_data, tmp_path):
         ModelNet(tmp_path / "nowhere", "train")
     root = tmp_path / "nolabel"
     make_modelnet_tree(shared_data, root, drop_key="label")
-    with pytest.raises(ValueError, match=r"ply_data_train0.h5: expected h5 datasets 'data' \(B,N,3\) and 'label' "
-                                         r"\(B,1\), missing \['label'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"ply_data_train0.h5: expected h5 datasets 'data' \(B,N,3\) and 'label' "
+        r"\(B,1\), missing \['label'\]",
+    ):
         ModelNet(root, "train")
     root = tmp_path / "ok"
     make_modelnet_tree(shared_data, root)

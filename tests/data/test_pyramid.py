@@ -1,4 +1,5 @@
 """build_pyramid against brute-force grid subsampling and radius search."""
+
 import numpy as np
 import pytest
 
@@ -18,12 +19,12 @@ def _check_against_brute(pyr, points, lengths, num_stages, v, r, limits, subsamp
             np.testing.assert_array_equal(pts, points)
             np.testing.assert_array_equal(lens, lengths)
         else:
-            ref_pts, ref_len = brute_grid_subsample(prev_pts, prev_len, v * 2 ** level)
+            ref_pts, ref_len = brute_grid_subsample(prev_pts, prev_len, v * 2**level)
             np.testing.assert_array_equal(lens, ref_len)
             np.testing.assert_allclose(sort_rows_per_cloud(pts, lens), ref_pts, atol=1e-6)
         prev_pts, prev_len = pts, lens
     for level in range(num_stages):
-        rl = r * 2 ** level
+        rl = r * 2**level
         P, L = pyr["points"], pyr["lengths"]
         nb = pyr["neighbors"][level]
         assert nb.dtype == np.int64
@@ -31,17 +32,22 @@ def _check_against_brute(pyr, points, lengths, num_stages, v, r, limits, subsamp
         if level < num_stages - 1:
             np.testing.assert_array_equal(
                 pyr["subsampling"][level],
-                brute_radius(P[level + 1], P[level], L[level + 1], L[level], rl, limits[level]))
+                brute_radius(P[level + 1], P[level], L[level + 1], L[level], rl, limits[level]),
+            )
             np.testing.assert_array_equal(
                 pyr["upsampling"][level],
-                brute_radius(P[level], P[level + 1], L[level], L[level + 1], 2 * rl, limits[level + 1]))
+                brute_radius(P[level], P[level + 1], L[level], L[level + 1], 2 * rl, limits[level + 1]),
+            )
 
 
-@pytest.mark.parametrize("sizes,limits,subsample_first", [
-    ([300, 500, 200, 250], [20, 15, 0], False),
-    ([400, 0, 350, 120], [0, 0, 0], False),      # an empty cloud; unlimited neighbours
-    ([600, 450], [10, 9, 8], True),
-])
+@pytest.mark.parametrize(
+    "sizes,limits,subsample_first",
+    [
+        ([300, 500, 200, 250], [20, 15, 0], False),
+        ([400, 0, 350, 120], [0, 0, 0], False),  # an empty cloud; unlimited neighbours
+        ([600, 450], [10, 9, 8], True),
+    ],
+)
 def test_pyramid_matches_brute_force(sizes, limits, subsample_first):
     rng = np.random.default_rng(len(sizes) + sum(limits))
     points, lengths = random_clouds(rng, sizes, extent=0.5)
@@ -79,17 +85,26 @@ def test_default_limits_do_not_truncate_subsampled_levels():
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(num_stages=0), "num_stages"),
-    (dict(voxel_size=0.0), "voxel_size"),
-    (dict(radius=float("nan")), "radius"),
-    (dict(neighbor_limits=[10, 10]), "neighbor_limits expected 3"),
-    (dict(lengths=np.array([5, 5])), "lengths"),
-    (dict(points=np.zeros((20, 2), np.float32)), "points expected shape"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(num_stages=0), "num_stages"),
+        (dict(voxel_size=0.0), "voxel_size"),
+        (dict(radius=float("nan")), "radius"),
+        (dict(neighbor_limits=[10, 10]), "neighbor_limits expected 3"),
+        (dict(lengths=np.array([5, 5])), "lengths"),
+        (dict(points=np.zeros((20, 2), np.float32)), "points expected shape"),
+    ],
+)
 def test_pyramid_bad_input(kwargs, match):
-    args = dict(points=np.zeros((20, 3), np.float32), lengths=np.array([10, 10]), num_stages=3,
-                voxel_size=0.05, radius=0.125, neighbor_limits=[10, 10, 10])
+    args = dict(
+        points=np.zeros((20, 3), np.float32),
+        lengths=np.array([10, 10]),
+        num_stages=3,
+        voxel_size=0.05,
+        radius=0.125,
+        neighbor_limits=[10, 10, 10],
+    )
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         build_pyramid(**args)

@@ -1,5 +1,6 @@
 """``SyntheticPairs`` as a dataset: determinism per (seed, index) whatever the order or worker,
 the fixed evaluation sets, epochs, configuration and bad arguments."""
+
 from __future__ import annotations
 
 import hashlib
@@ -68,9 +69,11 @@ def test_dataloader_workers_give_the_same_items():
 
 def test_seeds_splits_and_indices_differ():
     base = SyntheticPairs("objects", "normal", num_pairs=3, seed=0)
-    others = [SyntheticPairs("objects", "normal", num_pairs=3, seed=1),
-              SyntheticPairs("objects", "normal", num_pairs=3, seed=0, split="val"),
-              SyntheticPairs("objects", "normal", num_pairs=3, seed=0, split="test")]
+    others = [
+        SyntheticPairs("objects", "normal", num_pairs=3, seed=1),
+        SyntheticPairs("objects", "normal", num_pairs=3, seed=0, split="val"),
+        SyntheticPairs("objects", "normal", num_pairs=3, seed=0, split="test"),
+    ]
     a = base[1]
     for ds in others:
         b = ds[1]
@@ -99,8 +102,14 @@ def test_epochs_give_fresh_but_reproducible_pairs():
 def test_eval_sets_are_fixed(name):
     spec = BENCHMARKS[name]
     ds = benchmark_dataset(name)
-    assert (ds.kind, ds.overlap, ds.split, ds.seed, len(ds), ds.augment) == \
-        (spec["kind"], spec["overlap"], "test", synthetic.EVAL_SEED, spec["num_pairs"], False)
+    assert (ds.kind, ds.overlap, ds.split, ds.seed, len(ds), ds.augment) == (
+        spec["kind"],
+        spec["overlap"],
+        "test",
+        synthetic.EVAL_SEED,
+        spec["num_pairs"],
+        False,
+    )
     assert len(ds) == (1000 if spec["kind"] == "objects" else 200)
     picks = [0, len(ds) - 1] if spec["kind"] == "objects" else [len(ds) - 1]
     first = [_digest(ds[i]) for i in picks]
@@ -116,11 +125,11 @@ def test_eval_sets_differ_from_training_and_between_settings():
     assert not np.allclose(test_obj["raw_points"], train_obj["raw_points"])
     lo_obj = benchmark_dataset("synthetic-lo")[0]
     np.testing.assert_array_equal(test_obj["raw_points"], lo_obj["raw_points"])  # same shapes ...
-    assert test_obj["overlap"] > lo_obj["overlap"]                              # ... tighter crops
+    assert test_obj["overlap"] > lo_obj["overlap"]  # ... tighter crops
 
 
 def test_objects_all_overlap_draws_p_keep_between_the_two_protocols(monkeypatch):
-    """"all" keeps the shape of each index and draws p_keep ~ U[0.5, 0.7] per pair from its own
+    """ "all" keeps the shape of each index and draws p_keep ~ U[0.5, 0.7] per pair from its own
     stream, so the "normal" and "lo" pairs are unchanged."""
     import oaaformer.data.synthetic as synthetic
 
@@ -182,19 +191,24 @@ def test_augmented_scene_transform_is_consistent():
     small, big = (s, r) if len(s) <= len(r) else (r, s)
     measured = np.mean(cKDTree(big).query(small)[0] < 0.0375)
     assert measured == pytest.approx(plain["overlap"], abs=0.03)
-    assert np.abs(aug["ref_points"] - plain["ref_points"]).max() > 0.01 or \
-        np.abs(aug["src_points"] - plain["src_points"]).max() > 0.01
+    assert (
+        np.abs(aug["ref_points"] - plain["ref_points"]).max() > 0.01
+        or np.abs(aug["src_points"] - plain["src_points"]).max() > 0.01
+    )
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(kind="mesh"), "kind expected one of"),
-    (dict(overlap="high"), "overlap expected one of"),
-    (dict(split="training"), "split expected one of"),
-    (dict(num_pairs=0), "num_pairs expected a positive int"),
-    (dict(num_pairs=2.5), "num_pairs expected a positive int"),
-    (dict(seed=-1), "seed expected a non-negative int"),
-    (dict(augment_noise=-0.1), "augment_noise expected"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(kind="mesh"), "kind expected one of"),
+        (dict(overlap="high"), "overlap expected one of"),
+        (dict(split="training"), "split expected one of"),
+        (dict(num_pairs=0), "num_pairs expected a positive int"),
+        (dict(num_pairs=2.5), "num_pairs expected a positive int"),
+        (dict(seed=-1), "seed expected a non-negative int"),
+        (dict(augment_noise=-0.1), "augment_noise expected"),
+    ],
+)
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=f"SyntheticPairs: {match}"):
         SyntheticPairs(**kwargs)

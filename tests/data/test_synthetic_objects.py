@@ -1,5 +1,6 @@
 """Synthetic objects: surface sampling, asymmetry filter, the ModelNet crop protocol
 and the ``SyntheticPairs(kind="objects")`` items, checked against brute-force numpy oracles."""
+
 from __future__ import annotations
 
 import copy
@@ -19,6 +20,7 @@ JITTER_MAX = 0.05 * np.sqrt(3)  # per-axis clip of the protocol's Gaussian jitte
 
 # ------------------------------------------------------------------------------ surface sampling
 
+
 def test_box_faces_sampled_by_area():
     half = (0.5, 0.2, 0.1)
     box = so.Primitive("box", half, np.eye(3), np.zeros(3))
@@ -35,12 +37,15 @@ def test_box_faces_sampled_by_area():
     assert abs(so.primitive_area(box) - 8 * areas.sum()) < 1e-12
 
 
-@pytest.mark.parametrize("kind,params,area", [
-    ("sphere", (0.7,), 4 * np.pi * 0.49),
-    ("cylinder", (0.3, 1.2), 2 * np.pi * 0.3 * 1.2 + 2 * np.pi * 0.09),
-    ("cone", (0.4, 0.9), np.pi * 0.4 * np.hypot(0.4, 0.9) + np.pi * 0.16),
-    ("torus", (0.5, 0.2), 4 * np.pi ** 2 * 0.1),
-])
+@pytest.mark.parametrize(
+    "kind,params,area",
+    [
+        ("sphere", (0.7,), 4 * np.pi * 0.49),
+        ("cylinder", (0.3, 1.2), 2 * np.pi * 0.3 * 1.2 + 2 * np.pi * 0.09),
+        ("cone", (0.4, 0.9), np.pi * 0.4 * np.hypot(0.4, 0.9) + np.pi * 0.16),
+        ("torus", (0.5, 0.2), 4 * np.pi**2 * 0.1),
+    ],
+)
 def test_primitive_points_on_surface_and_area(kind, params, area):
     p = so.Primitive(kind, params, np.eye(3), np.zeros(3))
     q = so.sample_local(p, 5000, np.random.default_rng(1))
@@ -50,8 +55,9 @@ def test_primitive_points_on_surface_and_area(kind, params, area):
         dist = np.abs(np.linalg.norm(q, axis=1) - params[0])
     elif kind == "cylinder":
         r, h = params
-        dist = np.minimum(np.abs(rho - r) + np.maximum(np.abs(z) - h / 2, 0),
-                          np.abs(np.abs(z) - h / 2) + np.maximum(rho - r, 0))
+        dist = np.minimum(
+            np.abs(rho - r) + np.maximum(np.abs(z) - h / 2, 0), np.abs(np.abs(z) - h / 2) + np.maximum(rho - r, 0)
+        )
     elif kind == "cone":
         r, h = params
         # lateral surface: rho = r (h/2 - z) / h; base: z = -h/2, rho <= r
@@ -91,16 +97,21 @@ def test_union_surface_has_no_interior_points_and_is_normalised():
 
 # ------------------------------------------------------------------------------ asymmetry
 
-@pytest.mark.parametrize("prims", [
-    [("sphere", (0.8,), (0, 0, 0))],
-    [("box", (0.5, 0.3, 0.2), (0, 0, 0))],
-    [("box", (0.4, 0.4, 0.4), (0, 0, 0))],
-    [("cylinder", (0.3, 1.0), (0, 0, 0))],
-    [("cone", (0.5, 1.0), (0, 0, 0))],
-    [("torus", (0.5, 0.15), (0, 0, 0))],
-    [("sphere", (0.4,), (0, 0, 0)), ("sphere", (0.3,), (0.5, 0.1, 0.2))],  # two spheres: axial
-    [("box", (0.8, 0.5, 0.4), (0, 0, 0)), ("sphere", (0.1,), (0.1, 0.1, 0.1))],  # part hidden inside
-], ids=["sphere", "box", "cube", "cylinder", "cone", "torus", "two-spheres", "hidden-part"])
+
+@pytest.mark.parametrize(
+    "prims",
+    [
+        [("sphere", (0.8,), (0, 0, 0))],
+        [("box", (0.5, 0.3, 0.2), (0, 0, 0))],
+        [("box", (0.4, 0.4, 0.4), (0, 0, 0))],
+        [("cylinder", (0.3, 1.0), (0, 0, 0))],
+        [("cone", (0.5, 1.0), (0, 0, 0))],
+        [("torus", (0.5, 0.15), (0, 0, 0))],
+        [("sphere", (0.4,), (0, 0, 0)), ("sphere", (0.3,), (0.5, 0.1, 0.2))],  # two spheres: axial
+        [("box", (0.8, 0.5, 0.4), (0, 0, 0)), ("sphere", (0.1,), (0.1, 0.1, 0.1))],  # part hidden inside
+    ],
+    ids=["sphere", "box", "cube", "cylinder", "cone", "torus", "two-spheres", "hidden-part"],
+)
 def test_symmetric_shapes_are_rejected(prims):
     rng = np.random.default_rng(4)
     objs = [so.Primitive(k, p, random_rotation(rng), np.asarray(c, float)) for k, p, c in prims]
@@ -128,8 +139,9 @@ def test_generated_objects_are_asymmetric_under_random_rotations():
 
 # ------------------------------------------------------------------------------ crop protocol
 
+
 def _oracle_crop(points, p_keep, phi, cos_t):
-    sin_t = np.sqrt(1 - cos_t ** 2)
+    sin_t = np.sqrt(1 - cos_t**2)
     n = np.array([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t])
     d = (points - points.mean(0)) @ n
     return d > np.percentile(d, 100 * (1 - p_keep))
@@ -170,6 +182,7 @@ def test_full_keep_gives_full_overlap():
 
 # ------------------------------------------------------------------------------ dataset items
 
+
 def test_item_shapes_dtypes_and_metadata():
     for overlap in ("normal", "lo"):
         ds = SyntheticPairs("objects", overlap, num_pairs=5, seed=3, split="val")
@@ -180,8 +193,13 @@ def test_item_shapes_dtypes_and_metadata():
         assert item["src_points"].flags.c_contiguous and item["ref_points"].flags.c_contiguous
         _proper_rigid(item["transform"])
         assert isinstance(item["overlap"], float) and 0 <= item["overlap"] <= 1
-        assert (item["kind"], item["setting"], item["split"], item["seed"], item["index"]) == \
-            ("objects", overlap, "val", 3, 4)
+        assert (item["kind"], item["setting"], item["split"], item["seed"], item["index"]) == (
+            "objects",
+            overlap,
+            "val",
+            3,
+            4,
+        )
         assert abs(np.linalg.norm(item["raw_points"], axis=1).max() - 1.0) < 1e-6
 
 

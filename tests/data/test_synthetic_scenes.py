@@ -1,6 +1,7 @@
 """Synthetic scenes: the numpy ray caster against hand-computed hits and a scalar brute-force
 caster, voxelisation and overlap against brute force, and the ``SyntheticPairs(kind="scenes")``
 pairs (overlap range, ground truth on the analytic surfaces, residuals under the GT transform)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,6 +23,7 @@ from ._helpers import assert_proper_rigid as _proper_rigid
 
 # ------------------------------------------------------------------------------ ray casting
 
+
 def _room(**kw) -> rc.Room:
     return rc.Room(size=np.array([4.0, 5.0, 3.0]), ceiling=kw.pop("ceiling", True), **kw)
 
@@ -36,26 +38,29 @@ ELL_A = 16 + (0.2 / 0.3) ** 2
 ELL_YAW90 = np.array([[3.0, 2.5, 1.5, 0.25, 0.5, 0.3, np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]])
 
 
-@pytest.mark.parametrize("room,cam,pitch,ray,depth", [
-    (_room(), (2.0, 1.5), 0, (0, 0, 1), 2.0),                                 # wall x = 4
-    (_room(), (2.0, 1.5), -45, (0, 0, 1), 1.5 * S2),                          # floor
-    (_room(), (2.0, 1.5), 45, (0, 0, 1), 1.5 * S2),                           # ceiling
-    (_room(ceiling=False), (2.0, 1.5), 45, (0, 0, 1), np.inf),                # no ceiling: no hit
-    (_room(ceiling=False), (2.0, 1.5), 0, (0, -0.1, 1), 2.0),                 # ... but the wall
-    (_room(boxes=BOX), (2.0, 1.5), 0, (0, 0, 1), 0.8),
-    (_room(boxes=BOX + [0, 0, 0, 0, 0, 0, np.pi / 4]), (2.0, 1.5), 0, (0, 0, 1), 1 - 0.2 * S2),  # corner
-    (_room(boxes=BOX), (2.0, 1.5), 0, (0.3, 0, 1), 2.0),                      # passes beside it
-    (_room(cylinders=np.array([[3.0, 2.5, 0.0, 2.0, 0.3]])), (2.0, 1.5), 0, (0, 0, 1), 0.7),     # side
-    (_room(cylinders=np.array([[3.0, 2.5, 0.0, 2.0, 0.3]])), (2.5, 2.5), -45, (0, 0, 1), 0.5 * S2),  # cap
-    (_room(cylinders=np.array([[3.0, 2.5, 0.0, 1.0, 0.3]])), (2.0, 1.5), 0, (0, 0, 1), 2.0),     # below
-    (_room(spheres=np.array([[3.0, 2.5, 1.5, 0.25]])), (2.0, 1.5), 0, (0, 0, 1), 0.75),
-    (_room(spheres=np.array([[3.0, 2.5, 1.5, 0.25]])), (2.0, 1.5), 0, (0, 0.35, 1), 2.0),        # misses
-    (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0, 1), 0.75),                 # x semi-axis 0.25
-    (_room(ellipsoids=ELL_YAW90), (2.0, 1.5), 0, (0, 0, 1), 0.5),            # turned: y semi-axis 0.5 faces it
-    # world direction (1, 0, -0.2): 16 (t - 1)^2 + (0.2 t / 0.3)^2 = 1, i.e. A t^2 - 32 t + 15 = 0
-    (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0.2, 1), (32 - np.sqrt(32 ** 2 - 60 * ELL_A)) / (2 * ELL_A)),
-    (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0.35, 1), 2.0),                # passes above it
-])
+@pytest.mark.parametrize(
+    "room,cam,pitch,ray,depth",
+    [
+        (_room(), (2.0, 1.5), 0, (0, 0, 1), 2.0),  # wall x = 4
+        (_room(), (2.0, 1.5), -45, (0, 0, 1), 1.5 * S2),  # floor
+        (_room(), (2.0, 1.5), 45, (0, 0, 1), 1.5 * S2),  # ceiling
+        (_room(ceiling=False), (2.0, 1.5), 45, (0, 0, 1), np.inf),  # no ceiling: no hit
+        (_room(ceiling=False), (2.0, 1.5), 0, (0, -0.1, 1), 2.0),  # ... but the wall
+        (_room(boxes=BOX), (2.0, 1.5), 0, (0, 0, 1), 0.8),
+        (_room(boxes=BOX + [0, 0, 0, 0, 0, 0, np.pi / 4]), (2.0, 1.5), 0, (0, 0, 1), 1 - 0.2 * S2),  # corner
+        (_room(boxes=BOX), (2.0, 1.5), 0, (0.3, 0, 1), 2.0),  # passes beside it
+        (_room(cylinders=np.array([[3.0, 2.5, 0.0, 2.0, 0.3]])), (2.0, 1.5), 0, (0, 0, 1), 0.7),  # side
+        (_room(cylinders=np.array([[3.0, 2.5, 0.0, 2.0, 0.3]])), (2.5, 2.5), -45, (0, 0, 1), 0.5 * S2),  # cap
+        (_room(cylinders=np.array([[3.0, 2.5, 0.0, 1.0, 0.3]])), (2.0, 1.5), 0, (0, 0, 1), 2.0),  # below
+        (_room(spheres=np.array([[3.0, 2.5, 1.5, 0.25]])), (2.0, 1.5), 0, (0, 0, 1), 0.75),
+        (_room(spheres=np.array([[3.0, 2.5, 1.5, 0.25]])), (2.0, 1.5), 0, (0, 0.35, 1), 2.0),  # misses
+        (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0, 1), 0.75),  # x semi-axis 0.25
+        (_room(ellipsoids=ELL_YAW90), (2.0, 1.5), 0, (0, 0, 1), 0.5),  # turned: y semi-axis 0.5 faces it
+        # world direction (1, 0, -0.2): 16 (t - 1)^2 + (0.2 t / 0.3)^2 = 1, i.e. A t^2 - 32 t + 15 = 0
+        (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0.2, 1), (32 - np.sqrt(32**2 - 60 * ELL_A)) / (2 * ELL_A)),
+        (_room(ellipsoids=ELL), (2.0, 1.5), 0, (0, 0.35, 1), 2.0),  # passes above it
+    ],
+)
 def test_cast_hand_computed(room, cam, pitch, ray, depth):
     pose = rc.look_pose(np.array([cam[0], 2.5, cam[1]]), yaw=0.0, pitch=np.deg2rad(pitch))
     got = rc.cast(room, pose, rc.Camera(), np.array([ray], dtype=np.float64))[0]
@@ -123,6 +128,7 @@ def _ellipsoid_quadrics(room: rc.Room):
     """``(centre, M)`` per ellipsoid, ``M = R diag(1 / a^2) R^T`` with ``R`` from scipy's quaternion
     (an independent conversion: scipy orders quaternions xyzw)."""
     from scipy.spatial.transform import Rotation
+
     for e in room.ellipsoids:
         r = Rotation.from_quat([e[7], e[8], e[9], e[6]]).as_matrix()
         yield e[:3], r @ np.diag(1.0 / e[3:6] ** 2) @ r.T
@@ -159,12 +165,13 @@ def test_scan_noise_is_depth_proportional():
     clean = rc.scan(room, pose, cam)
     noisy = rc.scan(room, pose, cam, np.random.default_rng(1), noise_rel=0.01)
     assert clean.shape == noisy.shape
-    ratio = noisy[:, 2] / clean[:, 2] - 1.0   # noise along the ray: a depth scale factor
+    ratio = noisy[:, 2] / clean[:, 2] - 1.0  # noise along the ray: a depth scale factor
     np.testing.assert_allclose(noisy[:, :2], clean[:, :2] * (1 + ratio[:, None]), atol=1e-12)
     assert 0.008 < ratio.std() < 0.012 and abs(ratio.mean()) < 0.002
 
 
 # ------------------------------------------------------------------------------ voxels / overlap
+
 
 def test_voxel_barycentres_against_dict():
     rng = np.random.default_rng(2)
@@ -193,6 +200,7 @@ def test_overlap_ratio_against_brute_force():
 
 # ------------------------------------------------------------------------------ scene pairs
 
+
 def _surface_distance(room: rc.Room, p: np.ndarray) -> np.ndarray:
     """Unsigned distance of world points ``(n, 3)`` to the nearest surface of the room."""
     faces = [p[:, 0], room.size[0] - p[:, 0], p[:, 1], room.size[1] - p[:, 1], p[:, 2]]
@@ -202,7 +210,11 @@ def _surface_distance(room: rc.Room, p: np.ndarray) -> np.ndarray:
     for cx, cy, cz, hx, hy, hz, yaw in room.boxes:
         c, s = np.cos(yaw), np.sin(yaw)
         rel = p - [cx, cy, cz]
-        q = np.abs(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], 1)) - [hx, hy, hz]
+        q = np.abs(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], 1)) - [
+            hx,
+            hy,
+            hz,
+        ]
         sdf = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
         best = np.minimum(best, np.abs(sdf))
     for cx, cy, z0, z1, r in room.cylinders:
@@ -296,9 +308,12 @@ def test_rooms_hold_valid_furnishing_inside_the_room():
         cos, sin = np.abs(np.cos(b[:, 6])), np.abs(np.sin(b[:, 6]))
         reach = np.stack([cos * b[:, 3] + sin * b[:, 4], sin * b[:, 3] + cos * b[:, 4]], 1)  # xy half extent
         cyl_c = np.column_stack([c[:, :2], 0.5 * (c[:, 2] + c[:, 3])])
-        for centres, half in ((b[:, :3], np.column_stack([reach, b[:, 5]])),
-                              (cyl_c, np.column_stack([c[:, [4, 4]], 0.5 * (c[:, 3] - c[:, 2])])),
-                              (s[:, :3], s[:, [3, 3, 3]]), (e[:, :3], e[:, 3:6].max(1, keepdims=True).repeat(3, 1))):
+        for centres, half in (
+            (b[:, :3], np.column_stack([reach, b[:, 5]])),
+            (cyl_c, np.column_stack([c[:, [4, 4]], 0.5 * (c[:, 3] - c[:, 2])])),
+            (s[:, :3], s[:, [3, 3, 3]]),
+            (e[:, :3], e[:, 3:6].max(1, keepdims=True).repeat(3, 1)),
+        ):
             assert np.all(centres > 0) and np.all(centres < room.size)
             big = half.max(1, keepdims=True)  # a small item pokes out by less than its size
             poke = np.maximum(half - centres, centres + half - room.size)

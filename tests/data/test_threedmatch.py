@@ -1,4 +1,5 @@
 """ThreeDMatch on the real fragments and benchmark files, arranged in the GeoTr / Predator layouts."""
+
 import json
 import pickle
 import warnings
@@ -105,11 +106,13 @@ def test_rotated_benchmark_reproducible_and_consistent(shared_data, geotr_root):
     np.testing.assert_allclose(a["ref_points"], p["ref_points"] @ a["ref_rotation"].T, atol=1e-5)
     np.testing.assert_allclose(a["src_points"], p["src_points"] @ a["src_rotation"].T, atol=1e-5)
     np.testing.assert_allclose(a["transform_benchmark"], p["transform"], atol=0)
-    np.testing.assert_allclose(unrotate_transform(a["transform"], a["ref_rotation"], a["src_rotation"]),
-                               p["transform"], atol=1e-12)
+    np.testing.assert_allclose(
+        unrotate_transform(a["transform"], a["ref_rotation"], a["src_rotation"]), p["transform"], atol=1e-12
+    )
     # the rotated GT still aligns the rotated clouds as well as the original GT did
     assert _frac_within(a["src_points"], a["ref_points"], a["transform"]) == pytest.approx(
-        _frac_within(p["src_points"], p["ref_points"], p["transform"]), abs=2e-3)
+        _frac_within(p["src_points"], p["ref_points"], p["transform"]), abs=2e-3
+    )
     other = ThreeDMatch(geotr_root, split="test", rotated=True, rotation_seed=1)[k]
     assert np.abs(other["ref_rotation"] - a["ref_rotation"]).max() > 0.1
     np.testing.assert_array_equal(rot_a.pair_rotations(k)[1], a["src_rotation"])
@@ -122,13 +125,27 @@ def _write_train_pkls(shared, root):
     recs = []
     for name, (i, j, _) in PAIRS.items():
         T = np.asarray(_gt(shared, name)["T_source_to_target"])
-        recs.append(dict(scene_name=KITCHEN, frag_id0=i, frag_id1=j, pcd0=f"train/{KITCHEN}/cloud_bin_{i}.pth",
-                         pcd1=f"train/{KITCHEN}/cloud_bin_{j}.pth", rotation=T[:3, :3], translation=T[:3, 3],
-                         overlap=0.5))
+        recs.append(
+            dict(
+                scene_name=KITCHEN,
+                frag_id0=i,
+                frag_id1=j,
+                pcd0=f"train/{KITCHEN}/cloud_bin_{i}.pth",
+                pcd1=f"train/{KITCHEN}/cloud_bin_{j}.pth",
+                rotation=T[:3, :3],
+                translation=T[:3, 3],
+                overlap=0.5,
+            )
+        )
     (root / "metadata").mkdir(parents=True, exist_ok=True)
     (root / "metadata/train.pkl").write_bytes(pickle.dumps(recs))
-    pred = dict(src=[r["pcd1"] for r in recs], tgt=[r["pcd0"] for r in recs], rot=[r["rotation"] for r in recs],
-                trans=[r["translation"][:, None] for r in recs], overlap=[0.4, 0.2])
+    pred = dict(
+        src=[r["pcd1"] for r in recs],
+        tgt=[r["pcd0"] for r in recs],
+        rot=[r["rotation"] for r in recs],
+        trans=[r["translation"][:, None] for r in recs],
+        overlap=[0.4, 0.2],
+    )
     (root / "predator_meta").mkdir()
     (root / "predator_meta/train_info.pkl").write_bytes(pickle.dumps(pred))
     return recs
@@ -138,8 +155,14 @@ def test_train_split_geotr_and_predator_pkl(shared_data, tmp_path):
     root = tmp_path / "3DMatch"
     recs = _write_train_pkls(shared_data, root)
     geo = ThreeDMatch(root, split="train", augment=False, point_limit=None)
-    pred = ThreeDMatch(None, split="train", data_dir=root / "data", metadata_dir=root / "predator_meta",
-                       augment=False, point_limit=None)
+    pred = ThreeDMatch(
+        None,
+        split="train",
+        data_dir=root / "data",
+        metadata_dir=root / "predator_meta",
+        augment=False,
+        point_limit=None,
+    )
     assert len(geo) == len(pred) == 2
     for k in range(2):
         a, b = geo[k], pred[k]
@@ -161,8 +184,9 @@ def test_train_augmentation_keeps_ground_truth_consistent(shared_data, tmp_path)
     for it in items:
         assert not np.allclose(it["transform"], plain["transform"])
         # a rotation on either side keeps the singular values of the (nearly orthonormal) gt.log R
-        np.testing.assert_allclose(np.linalg.svd(it["transform"][:3, :3])[1],
-                                   np.linalg.svd(plain["transform"][:3, :3])[1], atol=1e-9)
+        np.testing.assert_allclose(
+            np.linalg.svd(it["transform"][:3, :3])[1], np.linalg.svd(plain["transform"][:3, :3])[1], atol=1e-9
+        )
         # random subset + 5 mm noise: the alignment quality of the GT is unchanged
         assert _frac_within(it["src_points"], it["ref_points"], it["transform"]) == pytest.approx(base, abs=0.04)
 
@@ -181,6 +205,7 @@ def test_dataloader_two_workers_real_fragments(shared_data, geotr_root):
 
 
 # ------------------------------------------------------------------------------------------ bad input
+
 
 def test_missing_root_and_metadata(shared_data, tmp_path):
     with pytest.raises(FileNotFoundError, match=r"expected the dataset root .*nowhere"):
@@ -216,7 +241,9 @@ def test_val_split_real_pkl_missing_fragments(shared_data, tmp_path):
     ds = ThreeDMatch(root, split="val")
     assert len(ds) == 1331 and ds.point_limit is None and not ds.augment
     r = ds.pairs[0]
-    with pytest.raises(FileNotFoundError, match=rf"expected {root}/data/train/{r['scene']}/cloud_bin_{r['ref_frame']}.pth"):
+    with pytest.raises(
+        FileNotFoundError, match=rf"expected {root}/data/train/{r['scene']}/cloud_bin_{r['ref_frame']}.pth"
+    ):
         ds[0]
 
 

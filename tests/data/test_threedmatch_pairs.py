@@ -1,4 +1,5 @@
 """3DMatch train/val pairs from fragment poses, checked against the real gt.log / gt_overlap.log."""
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -14,7 +15,7 @@ from oaaformer.data.threedmatch_pairs import (
     scene_pairs,
 )
 
-LAB = "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika"   # 38 fragments: the cheapest scene
+LAB = "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika"  # 38 fragments: the cheapest scene
 KITCHEN = "7-scenes-redkitchen"
 HOTEL = "sun3d-hotel_umd-maryland_hotel1"
 # gt_overlap.log vs the pose-derived overlap on the 2.5 cm fragments: MAE 0.005, max 0.06 over the
@@ -45,8 +46,10 @@ def test_pose_gt_equals_every_gt_log_entry(shared_data):
     scenes = _scenes(shared_data)
     checked = 0
     for scene in scenes:
-        pairs = {(p["ref_frame"], p["src_frame"]): p for p in
-                 scene_pairs(shared_data / "3dmatch/test" / scene, overlaps=False)}
+        pairs = {
+            (p["ref_frame"], p["src_frame"]): p
+            for p in scene_pairs(shared_data / "3dmatch/test" / scene, overlaps=False)
+        }
         have = set(scene_fragments(shared_data / "3dmatch/test" / scene))
         for bm in ("3DMatch", "3DLoMatch"):
             log = read_gt_log(shared_data / "3dmatch/benchmarks" / bm / scene / "gt.log")
@@ -75,8 +78,8 @@ def _brute_overlap(ref_world, src_world, r):
     """float64 brute force over all point pairs (chunked): fraction of ref with a src point within r."""
     hit = np.zeros(len(ref_world), bool)
     for a in range(0, len(ref_world), 2048):
-        d2 = ((ref_world[a:a + 2048, None, :] - src_world[None, :, :]) ** 2).sum(-1)
-        hit[a:a + 2048] = (d2 <= r * r).any(1)
+        d2 = ((ref_world[a : a + 2048, None, :] - src_world[None, :, :]) ** 2).sum(-1)
+        hit[a : a + 2048] = (d2 <= r * r).any(1)
     return hit.mean()
 
 
@@ -92,6 +95,7 @@ def test_overlap_against_brute_force(shared_data, lab_pairs):
     """pair_overlap (KD-tree, box pruning) equals a float64 brute force on the same points, and the
     cached full-cloud value agrees with the subset estimate to its binomial error."""
     from oaaformer.data.threedmatch_pairs import pair_overlap
+
     d = shared_data / "3dmatch/test" / LAB
     by = {(p["ref_frame"], p["src_frame"]): p["overlap"] for p in lab_pairs}
     rng = np.random.default_rng(0)
@@ -108,6 +112,7 @@ def test_overlap_against_brute_force(shared_data, lab_pairs):
 
 def test_cache_is_reused_and_keyed_by_files(shared_data, pair_cache, lab_pairs, tmp_path, monkeypatch):
     import oaaformer.data.threedmatch_pairs as tp
+
     called = []
     monkeypatch.setattr(tp, "pair_overlap", lambda *a, **k: called.append(1) or 0.0)
     again = scene_pairs(shared_data / "3dmatch/test" / LAB, cache_dir=pair_cache)
@@ -117,12 +122,15 @@ def test_cache_is_reused_and_keyed_by_files(shared_data, pair_cache, lab_pairs, 
     scene.mkdir(parents=True)
     for k in (0, 1):
         for ext in (".pth", ".info.txt"):
-            (scene / f"cloud_bin_{k}{ext}").write_bytes((shared_data / "3dmatch/test" / LAB / f"cloud_bin_{k}{ext}").read_bytes())
+            (scene / f"cloud_bin_{k}{ext}").write_bytes(
+                (shared_data / "3dmatch/test" / LAB / f"cloud_bin_{k}{ext}").read_bytes()
+            )
     scene_pairs(scene, cache_dir=tmp_path / "c")
     assert len(called) == 1
     scene_pairs(scene, cache_dir=tmp_path / "c")
     assert len(called) == 1
     import os
+
     os.utime(scene / "cloud_bin_1.pth", ns=(1, 1))
     scene_pairs(scene, cache_dir=tmp_path / "c")
     assert len(called) == 2
@@ -149,8 +157,15 @@ def test_train_and_val_scenes_select_exactly_those(shared_data, pair_cache, lab_
     assert max(len(item["ref_points"]), len(item["src_points"])) <= 30000
     assert {"scene", "ref_frame", "src_frame", "overlap", "index"} <= set(item)
     # the augmented item still registers: GT maps src onto ref (noise 5 mm, radius 5 cm)
-    raw = ThreeDMatch(shared_data / "3dmatch", split="train", scenes=[LAB], min_overlap=0.3, pair_cache_dir=pair_cache,
-                      augment=False, point_limit=None)
+    raw = ThreeDMatch(
+        shared_data / "3dmatch",
+        split="train",
+        scenes=[LAB],
+        min_overlap=0.3,
+        pair_cache_dir=pair_cache,
+        augment=False,
+        point_limit=None,
+    )
     it = raw[0]
     moved = it["src_points"].astype(np.float64) @ it["transform"][:3, :3].T + it["transform"][:3, 3]
     assert np.mean(cKDTree(it["ref_points"]).query(moved)[0] < 0.05) > 0.2
@@ -163,23 +178,37 @@ def test_a_scene_in_both_splits_is_an_error(shared_data):
     with pytest.raises(ValueError, match=r"data.val_scenes=\["):
         build_dataset(_cfg(shared_data / "3dmatch", f"data.train_scenes=[{LAB}]"), "train")
     with pytest.raises(FileNotFoundError, match=r"scene 'no-such-scene' not found.*data.train_scenes"):
-        build_dataset(_cfg(shared_data / "3dmatch", "data.train_scenes=[no-such-scene]",
-                           f"data.val_scenes=[{LAB}]"), "train")
+        build_dataset(
+            _cfg(shared_data / "3dmatch", "data.train_scenes=[no-such-scene]", f"data.val_scenes=[{LAB}]"), "train"
+        )
 
 
 def test_split_files(shared_data, pair_cache, lab_pairs, tmp_path):
     (tmp_path / "train.txt").write_text(f"{LAB}\n\n")
     (tmp_path / "val.txt").write_text(f"# held out\n{HOTEL}\n")
     assert read_scene_list(tmp_path / "val.txt") == [HOTEL]
-    cfg = _cfg(shared_data / "3dmatch", f"data.split_file={tmp_path / 'train.txt'}",
-               f"data.val_split_file={tmp_path / 'val.txt'}", cache=pair_cache)
+    cfg = _cfg(
+        shared_data / "3dmatch",
+        f"data.split_file={tmp_path / 'train.txt'}",
+        f"data.val_split_file={tmp_path / 'val.txt'}",
+        cache=pair_cache,
+    )
     assert build_dataset(cfg, "train").scenes == [LAB]
     with pytest.raises(ValueError, match="set only one of them"):
-        build_dataset(_cfg(shared_data / "3dmatch", f"data.split_file={tmp_path / 'train.txt'}",
-                           f"data.train_scenes=[{LAB}]", f"data.val_scenes=[{HOTEL}]"), "train")
+        build_dataset(
+            _cfg(
+                shared_data / "3dmatch",
+                f"data.split_file={tmp_path / 'train.txt'}",
+                f"data.train_scenes=[{LAB}]",
+                f"data.val_scenes=[{HOTEL}]",
+            ),
+            "train",
+        )
     with pytest.raises(FileNotFoundError, match=r"data.split_file: expected a text file of scene names"):
-        build_dataset(_cfg(shared_data / "3dmatch", f"data.split_file={tmp_path / 'nope.txt'}",
-                           f"data.val_scenes=[{HOTEL}]"), "train")
+        build_dataset(
+            _cfg(shared_data / "3dmatch", f"data.split_file={tmp_path / 'nope.txt'}", f"data.val_scenes=[{HOTEL}]"),
+            "train",
+        )
 
 
 def test_both_layouts_load(shared_data, pair_cache, lab_pairs, tmp_path):
@@ -191,14 +220,22 @@ def test_both_layouts_load(shared_data, pair_cache, lab_pairs, tmp_path):
     (geo_root / "data/train" / LAB).symlink_to(shared_data / "3dmatch/test" / LAB, target_is_directory=True)
     geo = ThreeDMatch(geo_root, split="val", scenes=[LAB], pair_cache_dir=pair_cache, min_overlap=0.1)
     assert geo.data_dir == geo_root / "data" and pred.data_dir == shared_data / "3dmatch"
-    assert [(r["ref_frame"], r["src_frame"]) for r in geo.pairs] == [(r["ref_frame"], r["src_frame"]) for r in pred.pairs]
+    assert [(r["ref_frame"], r["src_frame"]) for r in geo.pairs] == [
+        (r["ref_frame"], r["src_frame"]) for r in pred.pairs
+    ]
     np.testing.assert_array_equal(geo[3]["ref_points"], pred[3]["ref_points"])
 
 
 def test_synthetic_fraction_mixes_deterministically(shared_data, pair_cache, lab_pairs):
     from oaaformer.data.mixed import MixedPairs
-    cfg = _cfg(shared_data / "3dmatch", f"data.train_scenes=[{LAB}]", f"data.val_scenes=[{HOTEL}]",
-               "data.synthetic_fraction=0.25", cache=pair_cache)
+
+    cfg = _cfg(
+        shared_data / "3dmatch",
+        f"data.train_scenes=[{LAB}]",
+        f"data.val_scenes=[{HOTEL}]",
+        "data.synthetic_fraction=0.25",
+        cache=pair_cache,
+    )
     a, b = build_dataset(cfg, "train"), build_dataset(cfg, "train")
     assert isinstance(a, MixedPairs)
     n_real = len(a.real)
@@ -209,10 +246,27 @@ def test_synthetic_fraction_mixes_deterministically(shared_data, pair_cache, lab
     item = a[synth[0]]
     assert item["source"] == "synthetic" and item["ref_points"].dtype == np.float32
     assert a[int(np.argmax(a.order < n_real))]["source"] == "real"
-    other = build_dataset(load_config("3dmatch", f"data.root={shared_data / '3dmatch'}", f"data.train_scenes=[{LAB}]",
-                                      f"data.val_scenes=[{HOTEL}]", "data.synthetic_fraction=0.25", "data.seed=1",
-                                      f"data.pair_cache_dir={pair_cache}"), "train")
+    other = build_dataset(
+        load_config(
+            "3dmatch",
+            f"data.root={shared_data / '3dmatch'}",
+            f"data.train_scenes=[{LAB}]",
+            f"data.val_scenes=[{HOTEL}]",
+            "data.synthetic_fraction=0.25",
+            "data.seed=1",
+            f"data.pair_cache_dir={pair_cache}",
+        ),
+        "train",
+    )
     assert not np.array_equal(other.order, a.order)
     with pytest.raises(ValueError, match=r"data.synthetic_fraction expected in \[0, 1\)"):
-        build_dataset(_cfg(shared_data / "3dmatch", f"data.train_scenes=[{LAB}]", f"data.val_scenes=[{HOTEL}]",
-                           "data.synthetic_fraction=1.0", cache=pair_cache), "train")
+        build_dataset(
+            _cfg(
+                shared_data / "3dmatch",
+                f"data.train_scenes=[{LAB}]",
+                f"data.val_scenes=[{HOTEL}]",
+                "data.synthetic_fraction=1.0",
+                cache=pair_cache,
+            ),
+            "train",
+        )

@@ -1,4 +1,5 @@
 """The coarse-feature collapse check (engine/diagnostics.py) against hand-built features."""
+
 import torch
 import torch.nn.functional as F
 

@@ -1,5 +1,6 @@
 """Rank placement and batch splitting: several ranks may share one GPU, and a run may resume on a
 different number of ranks as long as the pairs per optimiser step stay the same."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -12,14 +13,17 @@ from oaaformer.engine.sampler import ResumableSampler, steps_per_epoch
 from oaaformer.engine.trainer import Trainer
 
 
-@pytest.mark.parametrize("device,local_rank,local_world,gpus,expected", [
-    ("cpu", 1, 2, 0, ("gloo", 0)),
-    ("cuda", 0, 1, 1, ("nccl", 0)),
-    ("cuda", 1, 2, 2, ("nccl", 1)),       # one GPU per rank
-    ("cuda", 3, 4, 1, ("gloo", 0)),       # four ranks share the one GPU
-    ("cuda", 3, 4, 2, ("gloo", 1)),       # round-robin over two GPUs
-    ("cuda:0", 2, 8, 8, ("nccl", 2)),
-])
+@pytest.mark.parametrize(
+    "device,local_rank,local_world,gpus,expected",
+    [
+        ("cpu", 1, 2, 0, ("gloo", 0)),
+        ("cuda", 0, 1, 1, ("nccl", 0)),
+        ("cuda", 1, 2, 2, ("nccl", 1)),  # one GPU per rank
+        ("cuda", 3, 4, 1, ("gloo", 0)),  # four ranks share the one GPU
+        ("cuda", 3, 4, 2, ("gloo", 1)),  # round-robin over two GPUs
+        ("cuda:0", 2, 8, 8, ("nccl", 2)),
+    ],
+)
 def test_choose_backend(device, local_rank, local_world, gpus, expected):
     assert choose_backend(device, local_rank, local_world, gpus) == expected
 
@@ -41,12 +45,13 @@ def test_split_batches_cover_the_same_pairs_per_step():
     one = list(single)
     split = [list(s) for s in ranks]
     for step in range(len(one) // 4):
-        assert sorted(one[4 * step:4 * step + 4]) == sorted(seq[step] for seq in split)
+        assert sorted(one[4 * step : 4 * step + 4]) == sorted(seq[step] for seq in split)
 
 
 def _resume_config(stored_batch, stored_world, world, workers=3):
     cfg = load_config("tiny", "train.num_workers=0", f"train.batch_size={stored_batch}")
     from oaaformer.config import config_to_dict
+
     extra = {} if stored_world is None else {"world_size": stored_world}
     ckpt = {"config": config_to_dict(cfg), "extra": extra}
     fake_trainer = SimpleNamespace(dist=DistInfo(world_size=world))
@@ -82,6 +87,7 @@ def test_resume_refuses_an_uneven_split():
 
 def test_synthetic_epoch_length_counts_every_rank():
     from oaaformer.data import build_dataset
+
     cfg = load_config("tiny", "train.iterations_per_epoch=5", "train.batch_size=2")
     assert len(build_dataset(cfg, "train")) == 10
     assert len(build_dataset(cfg, "train", world_size=3)) == 30
@@ -91,18 +97,22 @@ def test_synthetic_epoch_length_counts_every_rank():
 
 def _agree_worker(rank, init_file, results):
     import torch.distributed as dist
+
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2)
     try:
         fake_trainer = SimpleNamespace(dist=DistInfo(rank=rank, world_size=2, backend="gloo"), device=None)
         # only rank 0 is out of time: both must stop at this step
-        results[rank] = (Trainer._all_ranks_agree(fake_trainer, rank == 0),
-                         Trainer._all_ranks_agree(fake_trainer, False))
+        results[rank] = (
+            Trainer._all_ranks_agree(fake_trainer, rank == 0),
+            Trainer._all_ranks_agree(fake_trainer, False),
+        )
     finally:
         dist.destroy_process_group()
 
 
 def test_a_time_limit_stops_every_rank_at_the_same_step(tmp_path):
     import torch.multiprocessing as mp
+
     manager = mp.Manager()
     results = manager.dict()
     mp.spawn(_agree_worker, args=(str(tmp_path / "init"), results), nprocs=2, join=True)

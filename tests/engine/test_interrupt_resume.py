@@ -1,6 +1,7 @@
 """A stop at any moment resumes bit for bit: SIGTERM mid-step, during data loading or during
 validation saves the last completed step; stale temporary files and history records of steps
 that are run again are cleaned up on resume."""
+
 from __future__ import annotations
 
 import json
@@ -41,10 +42,19 @@ class _Pairs(torch.utils.data.Dataset):
 
 
 def _trainer(run, data, steps, resume=False):
-    cfg = load_config("tiny", "backbone.neighbor_limits=[13,23,32]", "train.num_workers=0", "train.lr=1e-3",
-                      "train.val_max_pairs=1")
-    t = Trainer(cfg, run, train_dataset=data, val_dataset=data, progress=False, max_steps=steps,
-                checkpoint_every=10 ** 6, resume=resume)
+    cfg = load_config(
+        "tiny", "backbone.neighbor_limits=[13,23,32]", "train.num_workers=0", "train.lr=1e-3", "train.val_max_pairs=1"
+    )
+    t = Trainer(
+        cfg,
+        run,
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        max_steps=steps,
+        checkpoint_every=10**6,
+        resume=resume,
+    )
     t.log_every = 1
     return t
 
@@ -82,6 +92,7 @@ def test_sigterm_mid_step_finishes_the_step_and_resumes_exactly(tmp_path, refere
         if calls["n"] == 3:
             os.kill(os.getpid(), signal.SIGTERM)
         return out
+
     t.compute_loss = loss_then_signal
     handler = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
@@ -89,6 +100,7 @@ def test_sigterm_mid_step_finishes_the_step_and_resumes_exactly(tmp_path, refere
     assert t.state.global_step == 3 and t.interrupt_checkpoint == tmp_path / "run" / "last.pth"
     assert signal.getsignal(signal.SIGTERM) is handler  # fit() put the handler back
     from oaaformer.io.checkpoint import load_checkpoint
+
     ckpt = load_checkpoint(tmp_path / "run" / "last.pth")
     assert ckpt["step"] == 3 == ckpt["extra"]["train_state"]["global_step"]
     resumed = _trainer(tmp_path / "run", data, STEPS, resume=True)
@@ -128,10 +140,12 @@ def test_sigterm_during_validation_resumes_exactly(tmp_path, reference):
     def validate_then_signal():
         os.kill(os.getpid(), signal.SIGTERM)
         return validate()
+
     t.validate = validate_then_signal
     with pytest.raises(KeyboardInterrupt):
         t.fit(epochs=2)
     from oaaformer.io.checkpoint import load_checkpoint
+
     st = load_checkpoint(run / "last.pth")["extra"]["train_state"]
     assert (st["global_step"], st["epoch"], st["step_in_epoch"]) == (4, 0, 4)  # validation still owed
     resumed = _trainer(run, data, STEPS, resume=True)
@@ -148,13 +162,12 @@ def test_resume_after_a_kill_cleans_temp_files_and_history(tmp_path, reference):
     run = tmp_path / "run"
     _trainer(run, data, 2).fit(epochs=2)
     shutil.copy(run / "last.pth", tmp_path / "step2.pth")
-    _trainer(run, data, 3, resume=True).fit(epochs=2)   # history now has steps 1-3 ...
+    _trainer(run, data, 3, resume=True).fit(epochs=2)  # history now has steps 1-3 ...
     shutil.copy(tmp_path / "step2.pth", run / "last.pth")  # ... but the kill came before step 3's save
     with open(run / "history.jsonl", "a") as fh:
-        fh.write('{"tag": "train", "st')                   # torn by the kill
-    (run / ".last.pth.k1ll3d_x.tmp").write_bytes(b"")     # atomic_write's temp name, 0 bytes
-    keep = {".last.pth.notes.tmp": b"mine", "last.pth.k1ll3d_x.tmp": b"mine", ".best.pth.tmp": b"m",
-            "notes.tmp": b"m"}
+        fh.write('{"tag": "train", "st')  # torn by the kill
+    (run / ".last.pth.k1ll3d_x.tmp").write_bytes(b"")  # atomic_write's temp name, 0 bytes
+    keep = {".last.pth.notes.tmp": b"mine", "last.pth.k1ll3d_x.tmp": b"mine", ".best.pth.tmp": b"m", "notes.tmp": b"m"}
     for name, content in keep.items():
         (run / name).write_bytes(content)
     resumed = _trainer(run, data, STEPS, resume=True)
@@ -172,6 +185,7 @@ def test_resume_of_a_checkpoint_without_train_state_is_refused(tmp_path):
     import copy
 
     from oaaformer.io.checkpoint import save_checkpoint
+
     data = _Pairs(1)
     t = _trainer(tmp_path / "a", data, 1)
     run = tmp_path / "b"

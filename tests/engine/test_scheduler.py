@@ -1,4 +1,5 @@
 """Learning-rate schedules (GeoTransformer's plus the synthetic presets' warm-up) against hand-computed values."""
+
 from __future__ import annotations
 
 import math
@@ -36,8 +37,14 @@ def test_step_schedule_with_warmup_ramps_linearly_then_decays():
 
 
 def test_cosine_warmup_reaches_the_minimum_at_the_last_iteration():
-    lrs = _lrs("train.scheduler=cosine_warmup", "train.warmup_steps=5", "train.warmup_factor=0.1",
-               "train.min_lr_factor=0.1", "train.max_iterations=25", iterations=26)
+    lrs = _lrs(
+        "train.scheduler=cosine_warmup",
+        "train.warmup_steps=5",
+        "train.warmup_factor=0.1",
+        "train.min_lr_factor=0.1",
+        "train.max_iterations=25",
+        iterations=26,
+    )
     assert lrs[0] == pytest.approx(1e-5) and lrs[5] == pytest.approx(1e-4)
     mid = 5 + 10  # halfway through the 20 cosine iterations
     assert lrs[mid] == pytest.approx(1e-4 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5))))

@@ -1,4 +1,5 @@
 """Training engine: loss goes down, exact resume, 2-process gloo DDP, refusal of foreign checkpoints."""
+
 from __future__ import annotations
 
 import json
@@ -41,13 +42,14 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 def _run_ok(cmd, timeout=600, **kw):
     """Run a subprocess (one op thread) and insist on exit code 0."""
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=SINGLE_THREAD_ENV, **kw)
-    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout[-1500:]}\nstderr:\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0, (
+        f"exit {proc.returncode}\nstdout:\n{proc.stdout[-1500:]}\nstderr:\n{proc.stderr[-3000:]}"
+    )
     return proc
 
 
 def _torchrun(nproc, port, *args):
-    return [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", f"--master_port={port}",
-            *args]
+    return [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", f"--master_port={port}", *args]
 
 
 def _export_weights(src, dest):
@@ -57,8 +59,9 @@ def _export_weights(src, dest):
 
 def test_a_few_steps_lower_the_loss(tmp_path):
     data = _Fixed(1)
-    trainer = Trainer(_cfg(), tmp_path / "run", train_dataset=data, val_dataset=data, progress=False,
-                      checkpoint_every=10 ** 6)
+    trainer = Trainer(
+        _cfg(), tmp_path / "run", train_dataset=data, val_dataset=data, progress=False, checkpoint_every=10**6
+    )
     first = trainer.train_step(next(iter(trainer._loader(data, None, 1, 0))))["loss"]
     for _ in range(7):
         last = trainer.train_step(next(iter(trainer._loader(data, None, 1, 0))))["loss"]
@@ -69,8 +72,16 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     data = _Fixed(4)
 
     def trainer(run, steps, resume=False):
-        t = Trainer(_cfg(), tmp_path / run, train_dataset=data, val_dataset=data, progress=False,
-                    max_steps=steps, checkpoint_every=10 ** 6, resume=resume)
+        t = Trainer(
+            _cfg(),
+            tmp_path / run,
+            train_dataset=data,
+            val_dataset=data,
+            progress=False,
+            max_steps=steps,
+            checkpoint_every=10**6,
+            resume=resume,
+        )
         t.log_every = 1
         return t
 
@@ -78,12 +89,12 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
         hist = [json.loads(line) for line in (tmp_path / run / "history.jsonl").read_text().splitlines()]
         return [r["loss"] for r in hist if r["tag"] == "train" and r["step"] == step]
 
-    ref = trainer("a", 3)          # uninterrupted: 3 steps
+    ref = trainer("a", 3)  # uninterrupted: 3 steps
     ref.fit(epochs=1)
     trainer("b", 2).fit(epochs=1)  # interrupted after 2 steps ...
     resumed = trainer("b", 3, resume=True)
     assert resumed.state.global_step == 2
-    resumed.fit(epochs=1)          # ... and resumed for the third
+    resumed.fit(epochs=1)  # ... and resumed for the third
     assert resumed.parameter_digest() == ref.parameter_digest()
     assert step_loss("b", 3) == step_loss("a", 3) and len(step_loss("a", 3)) == 1
 
@@ -92,8 +103,14 @@ def test_max_iterations_ends_the_run(tmp_path):
     """ModelNet trains 400k iterations, however many epochs that is; the run stops at
     train.max_iterations mid-epoch, as its cosine schedule does."""
     data = _Fixed(4)
-    t = Trainer(_cfg("train.max_iterations=3", "train.epochs=5"), tmp_path / "run", train_dataset=data,
-                val_dataset=data, progress=False, checkpoint_every=10 ** 6)
+    t = Trainer(
+        _cfg("train.max_iterations=3", "train.epochs=5"),
+        tmp_path / "run",
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        checkpoint_every=10**6,
+    )
     assert t.steps_per_epoch == 4
     state = t.fit()
     assert state.global_step == 3 and state.epoch == 0
@@ -105,8 +122,15 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
     from oaaformer.models import build_model
 
     data = _Fixed(1)
-    trainer = Trainer(_cfg(), tmp_path / "run", train_dataset=data, val_dataset=data, progress=False,
-                      max_steps=1, checkpoint_every=10 ** 6)
+    trainer = Trainer(
+        _cfg(),
+        tmp_path / "run",
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        max_steps=1,
+        checkpoint_every=10**6,
+    )
     trainer.fit(epochs=1)
     ckpt = load_checkpoint(tmp_path / "run" / "last.pth")
     other = build_model(load_config("synthetic"))
@@ -119,9 +143,30 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
 @pytest.mark.slow
 def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
     run = tmp_path / "ddp"
-    _run_ok(_torchrun(2, 29533, "-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
-                      "--max-steps", "2", "--epochs", "1", "--workers", "0", "--no-progress",
-                      TINY_LIMITS, "train.iterations_per_epoch=4", "train.val_max_pairs=2"))
+    _run_ok(
+        _torchrun(
+            2,
+            29533,
+            "-m",
+            "oaaformer.train",
+            "--config",
+            "tiny",
+            "--out",
+            str(run),
+            "--device",
+            "cpu",
+            "--max-steps",
+            "2",
+            "--epochs",
+            "1",
+            "--workers",
+            "0",
+            "--no-progress",
+            TINY_LIMITS,
+            "train.iterations_per_epoch=4",
+            "train.val_max_pairs=2",
+        )
+    )
     digests = json.loads((run / "rank_digests.json").read_text())
     assert digests["world_size"] == 2 and digests["global_step"] == 2
     assert digests["digests"][0] == digests["digests"][1]
@@ -129,10 +174,12 @@ def test_two_process_gloo_ddp_keeps_ranks_identical(tmp_path):
     from oaaformer.config import config_from_dict
     from oaaformer.io.checkpoint import load_checkpoint
     from oaaformer.models import build_model
+
     ckpt = load_checkpoint(run / "last.pth")
     model = build_model(config_from_dict(ckpt["config"]))
     model.load_state_dict(ckpt["model"])
     from oaaformer.engine.trainer import state_digest
+
     assert state_digest(model) == digests["digests"][0]
 
 
@@ -141,9 +188,24 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
     """batch 2 on one process -> 2 gloo ranks of batch 1: same step, same pairs per step, and the
     ranks agree on the weights afterwards."""
     run = tmp_path / "run"
-    common = ["-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
-              "--epochs", "1", "--workers", "0", "--no-progress", TINY_LIMITS,
-              "train.iterations_per_epoch=4", "train.val_max_pairs=2"]
+    common = [
+        "-m",
+        "oaaformer.train",
+        "--config",
+        "tiny",
+        "--out",
+        str(run),
+        "--device",
+        "cpu",
+        "--epochs",
+        "1",
+        "--workers",
+        "0",
+        "--no-progress",
+        TINY_LIMITS,
+        "train.iterations_per_epoch=4",
+        "train.val_max_pairs=2",
+    ]
     _run_ok([sys.executable, *common, "--max-steps", "2", "--batch-size", "2", "--log-every", "1"])
     rows = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if '"train"' in line]
     assert [r["step"] for r in rows] == [1, 2]  # --log-every 1 (the default logs step 1 and every 10th)
@@ -153,6 +215,7 @@ def test_a_single_process_run_resumes_on_two_ranks_with_the_batch_split(tmp_path
     assert digests["world_size"] == 2 and digests["global_step"] == 3
     assert digests["digests"][0] == digests["digests"][1]
     from oaaformer.io.checkpoint import load_checkpoint
+
     ckpt = load_checkpoint(run / "last.pth")
     assert ckpt["config"]["train"]["batch_size"] == 1 and ckpt["extra"]["world_size"] == 2
     assert ckpt["extra"]["train_state"]["step_in_epoch"] == 3
@@ -167,9 +230,24 @@ def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig, interruptible_pop
     import time
 
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "oaaformer.train", "--config", "tiny", "--out", str(run), "--device", "cpu",
-           "--workers", "0", "--no-progress", "--checkpoint-every", "100000", TINY_LIMITS,
-           "train.iterations_per_epoch=1000"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "oaaformer.train",
+        "--config",
+        "tiny",
+        "--out",
+        str(run),
+        "--device",
+        "cpu",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--checkpoint-every",
+        "100000",
+        TINY_LIMITS,
+        "train.iterations_per_epoch=1000",
+    ]
     proc = interruptible_popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=SINGLE_THREAD_ENV)
     log = run / "history.jsonl"
     deadline = time.time() + 240
@@ -181,6 +259,7 @@ def test_interrupt_saves_a_resumable_checkpoint(tmp_path, sig, interruptible_pop
     assert proc.returncode == 130, err[-2000:]
     assert "checkpoint saved" in err
     from oaaformer.io.checkpoint import load_checkpoint
+
     ckpt = load_checkpoint(run / "last.pth")
     assert ckpt["step"] >= 1 and ckpt["extra"]["train_state"]["global_step"] == ckpt["step"]
 
@@ -190,6 +269,7 @@ def _exported_fp16(trainer, path):
     import copy
 
     from oaaformer.io.checkpoint import save_checkpoint
+
     save_checkpoint(path, copy.deepcopy(trainer.model).half(), trainer.cfg, step=trainer.state.global_step)
     return path
 
@@ -198,13 +278,28 @@ def test_init_weights_fine_tunes_from_exported_weights(tmp_path):
     from oaaformer.io.checkpoint import load_checkpoint
 
     data = _Fixed(2)
-    source = Trainer(_cfg(), tmp_path / "src", train_dataset=data, val_dataset=data, progress=False,
-                     max_steps=2, checkpoint_every=10 ** 6)
+    source = Trainer(
+        _cfg(),
+        tmp_path / "src",
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        max_steps=2,
+        checkpoint_every=10**6,
+    )
     source.fit(epochs=1)
     weights = _exported_fp16(source, tmp_path / "w.pth")
 
-    tuned = Trainer(_cfg("train.lr=1e-4"), tmp_path / "ft", train_dataset=data, val_dataset=data, progress=False,
-                    max_steps=1, checkpoint_every=10 ** 6, init_weights=str(weights))
+    tuned = Trainer(
+        _cfg("train.lr=1e-4"),
+        tmp_path / "ft",
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        max_steps=1,
+        checkpoint_every=10**6,
+        init_weights=str(weights),
+    )
     # the weights are the source's, to fp16 precision; the step count and optimiser start afresh
     src_state, own = source.model.state_dict(), tuned.model.state_dict()
     for key, value in src_state.items():
@@ -217,8 +312,9 @@ def test_init_weights_fine_tunes_from_exported_weights(tmp_path):
     provenance = load_checkpoint(tmp_path / "ft" / "last.pth")["extra"]["init_weights"]
     assert provenance["path"] == str(weights) and provenance["step"] == 2 and len(provenance["sha256"]) == 64
     # resuming keeps the provenance (and ignores the initial weights: the run's own state wins)
-    resumed = Trainer(_cfg("train.lr=1e-4"), tmp_path / "ft", train_dataset=data, val_dataset=data,
-                      progress=False, resume=True)
+    resumed = Trainer(
+        _cfg("train.lr=1e-4"), tmp_path / "ft", train_dataset=data, val_dataset=data, progress=False, resume=True
+    )
     assert resumed.init_weights == provenance and resumed.state.global_step == 1
 
 
@@ -229,16 +325,36 @@ def test_init_weights_of_another_architecture_are_refused(tmp_path):
     source = Trainer(_cfg(), tmp_path / "src", train_dataset=data, val_dataset=data, progress=False)
     weights = _exported_fp16(source, tmp_path / "w.pth")
     with pytest.raises(CheckpointMismatchError, match="shape mismatch"):
-        Trainer(_cfg("coarse.hidden_dim=64"), tmp_path / "ft", train_dataset=data, val_dataset=data,
-                progress=False, init_weights=str(weights))
+        Trainer(
+            _cfg("coarse.hidden_dim=64"),
+            tmp_path / "ft",
+            train_dataset=data,
+            val_dataset=data,
+            progress=False,
+            init_weights=str(weights),
+        )
 
 
 def test_train_cli_names_missing_init_weights(tmp_path, capsys):
     from oaaformer.train import main
 
     with pytest.raises(SystemExit) as info:
-        main(["--config", "tiny", "--out", str(tmp_path / "run"), "--device", "cpu", "--workers", "0",
-              "--init-weights", str(tmp_path / "nope.pth"), TINY_LIMITS, "train.iterations_per_epoch=2"])
+        main(
+            [
+                "--config",
+                "tiny",
+                "--out",
+                str(tmp_path / "run"),
+                "--device",
+                "cpu",
+                "--workers",
+                "0",
+                "--init-weights",
+                str(tmp_path / "nope.pth"),
+                TINY_LIMITS,
+                "train.iterations_per_epoch=2",
+            ]
+        )
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "--init-weights" in err and "nope.pth" in err and "does not exist" in err
@@ -251,8 +367,16 @@ def test_resume_weights_continues_a_run_from_compact_fp16_weights(tmp_path):
     schedule = ("train.scheduler=cosine_warmup", "train.warmup_steps=2", "train.max_iterations=8")
 
     def trainer(run, steps, **kw):
-        t = Trainer(_cfg(*schedule), tmp_path / run, train_dataset=data, val_dataset=data, progress=False,
-                    max_steps=steps, checkpoint_every=10 ** 6, **kw)
+        t = Trainer(
+            _cfg(*schedule),
+            tmp_path / run,
+            train_dataset=data,
+            val_dataset=data,
+            progress=False,
+            max_steps=steps,
+            checkpoint_every=10**6,
+            **kw,
+        )
         t.log_every = 1
         return t
 
@@ -279,8 +403,9 @@ def test_resume_weights_without_a_training_position_are_refused(tmp_path):
     source = Trainer(_cfg(), tmp_path / "src", train_dataset=data, val_dataset=data, progress=False)
     weights = _exported_fp16(source, tmp_path / "w.pth")  # saved without extra.train_state
     with pytest.raises(ValueError, match="no training position"):
-        Trainer(_cfg(), tmp_path / "b", train_dataset=data, val_dataset=data, progress=False,
-                resume_weights=str(weights))
+        Trainer(
+            _cfg(), tmp_path / "b", train_dataset=data, val_dataset=data, progress=False, resume_weights=str(weights)
+        )
 
 
 @pytest.mark.parametrize("legacy", [True, False])
@@ -290,15 +415,23 @@ def test_resuming_keeps_the_schedule_the_checkpoint_trained_with(tmp_path, legac
     warm-up at its step. A checkpoint of the current schedule keeps its warm-up."""
     data = _Fixed(2)
     schedule = ("train.scheduler=step", "train.warmup_steps=50", "train.warmup_factor=0.1")
-    Trainer(_cfg(*schedule), tmp_path / "a", train_dataset=data, val_dataset=data, progress=False,
-            max_steps=2, checkpoint_every=10 ** 6).fit(epochs=1)
+    Trainer(
+        _cfg(*schedule),
+        tmp_path / "a",
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        max_steps=2,
+        checkpoint_every=10**6,
+    ).fit(epochs=1)
     path = tmp_path / "a" / "last.pth"
     if legacy:
         ckpt = torch.load(path, weights_only=False)
         del ckpt["extra"]["lr_schedule"]
         torch.save(ckpt, path)
-    resumed = Trainer(_cfg(*schedule), tmp_path / "a", train_dataset=data, val_dataset=data, progress=False,
-                      resume=True)
+    resumed = Trainer(
+        _cfg(*schedule), tmp_path / "a", train_dataset=data, val_dataset=data, progress=False, resume=True
+    )
     # the lr of the next step, 3 (two pairs at batch 1: epoch 1, decay 0.95)
     lr = resumed.scheduler.base_lrs[0] * resumed.scheduler.lr_lambdas[0](3)
     if legacy:  # no warm-up factor
@@ -309,6 +442,12 @@ def test_resuming_keeps_the_schedule_the_checkpoint_trained_with(tmp_path, legac
         assert lr == pytest.approx(1e-3 * 0.95 * (0.1 + 0.9 * 3 / 50), rel=1e-12)
     # the compact export that travels between machines keeps what the checkpoint says
     _export_weights(path, tmp_path / "w.pth")
-    moved = Trainer(_cfg(*schedule), tmp_path / "b", train_dataset=data, val_dataset=data, progress=False,
-                    resume_weights=str(tmp_path / "w.pth"))
+    moved = Trainer(
+        _cfg(*schedule),
+        tmp_path / "b",
+        train_dataset=data,
+        val_dataset=data,
+        progress=False,
+        resume_weights=str(tmp_path / "w.pth"),
+    )
     assert moved.cfg.train.warmup_steps == (0 if legacy else 50)

@@ -1,6 +1,7 @@
 """The 3DMatch protocol end to end on a real fragment pair (redkitchen 0-5 from ../shared/data),
 plain and rotated, with the FPFH baseline: the RMSE / RR in the results equal an independent
 computation from the real gt.log / gt.info files."""
+
 import json
 import math
 
@@ -25,7 +26,9 @@ def _build_tree(root, shared_data):
     frag = root / "data" / "test" / SCENE
     frag.mkdir(parents=True)
     for k in (0, 5):
-        (frag / f"cloud_bin_{k}.pth").symlink_to(shared_data / "3dmatch/pairs/regtr_redkitchen_0_5" / f"cloud_bin_{k}.pth")
+        (frag / f"cloud_bin_{k}.pth").symlink_to(
+            shared_data / "3dmatch/pairs/regtr_redkitchen_0_5" / f"cloud_bin_{k}.pth"
+        )
     bench = root / "metadata" / "benchmarks" / "3DMatch" / SCENE
     bench.mkdir(parents=True)
     src = shared_data / "3dmatch/benchmarks/3DMatch" / SCENE
@@ -33,7 +36,7 @@ def _build_tree(root, shared_data):
         lines = [ln for ln in (src / name).read_text().splitlines() if ln.strip()]
         for k in range(0, len(lines), rows + 1):
             if lines[k].split()[:2] == ["0", "5"]:
-                (bench / name).write_text("\n".join(lines[k:k + rows + 1]) + "\n")
+                (bench / name).write_text("\n".join(lines[k : k + rows + 1]) + "\n")
     (bench / "gt_overlap.log").write_text((src / "gt_overlap.log").read_text())
     T_gt = read_blocks(src / "gt.log", 4)[(0, 5)]
     info = read_blocks(src / "gt.info", 6)[(0, 5)]
@@ -44,9 +47,23 @@ def _build_tree(root, shared_data):
 def test_3dmatch_protocol_on_a_real_pair(tree, tmp_path, capsys, rotated):
     root, T_gt, info = tree
     out = tmp_path / "r.json"
-    argv = ["--benchmark", "3dmatch", "--data-root", str(root), "--method", "fpfh", "--estimator", "fsr",
-            "--device", "cpu", "--no-progress", "--out", str(out),
-            "--set", "backbone.init_voxel_size=0.05"]  # FPFH at 5 cm: faster, still a real pair
+    argv = [
+        "--benchmark",
+        "3dmatch",
+        "--data-root",
+        str(root),
+        "--method",
+        "fpfh",
+        "--estimator",
+        "fsr",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        str(out),
+        "--set",
+        "backbone.init_voxel_size=0.05",
+    ]  # FPFH at 5 cm: faster, still a real pair
     argv += ["--rotated"] if rotated else []
     assert main(argv) == 0
     text = capsys.readouterr().out
@@ -80,9 +97,23 @@ def test_a_benchmark_file_fixed_in_place_is_read_again(shared_data, tmp_path):
     import re
 
     root, T_gt, info = _build_tree(tmp_path / "3dm", shared_data)
-    argv = ["--benchmark", "3dmatch", "--data-root", str(root), "--method", "fpfh", "--estimator", "fsr",
-            "--device", "cpu", "--no-progress", "--out", str(tmp_path / "r.json"),
-            "--set", "backbone.init_voxel_size=0.05"]
+    argv = [
+        "--benchmark",
+        "3dmatch",
+        "--data-root",
+        str(root),
+        "--method",
+        "fpfh",
+        "--estimator",
+        "fsr",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        str(tmp_path / "r.json"),
+        "--set",
+        "backbone.init_voxel_size=0.05",
+    ]
     assert main(argv) == 0
     first = json.loads((tmp_path / "r.json").read_text())["pairs"][0]
     assert math.isfinite(first["rmse"])
@@ -90,22 +121,26 @@ def test_a_benchmark_file_fixed_in_place_is_read_again(shared_data, tmp_path):
     st = gt_info.stat()
     lines = gt_info.read_text().splitlines()
     zeroed = [lines[0]] + [re.sub(r"[1-9]", "0", ln) for ln in lines[1:]]  # same size
-    gt_info.write_text("\n".join(zeroed) + "\n")          # the all-zero entry of the Predator copy
+    gt_info.write_text("\n".join(zeroed) + "\n")  # the all-zero entry of the Predator copy
     os.utime(gt_info, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert gt_info.stat().st_size == st.st_size
     with pytest.warns(UserWarning, match="Sigma_00 = 0"):
         assert main(argv) == 0
     second = json.loads((tmp_path / "r.json").read_text())["pairs"][0]
-    assert second["rmse"] is None and second["rr"] == 0.0   # Σ_00 = 0: a failure, not the cached Σ
+    assert second["rmse"] is None and second["rr"] == 0.0  # Σ_00 = 0: a failure, not the cached Σ
     assert len(list((tmp_path / ".eval_cache").glob("*/pairs/*.npz"))) == 2
 
 
 # ------------------------------------------------------------------ partial roots, layouts, weights
 
+
 def _listed_among(shared_data, bm, scene, frames):
     """Independent reference: the gt.log pairs of ``scene`` whose two fragments are in ``frames``."""
-    return [k for k in read_blocks(shared_data / "3dmatch/benchmarks" / bm / scene / "gt.log", 4)
-            if k[0] in frames and k[1] in frames]
+    return [
+        k
+        for k in read_blocks(shared_data / "3dmatch/benchmarks" / bm / scene / "gt.log", 4)
+        if k[0] in frames and k[1] in frames
+    ]
 
 
 def _predator_root(root, shared_data, frames=(0, 5), benchmarks="benchmarks"):
@@ -166,8 +201,24 @@ def test_geotransformer_variant_gt_info_is_preferred_when_beside(shared_data):
 
 
 def _fpfh_argv(root, out, *extra):
-    return ["--benchmark", "3dmatch", "--data-root", str(root), "--method", "fpfh", "--estimator", "fsr",
-            "--device", "cpu", "--no-progress", "--out", str(out), "--set", "backbone.init_voxel_size=0.05", *extra]
+    return [
+        "--benchmark",
+        "3dmatch",
+        "--data-root",
+        str(root),
+        "--method",
+        "fpfh",
+        "--estimator",
+        "fsr",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        str(out),
+        "--set",
+        "backbone.init_voxel_size=0.05",
+        *extra,
+    ]
 
 
 def test_eval_on_a_partial_predator_root_prints_the_per_scene_count(shared_data, tmp_path, capsys):
@@ -182,8 +233,19 @@ def test_eval_on_a_partial_predator_root_prints_the_per_scene_count(shared_data,
     assert cov[SCENE] == {"scene": SCENE, "listed": 506, "available": 1, "evaluated": 1}
     # --scenes and --benchmarks-dir (benchmark files elsewhere)
     bare = _predator_root(tmp_path / "bare", shared_data, benchmarks=None)
-    assert main(_fpfh_argv(bare, tmp_path / "b.json", "--scenes", SCENE,
-                           "--benchmarks-dir", str(shared_data / "3dmatch/benchmarks"))) == 0
+    assert (
+        main(
+            _fpfh_argv(
+                bare,
+                tmp_path / "b.json",
+                "--scenes",
+                SCENE,
+                "--benchmarks-dir",
+                str(shared_data / "3dmatch/benchmarks"),
+            )
+        )
+        == 0
+    )
     res = json.loads((tmp_path / "b.json").read_text())
     assert [c["scene"] for c in res["coverage"]] == [SCENE] and res["summary"]["num_pairs"] == 1
 
@@ -191,21 +253,26 @@ def test_eval_on_a_partial_predator_root_prints_the_per_scene_count(shared_data,
 def test_data_dir_and_metadata_dir_overrides_take_effect(shared_data, tmp_path, capsys):
     """--set data.data_dir / data.metadata_dir (GeoTransformer-style folders elsewhere than the root)."""
     frags = tmp_path / "elsewhere/frags"
-    _predator_root(frags, shared_data, benchmarks=None)          # frags/test/<scene>/...
+    _predator_root(frags, shared_data, benchmarks=None)  # frags/test/<scene>/...
     meta = tmp_path / "elsewhere/meta"
     meta.mkdir()
     (meta / "benchmarks").symlink_to(shared_data / "3dmatch/benchmarks", target_is_directory=True)
     root = tmp_path / "root"
-    (root / "data").mkdir(parents=True)                           # an empty GeoTransformer root
-    argv = _fpfh_argv(root, tmp_path / "r.json", "--set", f"data.data_dir={frags}", "--set", f"data.metadata_dir={meta}")
+    (root / "data").mkdir(parents=True)  # an empty GeoTransformer root
+    argv = _fpfh_argv(
+        root, tmp_path / "r.json", "--set", f"data.data_dir={frags}", "--set", f"data.metadata_dir={meta}"
+    )
     assert main(argv) == 0
     assert f"{SCENE}: 1 of 506 pairs" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("argv, expected", [
-    (["--scenes", "no-such-scene"], "scenes ['no-such-scene'] are not scenes of 3DMatch"),
-    (["--benchmarks-dir", "/nonexistent/bench"], "--benchmarks-dir '/nonexistent/bench' does not exist"),
-])
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["--scenes", "no-such-scene"], "scenes ['no-such-scene'] are not scenes of 3DMatch"),
+        (["--benchmarks-dir", "/nonexistent/bench"], "--benchmarks-dir '/nonexistent/bench' does not exist"),
+    ],
+)
 def test_eval_errors_name_the_fix(shared_data, tmp_path, capsys, argv, expected):
     root = _predator_root(tmp_path / "pred", shared_data)
     assert main(_fpfh_argv(root, tmp_path / "r.json", *argv)) == 2
@@ -237,8 +304,9 @@ def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
     assert default.model_cfg.name == "3dmatch" and default.model_cfg.pose == cfg.pose
     assert default.model_cfg.coarse_matching.tau == pytest.approx(0.03)
     named = evm.choose_weights("indoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
-    by_path = evm.choose_weights(str(pretrained.WEIGHTS_DIR / "indoor.pth"), cfg, "3dmatch", allow_untrained=False,
-                                 config_explicit=False)
+    by_path = evm.choose_weights(
+        str(pretrained.WEIGHTS_DIR / "indoor.pth"), cfg, "3dmatch", allow_untrained=False, config_explicit=False
+    )
     assert named.path == by_path.path == default.path and named.sha256 == by_path.sha256
     # another bundled indoor model by name: its own network config, the same protocol
     scenes = evm.choose_weights("scenes", cfg, "3dmatch", allow_untrained=False, config_explicit=False)
@@ -251,5 +319,7 @@ def test_weights_names_and_defaults_for_3dmatch(tmp_path, monkeypatch):
     wdir.mkdir()
     (wdir / "outdoor.pth").symlink_to(pretrained.WEIGHTS_DIR / "scenes.pth")
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", wdir)
-    assert evm.choose_weights("outdoor", cfg, "3dmatch", allow_untrained=False,
-                              config_explicit=False).path == wdir / "outdoor.pth"
+    assert (
+        evm.choose_weights("outdoor", cfg, "3dmatch", allow_untrained=False, config_explicit=False).path
+        == wdir / "outdoor.pth"
+    )

@@ -1,5 +1,6 @@
 """``python -m oaaformer.eval`` end to end on the built-in synthetic benchmark with an untrained
 tiny model (smoke mode), the FPFH baseline, the output cache and the bad-input messages."""
+
 import csv
 import json
 import subprocess
@@ -47,6 +48,7 @@ def _no_bundled_weights(tmp_path_factory):
     """Smoke mode: these runs use the untrained tiny model whatever weights the package ships
     (the interim ``objects-tiny`` weights are bundled for the ``tiny`` config)."""
     import oaaformer.evaluation.weights as evm
+
     empty = tmp_path_factory.mktemp("no_bundled_weights")
     mp = pytest.MonkeyPatch()
     mp.setattr(evm, "bundled_weights_path", lambda name: empty / f"{name}.pth")
@@ -93,8 +95,9 @@ def test_smoke_run_writes_every_metric(first_run, capsys):
 
 def test_printed_table_is_labelled_untrained(first_run, tmp_path, capsys):
     cache = first_run[0].parent / ".eval_cache"
-    rc = _run(BASE + ["--estimator", "svd", "--max-pairs", "1", "--out", str(tmp_path / "r.json"),
-                      "--cache-dir", str(cache)])
+    rc = _run(
+        BASE + ["--estimator", "svd", "--max-pairs", "1", "--out", str(tmp_path / "r.json"), "--cache-dir", str(cache)]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "UNTRAINED (smoke mode)" in text
@@ -146,8 +149,9 @@ def test_rerun_with_another_estimator_reuses_the_cache(first_run):
 
 def test_no_cache_reruns_the_model(tmp_path):
     builder = CountingBuilder()
-    rc = _run(BASE + ["--max-pairs", "1", "--estimator", "svd", "--no-cache", "--out", str(tmp_path / "r.json")],
-              builder)
+    rc = _run(
+        BASE + ["--max-pairs", "1", "--estimator", "svd", "--no-cache", "--out", str(tmp_path / "r.json")], builder
+    )
     assert rc == 0 and builder.forwards == 1
     assert not (tmp_path / ".eval_cache").exists()
 
@@ -176,13 +180,19 @@ def test_protocol_sections_come_from_the_evaluation_config(tmp_path):
     from oaaformer.io.checkpoint import save_checkpoint
     from oaaformer.models import build_model
 
-    trained = apply_overrides(load_config("tiny"), ["pose.acceptance_radius=0.1", "eval.rre_threshold=15.0",
-                                                    "point_matching.num_iterations=7"])
+    trained = apply_overrides(
+        load_config("tiny"),
+        ["pose.acceptance_radius=0.1", "eval.rre_threshold=15.0", "point_matching.num_iterations=7"],
+    )
     ckpt = save_checkpoint(tmp_path / "tiny.pth", build_model(trained), trained)
-    for overrides, radius in (((), load_config("tiny").pose.acceptance_radius), (("pose.acceptance_radius=0.02",), 0.02)):
+    for overrides, radius in (
+        ((), load_config("tiny").pose.acceptance_radius),
+        (("pose.acceptance_radius=0.02",), 0.02),
+    ):
         eval_cfg = load_config("tiny", *overrides)
-        choice = choose_weights(str(ckpt), eval_cfg, "synthetic", allow_untrained=False, config_explicit=True,
-                                overrides=overrides)
+        choice = choose_weights(
+            str(ckpt), eval_cfg, "synthetic", allow_untrained=False, config_explicit=True, overrides=overrides
+        )
         assert choice.model_cfg.pose.acceptance_radius == radius != 0.1
         assert choice.model_cfg.eval.rre_threshold == eval_cfg.eval.rre_threshold == 5.0
         assert choice.model_cfg.point_matching.num_iterations == 7  # the network's, from the checkpoint
@@ -197,8 +207,9 @@ def test_fpfh_baseline_and_its_cache(tmp_path):
     assert res["summary"]["num_pairs"] == 4 and res["cache"]["writes"] == 4
     assert all(r["num_corr"] > 0 for r in res["pairs"])
     out2 = tmp_path / "fpfh_ransac.json"
-    rc = _run(BASE + ["--method", "fpfh", "--estimator", "ransac", "--set", "pose.ransac_iterations=2000",
-                      "--out", str(out2)])
+    rc = _run(
+        BASE + ["--method", "fpfh", "--estimator", "ransac", "--set", "pose.ransac_iterations=2000", "--out", str(out2)]
+    )
     assert rc == 0
     res2 = json.loads(out2.read_text())
     assert res2["cache"]["hits"] == 4 and res2["cache"]["model_runs"] == 0
@@ -206,8 +217,21 @@ def test_fpfh_baseline_and_its_cache(tmp_path):
     assert res2["method_label"] == "FPFH + RANSAC-2k + checkers"
     assert [r["ir"] for r in res2["pairs"]] == [r["ir"] for r in res["pairs"]]
     out3 = tmp_path / "fpfh_ransac_plain.json"
-    rc = _run(BASE + ["--method", "fpfh", "--estimator", "ransac", "--set", "pose.ransac_checkers=false",
-                      "--set", "pose.ransac_iterations=2000", "--out", str(out3)])
+    rc = _run(
+        BASE
+        + [
+            "--method",
+            "fpfh",
+            "--estimator",
+            "ransac",
+            "--set",
+            "pose.ransac_checkers=false",
+            "--set",
+            "pose.ransac_iterations=2000",
+            "--out",
+            str(out3),
+        ]
+    )
     assert rc == 0
     res3 = json.loads(out3.read_text())
     assert res3["method_label"] == "FPFH + RANSAC-2k" and res3["config"]["pose"]["ransac_checkers"] is False
@@ -238,8 +262,10 @@ def _bad_cases(tmp_path):
         (["--benchmark", "synthetic", "--method", "fpfh", "--estimator", "lgr"], "--method fpfh runs with"),
         (["--benchmark", "synthetic", "--method", "icp"], "unknown method"),
         (["--benchmark", "synthetic", "--config", "nope"], "unknown preset 'nope'"),
-        (["--benchmark", "3dmatch", "--data-root", str(empty), "--weights", str(wrong), "--config", "tiny"],
-         "cannot open benchmark 3dmatch"),
+        (
+            ["--benchmark", "3dmatch", "--data-root", str(empty), "--weights", str(wrong), "--config", "tiny"],
+            "cannot open benchmark 3dmatch",
+        ),
     ]
     if not torch.cuda.is_available():
         cases.append((["--benchmark", "synthetic", "--device", "cuda"], "CUDA is not available"))
@@ -258,8 +284,9 @@ def test_bad_inputs_give_one_line_and_nonzero_exit(tmp_path, capsys):
 
 
 def test_bad_input_subprocess_exit_status_and_no_traceback():
-    p = subprocess.run([sys.executable, "-m", "oaaformer.eval", "--benchmark", "nope"], capture_output=True,
-                       text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "oaaformer.eval", "--benchmark", "nope"], capture_output=True, text=True, timeout=120
+    )
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().count("\n") == 0 and "unknown benchmark" in p.stderr
 
@@ -273,7 +300,9 @@ def test_bundled_weights_are_used_without_weights_argument(tmp_path, monkeypatch
     cfg = load_config("tiny")
     bundled = save_checkpoint(tmp_path / "weights" / "tiny.pth", build_model(cfg), cfg)
     looked_up = []
-    monkeypatch.setattr(evm, "bundled_weights_path", lambda name: looked_up.append(name) or tmp_path / "weights" / f"{name}.pth")
+    monkeypatch.setattr(
+        evm, "bundled_weights_path", lambda name: looked_up.append(name) or tmp_path / "weights" / f"{name}.pth"
+    )
     out = tmp_path / "b.json"
     builder = CountingBuilder()
     assert _run(BASE + ["--max-pairs", "1", "--estimator", "svd", "--out", str(out)], builder) == 0
@@ -319,8 +348,9 @@ def test_a_failing_pair_is_reported_and_scored_as_failure(first_run, tmp_path, m
     r = json.loads(other.read_text())
     assert r["errors"] == [{"index": 1, "error": "svd: ValueError: injected estimator failure"}]
     assert r["pairs"][1]["rr"] == 0.0 and r["pairs"][1]["transform_est"] == np.eye(4).tolist()
-    assert [p["rre"] for k, p in enumerate(r["pairs"]) if k != 1] == \
-        [p["rre"] for k, p in enumerate(res["pairs"]) if k != 1]
+    assert [p["rre"] for k, p in enumerate(r["pairs"]) if k != 1] == [
+        p["rre"] for k, p in enumerate(res["pairs"]) if k != 1
+    ]
 
 
 def test_synthetic_scenes_use_the_3dmatch_rr_protocol(tmp_path):
@@ -328,8 +358,25 @@ def test_synthetic_scenes_use_the_3dmatch_rr_protocol(tmp_path):
     from oaaformer.metrics import info_rmse_squared, overlap_information_matrix
 
     out = tmp_path / "scenes.json"
-    rc = _run(["--benchmark", "synthetic-scenes", "--max-pairs", "1", "--method", "fpfh", "--estimator", "fsr",
-               "--set", "backbone.init_voxel_size=0.05", "--device", "cpu", "--no-progress", "--out", str(out)])
+    rc = _run(
+        [
+            "--benchmark",
+            "synthetic-scenes",
+            "--max-pairs",
+            "1",
+            "--method",
+            "fpfh",
+            "--estimator",
+            "fsr",
+            "--set",
+            "backbone.init_voxel_size=0.05",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     res = json.loads(out.read_text())
     (row,) = res["pairs"]
@@ -349,8 +396,24 @@ def test_eval_on_cuda_agrees_with_cpu(tmp_path):
     runs = {}
     for dev in ("cpu", "cuda"):
         out = tmp_path / f"{dev}.json"
-        rc = _run(["--benchmark", "synthetic", "--config", "tiny", "--max-pairs", "2", "--estimator", "svd",
-                   "--device", dev, "--no-progress", "--no-cache", "--out", str(out)])
+        rc = _run(
+            [
+                "--benchmark",
+                "synthetic",
+                "--config",
+                "tiny",
+                "--max-pairs",
+                "2",
+                "--estimator",
+                "svd",
+                "--device",
+                dev,
+                "--no-progress",
+                "--no-cache",
+                "--out",
+                str(out),
+            ]
+        )
         assert rc == 0
         runs[dev] = json.loads(out.read_text())
     assert runs["cuda"]["device"] == "cuda"

@@ -2,6 +2,7 @@
 torch-points3d 186 -> 200, voxelised at 0.3 m) in GeoTransformer's layout. The scans have no
 public ground truth; their ICP estimate stands in for it: this checks the protocol (RRE, RTE in
 cm, RR with RRE < 5 deg and RTE < 2 m, means over the successful pairs), not accuracy."""
+
 import json
 
 import numpy as np
@@ -23,19 +24,32 @@ def kitti_root(shared_data, tmp_path_factory):
         pts = read_velodyne_bin(shared_data / PAIR / f"000{frame}.bin")
         sub = grid_subsample(pts, np.array([len(pts)]), 0.3)[0]
         np.save(root / "downsampled" / "08" / f"{frame:06d}.npy", np.asarray(sub, np.float32))
-    T = np.array(json.loads((shared_data / PAIR / "transform_estimate.json").read_text())
-                 ["T_source_to_target_ESTIMATED"])
+    T = np.array(
+        json.loads((shared_data / PAIR / "transform_estimate.json").read_text())["T_source_to_target_ESTIMATED"]
+    )
     (root / "metadata").mkdir()
-    write_geotr_kitti_pkl(root / "metadata" / "test.pkl",
-                          [dict(seq=8, ref_frame=200, src_frame=186, transform=T)])
+    write_geotr_kitti_pkl(root / "metadata" / "test.pkl", [dict(seq=8, ref_frame=200, src_frame=186, transform=T)])
     return root, T
 
 
 def test_kitti_protocol_with_fpfh(kitti_root, tmp_path, capsys):
     root, T_gt = kitti_root
     out = tmp_path / "k.json"
-    argv = ["--benchmark", "kitti", "--data-root", str(root), "--method", "fpfh", "--estimator", "fsr",
-            "--device", "cpu", "--no-progress", "--out", str(out)]
+    argv = [
+        "--benchmark",
+        "kitti",
+        "--data-root",
+        str(root),
+        "--method",
+        "fpfh",
+        "--estimator",
+        "fsr",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "RTE (cm)" in text and "RRE (deg)" in text and "KITTI" in text

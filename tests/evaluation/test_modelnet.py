@@ -1,6 +1,7 @@
 """The ModelNet / ModelLoNet protocol end to end with the FPFH baseline on a tiny h5 tree in the
 real layout (shape_names.txt with the real 40 names, test_files.txt, ply_data_test0.h5): RRE, RTE
 and the modified Chamfer distance in the results equal a brute-force recomputation."""
+
 import json
 
 import numpy as np
@@ -31,16 +32,29 @@ def modelnet_root(shared_data, tmp_path_factory):
 def _brute_cd(src, ref, raw, T_est, T_gt):
     def mean_min_sq(a, b):
         return np.mean(np.min(((a[:, None] - b[None]) ** 2).sum(-1), axis=1))
+
     A = T_est @ np.linalg.inv(T_gt)
-    return (mean_min_sq(src @ T_est[:3, :3].T + T_est[:3, 3], raw)
-            + mean_min_sq(ref, raw @ A[:3, :3].T + A[:3, 3]))
+    return mean_min_sq(src @ T_est[:3, :3].T + T_est[:3, 3], raw) + mean_min_sq(ref, raw @ A[:3, :3].T + A[:3, 3])
 
 
 @pytest.mark.parametrize("bench,overlap", [("modelnet", "normal"), ("modellonet", "lo")])
 def test_modelnet_protocol_with_fpfh(modelnet_root, tmp_path, capsys, bench, overlap):
     out = tmp_path / "m.json"
-    argv = ["--benchmark", bench, "--data-root", str(modelnet_root), "--method", "fpfh", "--estimator", "fsr",
-            "--device", "cpu", "--no-progress", "--out", str(out)]
+    argv = [
+        "--benchmark",
+        bench,
+        "--data-root",
+        str(modelnet_root),
+        "--method",
+        "fpfh",
+        "--estimator",
+        "fsr",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "RRE (deg)" in text and "CD" in text and ("ModelLoNet" if overlap == "lo" else "ModelNet") in text
@@ -54,8 +68,15 @@ def test_modelnet_protocol_with_fpfh(modelnet_root, tmp_path, capsys, bench, ove
         D = np.linalg.inv(T_gt) @ T_est
         rre.append(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))))
         rte.append(np.linalg.norm(D[:3, 3]))
-        cd.append(_brute_cd(item["src_points"].astype(np.float64), item["ref_points"].astype(np.float64),
-                            item["raw_points"].astype(np.float64), T_est, T_gt))
+        cd.append(
+            _brute_cd(
+                item["src_points"].astype(np.float64),
+                item["ref_points"].astype(np.float64),
+                item["raw_points"].astype(np.float64),
+                T_est,
+                T_gt,
+            )
+        )
         assert row["cd"] == pytest.approx(cd[-1], rel=1e-5)
     s = res["summary"]
     assert s["rre_iso"] == pytest.approx(np.mean(rre), rel=1e-6, abs=1e-6)

@@ -1,5 +1,6 @@
 """Unit tests of the evaluation pieces that need no network: cache, #samples selection, per-pair
 scoring (rotated benchmarks), summaries and report writers."""
+
 import csv
 import json
 import math
@@ -49,9 +50,12 @@ def test_cache_roundtrip_and_key(tmp_path):
 
 
 def test_select_top_keeps_highest_scores_stably():
-    arrays = {"corr_scores": np.array([0.2, 0.9, 0.5, 0.9, 0.1], np.float32),
-              "src_corr_points": np.arange(15, dtype=np.float32).reshape(5, 3),
-              "ref_corr_points": np.zeros((5, 3), np.float32), "corr_patch": np.arange(5)}
+    arrays = {
+        "corr_scores": np.array([0.2, 0.9, 0.5, 0.9, 0.1], np.float32),
+        "src_corr_points": np.arange(15, dtype=np.float32).reshape(5, 3),
+        "ref_corr_points": np.zeros((5, 3), np.float32),
+        "corr_patch": np.arange(5),
+    }
     sel = select_top(arrays, 3)
     assert sel["corr_patch"].tolist() == [1, 3, 2]
     np.testing.assert_array_equal(sel["src_corr_points"], arrays["src_corr_points"][[1, 3, 2]])
@@ -73,8 +77,7 @@ def _record(rng, T_gt, n=200, inlier_frac=0.6, noise=0.02):
     ref = src @ T_gt[:3, :3].T + T_gt[:3, 3] + rng.normal(0, noise, (n, 3))
     k = int(n * (1 - inlier_frac))
     ref[:k] = rng.uniform(-1, 1, (k, 3))
-    return {"src_corr_points": src, "ref_corr_points": ref, "corr_scores": rng.uniform(size=n),
-            "transform_gt": T_gt}
+    return {"src_corr_points": src, "ref_corr_points": ref, "corr_scores": rng.uniform(size=n), "transform_gt": T_gt}
 
 
 def test_score_pair_rotated_equals_unrotated(rng):
@@ -91,9 +94,16 @@ def test_score_pair_rotated_equals_unrotated(rng):
     A_Q = Rotation.random(random_state=7).as_matrix()
     A_P = Rotation.random(random_state=8).as_matrix()
     TQ, TP = _T(A_Q), _T(A_P)
-    rot = {"src_corr_points": plain["src_corr_points"] @ A_P.T, "ref_corr_points": plain["ref_corr_points"] @ A_Q.T,
-           "corr_scores": plain["corr_scores"], "transform_gt": TQ @ T_gt @ TP.T, "info": info,
-           "transform_gt_benchmark": T_gt, "rotation_ref": A_Q, "rotation_src": A_P}
+    rot = {
+        "src_corr_points": plain["src_corr_points"] @ A_P.T,
+        "ref_corr_points": plain["ref_corr_points"] @ A_Q.T,
+        "corr_scores": plain["corr_scores"],
+        "transform_gt": TQ @ T_gt @ TP.T,
+        "info": info,
+        "transform_gt_benchmark": T_gt,
+        "rotation_ref": A_Q,
+        "rotation_src": A_P,
+    }
     T_est_rot = TQ @ T_est @ TP.T
     np.testing.assert_allclose(unrotate(T_est_rot, A_Q, A_P), T_est, atol=1e-12)
     a = score_pair(plain, {}, plain, T_est, "3dmatch", cfg)
@@ -110,11 +120,27 @@ def test_score_pair_rotated_equals_unrotated(rng):
 def test_summary_3dmatch_per_scene_and_pair_filter():
     cfg = load_config("3dmatch")
     rows = []
-    spec = [("a", 0, 2, 0.3, 1.0), ("a", 0, 3, 0.01, 0.0), ("a", 5, 6, 0.5, 0.0),  # (5,6): FMR only
-            ("b", 1, 4, 0.2, 1.0)]
+    spec = [
+        ("a", 0, 2, 0.3, 1.0),
+        ("a", 0, 3, 0.01, 0.0),
+        ("a", 5, 6, 0.5, 0.0),  # (5,6): FMR only
+        ("b", 1, 4, 0.2, 1.0),
+    ]
     for s, i0, i1, ir, rr in spec:
-        rows.append({"scene": s, "key3": (s, i0, i1), "ir": ir, "fmr": float(ir >= 0.05), "rr": rr,
-                     "rmse": 0.1 if rr else 1.0, "rre": 1.0, "rte": 0.05, "rre_iso": 1.0, "rte_iso": 0.05})
+        rows.append(
+            {
+                "scene": s,
+                "key3": (s, i0, i1),
+                "ir": ir,
+                "fmr": float(ir >= 0.05),
+                "rr": rr,
+                "rmse": 0.1 if rr else 1.0,
+                "rre": 1.0,
+                "rte": 0.05,
+                "rre_iso": 1.0,
+                "rte_iso": 0.05,
+            }
+        )
     s = summarize(rows, "3dmatch", cfg)
     assert s["fmr"] == pytest.approx((2 / 3 + 1.0) / 2)
     assert s["ir"] == pytest.approx(((0.3 + 0.01 + 0.5) / 3 + 0.2) / 2)
@@ -130,33 +156,81 @@ def test_summary_3dmatch_per_scene_and_pair_filter():
 
 def test_summary_kitti_and_modelnet():
     cfg = load_config("kitti")
-    rows = [{"scene": "seq08", "key3": ("seq08", 0, 2), "ir": 0.5, "fmr": 1.0, "rre": r, "rte": t, "rr": 0.0,
-             "rre_iso": r, "rte_iso": t} for r, t in [(1.0, 0.1), (6.0, 0.1), (0.5, 0.3)]]
+    rows = [
+        {
+            "scene": "seq08",
+            "key3": ("seq08", 0, 2),
+            "ir": 0.5,
+            "fmr": 1.0,
+            "rre": r,
+            "rte": t,
+            "rr": 0.0,
+            "rre_iso": r,
+            "rte_iso": t,
+        }
+        for r, t in [(1.0, 0.1), (6.0, 0.1), (0.5, 0.3)]
+    ]
     s = summarize(rows, "kitti", cfg)
     assert s["rr"] == pytest.approx(2 / 3) and s["rre"] == pytest.approx(0.75)
     assert s["rte_cm"] == pytest.approx(20.0)
     cfgm = load_config("modelnet")
-    rows = [{"scene": "all", "key3": ("all", i, i + 2), "ir": 0.5, "fmr": 1.0, "rre": 2.0 * i, "rte": 0.01,
-             "rr": 1.0, "rre_iso": 2.0 * i, "rte_iso": 0.01 * i, "cd": 0.001 * i} for i in range(4)]
+    rows = [
+        {
+            "scene": "all",
+            "key3": ("all", i, i + 2),
+            "ir": 0.5,
+            "fmr": 1.0,
+            "rre": 2.0 * i,
+            "rte": 0.01,
+            "rr": 1.0,
+            "rre_iso": 2.0 * i,
+            "rte_iso": 0.01 * i,
+            "cd": 0.001 * i,
+        }
+        for i in range(4)
+    ]
     s = summarize(rows, "modelnet", cfgm)
     assert s["rre_iso"] == pytest.approx(3.0) and s["rte_iso"] == pytest.approx(0.015)
     assert s["cd"] == pytest.approx(0.0015)
 
 
 def _result(summary, protocol="3dmatch", pairs=None):
-    return {"benchmark": "3dmatch", "benchmark_title": "3DMatch", "protocol": protocol, "rotated": False,
-            "method": "oaaformer", "method_label": "OAAFormer (3dmatch), LGR", "estimator": "lgr",
-            "samples": 5000, "weights": "w.pth", "untrained": False, "config_name": "3dmatch",
-            "version": "0.1.0", "git_sha": None, "summary": summary, "partial": False,
-            "timing": {"data_s": 0.1, "model_s": 0.2, "pose_s": 0.01, "cached_model_s": None},
-            "cache": {"hits": 0, "model_runs": 2}, "pairs": pairs or []}
+    return {
+        "benchmark": "3dmatch",
+        "benchmark_title": "3DMatch",
+        "protocol": protocol,
+        "rotated": False,
+        "method": "oaaformer",
+        "method_label": "OAAFormer (3dmatch), LGR",
+        "estimator": "lgr",
+        "samples": 5000,
+        "weights": "w.pth",
+        "untrained": False,
+        "config_name": "3dmatch",
+        "version": "0.1.0",
+        "git_sha": None,
+        "summary": summary,
+        "partial": False,
+        "timing": {"data_s": 0.1, "model_s": 0.2, "pose_s": 0.01, "cached_model_s": None},
+        "cache": {"hits": 0, "model_runs": 2},
+        "pairs": pairs or [],
+    }
 
 
 def test_report_table_json_csv(tmp_path):
-    summary = {"num_pairs": 2, "fmr": 0.986, "ir": 0.829, "rr": 0.942, "pir": float("nan"), "cd": float("inf"),
-               "per_scene": {"a": {"fmr": 1.0, "ir": 0.8, "rr": 1.0}, "b": {"fmr": 0.9, "ir": 0.7, "rr": 0.8}}}
-    pairs = [{"index": 0, "scene": "a", "key3": ["a", 0, 2], "ir": 0.8, "rr": 1.0},
-             {"index": 1, "scene": "b", "key3": ["b", 0, 3], "ir": 0.7, "rr": 0.0, "pir": 0.5}]
+    summary = {
+        "num_pairs": 2,
+        "fmr": 0.986,
+        "ir": 0.829,
+        "rr": 0.942,
+        "pir": float("nan"),
+        "cd": float("inf"),
+        "per_scene": {"a": {"fmr": 1.0, "ir": 0.8, "rr": 1.0}, "b": {"fmr": 0.9, "ir": 0.7, "rr": 0.8}},
+    }
+    pairs = [
+        {"index": 0, "scene": "a", "key3": ["a", 0, 2], "ir": 0.8, "rr": 1.0},
+        {"index": 1, "scene": "b", "key3": ["b", 0, 3], "ir": 0.7, "rr": 0.0, "pir": 0.5},
+    ]
     res = _result(summary, pairs=pairs)
     text = format_table(res)
     assert "98.6" in text and "82.9" in text and "94.2" in text and "FMR (%)" in text
@@ -183,9 +257,17 @@ def test_report_layouts_per_protocol():
     m = _result({"num_pairs": 1, "rre_iso": 1.484, "rte_iso": 0.016, "cd": 0.00081}, "modelnet")
     text = format_table(m)
     assert "1.484" in text and "0.016" in text and "0.00081" in text
-    o = _result({"num_pairs": 3, "rr": 2 / 3, "rr_by_overlap": [{"low": 0.0, "high": 0.1, "pairs": 1, "rr": 0.0},
-                                                               {"low": 0.5, "high": 1.0, "pairs": 2, "rr": 1.0}]},
-                "synthetic-objects")
+    o = _result(
+        {
+            "num_pairs": 3,
+            "rr": 2 / 3,
+            "rr_by_overlap": [
+                {"low": 0.0, "high": 0.1, "pairs": 1, "rr": 0.0},
+                {"low": 0.5, "high": 1.0, "pairs": 2, "rr": 1.0},
+            ],
+        },
+        "synthetic-objects",
+    )
     assert "RR by GT overlap:  [0.0, 0.1) 1 pairs 0.0 %  |  [0.5, 1.0] 2 pairs 100.0 %" in format_table(o)
     u = _result({"num_pairs": 1}, "synthetic-objects")
     u["untrained"] = True
@@ -224,14 +306,14 @@ def test_data_fingerprint_follows_benchmark_files_edited_in_place(tmp_path):
     (tmp_path / ".eval_cache").mkdir()
     base = data_fingerprint(tmp_path, metadata_bytes=1024)
     assert data_fingerprint(tmp_path, metadata_bytes=1024) == base
-    (tmp_path / ".eval_cache" / "entry.npz").write_bytes(b"ignored")       # our own cache does not count,
-    (tmp_path / "run.json").write_text("{}")                               # nor an evaluation's outputs
+    (tmp_path / ".eval_cache" / "entry.npz").write_bytes(b"ignored")  # our own cache does not count,
+    (tmp_path / "run.json").write_text("{}")  # nor an evaluation's outputs
     (tmp_path / "run_pairs.csv").write_text("a\n")
     assert data_fingerprint(tmp_path, metadata_bytes=1024) == base
     st = info.stat()
-    info.write_text("23 25 60\n2 0 0 0 0 0\n")                              # same size, same mtime,
-    os.utime(info, ns=(st.st_atime_ns, st.st_mtime_ns))                     # other content
+    info.write_text("23 25 60\n2 0 0 0 0 0\n")  # same size, same mtime,
+    os.utime(info, ns=(st.st_atime_ns, st.st_mtime_ns))  # other content
     fixed = data_fingerprint(tmp_path, metadata_bytes=1024)
     assert fixed != base
-    os.utime(cloud, ns=(0, 10 ** 18))                                        # a point cloud: by its mtime
+    os.utime(cloud, ns=(0, 10**18))  # a point cloud: by its mtime
     assert data_fingerprint(tmp_path, metadata_bytes=1024) != fixed

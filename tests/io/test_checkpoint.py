@@ -1,4 +1,5 @@
 """oaaformer.io.checkpoint: round trip, self-description, atomic writes, readable failures."""
+
 from __future__ import annotations
 
 import os
@@ -39,8 +40,15 @@ def test_roundtrip_is_self_describing(tmp_path):
     cfg = load_config("tiny", "backbone.neighbor_limits=[20, 21, 22]")
     model = Toy(cfg)
     opt, sched = _train_a_step(model)
-    path = save_checkpoint(tmp_path / "run" / "last.pth", model, cfg, step=17, optimizer=opt,
-                           scheduler=sched, extra={"epoch": 3, "best_rr": 0.5})
+    path = save_checkpoint(
+        tmp_path / "run" / "last.pth",
+        model,
+        cfg,
+        step=17,
+        optimizer=opt,
+        scheduler=sched,
+        extra={"epoch": 3, "best_rr": 0.5},
+    )
     ck = load_checkpoint(path)
     assert ck["format"] == "oaaformer-checkpoint" and ck["format_version"] == 2
     assert re.fullmatch(r"[0-9a-f]{64}", ck["content_sha256"])
@@ -48,6 +56,7 @@ def test_roundtrip_is_self_describing(tmp_path):
     assert ck["config_name"] == "tiny" and ck["voxel_size"] == cfg.backbone.init_voxel_size
     assert ck["units"] == "object" and ck["neighbor_limits"] == [20, 21, 22]
     import oaaformer
+
     assert ck["package_version"] == oaaformer.__version__ and ck["torch_version"] == str(torch.__version__)
     assert ck["git_sha"] is None or re.fullmatch(r"[0-9a-f]{40}", ck["git_sha"])
     assert config_from_dict(ck["config"]) == cfg  # the full config comes back
@@ -125,7 +134,7 @@ def test_corrupt_truncated_and_foreign_files(tmp_path):
 
 
 def test_mismatched_config_lists_keys(tmp_path):
-    cfg_a = load_config("tiny")                                   # 3 stages, init_dim 16
+    cfg_a = load_config("tiny")  # 3 stages, init_dim 16
     cfg_b = load_config("tiny", "backbone.init_dim=8", "backbone.num_stages=4", "name=tiny-b")
     path = save_checkpoint(tmp_path / "a.pth", Toy(cfg_a), cfg_a)
     target = Toy(cfg_b)
@@ -160,8 +169,9 @@ def test_save_rejects_bad_arguments(tmp_path):
 def test_checkpoint_config_named_for_bare_state(tmp_path):
     # the trainer passes the state dict and the stored config separately
     cfg_a, cfg_b = load_config("tiny"), load_config("tiny", "backbone.init_dim=8", "name=small")
-    ck = load_checkpoint(save_checkpoint(tmp_path / "a.pth", Toy(cfg_a), cfg_a,
-                                         extra={"rng": __import__("numpy").random.get_state()}))
+    ck = load_checkpoint(
+        save_checkpoint(tmp_path / "a.pth", Toy(cfg_a), cfg_a, extra={"rng": __import__("numpy").random.get_state()})
+    )
     with pytest.raises(CheckpointMismatchError, match="checkpoint \\(config 'tiny'.*model \\(config 'small'"):
         load_state_checked(Toy(cfg_b), ck["model"], checkpoint_config=ck["config"])
     with pytest.raises(CheckpointMismatchError, match="checkpoint \\(config unknown\\) does not fit"):

@@ -1,6 +1,7 @@
 """Checkpoint integrity: the content hash catches damaged bytes, NaN/Inf parameters are named,
 format-1 checkpoints (no hash, numpy RNG state) still load, and saving refuses what a safe load
 could not read back."""
+
 from __future__ import annotations
 
 import hashlib
@@ -61,8 +62,8 @@ def test_bytes_flipped_in_a_tensor_give_a_hash_mismatch(saved, tmp_path):
         info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
     data = bytearray(path.read_bytes())
     # the record's data start: after its local header (30 bytes + name + extra field)
-    name_len = int.from_bytes(data[info.header_offset + 26:info.header_offset + 28], "little")
-    extra_len = int.from_bytes(data[info.header_offset + 28:info.header_offset + 30], "little")
+    name_len = int.from_bytes(data[info.header_offset + 26 : info.header_offset + 28], "little")
+    extra_len = int.from_bytes(data[info.header_offset + 28 : info.header_offset + 30], "little")
     start = info.header_offset + 30 + name_len + extra_len
     for k in range(start + 100, start + 140):
         data[k] ^= 0x5A
@@ -109,9 +110,21 @@ def test_non_finite_parameters_are_named(tmp_path):
 def _format1_checkpoint(path, model, cfg, rng):
     """A checkpoint as format 1 wrote it: no content hash, numpy's RNG state as a numpy array."""
     from oaaformer.config import config_to_dict
-    torch.save({"format": "oaaformer-checkpoint", "format_version": 1, "model": model.state_dict(),
-                "config": config_to_dict(cfg), "config_name": cfg.name, "step": 9, "optimizer": None,
-                "scheduler": None, "extra": {"rng": rng}}, path)
+
+    torch.save(
+        {
+            "format": "oaaformer-checkpoint",
+            "format_version": 1,
+            "model": model.state_dict(),
+            "config": config_to_dict(cfg),
+            "config_name": cfg.name,
+            "step": 9,
+            "optimizer": None,
+            "scheduler": None,
+            "extra": {"rng": rng},
+        },
+        path,
+    )
     return path
 
 
@@ -122,8 +135,12 @@ def test_format1_checkpoints_load_without_a_hash_and_restore_their_rng(tmp_path)
     np.random.seed(2)
     torch.manual_seed(3)
     np.random.standard_normal()  # a cached gaussian in numpy's state
-    legacy_rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                  "cuda": None}
+    legacy_rng = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": None,
+    }
     expected = (random.random(), np.random.standard_normal(3).tolist(), torch.rand(2).tolist())
     path = _format1_checkpoint(tmp_path / "old.pth", model, cfg, legacy_rng)
     with pytest.raises(Exception, match="numpy"):  # it needs numpy's array pickle...
@@ -141,9 +158,12 @@ def test_upgrading_a_format1_checkpoint_keeps_everything(tmp_path, load_tool):
     cfg = load_config("tiny")
     model = Small()
     np.random.seed(5)
-    old = _format1_checkpoint(tmp_path / "old.pth", model, cfg,
-                              {"python": random.getstate(), "numpy": np.random.get_state(),
-                               "torch": torch.get_rng_state(), "cuda": None})
+    old = _format1_checkpoint(
+        tmp_path / "old.pth",
+        model,
+        cfg,
+        {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(), "cuda": None},
+    )
     sizes = upgrade.upgrade(old, tmp_path / "new.pth")
     assert sizes["after"] <= sizes["before"]  # numpy's RNG array costs more as a pickle than as ints
     raw = torch.load(tmp_path / "new.pth", weights_only=True)  # no allow-listed global needed
@@ -174,9 +194,17 @@ def test_edited_parameters_are_caught_and_a_rewrite_rehashes(saved, tmp_path):
 def test_save_stores_plain_data_only(tmp_path):
     cfg = load_config("tiny")
     rng = capture_rng_state()
-    path = save_checkpoint(tmp_path / "a.pth", Small(), cfg,
-                           extra={"rng": rng, "arr": np.arange(3, dtype=np.uint32), "f": np.float64(0.5),
-                                  "nested": {"t": (np.int64(2), [np.zeros((2, 2), np.float32)])}})
+    path = save_checkpoint(
+        tmp_path / "a.pth",
+        Small(),
+        cfg,
+        extra={
+            "rng": rng,
+            "arr": np.arange(3, dtype=np.uint32),
+            "f": np.float64(0.5),
+            "nested": {"t": (np.int64(2), [np.zeros((2, 2), np.float32)])},
+        },
+    )
     raw = torch.load(path, weights_only=True)  # no allow-list at all
     assert torch.equal(raw["extra"]["arr"], torch.tensor([0, 1, 2], dtype=torch.uint32))
     assert type(raw["extra"]["f"]) is float and raw["extra"]["nested"]["t"][0] == 2
@@ -185,8 +213,11 @@ def test_save_stores_plain_data_only(tmp_path):
     class Opaque:
         pass
 
-    with pytest.raises(TypeError, match=r"save_checkpoint: extra\['nested'\]\['x'\] is a .*Opaque; a checkpoint "
-                                         r"stores only tensors"):
+    with pytest.raises(
+        TypeError,
+        match=r"save_checkpoint: extra\['nested'\]\['x'\] is a .*Opaque; a checkpoint "
+        r"stores only tensors",
+    ):
         save_checkpoint(tmp_path / "b.pth", Small(), cfg, extra={"nested": {"x": Opaque()}})
     with pytest.raises(TypeError, match="numpy.ndarray"):
         save_checkpoint(tmp_path / "b.pth", Small(), cfg, extra={"o": np.array([Opaque()], dtype=object)})
@@ -196,6 +227,7 @@ def test_save_stores_plain_data_only(tmp_path):
 def test_bytes_flipped_in_bundled_weights_are_caught(tmp_path):
     """2,000 random bytes flipped in the middle of a real exported (fp16) weights file."""
     from oaaformer.api import bundled_weights
+
     path = min(bundled_weights().values(), key=lambda p: p.stat().st_size)
     data = bytearray(path.read_bytes())
     rng = np.random.default_rng(7)

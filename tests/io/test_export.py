@@ -1,5 +1,6 @@
 """oaaformer.io.export: fp16 inference weights that keep the network and the run's position,
 inference settings stored with them (--set), refusals, and split parts joined bit for bit."""
+
 import json
 
 import pytest
@@ -11,6 +12,7 @@ def tiny_checkpoint(tmp_path):
     from oaaformer.config import load_config
     from oaaformer.io.checkpoint import save_checkpoint
     from oaaformer.models import build_model
+
     cfg = load_config("tiny")
     torch.manual_seed(0)
     return save_checkpoint(tmp_path / "run.pth", build_model(cfg), cfg, step=12), cfg
@@ -19,6 +21,7 @@ def tiny_checkpoint(tmp_path):
 def test_set_stores_inference_settings_and_keeps_the_network(tiny_checkpoint, tmp_path):
     from oaaformer.io.checkpoint import load_checkpoint
     from oaaformer.io.export import export_weights
+
     src, cfg = tiny_checkpoint
     assert cfg.coarse_matching.tau != 0.03
     export_weights(src, tmp_path / "out.pth", overrides=["coarse_matching.tau=0.03", "pose.acceptance_radius=0.2"])
@@ -38,6 +41,7 @@ def test_set_stores_inference_settings_and_keeps_the_network(tiny_checkpoint, tm
 
 def test_set_refuses_network_settings(tiny_checkpoint, tmp_path):
     from oaaformer.io.export import ExportError, export_weights
+
     src, _ = tiny_checkpoint
     with pytest.raises(ExportError, match="only inference settings.*section 'backbone'"):
         export_weights(src, tmp_path / "out.pth", overrides=["backbone.init_dim=32"])
@@ -46,6 +50,7 @@ def test_set_refuses_network_settings(tiny_checkpoint, tmp_path):
 
 def test_split_parts_join_to_the_same_bytes(tiny_checkpoint, tmp_path):
     from oaaformer.io.export import ExportError, export_weights, join_parts
+
     src, _ = tiny_checkpoint
     whole = export_weights(src, tmp_path / "whole")
     assert whole == tmp_path / "whole.pth"
@@ -53,10 +58,11 @@ def test_split_parts_join_to_the_same_bytes(tiny_checkpoint, tmp_path):
     info = json.loads(meta.read_text())
     parts = sorted((tmp_path / "parts").glob("w.pth.part*"))
     assert info["parts"] == len(parts) > 1 and not (tmp_path / "parts" / "w.pth").exists()
-    assert all(p.stat().st_size <= 0.25 * 2 ** 20 for p in parts)
+    assert all(p.stat().st_size <= 0.25 * 2**20 for p in parts)
     joined = join_parts(tmp_path / "parts" / "w", tmp_path / "joined.pth")
     # the checkpoint records its creation time, so compare the loaded content with a fresh export
     from oaaformer.io.checkpoint import load_checkpoint
+
     a, b = load_checkpoint(joined), load_checkpoint(whole)
     assert a["model"].keys() == b["model"].keys() and all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     with pytest.raises(ExportError, match="exists"):

@@ -2,6 +2,7 @@
 import-weights`): a checkpoint in the official layout, written from the official model (random
 weights), converts, loads through the project's loaders and gives the official model's outputs;
 wrong files are refused with a readable message; train --init-weights keeps the shared weights."""
+
 from __future__ import annotations
 
 import json
@@ -45,17 +46,20 @@ def _pair(shared_data):
 
 def test_key_map_is_by_name():
     assert map_key("backbone.encoder2_1.KPConv.weights", 4) == "backbone.encoder.1.0.kpconv.weights"
-    assert map_key("backbone.encoder1_2.unary_shortcut.norm.norm.bias", 4) == \
-        "backbone.encoder.0.1.unary_shortcut.norm.bias"
+    assert (
+        map_key("backbone.encoder1_2.unary_shortcut.norm.norm.bias", 4)
+        == "backbone.encoder.0.1.unary_shortcut.norm.bias"
+    )
     assert map_key("backbone.encoder3_3.norm_conv.norm.weight", 4) == "backbone.encoder.2.2.norm_conv.weight"
     assert map_key("backbone.decoder3.mlp.weight", 4) == "backbone.decoder.0.mlp.weight"
     assert map_key("backbone.decoder2.mlp.weight", 5) == "backbone.decoder.2.mlp.weight"
     assert map_key("backbone.decoder1.mlp.weight", 3) == "backbone.decoder.1.mlp.weight"
-    assert map_key("transformer.transformer.layers.4.attention.attention.proj_p.bias", 4) == \
-        "transformer.layers.4.attention.proj_p.bias"
+    assert (
+        map_key("transformer.transformer.layers.4.attention.attention.proj_p.bias", 4)
+        == "transformer.layers.4.attention.proj_p.bias"
+    )
     assert map_key("transformer.transformer.layers.1.attention.norm.weight", 4) == "transformer.layers.1.norm.weight"
-    assert map_key("transformer.transformer.layers.1.output.norm.weight", 4) == \
-        "transformer.layers.1.norm_out.weight"
+    assert map_key("transformer.transformer.layers.1.output.norm.weight", 4) == "transformer.layers.1.norm_out.weight"
     assert map_key("transformer.transformer.layers.0.output.expand.bias", 4) == "transformer.layers.0.expand.bias"
     assert map_key("transformer.embedding.embedding.div_term", 4) is None
     assert map_key("optimal_transport.alpha", 4) == "optimal_transport.alpha"
@@ -75,20 +79,26 @@ def test_every_official_key_maps_and_the_preset_is_detected(geotransformer_offic
             assert torch.equal(state[new], value), key
 
 
-def test_import_cli_loads_and_gives_the_official_outputs(official_3dmatch, geotransformer_official, shared_data,
-                                                         tmp_path, capsys):
+def test_import_cli_loads_and_gives_the_official_outputs(
+    official_3dmatch, geotransformer_official, shared_data, tmp_path, capsys
+):
     exp, official, src_file = official_3dmatch
     dst = tmp_path / "geotr.pth"
     assert cli(["import-weights", str(src_file), str(dst)]) == 0
     assert "3dmatch" in capsys.readouterr().out
     ckpt = torch.load(dst, weights_only=True)  # self-describing and safe to read
-    assert ckpt["config"]["model"] == {**ckpt["config"]["model"], "soft_matching": False,
-                                       "overlap_detection": False, "linear_transformer": False}
+    assert ckpt["config"]["model"] == {
+        **ckpt["config"]["model"],
+        "soft_matching": False,
+        "overlap_detection": False,
+        "linear_transformer": False,
+    }
     assert ckpt["extra"]["imported_from"]["iteration"] == 1000
     model = oaaformer.load_model(dst, device="cpu")
     ref, src, T = _pair(shared_data)
     limits = [38, 36, 36, 38]
     import dataclasses
+
     cfg = dataclasses.replace(model.cfg, backbone=dataclasses.replace(model.cfg.backbone, neighbor_limits=limits))
     batch = oaaformer.data.collate([{"ref_points": ref, "src_points": src, "transform": T}], cfg)
     data = {k: batch[k] for k in ("points", "lengths", "neighbors", "subsampling", "upsampling", "features")}
@@ -118,6 +128,7 @@ def test_refusals_are_readable(official_3dmatch, geotransformer_official, tmp_pa
     # a file that needs a global outside weights_only's allow-list is not unpickled
     unsafe = tmp_path / "unsafe.pth.tar"
     import argparse
+
     torch.save({"model": state, "cfg": argparse.Namespace(lr=1e-4)}, unsafe)
     assert cli(["import-weights", str(unsafe), str(tmp_path / "o.pth")]) == 2
     err = capsys.readouterr().err

@@ -1,6 +1,7 @@
 """PLY and PCD files whose header declares more points than the file holds are refused with both
 counts (Open3D alone returns the declared count, padded with uninitialised memory); complete
 files, Open3D's own output and the real sample files still read."""
+
 from __future__ import annotations
 
 import glob
@@ -13,14 +14,17 @@ from oaaformer.io import PointCloudFileError, read_points
 
 def _o3d_write(path, pts, **kw):
     import open3d as o3d
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     assert o3d.io.write_point_cloud(str(path), pcd, **kw)
     return path
 
 
 def _pcd(n, kind, body: bytes, fields="x y z", sizes="4 4 4", types="F F F", counts="1 1 1") -> bytes:
-    return (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {sizes}\nTYPE {types}\nCOUNT {counts}\n"
-            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {kind}\n").encode() + body
+    return (
+        f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {sizes}\nTYPE {types}\nCOUNT {counts}\n"
+        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {kind}\n"
+    ).encode() + body
 
 
 PTS = np.arange(30, dtype="<f4").reshape(10, 3)
@@ -33,8 +37,11 @@ def _rows(k):
 def test_truncated_ascii_pcd_gives_both_counts(tmp_path):
     path = tmp_path / "cut.pcd"
     path.write_bytes(_pcd(10, "ascii", _rows(4)))
-    with pytest.raises(PointCloudFileError, match=r"cut.pcd' is truncated: its header declares POINTS 10, but it "
-                                                  r"holds only 4 data rows"):
+    with pytest.raises(
+        PointCloudFileError,
+        match=r"cut.pcd' is truncated: its header declares POINTS 10, but it "
+        r"holds only 4 data rows",
+    ):
         read_points(path)
     path.write_bytes(_pcd(10, "ascii", _rows(9) + b"9 10"))  # cut inside the last row
     with pytest.raises(PointCloudFileError, match="data row 10 of 10 has 2 values, the header declares 3"):
@@ -46,8 +53,11 @@ def test_truncated_ascii_pcd_gives_both_counts(tmp_path):
 def test_truncated_binary_pcd_gives_both_counts(tmp_path):
     path = tmp_path / "cut.pcd"
     path.write_bytes(_pcd(10, "binary", PTS[:6].tobytes()))
-    with pytest.raises(PointCloudFileError, match=r"declares POINTS 10 \(120 bytes of binary data\), but it holds "
-                                                  r"72 bytes \(6 points\)"):
+    with pytest.raises(
+        PointCloudFileError,
+        match=r"declares POINTS 10 \(120 bytes of binary data\), but it holds "
+        r"72 bytes \(6 points\)",
+    ):
         read_points(path)
     path.write_bytes(_pcd(10, "binary", PTS.tobytes()))
     np.testing.assert_array_equal(read_points(path), PTS.astype(np.float64))
@@ -58,8 +68,11 @@ def test_truncated_compressed_pcd(tmp_path, rng):
     good = _o3d_write(tmp_path / "c.pcd", cloud, compressed=True)
     np.testing.assert_allclose(read_points(good), cloud.astype(np.float32), rtol=0, atol=0)
     (tmp_path / "cut.pcd").write_bytes(good.read_bytes()[:-200])
-    with pytest.raises(PointCloudFileError, match=r"cut.pcd' is truncated: its compressed data should be \d+ bytes, "
-                                                  r"the file holds \d+"):
+    with pytest.raises(
+        PointCloudFileError,
+        match=r"cut.pcd' is truncated: its compressed data should be \d+ bytes, "
+        r"the file holds \d+",
+    ):
         read_points(tmp_path / "cut.pcd")
 
 
@@ -90,8 +103,10 @@ def test_pcd_header_problems_are_named(tmp_path):
 
 
 def _ply(n, fmt, body: bytes, extra_elements="") -> bytes:
-    return (f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-            f"{extra_elements}end_header\n").encode() + body
+    return (
+        f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"{extra_elements}end_header\n"
+    ).encode() + body
 
 
 def test_truncated_ply_gives_both_counts(tmp_path):
@@ -120,6 +135,7 @@ def test_real_ply_and_pcd_files_read(shared_data):
     files = sorted(glob.glob(str(shared_data / "**" / "*.p[cl][dy]"), recursive=True))
     assert len(files) >= 5
     import open3d as o3d
+
     for path in files:
         pts = read_points(path)
         np.testing.assert_array_equal(pts, np.asarray(o3d.io.read_point_cloud(path).points))

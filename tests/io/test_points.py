@@ -1,4 +1,5 @@
 """oaaformer.io.points: every reader against the array it was written from, real files, bad input."""
+
 from __future__ import annotations
 
 import json
@@ -17,6 +18,7 @@ def cloud(rng) -> np.ndarray:
 
 def _o3d_write(path, pts, **kw):
     import open3d as o3d
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     assert o3d.io.write_point_cloud(str(path), pcd, **kw)
 
@@ -83,6 +85,7 @@ def test_write_points_rejects(tmp_path, cloud):
 
 # --- bad input: one clear error each ---------------------------------------------------------
 
+
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         read_points(tmp_path / "nope.ply")
@@ -137,7 +140,9 @@ def test_corrupt_files(tmp_path):
     (tmp_path / "junk.npy").write_bytes(b"garbage!")
     (tmp_path / "junk.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n")
     (tmp_path / "magic.ply").write_bytes(b"garbage")
-    (tmp_path / "trunc.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n")
+    (tmp_path / "trunc.ply").write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n"
+    )
     (tmp_path / "junk.pcd").write_bytes(b"garbage pcd")
     (tmp_path / "words.xyz").write_text("1 2 3\nfoo bar baz\n")
     with pytest.raises(PointCloudFileError, match="not a readable torch file"):
@@ -162,6 +167,7 @@ def test_corrupt_files(tmp_path):
 
 
 # --- the real files of ../shared/data ---------------------------------------------------------
+
 
 def test_real_3dmatch_pth(shared_data):
     pair = shared_data / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
@@ -194,7 +200,7 @@ def test_real_teaser_ply_header(shared_data):
     header = head[:end].decode().splitlines()
     assert "format binary_little_endian 1.0" in header
     n = int(next(l for l in header if l.startswith("element vertex")).split()[-1])
-    first = np.frombuffer(head[end:end + 12 * 4], dtype="<f4").reshape(4, 3)
+    first = np.frombuffer(head[end : end + 12 * 4], dtype="<f4").reshape(4, 3)
     pts = read_points(path)
     assert pts.shape == (n, 3) == (258342, 3)
     np.testing.assert_array_equal(pts[:4], first.astype(np.float64))

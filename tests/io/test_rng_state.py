@@ -1,5 +1,6 @@
 """oaaformer.io.rng_state: generator states survive a weights-only checkpoint round trip as plain
 data and continue exactly; the older tuple/numpy-array layout restores the same way."""
+
 from __future__ import annotations
 
 import random
@@ -13,8 +14,15 @@ from oaaformer.io.rng_state import capture_rng_state, plain_rng_state, restore_r
 
 def _draws():
     """A few values from every generator, including numpy's cached second gaussian."""
-    return (random.random(), random.gauss(0.0, 1.0), np.random.standard_normal(), np.random.rand(3).tolist(),
-            np.random.randint(0, 2 ** 31, 4).tolist(), torch.rand(3).tolist(), torch.randint(0, 100, (4,)).tolist())
+    return (
+        random.random(),
+        random.gauss(0.0, 1.0),
+        np.random.standard_normal(),
+        np.random.rand(3).tolist(),
+        np.random.randint(0, 2**31, 4).tolist(),
+        torch.rand(3).tolist(),
+        torch.randint(0, 100, (4,)).tolist(),
+    )
 
 
 @pytest.fixture
@@ -22,7 +30,7 @@ def seeded():
     random.seed(11)
     np.random.seed(12)
     torch.manual_seed(13)
-    random.gauss(0.0, 1.0)       # python keeps a spare gaussian (gauss_next)
+    random.gauss(0.0, 1.0)  # python keeps a spare gaussian (gauss_next)
     np.random.standard_normal()  # so does numpy (has_gauss, gauss)
 
 
@@ -40,8 +48,7 @@ def test_plain_layout_round_trips_through_weights_only(tmp_path, seeded):
 
 
 def test_the_older_layout_restores_exactly(seeded):
-    legacy = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-              "cuda": None}
+    legacy = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(), "cuda": None}
     expected = _draws()
     restore_rng_state(legacy)
     assert _draws() == expected

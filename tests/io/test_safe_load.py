@@ -2,6 +2,7 @@
 ``__reduce__`` would write a marker file, with one clear error naming the file; real files (bundled
 weights, 3DMatch fragments, GeoTransformer/Predator metadata) still load to the same values as an
 unrestricted load of the same trusted file."""
+
 from __future__ import annotations
 
 import glob
@@ -42,11 +43,16 @@ def tiny_checkpoint(tmp_path_factory):
     from oaaformer.config import load_config
     from oaaformer.io import save_checkpoint
     from oaaformer.models import build_model
+
     cfg = load_config("tiny", TINY_LIMITS)
     torch.manual_seed(0)
-    return save_checkpoint(tmp_path_factory.mktemp("w") / "tiny.pth", build_model(cfg), cfg, step=3,
-                           extra={"train_state": {"epoch": 0, "step_in_epoch": 3, "global_step": 3,
-                                                  "best_metric": None, "history": []}})
+    return save_checkpoint(
+        tmp_path_factory.mktemp("w") / "tiny.pth",
+        build_model(cfg),
+        cfg,
+        step=3,
+        extra={"train_state": {"epoch": 0, "step_in_epoch": 3, "global_step": 3, "best_metric": None, "history": []}},
+    )
 
 
 def _tampered_checkpoint(good, dest, marker):
@@ -73,9 +79,11 @@ def _assert_refused(text: str, name: str):
 
 # ---------------------------------------------------------------------------- 1. the points loader
 
+
 @pytest.mark.parametrize("layout", ["bare", "dict", "object"])
 def test_register_refuses_a_crafted_point_file(tmp_path, marker, capfd, layout):
     from oaaformer.cli import main
+
     evil = _payload_points(tmp_path / "e.pth", marker, layout)
     np.save(tmp_path / "ref.npy", np.random.default_rng(0).normal(size=(100, 3)))
     code = main(["register", str(evil), str(tmp_path / "ref.npy"), "--weights", "untrained"])
@@ -90,8 +98,10 @@ def test_register_refuses_a_crafted_point_file(tmp_path, marker, capfd, layout):
 
 # ----------------------------------------------- 2.-5. checkpoints: --weights, load_model, train
 
+
 def test_weights_option_refuses_a_crafted_checkpoint(tmp_path, marker, capfd, tiny_checkpoint):
     from oaaformer.cli import main
+
     evil = _tampered_checkpoint(tiny_checkpoint, tmp_path / "evil.pth", marker)
     pts = np.random.default_rng(0).normal(size=(100, 3))
     np.save(tmp_path / "a.npy", pts)
@@ -107,6 +117,7 @@ def test_weights_option_refuses_a_crafted_checkpoint(tmp_path, marker, capfd, ti
 def test_load_model_refuses_a_crafted_checkpoint(tmp_path, marker, tiny_checkpoint):
     import oaaformer
     from oaaformer.io import CheckpointError
+
     evil = _tampered_checkpoint(tiny_checkpoint, tmp_path / "evil.pth", marker)
     with pytest.raises(CheckpointError, match="refused to load .*evil.pth.*run code") as info:
         oaaformer.load_model(weights=str(evil), device="cpu")
@@ -116,8 +127,21 @@ def test_load_model_refuses_a_crafted_checkpoint(tmp_path, marker, tiny_checkpoi
 
 def _train(tmp_path, *args):
     from oaaformer.train import main
-    return main(["--config", "tiny", "--device", "cpu", "--workers", "0", "--no-progress", *args,
-                 TINY_LIMITS, "train.iterations_per_epoch=1"])
+
+    return main(
+        [
+            "--config",
+            "tiny",
+            "--device",
+            "cpu",
+            "--workers",
+            "0",
+            "--no-progress",
+            *args,
+            TINY_LIMITS,
+            "train.iterations_per_epoch=1",
+        ]
+    )
 
 
 def test_train_resume_refuses_a_crafted_last_checkpoint(tmp_path, marker, capsys, tiny_checkpoint):
@@ -150,14 +174,18 @@ def test_a_bare_payload_as_weights_is_refused(tmp_path, marker):
 
 # ---------------------------------------------------- 6. metadata pkl, 7. fragments under a root
 
-@pytest.mark.parametrize("reader", ["read_3dmatch_metadata", "read_geotr_3dmatch_pkl",
-                                    "read_predator_3dmatch_pkl", "read_geotr_kitti_pkl"])
+
+@pytest.mark.parametrize(
+    "reader", ["read_3dmatch_metadata", "read_geotr_3dmatch_pkl", "read_predator_3dmatch_pkl", "read_geotr_kitti_pkl"]
+)
 @pytest.mark.parametrize("protocol", [2, pickle.HIGHEST_PROTOCOL])
 def test_metadata_pickles_refuse_a_payload(tmp_path, marker, reader, protocol):
     from oaaformer.data import formats
+
     evil = tmp_path / "train.pkl"
-    evil.write_bytes(pickle.dumps([{"scene_name": "s", "frag_id0": 0, "frag_id1": WritesMarker(marker)}],
-                                  protocol=protocol))
+    evil.write_bytes(
+        pickle.dumps([{"scene_name": "s", "frag_id0": 0, "frag_id1": WritesMarker(marker)}], protocol=protocol)
+    )
     with pytest.raises(UnsafeFileError, match=r"train.pkl.*pickled reference to builtins.exec.*run code"):
         getattr(formats, reader)(evil)
     assert not marker.exists()
@@ -167,6 +195,7 @@ def test_metadata_pickles_refuse_a_payload(tmp_path, marker, reader, protocol):
 def test_fragments_refuse_a_payload(tmp_path, marker, layout):
     """A fragment under a Predator-layout data root, as the 3DMatch datasets read it."""
     from oaaformer.data.formats import load_fragment
+
     scene = tmp_path / "test" / "7-scenes-redkitchen"
     scene.mkdir(parents=True)
     frag = _payload_points(scene / "cloud_bin_0.pth", marker, layout)
@@ -177,8 +206,10 @@ def test_fragments_refuse_a_payload(tmp_path, marker, layout):
 
 # ---------------------------------------------------------------- real files load as they did
 
+
 def test_bundled_weights_load_to_the_same_tensors():
     from oaaformer.api import bundled_weights
+
     weights = bundled_weights()
     assert set(weights) >= {"scenes", "objects"}
     for name, path in weights.items():
@@ -195,6 +226,7 @@ def test_bundled_weights_load_to_the_same_tensors():
 
 def test_shared_fragments_load_to_the_same_arrays(shared_data):
     from oaaformer.data.formats import load_fragment
+
     files = sorted(glob.glob(str(shared_data / "3dmatch" / "**" / "*.pth"), recursive=True))
     assert len(files) > 100
     for path in files[::9]:
@@ -223,6 +255,7 @@ def _assert_same_data(a, b, where="root"):
 
 def test_shared_metadata_pickles_load_to_the_same_data(shared_data):
     from oaaformer.io.safe_pickle import load_pickle
+
     files = sorted(glob.glob(str(shared_data / "*" / "metadata" / "**" / "*.pkl"), recursive=True))
     assert len(files) >= 9
     for path in files:
@@ -233,6 +266,7 @@ def test_shared_metadata_pickles_load_to_the_same_data(shared_data):
 
 def test_shared_metadata_records_are_unchanged(shared_data):
     from oaaformer.data import formats
+
     meta = shared_data / "3dmatch" / "metadata"
     geo = formats.read_3dmatch_metadata(meta / "geotransformer" / "3DMatch.pkl")
     pred = formats.read_3dmatch_metadata(meta / "predator" / "3DMatch.pkl")

@@ -1,6 +1,7 @@
 """oaaformer.io.safe_pickle: numeric numpy data round-trips through every pickle protocol and
 both torch layouts; everything else (other globals, object/structured dtypes, numpy subclasses,
 dtype states that smuggle in fields) is refused before numpy sees it."""
+
 from __future__ import annotations
 
 import pickle
@@ -76,15 +77,18 @@ def test_shared_references_and_cycles_survive(tmp_path):
     assert out["a"] is out["b"] and out["self"] is out and type(out["a"][0]) is np.ndarray
 
 
-@pytest.mark.parametrize("value, what", [
-    (np.array([1, "x"], dtype=object), "dtype object"),
-    (np.zeros(2, dtype=[("a", "f4"), ("b", "i4")]), "dtype"),
-    (np.array(["ab"]), "dtype <U2"),
-    (np.ma.masked_array([1.0, 2.0]), "numpy"),
-    (np.recarray((2,), dtype=[("a", "f8")]), "numpy"),
-    ({1, 2}, "pickled reference to builtins.set"),
-    (pickle.PickleBuffer, "pickled reference to pickle.PickleBuffer"),
-])
+@pytest.mark.parametrize(
+    "value, what",
+    [
+        (np.array([1, "x"], dtype=object), "dtype object"),
+        (np.zeros(2, dtype=[("a", "f4"), ("b", "i4")]), "dtype"),
+        (np.array(["ab"]), "dtype <U2"),
+        (np.ma.masked_array([1.0, 2.0]), "numpy"),
+        (np.recarray((2,), dtype=[("a", "f8")]), "numpy"),
+        ({1, 2}, "pickled reference to builtins.set"),
+        (pickle.PickleBuffer, "pickled reference to pickle.PickleBuffer"),
+    ],
+)
 def test_other_numpy_and_python_objects_are_refused(tmp_path, value, what):
     (tmp_path / "d.pkl").write_bytes(pickle.dumps({"x": value}, protocol=2))
     with pytest.raises(UnsafeFileError, match=r"reader: refused to load .*d.pkl.*\(test data\)") as info:
@@ -139,8 +143,9 @@ def test_a_dtype_state_with_object_fields_is_refused(tmp_path):
 
 @pytest.mark.parametrize("code", ["O", "V8", "U2", "M8[s]"])
 def test_non_numeric_dtype_codes_are_refused(tmp_path, code):
-    (tmp_path / "d.pkl").write_bytes(pickle.dumps(_CraftedArray((1,), _CraftedDtype(PLAIN_F8_STATE, code),
-                                                                b"\x00" * 8), protocol=2))
+    (tmp_path / "d.pkl").write_bytes(
+        pickle.dumps(_CraftedArray((1,), _CraftedDtype(PLAIN_F8_STATE, code), b"\x00" * 8), protocol=2)
+    )
     with pytest.raises(UnsafeFileError, match="not a plain numeric dtype"):
         _load(tmp_path / "d.pkl")
 
@@ -177,6 +182,7 @@ def test_persistent_ids_are_refused(tmp_path):
             return "external" if isinstance(obj, str) and obj == "x" else None
 
     import io
+
     buf = io.BytesIO()
     WithPid(buf, protocol=2).dump(["x"])
     (tmp_path / "d.pkl").write_bytes(buf.getvalue())

@@ -1,4 +1,5 @@
 """Coarse circle loss and overlap BCE (paper Section 3.5) against float64 loop references."""
+
 import math
 
 import numpy as np
@@ -25,7 +26,7 @@ def circle_reference(hq, hp, pairs, cfg, strict=False):
 
     def term(idx_iter):
         lp, ln, has_p, has_n = [], [], False, False
-        for (r, s) in idx_iter:
+        for r, s in idx_iter:
             pos, neg = o[r, s] > 0.1, o[r, s] == 0
             wp = math.sqrt(o[r, s]) * max(0.0, d[r, s] - cfg["op"]) if pos else 0.0
             wn = max(0.0, cfg["on"] - d[r, s]) if neg else 0.0
@@ -39,6 +40,7 @@ def circle_reference(hq, hp, pairs, cfg, strict=False):
             return None
         x = lse(lp) + lse(ln)
         return math.log1p(math.exp(x)) / g
+
     rows = [t for t in (term([(r, s) for s in range(b)]) for r in range(a)) if t is not None]
     cols = [t for t in (term([(r, s) for r in range(a)]) for s in range(b)) if t is not None]
     return (np.mean(rows) + np.mean(cols)) / 2
@@ -100,14 +102,20 @@ def _random_pair(rng, a, b, num_gt):
 def test_circle_loss_of_pairs_equals_per_pair_losses(rng, strict):
     """One padded pass over pairs of different sizes (one without any GT pair, one with GT pairs
     below the positive overlap only) equals each pair's loss, in value and gradient (float64)."""
-    pairs = [_random_pair(rng, 7, 5, 9), _random_pair(rng, 4, 9, 0), _random_pair(rng, 10, 3, 6),
-             _random_pair(rng, 3, 4, 2)]
+    pairs = [
+        _random_pair(rng, 7, 5, 9),
+        _random_pair(rng, 4, 9, 0),
+        _random_pair(rng, 10, 3, 6),
+        _random_pair(rng, 3, 4, 2),
+    ]
     pairs[3] = (*pairs[3][:3], torch.full((2,), 0.05, dtype=torch.float64))
     feats = [(r.clone().requires_grad_(True), s.clone().requires_grad_(True)) for r, s, _, _ in pairs]
-    got = losses.overlap_aware_circle_loss_pairs([f[0] for f in feats], [f[1] for f in feats],
-                                                 [p[2] for p in pairs], [p[3] for p in pairs], strict_mask=strict)
-    want = torch.stack([overlap_aware_circle_loss(r, s, p[2], p[3], strict_mask=strict)
-                        for (r, s), p in zip(feats, pairs)])
+    got = losses.overlap_aware_circle_loss_pairs(
+        [f[0] for f in feats], [f[1] for f in feats], [p[2] for p in pairs], [p[3] for p in pairs], strict_mask=strict
+    )
+    want = torch.stack(
+        [overlap_aware_circle_loss(r, s, p[2], p[3], strict_mask=strict) for (r, s), p in zip(feats, pairs)]
+    )
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
     w = want.detach()
     assert w[1].item() == 0.0 and w[3].item() == 0.0 and w[0].item() > 0
@@ -125,8 +133,16 @@ def test_overlap_loss_of_pairs_equals_per_pair_losses(rng):
     for a, b in sizes:
         ref_s = torch.from_numpy(rng.uniform(size=a)).requires_grad_(True)
         src_s = torch.from_numpy(rng.uniform(size=b)).requires_grad_(True)
-        args.append((ref_s, src_s, torch.from_numpy(rng.random(a) < 0.5), torch.from_numpy(rng.random(b) < 0.5),
-                     torch.from_numpy(rng.random(a) < 0.7), torch.from_numpy(rng.random(b) < 0.7)))
+        args.append(
+            (
+                ref_s,
+                src_s,
+                torch.from_numpy(rng.random(a) < 0.5),
+                torch.from_numpy(rng.random(b) < 0.5),
+                torch.from_numpy(rng.random(a) < 0.7),
+                torch.from_numpy(rng.random(b) < 0.7),
+            )
+        )
     args[2] = (*args[2][:4], torch.zeros(5, dtype=torch.bool), args[2][5])  # a cloud with no valid superpoint
     got = losses.overlap_loss_pairs(*[[a[i] for a in args] for i in range(6)], pos_weight=2.0)
     want = torch.stack([overlap_loss(*a, pos_weight=2.0) for a in args])

@@ -1,4 +1,5 @@
 """Fine NLL L_f: hand-computed case and a brute-force loop reference."""
+
 import numpy as np
 import pytest
 import torch
@@ -10,10 +11,13 @@ _T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 
 
 
 def test_hand_computed_case():
-    ref = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
-                        [[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]])
-    src = torch.tensor([[[0.0, -1.01, -1.0], [3.0, 3.0, 3.0]],     # T p0 = (1.01, 0, 0) ~ q1
-                        [[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]])     # T p0 = (0, 0, 0) = q0
+    ref = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]])
+    src = torch.tensor(
+        [
+            [[0.0, -1.01, -1.0], [3.0, 3.0, 3.0]],  # T p0 = (1.01, 0, 0) ~ q1
+            [[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]],
+        ]
+    )  # T p0 = (0, 0, 0) = q0
     ref_masks = torch.tensor([[True, True], [True, False]])
     src_masks = torch.tensor([[True, True], [True, False]])
     Z = torch.full((2, 3, 3), -9.0)
@@ -22,10 +26,10 @@ def test_hand_computed_case():
     Z.requires_grad_(True)
     labels = point_matching_labels(ref, src, ref_masks, src_masks, _T, 0.05)
     expected = torch.zeros(2, 3, 3, dtype=torch.bool)
-    expected[0, 1, 0] = True   # GT match q1 <-> p0
-    expected[0, 0, 2] = True   # q0 unmatched -> dustbin column
-    expected[0, 2, 1] = True   # p1 unmatched -> dustbin row
-    expected[1, 0, 0] = True   # the masked q1 / p1 get no label
+    expected[0, 1, 0] = True  # GT match q1 <-> p0
+    expected[0, 0, 2] = True  # q0 unmatched -> dustbin column
+    expected[0, 2, 1] = True  # p1 unmatched -> dustbin row
+    expected[1, 0, 0] = True  # the masked q1 / p1 get no label
     assert torch.equal(labels, expected)
     loss = point_matching_loss(Z, ref, src, ref_masks, src_masks, _T, 0.05)
     assert float(loss.detach()) == pytest.approx((4.0 + 3.0 + 0.7 + 0.2) / 4)
@@ -74,7 +78,8 @@ def test_no_labels_gives_zero_with_graph_and_errors():
     assert float(loss.detach()) == 0.0 and loss.requires_grad
     loss.backward()
     with pytest.raises(ValueError, match="matching_scores"):
-        point_matching_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), masks, masks,
-                            torch.eye(4), 0.05)
+        point_matching_loss(
+            torch.zeros(1, 2, 2), torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), masks, masks, torch.eye(4), 0.05
+        )
     with pytest.raises(ValueError, match="transform"):
         fine_gt_map(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), masks, masks, torch.eye(3), 0.05)

@@ -1,4 +1,5 @@
 """Independent helpers for the metric tests (plain numpy, float64)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -45,8 +45,7 @@ def test_chamfer_against_brute_force(rng):
         return np.mean(np.min(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1), axis=1))
 
     A = T_est @ Tinv
-    want = (mean_min_sq(src @ T_est[:3, :3].T + T_est[:3, 3], X)
-            + mean_min_sq(ref, X @ A[:3, :3].T + A[:3, 3]))
+    want = mean_min_sq(src @ T_est[:3, :3].T + T_est[:3, 3], X) + mean_min_sq(ref, X @ A[:3, :3].T + A[:3, 3])
     assert modified_chamfer_distance(src, ref, X, T_est, T_gt) == pytest.approx(want, rel=1e-10)
 
 

@@ -19,8 +19,7 @@ def test_mat2quat_hand_values():
     np.testing.assert_allclose(mat2quat(rot_axis("z", 90)), [c, 0, 0, c], atol=1e-12)
     # 270 deg about z is -90 deg: w >= 0 forces a negative z component.
     np.testing.assert_allclose(mat2quat(rot_axis("z", 270)), [c, 0, 0, -c], atol=1e-12)
-    np.testing.assert_allclose(mat2quat(rot_axis("x", -60)),
-                               [np.cos(np.radians(30)), -0.5, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(mat2quat(rot_axis("x", -60)), [np.cos(np.radians(30)), -0.5, 0, 0], atol=1e-12)
 
 
 def test_mat2quat_matches_scipy_with_w_nonnegative(rng):

@@ -61,8 +61,10 @@ def test_info_rmse_approximates_point_rmse(rng):
         J = np.array([[1, 0, 0, 0, 2 * z, -2 * y], [0, 1, 0, -2 * z, 0, 2 * x], [0, 0, 1, 2 * y, -2 * x, 0]])
         S += J.T @ J
     for seed in range(5):
-        D = make_T(Rotation.from_rotvec(np.random.default_rng(seed).normal(0, 0.02, 3)).as_matrix(),
-                   np.random.default_rng(seed + 10).normal(0, 0.02, 3))
+        D = make_T(
+            Rotation.from_rotvec(np.random.default_rng(seed).normal(0, 0.02, 3)).as_matrix(),
+            np.random.default_rng(seed + 10).normal(0, 0.02, 3),
+        )
         true = np.mean(np.sum((pts @ D[:3, :3].T + D[:3, 3] - pts) ** 2, axis=1))
         assert info_rmse_squared(D, np.eye(4), S) == pytest.approx(true, rel=2e-2)
 
@@ -84,9 +86,13 @@ def test_registration_recall_per_scene_mean_and_pair_filter():
     S = np.eye(6) * 10.0
     good = np.eye(4)
     bad = make_T(t=(1.0, 0, 0))
-    gt = {("a", 0, 2): (np.eye(4), S), ("a", 0, 3): (np.eye(4), S), ("a", 1, 5): (np.eye(4), S),
-          ("a", 4, 5): (np.eye(4), S),  # consecutive: not evaluated
-          ("b", 0, 7): (np.eye(4), S)}  # no estimate: failure
+    gt = {
+        ("a", 0, 2): (np.eye(4), S),
+        ("a", 0, 3): (np.eye(4), S),
+        ("a", 1, 5): (np.eye(4), S),
+        ("a", 4, 5): (np.eye(4), S),  # consecutive: not evaluated
+        ("b", 0, 7): (np.eye(4), S),
+    }  # no estimate: failure
     est = {("a", 0, 2): good, ("a", 0, 3): good, ("a", 1, 5): bad, ("a", 4, 5): bad}
     res = registration_recall_3dmatch(gt, est)
     assert res["per_scene"] == {"a": pytest.approx(2 / 3), "b": 0.0}

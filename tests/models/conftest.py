@@ -1,4 +1,5 @@
 """Fixtures for the model tests: the tiny config and collated synthetic object pairs."""
+
 from __future__ import annotations
 
 import pytest
@@ -16,6 +17,7 @@ def pair_items():
 def make_batch(pair_items):
     def make(indices, cfg):
         return collate([pair_items[i] for i in indices], cfg)
+
     return make
 
 
@@ -24,6 +26,7 @@ def single_thread():
     """Small models on a shared 2-core machine: one intra-op thread avoids oversubscription
     (measured ~10x faster per training step of the tiny model under load)."""
     import torch
+
     old = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -1,6 +1,7 @@
 """The bf16 autocast path that GPU training and validation take (trainer ``train.amp``), exercised
 with CPU autocast so CI catches ops without bf16 kernels (e.g. the estimators' SVD/LU) and
 precision loss where float32 is required."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,12 +32,18 @@ class _Pairs(torch.utils.data.Dataset):
 @pytest.mark.parametrize("batch_size", [1, 2])  # 2: the padded per-batch layers under bf16
 def test_bf16_training_steps_run_and_validation_follows(tmp_path, monkeypatch, pair_items, batch_size):
     monkeypatch.setattr(Trainer, "_autocast", _bf16)
-    cfg = oaaformer.load_config("tiny", "backbone.neighbor_limits=[13,23,32]", "train.num_workers=0",
-                                "train.iterations_per_epoch=2", "train.val_max_pairs=2",
-                                f"train.batch_size={batch_size}")
+    cfg = oaaformer.load_config(
+        "tiny",
+        "backbone.neighbor_limits=[13,23,32]",
+        "train.num_workers=0",
+        "train.iterations_per_epoch=2",
+        "train.val_max_pairs=2",
+        f"train.batch_size={batch_size}",
+    )
     data = _Pairs(pair_items[:2])
-    trainer = Trainer(cfg, tmp_path / "run", train_dataset=data, val_dataset=data, progress=False,
-                      checkpoint_every=10 ** 6)
+    trainer = Trainer(
+        cfg, tmp_path / "run", train_dataset=data, val_dataset=data, progress=False, checkpoint_every=10**6
+    )
     trainer.log_every = 1
     state = trainer.fit(epochs=1)  # two pairs, then a validation with the estimator
     assert state.global_step == 2 // batch_size and len(state.history) == 1

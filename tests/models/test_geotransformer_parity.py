@@ -22,6 +22,7 @@ cores. Deliberate difference: kernel points (the fixed table vs its random rotat
 docs/design.md, Design decisions), shown in
 ``test_fixed_kernel_points_are_the_only_backbone_difference``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -41,6 +42,7 @@ F32 = dict(rtol=0, atol=1e-5)
 
 # ---------------------------------------------------------------------------------------- inputs
 
+
 def _threedmatch_pair(root):
     d = root / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
     ref = torch.load(d / "cloud_bin_0.pth", weights_only=False).astype(np.float32)
@@ -57,8 +59,9 @@ def _kitti_pair(root):
 
     k = root / "kitti"
     poses = np.loadtxt(k / "metadata" / "poses" / "00.txt").reshape(-1, 3, 4)
-    tr = next(line for line in (k / "metadata" / "calib" / "00_calib.txt").read_text().splitlines()
-              if line.startswith("Tr:"))
+    tr = next(
+        line for line in (k / "metadata" / "calib" / "00_calib.txt").read_text().splitlines() if line.startswith("Tr:")
+    )
     tr = np.vstack([np.array(tr.split()[1:], np.float64).reshape(3, 4), [0, 0, 0, 1]])
 
     def pose(i):
@@ -68,6 +71,7 @@ def _kitti_pair(root):
         p = np.fromfile(k / "sequences" / "00" / "velodyne" / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3]
         p = p[np.linalg.norm(p[:, :2], axis=1) < 15.0]
         return np.asarray(grid_subsample(p, np.array([len(p)]), 0.3).points, np.float32)
+
     return scan(94), scan(95), relative_velodyne_pose(pose(95), pose(94), tr)
 
 
@@ -78,7 +82,7 @@ def _modelnet_pair(root):
     head = lines[0].strip()
     counts = (lines[0][3:] if head != "OFF" else lines[1]).split()
     start = 1 if head != "OFF" else 2
-    v = np.array([list(map(float, x.split()[:3])) for x in lines[start:start + int(counts[0])]], np.float32)
+    v = np.array([list(map(float, x.split()[:3])) for x in lines[start : start + int(counts[0])]], np.float32)
     v = (v - v.mean(0)) / np.linalg.norm(v - v.mean(0), axis=1).max()  # ModelNet40: unit sphere
     raw = v[np.random.default_rng(0).choice(len(v), 2048, replace=False)]
     s = modelnet_sample(raw, 0.7, index=0, noise=False)
@@ -90,6 +94,7 @@ PAIRS = {"3dmatch": _threedmatch_pair, "kitti": _kitti_pair, "modelnet": _modeln
 
 # ------------------------------------------------------------------------------------------ runs
 
+
 @pytest.fixture(scope="module")
 def cases(geotransformer_official, shared_data):
     cache = {}
@@ -98,6 +103,7 @@ def cases(geotransformer_official, shared_data):
         if preset not in cache:
             cache[preset] = _run(geotransformer_official, shared_data, preset)
         return cache[preset]
+
     return get
 
 
@@ -109,8 +115,11 @@ def _run(official, root, preset):
     state, cfg = convert_state_dict(theirs.state_dict())
     # the exact structure embedding (the default interpolates tables of it within 1e-5, a
     # documented speed decision: test_coarse_transformer checks that bound separately)
-    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, neighbor_limits=LIMITS[preset]),
-                              coarse=dataclasses.replace(cfg.coarse, embedding_table="off"))
+    cfg = dataclasses.replace(
+        cfg,
+        backbone=dataclasses.replace(cfg.backbone, neighbor_limits=LIMITS[preset]),
+        coarse=dataclasses.replace(cfg.coarse, embedding_table="off"),
+    )
     ours = oaaformer.build_model(cfg)
     ours.load_state_dict(state, strict=True)
     ours = ours.double().eval()
@@ -133,12 +142,17 @@ def _run(official, root, preset):
     blocks = [n for n, _ in theirs.named_modules() if n.startswith("backbone.") and n.count(".") == 1]
     handles = []
     for name in blocks:
-        handles.append(theirs.get_submodule(name).register_forward_hook(
-            lambda m, i, o, n=name: feats.__setitem__(("theirs", n), o)))
-        handles.append(ours.get_submodule(map_key(name + ".", num)[:-1]).register_forward_hook(
-            lambda m, i, o, n=name: feats.__setitem__(("ours", n), o)))
-    handles.append(theirs.optimal_transport.register_forward_hook(
-        lambda m, i, o: ot_inputs.update(args=i, out=o)))
+        handles.append(
+            theirs.get_submodule(name).register_forward_hook(
+                lambda m, i, o, n=name: feats.__setitem__(("theirs", n), o)
+            )
+        )
+        handles.append(
+            ours.get_submodule(map_key(name + ".", num)[:-1]).register_forward_hook(
+                lambda m, i, o, n=name: feats.__setitem__(("ours", n), o)
+            )
+        )
+    handles.append(theirs.optimal_transport.register_forward_hook(lambda m, i, o: ot_inputs.update(args=i, out=o)))
     with torch.no_grad(), g.cpu_only():
         out_theirs = theirs(data)
         # its loss mixes float32 GT overlaps into float64 features: run it in float32 (as ours)
@@ -149,9 +163,25 @@ def _run(official, root, preset):
         loss_ours = oaaformer.compute_loss(out_ours, batch, cfg)
     for h in handles:
         h.remove()
-    return dict(preset=preset, cfg=cfg, exp=exp, theirs=theirs, ours=ours, data=data, batch=batch,
-                our_collate=our_collate, feats=feats, blocks=blocks, ot=ot_inputs, out_theirs=out_theirs,
-                out_ours=out_ours, loss_theirs=loss_theirs, loss_ours=loss_ours, ref=ref, src=src)
+    return dict(
+        preset=preset,
+        cfg=cfg,
+        exp=exp,
+        theirs=theirs,
+        ours=ours,
+        data=data,
+        batch=batch,
+        our_collate=our_collate,
+        feats=feats,
+        blocks=blocks,
+        ot=ot_inputs,
+        out_theirs=out_theirs,
+        out_ours=out_ours,
+        loss_theirs=loss_theirs,
+        loss_ours=loss_ours,
+        ref=ref,
+        src=src,
+    )
 
 
 def _equal_up_to_ties(theirs_idx, ours_idx, q, s, what):
@@ -164,6 +194,7 @@ def _equal_up_to_ties(theirs_idx, ours_idx, q, s, what):
 
     def dist(idx):
         return (sp[idx] - q.unsqueeze(1)).norm(dim=-1)
+
     dt, do = dist(theirs_idx), dist(ours_idx)
     assert torch.equal(theirs_idx == pad, ours_idx == pad), what
     torch.testing.assert_close(dt, do, rtol=0, atol=1e-6, msg=what)
@@ -193,7 +224,7 @@ def test_input_preparation(cases, preset):
     lens = data["lengths"]
     r, lim = cfg.backbone.init_radius, LIMITS[preset]
     for lv in range(cfg.backbone.num_stages):
-        rl = r * 2 ** lv
+        rl = r * 2**lv
         nb = torch.as_tensor(radius_neighbors(pts[lv], pts[lv], lens[lv], lens[lv], rl, lim[lv]))
         _equal_up_to_ties(data["neighbors"][lv], nb, pts[lv], pts[lv], f"neighbors[{lv}]")
         if lv + 1 < cfg.backbone.num_stages:
@@ -209,8 +240,9 @@ def _assert_same_levels(ours_points, ours_lengths, theirs_points, theirs_lengths
     for lv, (po, lo, pt, lt) in enumerate(zip(ours_points, ours_lengths, theirs_points, theirs_lengths)):
         lo, lt = np.asarray(lo).tolist(), np.asarray(lt).tolist()
         assert lo == lt, f"{what} level {lv}: {lo} points per cloud, the official {lt}"
-        np.testing.assert_array_equal(np.asarray(po, np.float32), np.asarray(pt, np.float32),
-                                      err_msg=f"{what} level {lv}")
+        np.testing.assert_array_equal(
+            np.asarray(po, np.float32), np.asarray(pt, np.float32), err_msg=f"{what} level {lv}"
+        )
 
 
 @pytest.mark.parametrize("preset", PRESETS)
@@ -221,8 +253,13 @@ def test_grid_subsampling_equals_the_official(cases, preset):
     order (its hash map's: the next level sums in it)."""
     c = cases(preset)
     ours, data = c["our_collate"], c["data"]
-    _assert_same_levels([p.numpy() for p in ours["points"]], [x.numpy() for x in ours["lengths"]],
-                        [p.float().numpy() for p in data["points"]], [x.numpy() for x in data["lengths"]], preset)
+    _assert_same_levels(
+        [p.numpy() for p in ours["points"]],
+        [x.numpy() for x in ours["lengths"]],
+        [p.float().numpy() for p in data["points"]],
+        [x.numpy() for x in data["lengths"]],
+        preset,
+    )
 
 
 def test_grid_subsampling_equals_the_official_on_whole_fragments(geotransformer_official, shared_data):
@@ -236,11 +273,17 @@ def test_grid_subsampling_equals_the_official_on_whole_fragments(geotransformer_
     d = shared_data / "3dmatch" / "pairs" / "regtr_redkitchen_0_5"
     clouds = [torch.load(d / f, weights_only=False).astype(np.float32) for f in ("cloud_bin_0.pth", "cloud_bin_5.pth")]
     points, lengths = np.concatenate(clouds), np.array([len(x) for x in clouds])
-    theirs = geotransformer_official.precompute(torch.from_numpy(points), torch.from_numpy(lengths), exp.cfg,
-                                                LIMITS["3dmatch"])
+    theirs = geotransformer_official.precompute(
+        torch.from_numpy(points), torch.from_numpy(lengths), exp.cfg, LIMITS["3dmatch"]
+    )
     ours = build_pyramid(points, lengths, bb.num_stages, bb.init_voxel_size, bb.init_radius, LIMITS["3dmatch"])
-    _assert_same_levels(ours["points"], ours["lengths"], [p.numpy() for p in theirs["points"]],
-                        [x.numpy() for x in theirs["lengths"]], "regtr_redkitchen_0_5")
+    _assert_same_levels(
+        ours["points"],
+        ours["lengths"],
+        [p.numpy() for p in theirs["points"]],
+        [x.numpy() for x in theirs["lengths"]],
+        "regtr_redkitchen_0_5",
+    )
     assert ours["lengths"][1].tolist() == [5091, 4886]
 
 
@@ -300,14 +343,20 @@ def test_coarse_transformer(cases, preset):
     pc = data["points"][-1]
     fc = c["feats"][("theirs", c["blocks"][[i for i, n in enumerate(c["blocks"]) if "encoder" in n][-1]])]
     with torch.no_grad():
-        rt, st = theirs.transformer(pc[:lc].unsqueeze(0), pc[lc:].unsqueeze(0), fc[:lc].unsqueeze(0),
-                                    fc[lc:].unsqueeze(0))
+        rt, st = theirs.transformer(
+            pc[:lc].unsqueeze(0), pc[lc:].unsqueeze(0), fc[:lc].unsqueeze(0), fc[lc:].unsqueeze(0)
+        )
         ro, so = ours.transformer(pc[:lc], pc[lc:], fc[:lc], fc[lc:])
     torch.testing.assert_close(ro, rt[0], **F64)
     torch.testing.assert_close(so, st[0], **F64)
     # the default interpolated embedding (cfg.coarse.embedding_table='inference', tol 1e-5 per term)
-    tabled = oaaformer.build_model(dataclasses.replace(c["cfg"], coarse=dataclasses.replace(
-        c["cfg"].coarse, embedding_table="inference"))).double().eval()
+    tabled = (
+        oaaformer.build_model(
+            dataclasses.replace(c["cfg"], coarse=dataclasses.replace(c["cfg"].coarse, embedding_table="inference"))
+        )
+        .double()
+        .eval()
+    )
     tabled.load_state_dict(ours.state_dict())
     with torch.no_grad():
         rd, _ = tabled.transformer(pc[:lc], pc[lc:], fc[:lc], fc[lc:])
@@ -331,12 +380,14 @@ def test_superpoint_correspondences_and_matching(cases, preset):
     scores, ref_masks, src_masks = ot["args"]
     with torch.no_grad():
         mine = c["ours"].optimal_transport(scores, ref_masks, src_masks)
-    valid = torch.cat([ref_masks, ref_masks.new_ones(len(ref_masks), 1)], 1).unsqueeze(2) & \
-        torch.cat([src_masks, src_masks.new_ones(len(src_masks), 1)], 1).unsqueeze(1)
+    valid = torch.cat([ref_masks, ref_masks.new_ones(len(ref_masks), 1)], 1).unsqueeze(2) & torch.cat(
+        [src_masks, src_masks.new_ones(len(src_masks), 1)], 1
+    ).unsqueeze(1)
     torch.testing.assert_close(mine[valid], ot["out"][valid], rtol=5e-6, atol=1e-6)
     for t in (mine, ot["out"]):
         assert float(torch.cat([t[~valid], t.new_full((1,), -1e12)]).max()) < -1e11
     from oaaformer.models.oaaformer import _drop_padding
+
     kr, ks = out["ref_patch_idx"].shape[1], out["src_patch_idx"].shape[1]
     full = theirs["matching_scores"]
     pads = torch.cat([full[:, kr:-1].reshape(-1), full[:, :, ks:-1].reshape(-1), full.new_full((1,), -1e12)])
@@ -345,11 +396,20 @@ def test_superpoint_correspondences_and_matching(cases, preset):
     # a canonical point order: a patch lists its points by distance to the superpoint, and
     # equidistant points (a node that is the midpoint of its two points: ModelNet) come in either
     # order (its |a|^2 + |b|^2 - 2ab distances round differently from ours)
-    mine = _canonical(out["matching_scores"].double(), out["ref_node_corr_knn_points"],
-                      out["src_node_corr_knn_points"], out["ref_node_corr_knn_masks"], out["src_node_corr_knn_masks"])
-    want = _canonical(_drop_padding(full, kr, ks), theirs["ref_node_corr_knn_points"][:, :kr],
-                      theirs["src_node_corr_knn_points"][:, :ks], theirs["ref_node_corr_knn_masks"][:, :kr],
-                      theirs["src_node_corr_knn_masks"][:, :ks])
+    mine = _canonical(
+        out["matching_scores"].double(),
+        out["ref_node_corr_knn_points"],
+        out["src_node_corr_knn_points"],
+        out["ref_node_corr_knn_masks"],
+        out["src_node_corr_knn_masks"],
+    )
+    want = _canonical(
+        _drop_padding(full, kr, ks),
+        theirs["ref_node_corr_knn_points"][:, :kr],
+        theirs["src_node_corr_knn_points"][:, :ks],
+        theirs["ref_node_corr_knn_masks"][:, :kr],
+        theirs["src_node_corr_knn_masks"][:, :ks],
+    )
     assert torch.equal(mine[1], want[1])
     torch.testing.assert_close(mine[0][mine[1]], want[0][want[1]], rtol=5e-6, atol=1e-6)
 
@@ -357,11 +417,13 @@ def test_superpoint_correspondences_and_matching(cases, preset):
 def _canonical(scores, ref_pts, src_pts, ref_mask, src_mask):
     """``(M, K+1, L+1)`` scores with each patch's rows / columns sorted by (valid first, x, y, z),
     dustbins last; and the mask of valid entries in that order."""
+
     def order(pts, mask):
         o = torch.arange(pts.shape[1]).expand(pts.shape[0], -1)
         for axis in (2, 1, 0):
             o = o.gather(1, torch.sort(pts.double()[..., axis].gather(1, o), dim=1, stable=True)[1])
         return o.gather(1, torch.sort((~mask).gather(1, o).int(), dim=1, stable=True)[1])
+
     ro, so = order(ref_pts, ref_mask), order(src_pts, src_mask)
     m = scores.shape[0]
     ro = torch.cat([ro, ro.new_full((m, 1), scores.shape[1] - 1)], 1)
@@ -381,10 +443,14 @@ def test_final_correspondences_transform_and_loss(cases, preset):
     def rows(ref, src, score):
         a = torch.cat([ref.double(), src.double(), score.double().unsqueeze(1)], 1).numpy()
         return a[np.lexsort(a.T[::-1])]
+
     assert out["ref_corr_points"].shape == theirs["ref_corr_points"].shape
-    np.testing.assert_allclose(rows(out["ref_corr_points"], out["src_corr_points"], out["corr_scores"]),
-                               rows(theirs["ref_corr_points"], theirs["src_corr_points"], theirs["corr_scores"]),
-                               rtol=0, atol=1e-5)
+    np.testing.assert_allclose(
+        rows(out["ref_corr_points"], out["src_corr_points"], out["corr_scores"]),
+        rows(theirs["ref_corr_points"], theirs["src_corr_points"], theirs["corr_scores"]),
+        rtol=0,
+        atol=1e-5,
+    )
     torch.testing.assert_close(out["transform"].double(), theirs["estimated_transform"].double(), **F32)
     lt, lo = c["loss_theirs"], c["loss_ours"]
     torch.testing.assert_close(lo["coarse"].double(), lt["c_loss"].double(), rtol=1e-5, atol=1e-6)
@@ -400,8 +466,11 @@ def test_fixed_kernel_points_are_the_only_backbone_difference(cases):
     theirs = c["theirs"].backbone.encoder1_1
     cfg = dataclasses.replace(c["cfg"], backbone=dataclasses.replace(c["cfg"].backbone, kernel_points="fixed"))
     ours = oaaformer.build_model(cfg).double().backbone.encoder[0][0]
-    state = {k[len("backbone.encoder.0.0."):]: v for k, v in c["ours"].state_dict().items()
-             if k.startswith("backbone.encoder.0.0.") and not k.endswith("kernel_points")}
+    state = {
+        k[len("backbone.encoder.0.0.") :]: v
+        for k, v in c["ours"].state_dict().items()
+        if k.startswith("backbone.encoder.0.0.") and not k.endswith("kernel_points")
+    }
     ours.load_state_dict(state, strict=True)
     args = (data["features"], data["points"][0], data["points"][0], data["neighbors"][0])
     with torch.no_grad():

@@ -1,4 +1,5 @@
 """CPU and CUDA forwards agree within float tolerance (runs only where a CUDA device exists)."""
+
 from __future__ import annotations
 
 import pytest
@@ -8,8 +9,9 @@ import oaaformer
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("overrides", [(), ("model.soft_matching=false", "model.overlap_detection=false",
-                                             "model.linear_transformer=false")])
+@pytest.mark.parametrize(
+    "overrides", [(), ("model.soft_matching=false", "model.overlap_detection=false", "model.linear_transformer=false")]
+)
 def test_cpu_and_cuda_forward_agree(make_batch, overrides):
     cfg = oaaformer.load_config("tiny", "backbone.neighbor_limits=[12, 16, 20]", *overrides)
     torch.manual_seed(0)
@@ -80,10 +82,14 @@ def test_cuda_training_fit_with_bf16_and_validation(tmp_path, pair_items):
         def __getitem__(self, i):
             return pair_items[i]
 
-    cfg = oaaformer.load_config("tiny", "backbone.neighbor_limits=[13,23,32]", "train.num_workers=0",
-                                "train.iterations_per_epoch=2", "train.val_max_pairs=2")
-    trainer = Trainer(cfg, tmp_path / "run", device="cuda", train_dataset=Pairs(), val_dataset=Pairs(),
-                      progress=False)
+    cfg = oaaformer.load_config(
+        "tiny",
+        "backbone.neighbor_limits=[13,23,32]",
+        "train.num_workers=0",
+        "train.iterations_per_epoch=2",
+        "train.val_max_pairs=2",
+    )
+    trainer = Trainer(cfg, tmp_path / "run", device="cuda", train_dataset=Pairs(), val_dataset=Pairs(), progress=False)
     state = trainer.fit(epochs=1)
     assert state.global_step == 2 and np.isfinite(state.history[0]["loss"])
     assert (tmp_path / "run" / "last.pth").is_file() and (tmp_path / "run" / "best.pth").is_file()

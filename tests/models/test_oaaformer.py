@@ -1,5 +1,6 @@
 """OAAFormer model: shapes for B = 1 and 2, batching, gradients, ablation switches, GeoTr path,
 GT independence of the estimate."""
+
 from __future__ import annotations
 
 import pytest
@@ -72,7 +73,7 @@ def test_shapes_train_and_eval(make_batch, batch_size):
     model.eval()
     with torch.no_grad():
         out = model(batch, estimate=False)
-    for p in (out["pairs"] if batch_size > 1 else [out]):
+    for p in out["pairs"] if batch_size > 1 else [out]:
         check_pair(p, cfg, False)
         assert torch.equal(p["fine_matches"], p["coarse_matches"])
         assert "gt_node_corr_indices" not in p  # eval computes no GT unless asked
@@ -146,17 +147,23 @@ def test_training_batch_equals_single_pairs_with_gradients(make_batch, overrides
 # over all pairs), and the query/key projections of the ODM step-3 layer, whose attention has a
 # single key (paper Eq. 2). They are kept for parity with the reference layers.
 def is_softmax_invariant(name: str) -> bool:
-    return (name.endswith("attention.proj_k.bias") or name.endswith("attention.proj_p.bias")
-            or name in ("transformer.embedding.proj_d.bias", "transformer.embedding.proj_a.bias")
-            or name.startswith("overlap_head.feature_layer.attention.proj_q.")
-            or name.startswith("overlap_head.feature_layer.attention.proj_k."))
+    return (
+        name.endswith("attention.proj_k.bias")
+        or name.endswith("attention.proj_p.bias")
+        or name in ("transformer.embedding.proj_d.bias", "transformer.embedding.proj_a.bias")
+        or name.startswith("overlap_head.feature_layer.attention.proj_q.")
+        or name.startswith("overlap_head.feature_layer.attention.proj_k.")
+    )
 
 
-@pytest.mark.parametrize("overrides", [
-    (),                                                              # full OAAFormer
-    ("model.overlap_head=mlp", "model.position_embedding=absolute"),
-    ("model.soft_matching=false", "model.overlap_detection=false", "model.linear_transformer=false"),  # GeoTr
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        (),  # full OAAFormer
+        ("model.overlap_head=mlp", "model.position_embedding=absolute"),
+        ("model.soft_matching=false", "model.overlap_detection=false", "model.linear_transformer=false"),  # GeoTr
+    ],
+)
 def test_gradients_reach_every_parameter(make_batch, overrides):
     cfg = tiny_config(*overrides)
     model = build(cfg).train()
@@ -203,15 +210,33 @@ def test_switch_soft_matching(make_batch):
         oa, ob = a(batch, estimate=False), b(batch, estimate=False)
     torch.testing.assert_close(oa["ref_feats_c"], ob["ref_feats_c"])
     from oaaformer.modules.coarse_matching import dual_topk_matching, soft_matching
-    expect = dual_topk_matching(ob["ref_feats_c"], ob["src_feats_c"], ob["ref_node_masks"], ob["src_node_masks"],
-                                base.coarse_matching.num_correspondences, ob["ref_overlap"], ob["src_overlap"],
-                                base.overlap.theta_o)
+
+    expect = dual_topk_matching(
+        ob["ref_feats_c"],
+        ob["src_feats_c"],
+        ob["ref_node_masks"],
+        ob["src_node_masks"],
+        base.coarse_matching.num_correspondences,
+        ob["ref_overlap"],
+        ob["src_overlap"],
+        base.overlap.theta_o,
+    )
     assert torch.equal(ob["coarse_matches"], expect.matches)
-    smm = soft_matching(oa["ref_feats_c"], oa["src_feats_c"], oa["ref_points_c"], oa["src_points_c"],
-                        oa["ref_node_masks"], oa["src_node_masks"], oa["ref_overlap"], oa["src_overlap"],
-                        tau=base.coarse_matching.tau, theta_m=base.coarse_matching.theta_m,
-                        k_s=base.coarse_matching.k_s, theta_o=base.overlap.theta_o,
-                        fallback_k=base.coarse_matching.num_correspondences)
+    smm = soft_matching(
+        oa["ref_feats_c"],
+        oa["src_feats_c"],
+        oa["ref_points_c"],
+        oa["src_points_c"],
+        oa["ref_node_masks"],
+        oa["src_node_masks"],
+        oa["ref_overlap"],
+        oa["src_overlap"],
+        tau=base.coarse_matching.tau,
+        theta_m=base.coarse_matching.theta_m,
+        k_s=base.coarse_matching.k_s,
+        theta_o=base.overlap.theta_o,
+        fallback_k=base.coarse_matching.num_correspondences,
+    )
     assert torch.equal(oa["coarse_matches"], smm.matches)
     assert not torch.equal(oa["coarse_matches"], ob["coarse_matches"])
 
@@ -237,14 +262,16 @@ def test_switch_overlap_head(make_batch, override):
 
 def _coarse_feats(model, batch):
     segs = [None] * len(batch["points"])
-    fc, _ = model.backbone(batch["features"], batch["points"], batch["neighbors"], batch["subsampling"],
-                           batch["upsampling"], segs, 1)
+    fc, _ = model.backbone(
+        batch["features"], batch["points"], batch["neighbors"], batch["subsampling"], batch["upsampling"], segs, 1
+    )
     n = int(batch["lengths"][-1][0])
     return fc[:n], fc[n:]
 
 
-@pytest.mark.parametrize("override", ["model.linear_transformer=false", "model.position_embedding=absolute",
-                                      "model.position_embedding=none"])
+@pytest.mark.parametrize(
+    "override", ["model.linear_transformer=false", "model.position_embedding=absolute", "model.position_embedding=none"]
+)
 def test_switch_fine_level(make_batch, override):
     base = tiny_config()
     a, b = _shared_copy(base, tiny_config(override))
@@ -255,7 +282,7 @@ def test_switch_fine_level(make_batch, override):
     batch = make_batch([0], base)
     with torch.no_grad():
         oa, ob = a(batch, estimate=False), b(batch, estimate=False)
-    assert torch.equal(oa["coarse_matches"], ob["coarse_matches"])      # coarse level untouched
+    assert torch.equal(oa["coarse_matches"], ob["coarse_matches"])  # coarse level untouched
     assert (oa["matching_scores"] - ob["matching_scores"]).abs().max() > 1e-4
 
 
@@ -263,15 +290,22 @@ def geotr_reference(model, batch, cfg):
     """GeoTransformer's forward (its experiments' model.py, eval mode), composed independently:
     dense point-to-node partition, plain dual-normalised top-k, patch gather, OT, extraction."""
     k = cfg.coarse_matching.num_points_in_patch
-    fc, ff = model.backbone(batch["features"], batch["points"], batch["neighbors"], batch["subsampling"],
-                            batch["upsampling"], [None] * len(batch["points"]), 1)
+    fc, ff = model.backbone(
+        batch["features"],
+        batch["points"],
+        batch["neighbors"],
+        batch["subsampling"],
+        batch["upsampling"],
+        [None] * len(batch["points"]),
+        1,
+    )
     lc, lf = batch["lengths"][-1], batch["lengths"][cfg.fine.fine_level - 1]
     pc, pf = batch["points"][-1], batch["points"][cfg.fine.fine_level - 1]
-    rpc, spc, rpf, spf = pc[:lc[0]], pc[lc[0]:], pf[:lf[0]], pf[lf[0]:]
-    rff, sff = ff[:lf[0]], ff[lf[0]:]
+    rpc, spc, rpf, spf = pc[: lc[0]], pc[lc[0] :], pf[: lf[0]], pf[lf[0] :]
+    rff, sff = ff[: lf[0]], ff[lf[0] :]
 
     def partition(points, nodes):
-        d = torch.cdist(nodes.double(), points.double()) ** 2             # (M, N)
+        d = torch.cdist(nodes.double(), points.double()) ** 2  # (M, N)
         p2n = d.min(0)[1]
         masks = torch.zeros(nodes.shape[0], dtype=torch.bool)
         masks[p2n] = True
@@ -284,7 +318,7 @@ def geotr_reference(model, batch, cfg):
 
     rm, ridx, rkm = partition(rpf, rpc)
     sm, sidx, skm = partition(spf, spc)
-    rh, sh = model.transformer(rpc, spc, fc[:lc[0]], fc[lc[0]:])
+    rh, sh = model.transformer(rpc, spc, fc[: lc[0]], fc[lc[0] :])
     rh, sh = F.normalize(rh, dim=1), F.normalize(sh, dim=1)
     ri, si = torch.nonzero(rm)[:, 0], torch.nonzero(sm)[:, 0]
     s = torch.exp(-torch.clamp(2 - 2 * rh[ri] @ sh[si].t(), min=0))
@@ -300,8 +334,7 @@ def geotr_reference(model, batch, cfg):
 
 
 def test_all_off_is_geotransformer(make_batch):
-    cfg = tiny_config("model.soft_matching=false", "model.overlap_detection=false",
-                      "model.linear_transformer=false")
+    cfg = tiny_config("model.soft_matching=false", "model.overlap_detection=false", "model.linear_transformer=false")
     model = build(cfg).eval()
     assert model.overlap_head is None and model.ltm is None
     batch = make_batch([1], cfg)
@@ -312,6 +345,7 @@ def test_all_off_is_geotransformer(make_batch):
     # the model's patch tables stop at the largest patch; GeoTr pads every patch to K: the slots
     # it has beyond are pads (no mass) and the rest agree
     from oaaformer.models.oaaformer import _drop_padding
+
     Kr, Ks = out["ref_patch_idx"].shape[1], out["src_patch_idx"].shape[1]
     assert Kr < cfg.coarse_matching.num_points_in_patch
     assert float(scores[:, Kr:-1].exp().max()) == 0 and float(scores[:, :, Ks:-1].exp().max()) == 0
@@ -323,8 +357,7 @@ def test_all_off_is_geotransformer(make_batch):
     full.load_state_dict(model.state_dict(), strict=False)
     with torch.no_grad():
         other = full(batch, estimate=False)
-    assert not torch.equal(other["coarse_matches"], matches) or \
-        (other["matching_scores"] - scores).abs().max() > 1e-4
+    assert not torch.equal(other["coarse_matches"], matches) or (other["matching_scores"] - scores).abs().max() > 1e-4
 
 
 def test_eval_estimate_ignores_ground_truth(make_batch):

@@ -1,5 +1,6 @@
 """The tiny model overfits one synthetic object pair on CPU: the loss falls by a large factor and
 the pair then registers (eval mode, estimate from predicted matches only) with RRE < 5 deg."""
+
 from __future__ import annotations
 
 import time

@@ -1,4 +1,5 @@
 """Every shipped preset loads and builds; the tiny presets keep their parent's scale."""
+
 import pytest
 
 import oaaformer

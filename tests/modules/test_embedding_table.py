@@ -1,6 +1,7 @@
 """Interpolated geometric structure embedding (``cfg.coarse.embedding_table``) against the
 exact path in float64: values within the stated bound, gradients of all four projection
 parameters, the custom backward against autograd of the same interpolation, mode selection."""
+
 import math
 
 import pytest
@@ -108,6 +109,7 @@ def test_table_backward_equals_autograd_of_the_interpolation(reduction):
             left = x.floor().long().clamp(max=t.shape[0] - 2)
             f = (x - left).unsqueeze(-1)
             return t[left] * (1 - f) + t[left + 1] * f
+
         angle = interp(tables.t_a, alpha, tables.inv_a)
         angle = angle.amax(-2) if reduction == "max" else angle.mean(-2)
         return interp(tables.t_d, rho, tables.inv_d) + angle
@@ -132,10 +134,10 @@ def test_mode_selection():
     pts = cloud(10, 1.0)
     m.table = "inference"
     with torch.enable_grad():
-        assert m.tables_for([pts]) is None          # training: exact
+        assert m.tables_for([pts]) is None  # training: exact
     with torch.no_grad():
         assert isinstance(m.tables_for([pts]), EmbeddingTables)
-    with torch.no_grad():                            # inference on another device: exact
+    with torch.no_grad():  # inference on another device: exact
         assert m.tables_for([pts.to("meta")]) is None
     m.table = "off"
     with torch.no_grad():
@@ -143,7 +145,7 @@ def test_mode_selection():
     m.table = "always"
     with torch.enable_grad():
         assert m.tables_for([pts]) is not None
-    m.table_max_size = 8                             # a grid above the cap: exact path
+    m.table_max_size = 8  # a grid above the cap: exact path
     assert m.tables_for([pts]) is None
     with pytest.raises(ValueError, match="table must be"):
         GeometricStructureEmbedding(16, 0.2, 15.0, 3, table="sometimes")
@@ -167,8 +169,9 @@ def test_tables_cover_both_clouds_and_blocks():
 def test_transformer_inference_table_vs_exact():
     """The geometric transformer under no_grad: the default (tables) against ``off``, float64."""
     torch.manual_seed(0)
-    tr = GeometricTransformer(8, 16, 32, 4, ["self", "cross", "self", "cross"], sigma_d=0.2, sigma_a=15.0,
-                              angle_k=3).double()
+    tr = GeometricTransformer(
+        8, 16, 32, 4, ["self", "cross", "self", "cross"], sigma_d=0.2, sigma_a=15.0, angle_k=3
+    ).double()
     ref, src = cloud(25, 2.0, seed=4), cloud(30, 2.0, seed=5)
     rf, sf = torch.randn(25, 8, dtype=torch.float64), torch.randn(30, 8, dtype=torch.float64)
     with torch.no_grad():
@@ -186,6 +189,7 @@ def test_cpp_lookup_equals_torch_lookup(reduction, dtype):
     """CPU inference's C++ lookup (``_ext.embedding_table_lookup``) against the torch chunks
     (``_TableLookup._run``, which training uses), including values clamped at the grid ends."""
     from oaaformer.modules.geotransformer.embedding import _lookup_op, _TableLookup
+
     assert _lookup_op() is not None
     m = gse(reduction, 1e-4).to(dtype)
     pts = cloud(40, 2.0).to(dtype)
@@ -197,14 +201,24 @@ def test_cpp_lookup_equals_torch_lookup(reduction, dtype):
     with torch.no_grad():
         fast = m.embed(rho, alpha, tables)
     ref = torch.empty_like(fast)
-    _TableLookup._run(ref, None, rho, alpha, tables.t_d.detach(), tables.t_a.detach(), tables.inv_d, tables.inv_a,
-                      reduction)
+    _TableLookup._run(
+        ref, None, rho, alpha, tables.t_d.detach(), tables.t_a.detach(), tables.inv_d, tables.inv_a, reduction
+    )
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     assert (fast - ref).abs().max().item() <= tol
     op = _lookup_op()[0 if dtype == torch.float32 else 1]
-    none = op(rho.numpy(), alpha[:, :0].contiguous().numpy(), tables.t_d.detach().numpy(),
-              tables.t_a.detach().numpy(), tables.inv_d, tables.inv_a, 0, 1)
+    none = op(
+        rho.numpy(),
+        alpha[:, :0].contiguous().numpy(),
+        tables.t_d.detach().numpy(),
+        tables.t_a.detach().numpy(),
+        tables.inv_d,
+        tables.inv_a,
+        0,
+        1,
+    )
     ref0 = torch.empty_like(fast)
-    _TableLookup._run(ref0, None, rho, alpha[:, :0], tables.t_d.detach(), tables.t_a.detach(), tables.inv_d,
-                      tables.inv_a, reduction)
+    _TableLookup._run(
+        ref0, None, rho, alpha[:, :0], tables.t_d.detach(), tables.t_a.detach(), tables.inv_d, tables.inv_a, reduction
+    )
     assert (torch.from_numpy(none) - ref0).abs().max().item() <= tol

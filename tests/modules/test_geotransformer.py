@@ -1,5 +1,6 @@
 """Coarse level (paper Section 3.2): sinusoidal code, GSE indices vs brute force, rigid invariance,
 row-blocked embedding and attention vs explicit reference formulas."""
+
 import math
 
 import numpy as np
@@ -81,8 +82,7 @@ def test_gse_block_rows_equal_full(rng):
     torch.testing.assert_close(torch.cat([lazy.rows(0, 4), lazy.rows(4, 15)]), full)
     # explicit formula: W_D e(rho) + max_m W_A e(alpha_m)
     rho, alpha = embedding_indices(pts, lazy.knn, 0, 15, 0.2, 15.0)
-    ref = gse.proj_d(sinusoidal_embedding(rho, 16)) + \
-        gse.proj_a(sinusoidal_embedding(alpha, 16)).max(dim=2)[0]
+    ref = gse.proj_d(sinusoidal_embedding(rho, 16)) + gse.proj_a(sinusoidal_embedding(alpha, 16)).max(dim=2)[0]
     torch.testing.assert_close(full, ref, rtol=1e-5, atol=1e-5)
 
 
@@ -94,7 +94,7 @@ def attention_reference(att: MultiHeadAttention, x, mem, r=None):
     v = att.proj_v(mem).view(-1, h, c)
     e = torch.einsum("nhc,mhc->hnm", q, k)
     if r is not None:
-        p = att.proj_p(r).view(r.shape[0], r.shape[1], h, c)      # (n, m, h, c)
+        p = att.proj_p(r).view(r.shape[0], r.shape[1], h, c)  # (n, m, h, c)
         e = e + torch.einsum("nhc,nmhc->hnm", q, p)
     a = torch.softmax(e / math.sqrt(c), dim=-1)
     return torch.einsum("hnm,mhc->nhc", a, v).reshape(x.shape[0], -1)
@@ -175,32 +175,44 @@ def test_padded_embedding_equals_per_cloud_embeddings(rng):
     assert gse.padded(clouds + [torch.zeros(3, 3, dtype=torch.float64)]) is None
 
 
-@pytest.mark.parametrize("ref_sizes, src_sizes, gpu_form", [
-    ([5, 9, 2], [7, 3, 6], False),   # per-cloud embeddings (the CPU form)
-    ([5, 9, 2], [7, 3, 6], True),    # GPU form, but clouds of <= k_a points: per cloud as well
-    ([5, 9, 4], [7, 12, 6], True)])  # GPU form: one padded embedding pass
-def test_forward_pairs_equals_per_pair_forward_and_gradients(assert_pairs_match_single, monkeypatch,
-                                                             ref_sizes, src_sizes, gpu_form):
+@pytest.mark.parametrize(
+    "ref_sizes, src_sizes, gpu_form",
+    [
+        ([5, 9, 2], [7, 3, 6], False),  # per-cloud embeddings (the CPU form)
+        ([5, 9, 2], [7, 3, 6], True),  # GPU form, but clouds of <= k_a points: per cloud as well
+        ([5, 9, 4], [7, 12, 6], True),
+    ],
+)  # GPU form: one padded embedding pass
+def test_forward_pairs_equals_per_pair_forward_and_gradients(
+    assert_pairs_match_single, monkeypatch, ref_sizes, src_sizes, gpu_form
+):
     """The padded batch of 2B clouds (sizes from 2 points, below k_a + 1, up to 12) gives every
     pair the same features and the weights the same gradients as B separate forwards (float64),
     in both device forms (``oaaformer/modules/device_strategy.py``)."""
     from oaaformer.modules import device_strategy
+
     if gpu_form:
         monkeypatch.setattr(device_strategy, "CACHE_FRIENDLY_DEVICES", set())
     torch.manual_seed(0)
-    model = GeometricTransformer(8, 12, 16, 4, ["self", "cross", "self", "cross"], sigma_d=0.3, sigma_a=15.0,
-                                 angle_k=3).double()
+    model = GeometricTransformer(
+        8, 12, 16, 4, ["self", "cross", "self", "cross"], sigma_d=0.3, sigma_a=15.0, angle_k=3
+    ).double()
     calls = []
     padded = model.embedding.padded
-    monkeypatch.setattr(model.embedding, "padded",
-                        lambda clouds, *tables: calls.append(padded(clouds, *tables)) or calls[-1])
+    monkeypatch.setattr(
+        model.embedding, "padded", lambda clouds, *tables: calls.append(padded(clouds, *tables)) or calls[-1]
+    )
     ref_pts = [torch.randn(n, 3, dtype=torch.float64) for n in ref_sizes]
     src_pts = [torch.randn(n, 3, dtype=torch.float64) for n in src_sizes]
     ref_f = [torch.randn(n, 8, dtype=torch.float64) for n in ref_sizes]
     src_f = [torch.randn(n, 8, dtype=torch.float64) for n in src_sizes]
     weights = [torch.randn(n, 12, dtype=torch.float64) for n in ref_sizes + src_sizes]
-    assert_pairs_match_single(model, [model(*a) for a in zip(ref_pts, src_pts, ref_f, src_f)],
-                              model.forward_pairs(ref_pts, src_pts, ref_f, src_f), weights)
+    assert_pairs_match_single(
+        model,
+        [model(*a) for a in zip(ref_pts, src_pts, ref_f, src_f)],
+        model.forward_pairs(ref_pts, src_pts, ref_f, src_f),
+        weights,
+    )
     # which embedding form ran
     assert [c is not None for c in calls] == ([min(ref_sizes + src_sizes) > 3] if gpu_form else [])
 
@@ -221,8 +233,9 @@ def test_embedding_node_gradients_match_plain_autograd(rng, reduction):
     weights = torch.from_numpy(rng.normal(size=(12, 12, 16)))
     rho, alpha = embedding_indices(pts, angle_knn(pts, 3), 0, 12, 0.2, 15.0)
     angle = gse.proj_a(sinusoidal_embedding(alpha, 16))
-    explicit = gse.proj_d(sinusoidal_embedding(rho, 16)) + (angle.max(dim=2)[0] if reduction == "max"
-                                                            else angle.mean(dim=2))
+    explicit = gse.proj_d(sinusoidal_embedding(rho, 16)) + (
+        angle.max(dim=2)[0] if reduction == "max" else angle.mean(dim=2)
+    )
     want = torch.autograd.grad((explicit * weights).sum(), list(gse.parameters()))
     out = gse(pts)
     torch.testing.assert_close(out, explicit.detach(), rtol=1e-12, atol=1e-12)

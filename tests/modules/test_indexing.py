@@ -1,4 +1,5 @@
 """index_rows against advanced indexing: values and gradients, float64."""
+
 import itertools
 
 import pytest

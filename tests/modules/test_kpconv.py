@@ -1,4 +1,5 @@
 """KPConv backbone: kernel table, KPConv vs a float64 brute force, blocks, backbone."""
+
 import math
 
 import numpy as np
@@ -66,15 +67,29 @@ def test_kpconv_matches_bruteforce(rng):
     conv = KPConv(cin, cout, 15, radius, sigma)
     with torch.no_grad():
         conv.bias.normal_()
-    out = conv(torch.from_numpy(s_feats), torch.from_numpy(q_points), torch.from_numpy(s_points),
-               torch.from_numpy(nbrs)).detach().numpy()
-    ref = kpconv_reference(s_feats, q_points, s_points, nbrs, conv.kernel_points.numpy(), sigma,
-                           conv.weights.detach().numpy(), conv.bias.detach().numpy())
+    out = (
+        conv(torch.from_numpy(s_feats), torch.from_numpy(q_points), torch.from_numpy(s_points), torch.from_numpy(nbrs))
+        .detach()
+        .numpy()
+    )
+    ref = kpconv_reference(
+        s_feats,
+        q_points,
+        s_points,
+        nbrs,
+        conv.kernel_points.numpy(),
+        sigma,
+        conv.weights.detach().numpy(),
+        conv.bias.detach().numpy(),
+    )
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-5)
     # chunking over queries gives the same numbers
     conv.chunk_elements = 50
-    out2 = conv(torch.from_numpy(s_feats), torch.from_numpy(q_points), torch.from_numpy(s_points),
-                torch.from_numpy(nbrs)).detach().numpy()
+    out2 = (
+        conv(torch.from_numpy(s_feats), torch.from_numpy(q_points), torch.from_numpy(s_points), torch.from_numpy(nbrs))
+        .detach()
+        .numpy()
+    )
     np.testing.assert_allclose(out2, out, rtol=1e-6, atol=1e-6)
 
 
@@ -125,16 +140,19 @@ def test_residual_block_strided_shapes():
     assert same.unary_shortcut is None and same.unary1 is not None  # mid = 8 != 32
 
 
-@pytest.mark.parametrize("stages,fine,init,out,expect", [
-    (4, 2, 64, 256, [(1536, 512), (768, 256)]),                 # 3DMatch
-    (5, 2, 64, 256, [(3072, 1024), (1536, 512), (768, 256)]),   # KITTI
-    (3, 1, 64, 256, [(768, 256), (384, 256)]),                  # ModelNet
-])
+@pytest.mark.parametrize(
+    "stages,fine,init,out,expect",
+    [
+        (4, 2, 64, 256, [(1536, 512), (768, 256)]),  # 3DMatch
+        (5, 2, 64, 256, [(3072, 1024), (1536, 512), (768, 256)]),  # KITTI
+        (3, 1, 64, 256, [(768, 256), (384, 256)]),  # ModelNet
+    ],
+)
 def test_backbone_layer_lists(stages, fine, init, out, expect):
     bb = KPConvFPN(stages, 1, init, out, 15, 0.0625, 0.05, 32, fine)
     dec = [(m.mlp.in_features, m.mlp.out_features) for m in bb.decoder]
     assert dec == expect
-    assert bb.coarse_dim == init * 2 ** stages
+    assert bb.coarse_dim == init * 2**stages
     # encoder widths and radii: level l's strided block uses the previous level's radius
     first = bb.encoder[0]
     assert (first[0].kpconv.in_channels, first[0].kpconv.out_channels) == (1, init)
@@ -143,11 +161,12 @@ def test_backbone_layer_lists(stages, fine, init, out, expect):
         assert s.strided and not r1.strided and not r2.strided
         assert s.kpconv.radius == pytest.approx(0.0625 * 2 ** (l - 2))
         assert r1.kpconv.radius == pytest.approx(0.0625 * 2 ** (l - 1))
-        assert r2.unary2.mlp.out_features == init * 2 ** l
+        assert r2.unary2.mlp.out_features == init * 2**l
 
 
 def _pyramid(clouds, cfg):
     from oaaformer.data import collate
+
     items = [{"ref_points": r, "src_points": s} for r, s in clouds]
     return collate(items, cfg)
 
@@ -159,18 +178,28 @@ def test_backbone_batch_independent(rng):
     width in both batches: the strided max-pool includes the zero shadow row exactly when a row is
     padded (the reference behaviour), so it depends on the stack's list width."""
     import oaaformer
+
     cfg = oaaformer.load_config("tiny", "backbone.neighbor_limits=[3, 6, 12]")
     clouds = [(rng.uniform(-1, 1, (300, 3)), rng.uniform(-1, 1, (280, 3))) for _ in range(2)]
     bb = KPConvFPN(3, 1, 16, 32, 15, cfg.backbone.init_radius, cfg.backbone.init_sigma, 8, 1)
     from oaaformer.models import OAAFormer
+
     b2, b1 = _pyramid(clouds, cfg), _pyramid(clouds[:1], cfg)
 
     bb.double()  # float64: the check is about which rows share statistics, not float32 rounding
 
     def run(batch, pairs):
         segs = [OAAFormer._segments(l, pairs) for l in batch["lengths"]]
-        return bb(batch["features"].double(), [p.double() for p in batch["points"]], batch["neighbors"],
-                  batch["subsampling"], batch["upsampling"], segs, pairs)
+        return bb(
+            batch["features"].double(),
+            [p.double() for p in batch["points"]],
+            batch["neighbors"],
+            batch["subsampling"],
+            batch["upsampling"],
+            segs,
+            pairs,
+        )
+
     for key in ("neighbors", "subsampling", "upsampling"):
         assert [t.shape[1] for t in b2[key]] == [t.shape[1] for t in b1[key]]
     c2, f2 = run(b2, 2)
@@ -179,8 +208,8 @@ def test_backbone_batch_independent(rng):
     lc, lf = b1["lengths"][2], b1["lengths"][0]
     lc2, lf2 = b2["lengths"][2], b2["lengths"][0]
     # [ref_1, ref_2, src_1, src_2]: compare ref_1 and src_1
-    torch.testing.assert_close(c2[:lc[0]], c1[:lc[0]], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(c2[: lc[0]], c1[: lc[0]], rtol=1e-9, atol=1e-9)
     s0 = int(lc2[:2].sum())
-    torch.testing.assert_close(c2[s0:s0 + lc[1]], c1[lc[0]:], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(c2[s0 : s0 + lc[1]], c1[lc[0] :], rtol=1e-9, atol=1e-9)
     s0 = int(lf2[:2].sum())
-    torch.testing.assert_close(f2[s0:s0 + lf[1]], f1[lf[0]:], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(f2[s0 : s0 + lf[1]], f1[lf[0] :], rtol=1e-9, atol=1e-9)

@@ -1,6 +1,7 @@
 """The C++ CPU-inference paths of the backbone (``oaaformer._ext.kpconv_aggregate`` and
 ``neighbor_max``) against the torch formulation they replace (``KPConv._chunk``,
 ``blocks._maxpool_torch``), in float64 (values) and float32, through blocks and the whole FPN."""
+
 import pytest
 import torch
 
@@ -31,9 +32,9 @@ def test_kpconv_fused_equals_torch_path(c_in, c_out, dtype):
     q, s = q.to(dtype), s.to(dtype)
     g = torch.Generator().manual_seed(1)
     feats = torch.randn(300, c_in, generator=g, dtype=dtype)
-    feats[::3] = feats[::3].abs()       # some rows sum > 0 (counted), some not
+    feats[::3] = feats[::3].abs()  # some rows sum > 0 (counted), some not
     feats[5] = 0.0
-    nb[3] = 300                          # a query with no neighbour at all
+    nb[3] = 300  # a query with no neighbour at all
     with torch.no_grad():
         assert conv._use_fused(feats)
         fused = conv(feats, q, s, nb)
@@ -74,8 +75,8 @@ def test_maxpool_fused_equals_torch_bitwise(dtype):
     g = torch.Generator().manual_seed(0)
     feats = torch.randn(200, 24, generator=g, dtype=dtype)
     nb = torch.randint(0, 201, (150, 18), generator=g)
-    nb[0] = 200          # pads only: zeros
-    nb[1, :4] = 7        # duplicates
+    nb[0] = 200  # pads only: zeros
+    nb[1, :4] = 7  # duplicates
     nb[2] = torch.arange(18)  # no pad: the zero row does not take part
     with torch.no_grad():
         fused = maxpool(feats, nb)
@@ -92,16 +93,35 @@ def test_backbone_inference_equals_training_formulation():
     """The whole FPN (eval mode) under no_grad (C++ paths) vs with gradients (torch paths), float64."""
     from oaaformer.config import load_config
     from oaaformer.data import collate
+
     cfg = load_config("3dmatch")
     g = torch.Generator().manual_seed(0)
     pts = [(torch.rand(900, 3, generator=g) * 0.8).numpy() for _ in range(2)]
     batch = collate([{"src_points": pts[0], "ref_points": pts[1]}], cfg)
     torch.manual_seed(0)
     bb = cfg.backbone
-    fpn = KPConvFPN(bb.num_stages, bb.input_dim, bb.init_dim, bb.output_dim, bb.kernel_size, bb.init_radius,
-                    bb.init_sigma, bb.group_norm, cfg.fine.fine_level).double().eval()
-    args = (batch["features"].double(), [p.double() for p in batch["points"]], batch["neighbors"],
-            batch["subsampling"], batch["upsampling"])
+    fpn = (
+        KPConvFPN(
+            bb.num_stages,
+            bb.input_dim,
+            bb.init_dim,
+            bb.output_dim,
+            bb.kernel_size,
+            bb.init_radius,
+            bb.init_sigma,
+            bb.group_norm,
+            cfg.fine.fine_level,
+        )
+        .double()
+        .eval()
+    )
+    args = (
+        batch["features"].double(),
+        [p.double() for p in batch["points"]],
+        batch["neighbors"],
+        batch["subsampling"],
+        batch["upsampling"],
+    )
     with torch.no_grad():
         fast = fpn(*args)
     with torch.enable_grad():

@@ -1,5 +1,6 @@
 """Overlap heads (paper Eqs. 1-4): ODM steps against a hand composition, the single-key message,
 weight-map scale, MLP head."""
+
 import math
 
 import pytest
@@ -107,8 +108,10 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients(head):
         for t in ref + src:
             t.grad = None
         total.backward()
-        return ([p.grad.clone() for p in module.parameters() if p.grad is not None],
-                [t.grad.clone() for t in ref + src])
+        return (
+            [p.grad.clone() for p in module.parameters() if p.grad is not None],
+            [t.grad.clone() for t in ref + src],
+        )
 
     single = [module(r, s) for r, s in zip(ref, src)]
     want = objective(single)

@@ -1,4 +1,5 @@
 """Point-to-node partition and ground truth against numpy brute force."""
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +15,7 @@ def partition_reference(points, nodes, k):
     for j in range(len(nodes)):
         mine = np.flatnonzero(p2n == j)
         order = mine[np.argsort(d[mine, j], kind="stable")][:k]
-        idx[j, :len(order)] = order
+        idx[j, : len(order)] = order
     width = min(k, np.bincount(p2n).max())  # no column that is padding in every patch
     return p2n, idx[:, :width]
 
@@ -74,8 +75,17 @@ def test_superpoint_overlaps_bruteforce(rng):
     sp = point_to_node_partition(torch.from_numpy(src), torch.from_numpy(src_nodes), k)
     rpts = gather_rows(torch.from_numpy(ref), rp.patch_idx)
     spts = gather_rows(torch.from_numpy(src), sp.patch_idx)
-    gt = superpoint_overlaps(torch.from_numpy(ref_nodes), torch.from_numpy(src_nodes), rpts, spts, rp.patch_mask,
-                             sp.patch_mask, torch.from_numpy(T), r, chunk_elements=1000)
+    gt = superpoint_overlaps(
+        torch.from_numpy(ref_nodes),
+        torch.from_numpy(src_nodes),
+        rpts,
+        spts,
+        rp.patch_mask,
+        sp.patch_mask,
+        torch.from_numpy(T),
+        r,
+        chunk_elements=1000,
+    )
     ref_patches = [ref[rp.patch_idx[j][rp.patch_mask[j]].numpy()] for j in range(len(ref_nodes))]
     src_patches = [src[sp.patch_idx[j][sp.patch_mask[j]].numpy()] for j in range(len(src_nodes))]
     expect = overlaps_reference(ref_nodes, src_nodes, ref_patches, src_patches, T, r)
@@ -89,8 +99,7 @@ def test_superpoint_overlaps_bruteforce(rng):
 
 
 def test_labels_and_sampling():
-    corr = NodeCorrespondences(torch.tensor([[0, 1], [2, 1], [3, 4], [1, 0]]),
-                               torch.tensor([0.5, 0.05, 0.3, 0.2]))
+    corr = NodeCorrespondences(torch.tensor([[0, 1], [2, 1], [3, 4], [1, 0]]), torch.tensor([0.5, 0.05, 0.3, 0.2]))
     ref, src = overlap_labels(corr, 5, 6)
     assert ref.tolist() == [1, 1, 1, 1, 0] and src.tolist() == [1, 1, 0, 0, 1, 0]
     ref, src = overlap_labels(corr, 5, 6, label_overlap=0.25)

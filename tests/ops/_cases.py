@@ -1,4 +1,5 @@
 """Input generators shared by the ops tests (random and adversarial packed batches)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,8 +25,7 @@ def adversarial_batches(rng: np.random.Generator):
     cases = []
     p, l = lattice_batch(rng, [50, 40])
     cases.append(("duplicates", np.concatenate([p, p[:30]]), np.array([50, 40 + 30])))
-    cases.append(("one_voxel", (0.3 + 0.01 * rng.random((25, 3))).astype(np.float32),
-                  np.array([25])))
+    cases.append(("one_voxel", (0.3 + 0.01 * rng.random((25, 3))).astype(np.float32), np.array([25])))
     p, l = random_batch(rng, [60, 70], scale=3.0, offset=-5.0)
     cases.append(("negative", p, l))
     p, l = random_batch(rng, [80, 50], scale=2.0, offset=1e4)

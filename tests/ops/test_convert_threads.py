@@ -1,4 +1,5 @@
 """The shared input helpers (oaaformer.ops._convert) and the thread-count controls."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -49,6 +50,7 @@ def test_scalars():
 def test_set_and_env_thread_count(monkeypatch):
     monkeypatch.delenv("OAAFORMER_NUM_THREADS", raising=False)
     from oaaformer import _ext
+
     assert ops.get_num_threads() == _ext.hardware_threads()
     monkeypatch.setenv("OAAFORMER_NUM_THREADS", "1")
     assert ops.get_num_threads() == 1
@@ -71,6 +73,7 @@ def test_set_and_env_thread_count(monkeypatch):
 def _kernels_run():
     """Every kernel that takes a thread count, on inputs large enough to open parallel regions."""
     from oaaformer.registration import fsr
+
     rng = np.random.default_rng(0)
     pts = rng.random((5000, 3), dtype=np.float32)
     lens = np.array([5000])
@@ -84,6 +87,7 @@ def _kernels_run():
 def test_thread_counts_above_the_hardware_are_capped_with_a_warning(monkeypatch):
     """100000 threads once crashed OpenMP (segfault); now capped at the hardware count."""
     from oaaformer import _ext
+
     hw = _ext.hardware_threads()
     monkeypatch.setenv("OAAFORMER_NUM_THREADS", "100000")
     # the environment warning comes once per value and process: forget an earlier test's
@@ -100,6 +104,7 @@ def test_thread_counts_above_the_hardware_are_capped_with_a_warning(monkeypatch)
     finally:
         ops.set_num_threads(None)
     from oaaformer.registration import fsr
+
     src = np.random.default_rng(1).random((50, 3))
     with pytest.warns(ops.ThreadCountWarning, match="^fsr: num_threads=100000"):
         res = fsr(src, src + 0.2, num_threads=100000)
@@ -110,6 +115,7 @@ def test_thread_counts_above_the_hardware_are_capped_with_a_warning(monkeypatch)
 def test_the_core_caps_a_thread_count_given_directly():
     """Callers of the C++ module that bypass the Python checks are capped there too."""
     from oaaformer import _ext
+
     pts = np.random.default_rng(0).random((20000, 3), dtype=np.float32)
     lens = np.array([20000])
     idx, _ = _ext.knn(pts, pts, lens, lens, 2, 100000)

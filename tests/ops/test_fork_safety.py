@@ -1,6 +1,7 @@
 """The ops in a forked child (a DataLoader worker) after the parent ran a parallel region.
 
 GNU libgomp deadlocks in that situation; the core detects it and runs the child serially."""
+
 import multiprocessing as mp
 
 import numpy as np

@@ -1,4 +1,5 @@
 """grid_subsample vs the brute-force numpy oracle (oaaformer.ops._reference)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,7 +21,7 @@ def _sorted(points, lengths):
     tests/models/test_geotransformer_parity.py), the oracle in ascending voxel index."""
     parts, start = [], 0
     for n in np.asarray(lengths).tolist():
-        part = np.asarray(points)[start:start + n]
+        part = np.asarray(points)[start : start + n]
         parts.append(part[np.lexsort(part.T[::-1])])
         start += n
     return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
@@ -76,17 +77,17 @@ def test_origin_above_the_minimum_wraps_as_the_official_key():
     out, lens = ops.grid_subsample(p, [3], 0.1)
     assert lens.tolist() == [2]
     f = np.float32
-    np.testing.assert_array_equal(_sorted(out, lens), np.array([[1, 0, 0], [(f(0.9) + f(1.25)) * f(0.5),
-                                                                          (f(0.95) + f(0.85)) * f(0.5), 0.95]],
-                                                                        np.float32))
+    np.testing.assert_array_equal(
+        _sorted(out, lens),
+        np.array([[1, 0, 0], [(f(0.9) + f(1.25)) * f(0.5), (f(0.95) + f(0.85)) * f(0.5), 0.95]], np.float32),
+    )
 
 
 def test_hand_computed():
     p = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.5, 0, 0], [-0.1, 0, 0], [0.49, 0.2, 0]], np.float32)
     out, lens = ops.grid_subsample(p, [5], 0.5)
     # voxels [-0.5, 0) [0, 0.5) [0.5, 1) in x: [-0.1], [0, 0.1, 0.49/0.2], [0.5]
-    expected = np.array([[-0.1, 0, 0], [(0.0 + 0.1 + 0.49) / 3, 0.2 / 3, 0], [0.5, 0, 0]],
-                        np.float32)
+    expected = np.array([[-0.1, 0, 0], [(0.0 + 0.1 + 0.49) / 3, 0.2 / 3, 0], [0.5, 0, 0]], np.float32)
     np.testing.assert_allclose(_sorted(out, lens), expected, rtol=0, atol=1e-7)
     assert lens.tolist() == [3]
 
@@ -133,7 +134,7 @@ def test_torch_in_torch_out_and_conversions(rng):
 
 
 def test_thread_count_does_not_change_results(rng):
-    p, l = random_batch(rng, [120_000], scale=3.0)     # single cloud: parallel key passes
+    p, l = random_batch(rng, [120_000], scale=3.0)  # single cloud: parallel key passes
     pb, lb = random_batch(rng, [5000, 0, 7000, 3000])  # several clouds: parallel over clouds
     try:
         ops.set_num_threads(1)
@@ -152,8 +153,7 @@ def test_thread_count_does_not_change_results(rng):
 def _batches(draw):
     sizes = draw(st.lists(st.integers(0, 40), min_size=0, max_size=4))
     n = sum(sizes)
-    coord = st.one_of(st.floats(-50, 50, width=32),
-                      st.integers(-8, 8).map(lambda i: i * 0.25))  # exact voxel faces
+    coord = st.one_of(st.floats(-50, 50, width=32), st.integers(-8, 8).map(lambda i: i * 0.25))  # exact voxel faces
     pts = draw(hnp.arrays(np.float32, (n, 3), elements=coord))
     voxel = draw(st.sampled_from([0.25, 0.1, 1.0, 3.7, 1e-3]))
     return pts, np.array(sizes, dtype=np.int64), voxel
@@ -172,28 +172,31 @@ def test_property_matches_reference(batch):
 _P = np.zeros((4, 3), np.float32)
 
 
-@pytest.mark.parametrize("args, exc, needle", [
-    ((np.zeros((4, 2)), [4], 0.1), ValueError, "points must be (N, 3)"),
-    ((np.zeros((4, 3, 1)), [4], 0.1), ValueError, "points must be (N, 3)"),
-    ((np.zeros(12), [12], 0.1), ValueError, "points must be (N, 3)"),
-    ((_P, [3], 0.1), ValueError, "lengths must sum to 4"),
-    ((_P, [5, -1], 0.1), ValueError, "lengths entries must be >= 0"),
-    ((_P, [[4]], 0.1), ValueError, "lengths must be (B,)"),
-    ((_P, [4.0], 0.1), TypeError, "lengths must be integer"),
-    ((_P, [4], 0.0), ValueError, "voxel_size must be a finite number > 0"),
-    ((_P, [4], -0.1), ValueError, "voxel_size must be a finite number > 0"),
-    ((_P, [4], float("nan")), ValueError, "voxel_size must be a finite number > 0"),
-    ((_P, [4], float("inf")), ValueError, "voxel_size must be a finite number > 0"),
-    ((_P, [4], "0.1"), TypeError, "voxel_size must be a real number"),
-    ((_P, [4], True), TypeError, "voxel_size must be a real number"),
-    ((_P.tolist(), [4], 0.1), TypeError, "points must be a numpy array or CPU torch tensor"),
-    ((_P.astype(np.int64), [4], 0.1), TypeError, "points must be float32 or float64"),
-    ((np.array([[0, 0, np.nan]] * 4, np.float32), [4], 0.1), ValueError, "finite"),
-    ((np.array([[0, np.inf, 0]] * 4), [4], 0.1), ValueError, "finite"),
-    ((np.full((4, 3), 1e30, np.float32), [4], 1e-30), ValueError, "voxel_size too small"),
-    ((_P, [4], 1e-50), ValueError, "voxel_size must be within the float32 range"),
-    ((_P, [4], 1e39), ValueError, "voxel_size must be within the float32 range"),
-])
+@pytest.mark.parametrize(
+    "args, exc, needle",
+    [
+        ((np.zeros((4, 2)), [4], 0.1), ValueError, "points must be (N, 3)"),
+        ((np.zeros((4, 3, 1)), [4], 0.1), ValueError, "points must be (N, 3)"),
+        ((np.zeros(12), [12], 0.1), ValueError, "points must be (N, 3)"),
+        ((_P, [3], 0.1), ValueError, "lengths must sum to 4"),
+        ((_P, [5, -1], 0.1), ValueError, "lengths entries must be >= 0"),
+        ((_P, [[4]], 0.1), ValueError, "lengths must be (B,)"),
+        ((_P, [4.0], 0.1), TypeError, "lengths must be integer"),
+        ((_P, [4], 0.0), ValueError, "voxel_size must be a finite number > 0"),
+        ((_P, [4], -0.1), ValueError, "voxel_size must be a finite number > 0"),
+        ((_P, [4], float("nan")), ValueError, "voxel_size must be a finite number > 0"),
+        ((_P, [4], float("inf")), ValueError, "voxel_size must be a finite number > 0"),
+        ((_P, [4], "0.1"), TypeError, "voxel_size must be a real number"),
+        ((_P, [4], True), TypeError, "voxel_size must be a real number"),
+        ((_P.tolist(), [4], 0.1), TypeError, "points must be a numpy array or CPU torch tensor"),
+        ((_P.astype(np.int64), [4], 0.1), TypeError, "points must be float32 or float64"),
+        ((np.array([[0, 0, np.nan]] * 4, np.float32), [4], 0.1), ValueError, "finite"),
+        ((np.array([[0, np.inf, 0]] * 4), [4], 0.1), ValueError, "finite"),
+        ((np.full((4, 3), 1e30, np.float32), [4], 1e-30), ValueError, "voxel_size too small"),
+        ((_P, [4], 1e-50), ValueError, "voxel_size must be within the float32 range"),
+        ((_P, [4], 1e39), ValueError, "voxel_size must be within the float32 range"),
+    ],
+)
 def test_bad_input(args, exc, needle):
     with pytest.raises(exc, match="^grid_subsample: .*" + needle.replace("(", r"\(").replace(")", r"\)")):
         ops.grid_subsample(*args)
@@ -201,6 +204,7 @@ def test_bad_input(args, exc, needle):
 
 def test_private_module_rejects_bad_input_without_crashing():
     from oaaformer import _ext
+
     with pytest.raises(ValueError, match="lengths entries must be >= 0"):
         _ext.grid_subsample(_P, np.array([-2, 6]), 0.1, 1)
     with pytest.raises(ValueError, match=r"points must be \(N, 3\)"):

@@ -1,4 +1,5 @@
 """radius_neighbors and knn vs the brute-force numpy oracles (oaaformer.ops._reference)."""
+
 from __future__ import annotations
 
 import threading
@@ -156,9 +157,11 @@ def test_thread_count_does_not_change_results(rng):
         for n in (1, 2):
             ops.set_num_threads(n)
             assert ops.get_num_threads() == n
-            res[n] = (ops.radius_neighbors(q, s, ql, sl, 0.03, 0),
-                      ops.radius_neighbors(s, s, sl, sl, 0.03, 12),
-                      *ops.knn(q, s, 9, ql, sl))
+            res[n] = (
+                ops.radius_neighbors(q, s, ql, sl, 0.03, 0),
+                ops.radius_neighbors(s, s, sl, sl, 0.03, 12),
+                *ops.knn(q, s, 9, ql, sl),
+            )
     finally:
         ops.set_num_threads(None)
     for a, b in zip(res[1], res[2]):
@@ -217,42 +220,52 @@ _S = np.zeros((4, 3), np.float32)
 _NAN = np.array([[0, 0, np.nan]] * 4, np.float32)
 
 
-@pytest.mark.parametrize("args, exc, needle", [
-    ((np.zeros((4, 2)), _S, [4], [4], 0.1, 5), ValueError, r"queries must be \(N, 3\)"),
-    ((_S, np.zeros((2, 4, 3)), [4], [4], 0.1, 5), ValueError, r"supports must be \(N, 3\)"),
-    ((_S, _S, [3], [4], 0.1, 5), ValueError, "query_lengths must sum to 4"),
-    ((_S, _S, [4], [2, 1], 0.1, 5), ValueError, "support_lengths must sum to 4"),
-    ((_S, _S, [5, -1], [4, 0], 0.1, 5), ValueError, "query_lengths entries must be >= 0"),
-    ((_S, _S, [4], [2, 2], 0.1, 5), ValueError, "same length B"),
-    ((_S, _S, [4], [4], 0.0, 5), ValueError, "radius must be a finite number > 0"),
-    ((_S, _S, [4], [4], -1.0, 5), ValueError, "radius must be a finite number > 0"),
-    ((_S, _S, [4], [4], float("inf"), 5), ValueError, "radius must be a finite number > 0"),
-    ((_S, _S, [4], [4], float("nan"), 5), ValueError, "radius must be a finite number > 0"),
-    ((_S, _S, [4], [4], 0.1, 2.5), TypeError, "max_neighbors must be an int"),
-    ((_NAN, _S, [4], [4], 0.1, 5), ValueError, "queries must have finite coordinates"),
-    ((_S, np.array([[np.inf, 0, 0]] * 4, np.float32), [4], [4], 0.1, 5), ValueError, "supports must have finite coordinates"),
-    ((_S, np.full((4, 3), 1e20, np.float32), [4], [4], 0.1, 5), ValueError, r"\|x\| <= 1e\+18"),
-    ((_S, _S.astype(np.float16), [4], [4], 0.1, 5), TypeError, "supports must be float32 or float64"),
-    ((None, _S, [4], [4], 0.1, 5), TypeError, "queries must be a numpy array"),
-])
+@pytest.mark.parametrize(
+    "args, exc, needle",
+    [
+        ((np.zeros((4, 2)), _S, [4], [4], 0.1, 5), ValueError, r"queries must be \(N, 3\)"),
+        ((_S, np.zeros((2, 4, 3)), [4], [4], 0.1, 5), ValueError, r"supports must be \(N, 3\)"),
+        ((_S, _S, [3], [4], 0.1, 5), ValueError, "query_lengths must sum to 4"),
+        ((_S, _S, [4], [2, 1], 0.1, 5), ValueError, "support_lengths must sum to 4"),
+        ((_S, _S, [5, -1], [4, 0], 0.1, 5), ValueError, "query_lengths entries must be >= 0"),
+        ((_S, _S, [4], [2, 2], 0.1, 5), ValueError, "same length B"),
+        ((_S, _S, [4], [4], 0.0, 5), ValueError, "radius must be a finite number > 0"),
+        ((_S, _S, [4], [4], -1.0, 5), ValueError, "radius must be a finite number > 0"),
+        ((_S, _S, [4], [4], float("inf"), 5), ValueError, "radius must be a finite number > 0"),
+        ((_S, _S, [4], [4], float("nan"), 5), ValueError, "radius must be a finite number > 0"),
+        ((_S, _S, [4], [4], 0.1, 2.5), TypeError, "max_neighbors must be an int"),
+        ((_NAN, _S, [4], [4], 0.1, 5), ValueError, "queries must have finite coordinates"),
+        (
+            (_S, np.array([[np.inf, 0, 0]] * 4, np.float32), [4], [4], 0.1, 5),
+            ValueError,
+            "supports must have finite coordinates",
+        ),
+        ((_S, np.full((4, 3), 1e20, np.float32), [4], [4], 0.1, 5), ValueError, r"\|x\| <= 1e\+18"),
+        ((_S, _S.astype(np.float16), [4], [4], 0.1, 5), TypeError, "supports must be float32 or float64"),
+        ((None, _S, [4], [4], 0.1, 5), TypeError, "queries must be a numpy array"),
+    ],
+)
 def test_radius_bad_input(args, exc, needle):
     with pytest.raises(exc, match="^radius_neighbors: .*" + needle):
         ops.radius_neighbors(*args)
 
 
-@pytest.mark.parametrize("args, exc, needle", [
-    ((_S, _S, 0), ValueError, "k must be >= 1"),
-    ((_S, _S, -3), ValueError, "k must be >= 1"),
-    ((_S, _S, 2.0), TypeError, "k must be an int"),
-    ((_S, _S, 2, [4]), ValueError, "must be given together"),
-    ((_S, _S, 2, None, [4]), ValueError, "must be given together"),
-    ((_S, _S, 2, [4], [1, 3]), ValueError, "same length B"),
-    ((_S, _S, 2, [4], [5]), ValueError, "support_lengths must sum to 4"),
-    ((_S, _S, 2, [-1, 5], [0, 4]), ValueError, "query_lengths entries must be >= 0"),
-    ((_S[:, :2], _S, 2), ValueError, r"queries must be \(N, 3\)"),
-    ((_S, _NAN, 2), ValueError, "supports must have finite coordinates"),
-    ((torch.zeros(4, 3, dtype=torch.int32), _S, 2), TypeError, "queries must be float32"),
-])
+@pytest.mark.parametrize(
+    "args, exc, needle",
+    [
+        ((_S, _S, 0), ValueError, "k must be >= 1"),
+        ((_S, _S, -3), ValueError, "k must be >= 1"),
+        ((_S, _S, 2.0), TypeError, "k must be an int"),
+        ((_S, _S, 2, [4]), ValueError, "must be given together"),
+        ((_S, _S, 2, None, [4]), ValueError, "must be given together"),
+        ((_S, _S, 2, [4], [1, 3]), ValueError, "same length B"),
+        ((_S, _S, 2, [4], [5]), ValueError, "support_lengths must sum to 4"),
+        ((_S, _S, 2, [-1, 5], [0, 4]), ValueError, "query_lengths entries must be >= 0"),
+        ((_S[:, :2], _S, 2), ValueError, r"queries must be \(N, 3\)"),
+        ((_S, _NAN, 2), ValueError, "supports must have finite coordinates"),
+        ((torch.zeros(4, 3, dtype=torch.int32), _S, 2), TypeError, "queries must be float32"),
+    ],
+)
 def test_knn_bad_input(args, exc, needle):
     with pytest.raises(exc, match="^knn: .*" + needle):
         ops.knn(*args)
@@ -260,6 +273,7 @@ def test_knn_bad_input(args, exc, needle):
 
 def test_private_module_rejects_bad_input_without_crashing():
     from oaaformer import _ext
+
     L = np.array([4])
     with pytest.raises(ValueError, match="radius_neighbors: query_lengths and support_lengths"):
         _ext.radius_neighbors(_S, _S, L, np.array([2, 2]), 0.1, 5, 1)
@@ -276,9 +290,12 @@ def test_private_module_rejects_bad_input_without_crashing():
 @pytest.mark.parametrize("max_neighbors", [0, 6, 300])
 def test_radius_tree_and_grid_paths_match_reference(rng, method, max_neighbors):
     from oaaformer import _ext
-    cases = [random_batch(rng, [400, 0, 250], scale=2.0, offset=-1.0),
-             lattice_batch(rng, [300, 200], extent=4),
-             random_batch(rng, [200], scale=1.0, offset=1e4)]
+
+    cases = [
+        random_batch(rng, [400, 0, 250], scale=2.0, offset=-1.0),
+        lattice_batch(rng, [300, 200], extent=4),
+        random_batch(rng, [200], scale=1.0, offset=1e4),
+    ]
     for p, l in cases:
         q, ql = p, l
         for r in (0.25, 0.6):
@@ -294,6 +311,7 @@ def test_radius_tree_and_grid_paths_match_reference(rng, method, max_neighbors):
 @pytest.mark.parametrize("method", [0, 1, 2])  # auto, kd-tree, grid (+ exact fallbacks)
 def test_knn_tree_and_grid_paths_match_reference(rng, method):
     from oaaformer import _ext
+
     s, sl = random_batch(rng, [1500, 0, 700], scale=2.0)
     # queries: near the supports, a few outliers (grid -> brute force), and a far cluster of
     # > 32 queries in cloud 2 (grid -> kd-tree)
@@ -311,6 +329,7 @@ def test_knn_tree_and_grid_paths_match_reference(rng, method):
 
 def test_knn_lattice_ties_all_paths(rng):
     from oaaformer import _ext
+
     p, l = lattice_batch(rng, [900], step=0.1, extent=8)
     ref = knn_ref(p, p, 12, l, l)
     for method in (0, 1, 2):

@@ -1,4 +1,5 @@
 """Correspondence problems for the estimator tests: synthetic scenes and the real fragment."""
+
 from __future__ import annotations
 
 import json
@@ -13,9 +14,13 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def random_transform(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
@@ -29,8 +34,7 @@ def apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
-def synthetic(rng, n: int, inlier_ratio: float, noise: float = 0.0, extent: float = 3.0,
-              dim: int = 16):
+def synthetic(rng, n: int, inlier_ratio: float, noise: float = 0.0, extent: float = 3.0, dim: int = 16):
     """Scene-scale correspondences: the first round(ratio*n) are inliers (ref = T src + noise),
     the rest random reference points. Scores: inliers U(0.3, 1), outliers U(0, 0.7); features:
     inlier endpoints similar. Returns (src, ref, scores, fs, fr, T, is_inlier)."""
@@ -43,14 +47,14 @@ def synthetic(rng, n: int, inlier_ratio: float, noise: float = 0.0, extent: floa
     inl = np.arange(n) < ni
     scores = np.where(inl, rng.uniform(0.3, 1.0, n), rng.uniform(0.0, 0.7, n))
     fs = rng.normal(size=(n, dim)).astype(np.float32)
-    fr = np.where(inl[:, None], fs + 0.2 * rng.normal(size=(n, dim)),
-                  rng.normal(size=(n, dim))).astype(np.float32)
+    fr = np.where(inl[:, None], fs + 0.2 * rng.normal(size=(n, dim)), rng.normal(size=(n, dim))).astype(np.float32)
     return src, ref, scores, fs, fr, T, inl
 
 
 def load_pair(root: Path):
     """(src_points, ref_points, T_src_to_ref) of the real fragment pair, float64."""
     import torch
+
     d = Path(root) / PAIR
     src = np.asarray(torch.load(d / "cloud_bin_5.pth", weights_only=False), np.float64)
     ref = np.asarray(torch.load(d / "cloud_bin_0.pth", weights_only=False), np.float64)
@@ -58,8 +62,7 @@ def load_pair(root: Path):
     return src, ref, T
 
 
-def fragment_correspondences(rng, src_pts, ref_pts, T, n: int, inlier_ratio: float,
-                             noise: float = 0.01):
+def fragment_correspondences(rng, src_pts, ref_pts, T, n: int, inlier_ratio: float, noise: float = 0.01):
     """The benchmark's protocol: inliers = true matches + Gaussian noise, outliers = (random
     source point, random target point). Returns (src, ref, is_inlier)."""
     ni = int(round(inlier_ratio * n))

@@ -6,6 +6,7 @@ loops/broadcasting and share no code with the package. Where the C++ core comput
 the hypothesis residuals of FSR), the reference evaluates the same float32 expression in the
 same operation order, which numpy does exactly (IEEE, no fused multiply-add).
 """
+
 from __future__ import annotations
 
 import math
@@ -78,13 +79,11 @@ def inliers_f32(T, P, Q, tau):
     t = T[:3, 3].astype(np.float32)
     P = P.astype(np.float32)
     Q = Q.astype(np.float32)
-    r = [(((R[i, 0] * P[:, 0] + R[i, 1] * P[:, 1]) + R[i, 2] * P[:, 2]) + t[i]) - Q[:, i]
-         for i in range(3)]
+    r = [(((R[i, 0] * P[:, 0] + R[i, 1] * P[:, 1]) + R[i, 2] * P[:, 2]) + t[i]) - Q[:, i] for i in range(3)]
     return ((r[0] * r[0] + r[1] * r[1]) + r[2] * r[2]) < np.float32(tau * tau)
 
 
-def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_s=10.0,
-            refine_steps=5):
+def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_s=10.0, refine_steps=5):
     """FSR with CM = feature term x length term, knn_space=compat,
     seed_score=eig_conf, N <= spectral_max (exact spectral step). Returns a dict."""
     src = np.asarray(src, np.float64)
@@ -97,10 +96,9 @@ def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_
     s = v * z
     # radius NMS on source points
     D2 = ((src[:, None, :] - src[None, :, :]) ** 2).sum(-1)
-    maxima = [i for i in range(N)
-              if not any(s[j] > s[i] for j in range(N) if j != i and D2[i, j] < R_nms ** 2)]
+    maxima = [i for i in range(N) if not any(s[j] > s[i] for j in range(N) if j != i and D2[i, j] < R_nms**2)]
     maxima.sort(key=lambda i: (-s[i], i))
-    seeds = maxima[:max(1, math.ceil(seed_ratio * N - 1e-9))]
+    seeds = maxima[: max(1, math.ceil(seed_ratio * N - 1e-9))]
     k = min(k, N)
     fd = None if fs is None else ((fs.astype(np.float64) - fr.astype(np.float64)) ** 2).sum(1)
     hyps, sets, weights = [], [], []
@@ -117,7 +115,7 @@ def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_
             F = np.ones((k, k))
         dp = np.linalg.norm(src[cs][:, None] - src[cs][None], axis=-1)
         dq = np.linalg.norm(ref[cs][:, None] - ref[cs][None], axis=-1)
-        L = np.maximum(0.0, 1.0 - (dp - dq) ** 2 / dc ** 2)
+        L = np.maximum(0.0, 1.0 - (dp - dq) ** 2 / dc**2)
         np.fill_diagonal(L, 1.0)
         ev = np.abs(power_iteration_ref(F * L))
         w = ev / ev.max()
@@ -145,8 +143,7 @@ def fsr_ref(src, ref, z, fs=None, fr=None, tau=0.1, k=20, seed_ratio=0.3, sigma_
         if (new == mask).all():
             break
         mask = new
-    return dict(transform=T, seeds=seeds, sets=sets, weights=weights, counts=counts, best=best,
-                spectral=v)
+    return dict(transform=T, seeds=seeds, sets=sets, weights=weights, counts=counts, best=best, spectral=v)
 
 
 def lgr_ref(ref, src, scores, patch, tau=0.1, refine_steps=5, min_local=3):

@@ -1,5 +1,6 @@
 """support_margin: the estimated pose's inliers against the best competing pose's, checked
 against brute-force counts on correspondences built from two known poses."""
+
 import numpy as np
 import pytest
 
@@ -32,6 +33,7 @@ def _fsr_solver(src, ref):
     def solve(keep):
         res = fsr(src[keep], ref[keep], acceptance_radius=0.1)
         return res.transform if res.success else None
+
     return solve
 
 
@@ -91,16 +93,20 @@ def test_no_competing_pose():
     assert (sm.num_inliers, sm.num_competing, sm.margin) == (40, 0, 40.0)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(src=np.zeros((5, 2))), "src and ref must both be"),
-    (dict(ref=np.zeros((4, 3))), "src and ref must both be"),
-    (dict(transform=np.eye(3)), "transform must be"),
-    (dict(radius=0.0), "radius must be > 0"),
-    (dict(exclusion=0.5), "exclusion must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(src=np.zeros((5, 2))), "src and ref must both be"),
+        (dict(ref=np.zeros((4, 3))), "src and ref must both be"),
+        (dict(transform=np.eye(3)), "transform must be"),
+        (dict(radius=0.0), "radius must be > 0"),
+        (dict(exclusion=0.5), "exclusion must be >= 1"),
+    ],
+)
 def test_bad_arguments_are_named(kwargs, match):
-    args = dict(src=np.zeros((5, 3)), ref=np.zeros((5, 3)), transform=np.eye(4), solve=lambda k: None,
-                radius=0.1, exclusion=2.0)
+    args = dict(
+        src=np.zeros((5, 3)), ref=np.zeros((5, 3)), transform=np.eye(4), solve=lambda k: None, radius=0.1, exclusion=2.0
+    )
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         support_margin(**args)

@@ -1,5 +1,6 @@
 """estimate_transform: every method through PoseConfig, model-style torch inputs, and the
 FSRConfig <-> fsr keyword contract."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -76,22 +77,23 @@ def test_lgr_radius_overrides_the_shared_one(rng):
 
 def test_ransac_settings_reach_open3d_wrapper(monkeypatch):
     import sys
+
     ransac_module = sys.modules["oaaformer.registration.ransac"]  # the package re-exports the function
     seen = {}
 
     def spy(src, ref, thr, iters, conf, seed=None, **kw):
         seen.update(thr=thr, iters=iters, conf=conf, **kw)
-        return RegistrationResult(np.eye(4), 0, np.zeros(len(src), bool), iters, len(src), False, 2, 0.0,
-                                  "ransac")
+        return RegistrationResult(np.eye(4), 0, np.zeros(len(src), bool), iters, len(src), False, 2, 0.0, "ransac")
 
     monkeypatch.setattr(ransac_module, "ransac", spy)
     p = np.zeros((5, 3))
-    cfg = PoseConfig(ransac_distance=0.07, ransac_iterations=1234, ransac_confidence=0.9, ransac_n=4,
-                     ransac_checkers=True)
+    cfg = PoseConfig(
+        ransac_distance=0.07, ransac_iterations=1234, ransac_confidence=0.9, ransac_n=4, ransac_checkers=True
+    )
     estimate_transform("ransac", p, p, cfg_pose=cfg)
     assert seen == {"thr": 0.07, "iters": 1234, "conf": 0.9, "ransac_n": 4, "checkers": True}
     estimate_transform("ransac", p, p, cfg_pose=PoseConfig())
-    assert seen["checkers"] is False and seen["iters"] == 50000   # the paper's protocol by default
+    assert seen["checkers"] is False and seen["iters"] == 50000  # the paper's protocol by default
 
 
 def test_lgr_solves_in_float64_on_float32_model_outputs(rng):
@@ -105,10 +107,26 @@ def test_lgr_solves_in_float64_on_float32_model_outputs(rng):
     R = Rotation.from_euler("zyx", [25, 4, -3], degrees=True).as_matrix()
     ref = (src.astype(np.float64) @ R.T + [1.5, -0.7, 0.2] + rng.normal(0, 0.01, (n, 3))).astype(np.float32)
     patch = np.arange(n) // 8
-    t32 = estimate_transform("lgr", torch.from_numpy(src), torch.from_numpy(ref), torch.ones(n), None, None,
-                             torch.from_numpy(patch), PoseConfig(acceptance_radius=0.1))
-    t64 = estimate_transform("lgr", src.astype(np.float64), ref.astype(np.float64), np.ones(n), None, None,
-                             patch, PoseConfig(acceptance_radius=0.1))
+    t32 = estimate_transform(
+        "lgr",
+        torch.from_numpy(src),
+        torch.from_numpy(ref),
+        torch.ones(n),
+        None,
+        None,
+        torch.from_numpy(patch),
+        PoseConfig(acceptance_radius=0.1),
+    )
+    t64 = estimate_transform(
+        "lgr",
+        src.astype(np.float64),
+        ref.astype(np.float64),
+        np.ones(n),
+        None,
+        None,
+        patch,
+        PoseConfig(acceptance_radius=0.1),
+    )
     np.testing.assert_array_equal(t32.transform, t64.transform)
     T_ref, ok = weighted_svd_ref(src, ref)
     assert ok and t32.inlier_mask.all()

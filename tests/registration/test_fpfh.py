@@ -1,5 +1,6 @@
 """fpfh_correspondences on the real fragment pair: mutual NN checked by brute force, and the
 correspondences carry enough true matches for FSR to register the pair."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """FSR (C++) against the numpy reference of paper Section 3.4, exact recovery, the real fragment,
 thread invariance, batched hypotheses == single weighted SVDs, and the bad-input list."""
+
 from __future__ import annotations
 
 import math
@@ -22,8 +23,7 @@ def _close(T, T_gt, atol):
 @pytest.mark.parametrize("use_feats", [True, False])
 def test_exact_recovery_90_percent_outliers(rng, use_scores, use_feats):
     src, ref, z, fs, fr, T, inl = synthetic(rng, 1000, 0.1)
-    res = fsr(src, ref, z if use_scores else None, fs if use_feats else None,
-              fr if use_feats else None)
+    res = fsr(src, ref, z if use_scores else None, fs if use_feats else None, fr if use_feats else None)
     assert isinstance(res, RegistrationResult) and res.success and res.status == 0
     assert _close(res.transform, T, 1e-6), np.abs(res.transform - T).max()
     assert res.inlier_mask.shape == (1000,) and res.inlier_mask[inl].all()
@@ -54,15 +54,15 @@ def test_hypotheses_equal_single_weighted_svd(rng):
     set with its weights gives."""
     src, ref, z, fs, fr, _, _ = synthetic(rng, 700, 0.2, noise=0.01)
     d = fsr(src, ref, z, fs, fr, return_hypotheses=True).details
-    for h, cs, w, ok in zip(d["hypotheses"], d["consensus"], d["consensus_weights"],
-                            d["hypothesis_ok"]):
+    for h, cs, w, ok in zip(d["hypotheses"], d["consensus"], d["consensus_weights"], d["hypothesis_ok"]):
         T, ok1 = weighted_svd(src[cs], ref[cs], w, return_ok=True)
         assert np.array_equal(T, h) and ok1 == ok
     assert (d["consensus"][:, 0] == d["seed_idx"]).all()
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(knn_space="xyz"), dict(knn_space="score"),
-                                dict(spectral_max=0), dict(scores=None)])
+@pytest.mark.parametrize(
+    "kw", [dict(), dict(knn_space="xyz"), dict(knn_space="score"), dict(spectral_max=0), dict(scores=None)]
+)
 def test_identical_for_1_and_2_threads(rng, kw):
     src, ref, z, fs, fr, _, _ = synthetic(rng, 3000, 0.1, noise=0.01)
     z = kw.pop("scores", z)
@@ -75,11 +75,21 @@ def test_identical_for_1_and_2_threads(rng, kw):
     assert a.success
 
 
-@pytest.mark.parametrize("kw", [dict(knn_space="xyz"), dict(knn_space="score"),
-                                dict(seed_score="eig"), dict(seed_score="conf"),
-                                dict(cm_length=False), dict(refine_steps=0),
-                                dict(nms_radius=0.0), dict(spectral_max=200),
-                                dict(cm_zero_diag=True), dict(k=40)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(knn_space="xyz"),
+        dict(knn_space="score"),
+        dict(seed_score="eig"),
+        dict(seed_score="conf"),
+        dict(cm_length=False),
+        dict(refine_steps=0),
+        dict(nms_radius=0.0),
+        dict(spectral_max=200),
+        dict(cm_zero_diag=True),
+        dict(k=40),
+    ],
+)
 def test_options_still_recover(rng, kw):
     src, ref, z, fs, fr, T, _ = synthetic(rng, 800, 0.3)
     res = fsr(src, ref, z, fs, fr, **kw)
@@ -90,7 +100,7 @@ def test_options_still_recover(rng, kw):
 
 def test_k_larger_than_n_uses_n(rng):
     src, ref, z, fs, fr, T, _ = synthetic(rng, 40, 0.5)
-    res = fsr(src, ref, z, fs, fr, k=10 ** 6)
+    res = fsr(src, ref, z, fs, fr, k=10**6)
     assert res.details["k_used"] == 40 and res.success and rmse(res.transform, T, src) < 1e-5
 
 
@@ -119,6 +129,7 @@ def test_real_fragment_with_synthetic_outliers(shared_data, ratio):
 
 
 # ---- bad input: clear errors naming the argument, or a documented failed result ----------
+
 
 def _pts(n=20, seed=0):
     return np.random.default_rng(seed).uniform(0, 1, (n, 3))
@@ -162,8 +173,7 @@ BAD = [
     (dict(src_feats=np.ones((5, 4), np.float32)), ValueError, "src_feats and ref_feats"),
     (dict(src_feats=np.ones((4, 4)), ref_feats=np.ones((4, 4))), ValueError, "fsr: src_feats"),
     (dict(src_feats=np.ones((5, 4)), ref_feats=np.ones((5, 3))), ValueError, "fsr: ref_feats"),
-    (dict(src_feats=np.full((5, 4), np.nan), ref_feats=np.ones((5, 4))), ValueError,
-     "src_feats must have finite"),
+    (dict(src_feats=np.full((5, 4), np.nan), ref_feats=np.ones((5, 4))), ValueError, "src_feats must have finite"),
     (dict(k=2), ValueError, "fsr: k must be >= 3"),
     (dict(k=3.5), TypeError, "fsr: k must be an int"),
     (dict(acceptance_radius=0.0), ValueError, "fsr: acceptance_radius"),
@@ -180,8 +190,7 @@ BAD = [
 @pytest.mark.parametrize("kw,exc,msg", BAD)
 def test_bad_input_raises_naming_the_argument(kw, exc, msg):
     args = dict(src_corr=_pts(5), ref_corr=_pts(5, 1), scores=None)
-    args.update({k: v for k, v in kw.items() if k in ("src_corr", "ref_corr", "scores",
-                                                      "src_feats", "ref_feats")})
+    args.update({k: v for k, v in kw.items() if k in ("src_corr", "ref_corr", "scores", "src_feats", "ref_feats")})
     opts = {k: v for k, v in kw.items() if k not in args}
     with pytest.raises(exc, match=msg):
         fsr(**args, **opts)
@@ -189,6 +198,7 @@ def test_bad_input_raises_naming_the_argument(kw, exc, msg):
 
 def test_binding_validates_what_crosses_it():
     from oaaformer import _ext
+
     p = np.zeros((5, 3))
     with pytest.raises(ValueError, match="fsr: src_corr must be \\(N, 3\\)"):
         _ext.fsr_register(np.zeros((5, 2)), p)

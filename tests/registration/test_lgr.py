@@ -1,4 +1,5 @@
 """LGR (torch) on a synthetic patch-structured case, against the numpy loop reference."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,7 @@ def test_patch_structured_recovery_matches_reference(rng):
     np.testing.assert_allclose(out.numpy(), want, atol=1e-9)
     assert rmse(out.numpy(), T, src) < 0.01
     # float32 inputs keep float32 and agree
-    out32 = lgr(torch.tensor(ref).float(), torch.tensor(src).float(), torch.tensor(scores).float(),
-                torch.tensor(patch))
+    out32 = lgr(torch.tensor(ref).float(), torch.tensor(src).float(), torch.tensor(scores).float(), torch.tensor(patch))
     assert out32.dtype == torch.float32
     np.testing.assert_allclose(out32.double().numpy(), want, atol=1e-4)
 
@@ -56,10 +56,8 @@ def test_no_patch_with_enough_correspondences_uses_global_svd(rng):
 
 def test_refine_steps_zero_returns_the_best_local_hypothesis(rng):
     src, ref, scores, patch, T = _patches(rng, good=10)
-    out0 = lgr(torch.tensor(ref), torch.tensor(src), torch.tensor(scores), torch.tensor(patch),
-               refine_steps=0)
-    np.testing.assert_allclose(out0.numpy(), lgr_ref(ref, src, scores, patch, refine_steps=0),
-                               atol=1e-9)
+    out0 = lgr(torch.tensor(ref), torch.tensor(src), torch.tensor(scores), torch.tensor(patch), refine_steps=0)
+    np.testing.assert_allclose(out0.numpy(), lgr_ref(ref, src, scores, patch, refine_steps=0), atol=1e-9)
 
 
 def test_bad_and_degenerate_input():

@@ -1,4 +1,5 @@
 """Open3D RANSAC wrapper sanity: recovery, seeding, checkers, failure and bad input."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,6 +37,7 @@ def test_degenerate_inputs_fail_as_fsr_does(case):
     """Collinear or coincident correspondences leave the rotation undetermined: RANSAC once
     reported success with poses 65-74 deg off; now status 2, like FSR."""
     from oaaformer.registration import fsr
+
     if case == "collinear":
         src = np.outer(np.linspace(0, 2, 60), [1.0, 0.5, -0.2])
     else:
@@ -91,11 +93,13 @@ def test_ctrl_c_stops_a_long_ransac_at_once(interruptible_popen):
     import subprocess
     import sys
     import time
-    proc = interruptible_popen([sys.executable, "-c", _LONG_RANSAC], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+
+    proc = interruptible_popen(
+        [sys.executable, "-c", _LONG_RANSAC], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "started"
-        time.sleep(2.0)                     # well inside the RANSAC call
+        time.sleep(2.0)  # well inside the RANSAC call
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)

@@ -1,4 +1,5 @@
 """weighted_svd (C++ float64) and weighted_svd_torch against the numpy float64 reference."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -53,8 +54,7 @@ def test_batched_equals_single_and_threads(rng):
 def test_torch_in_torch_out_and_layouts(rng):
     src, ref, w, _ = _problem(rng, 30)
     T_np = weighted_svd(src, ref, w)
-    T_t = weighted_svd(torch.from_numpy(src).float(), torch.from_numpy(ref).float(),
-                       torch.from_numpy(w))
+    T_t = weighted_svd(torch.from_numpy(src).float(), torch.from_numpy(ref).float(), torch.from_numpy(w))
     assert isinstance(T_t, torch.Tensor) and T_t.dtype == torch.float64
     np.testing.assert_allclose(T_t.numpy(), T_np, atol=1e-5)  # float32 inputs
     # non-contiguous input gives the same answer
@@ -62,8 +62,7 @@ def test_torch_in_torch_out_and_layouts(rng):
     assert np.array_equal(weighted_svd(src_f, ref, w), T_np)
 
 
-@pytest.mark.parametrize("case", ["n<3", "two_weights", "zero_weights", "collinear",
-                                  "coincident"])
+@pytest.mark.parametrize("case", ["n<3", "two_weights", "zero_weights", "collinear", "coincident"])
 def test_degenerate_identity(rng, case):
     src, ref, w, _ = _problem(rng, 10)
     if case == "n<3":
@@ -108,7 +107,7 @@ def test_torch_version_matches_reference_batched(rng):
     ref = torch.tensor(np.stack([p[1] for p in probs]))
     w = torch.tensor(np.stack([p[2] for p in probs]))
     w[2, 3:] = 0.0  # only 3 non-zero weights: still valid
-    w[4] = 0.0      # degenerate
+    w[4] = 0.0  # degenerate
     T, ok = weighted_svd_torch(src, ref, w, return_ok=True)
     assert T.shape == (B, 4, 4) and T.dtype == torch.float64
     for b in range(B):
@@ -117,8 +116,7 @@ def test_torch_version_matches_reference_batched(rng):
         np.testing.assert_allclose(T[b].numpy(), T_ref, atol=1e-10)
     # unbatched call, float32, default weights
     T1 = weighted_svd_torch(src[0].float(), ref[0].float())
-    np.testing.assert_allclose(T1.numpy(), weighted_svd_ref(src[0].numpy(), ref[0].numpy())[0],
-                               atol=2e-5)
+    np.testing.assert_allclose(T1.numpy(), weighted_svd_ref(src[0].numpy(), ref[0].numpy())[0], atol=2e-5)
 
 
 def test_torch_gradcheck_and_degenerate_grad(rng):
@@ -126,8 +124,7 @@ def test_torch_gradcheck_and_degenerate_grad(rng):
     s = torch.tensor(src[None], requires_grad=True)
     r = torch.tensor(ref[None], requires_grad=True)
     ww = torch.tensor(w[None], requires_grad=True)
-    assert torch.autograd.gradcheck(lambda a, b, c: weighted_svd_torch(a, b, c), (s, r, ww),
-                                    eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(lambda a, b, c: weighted_svd_torch(a, b, c), (s, r, ww), eps=1e-6, atol=1e-6)
     # a degenerate item (collinear) gives identity and finite (zero) gradients
     line = torch.tensor(np.outer(np.arange(8.0), [1.0, 2.0, 3.0])[None], requires_grad=True)
     T = weighted_svd_torch(line, r)
@@ -140,7 +137,8 @@ def test_torch_gradcheck_and_degenerate_grad(rng):
 def test_torch_version_on_cuda(rng):
     src, ref, w, _ = _problem(rng, 30)
     dev = torch.device("cuda")
-    T = weighted_svd_torch(torch.tensor(src, device=dev)[None], torch.tensor(ref, device=dev)[None],
-                           torch.tensor(w, device=dev)[None])
+    T = weighted_svd_torch(
+        torch.tensor(src, device=dev)[None], torch.tensor(ref, device=dev)[None], torch.tensor(w, device=dev)[None]
+    )
     assert T.device.type == "cuda"
     np.testing.assert_allclose(T[0].cpu().numpy(), weighted_svd_ref(src, ref, w)[0], atol=1e-8)

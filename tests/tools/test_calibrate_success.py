@@ -1,4 +1,5 @@
 """tools/calibrate_success.py: the per-pair signals and the flag table (no network)."""
+
 import numpy as np
 import pytest
 
@@ -17,9 +18,14 @@ def _record(rng, T_gt, T_other, n_true, n_other, n_random):
     ref = rng.uniform(-1.5, 1.5, size=(n, 3))
     for T, sl in ((T_gt, slice(0, n_true)), (T_other, slice(n_true, n_true + n_other))):
         ref[sl] = src[sl] @ T[:3, :3].T + T[:3, 3]
-    return {"src_corr_points": src.astype(np.float32), "ref_corr_points": ref.astype(np.float32),
-            "corr_scores": np.ones(n, np.float32), "corr_feat_sqdist": np.zeros(n, np.float32),
-            "corr_patch": np.zeros(n, np.int64), "transform_gt": T_gt}
+    return {
+        "src_corr_points": src.astype(np.float32),
+        "ref_corr_points": ref.astype(np.float32),
+        "corr_scores": np.ones(n, np.float32),
+        "corr_feat_sqdist": np.zeros(n, np.float32),
+        "corr_patch": np.zeros(n, np.int64),
+        "transform_gt": T_gt,
+    }
 
 
 def test_pair_signals_against_hand_counts(tool, z_pose):
@@ -36,8 +42,7 @@ def test_pair_signals_against_hand_counts(tool, z_pose):
 
 def test_flag_table_counts(tool):
     ok = np.array([True, True, True, False, False])
-    table = tool.flag_table(ok, {"rule a": np.array([False, False, True, True, False]),
-                                 "all": np.ones(5, bool)})
+    table = tool.flag_table(ok, {"rule a": np.array([False, False, True, True, False]), "all": np.ones(5, bool)})
     lines = table.splitlines()
     assert lines[2] == "| rule a | 1 / 2 | 1 / 3 | 66.7 % |"  # kept: 2 successes, 1 failure
     assert lines[3] == "| all | 2 / 2 | 3 / 3 | - |"

@@ -1,5 +1,6 @@
 """tools/compare_pairs.py: paired counts, the exact sign test and the RR interval against
 hand-computed references, and its refusals."""
+
 import csv
 from math import comb
 
@@ -29,7 +30,7 @@ def test_counts_sign_test_and_interval(tool, tmp_path, capsys):
     r = tool.compare(tool.read_outcomes(tmp_path / "a.csv"), tool.read_outcomes(tmp_path / "b.csv"))
     assert (r["pairs"], r["both"], r["only_a"], r["only_b"], r["neither"]) == (200, 170, 15, 7, 8)
     # two-sided exact binomial on the 22 discordant pairs, by hand: 2 * P(X <= 7), X ~ Bin(22, 1/2)
-    assert r["p_sign_test"] == pytest.approx(2 * sum(comb(22, k) for k in range(8)) / 2 ** 22, rel=1e-9)
+    assert r["p_sign_test"] == pytest.approx(2 * sum(comb(22, k) for k in range(8)) / 2**22, rel=1e-9)
     assert r["rr_a"] == pytest.approx(185 / 200) and r["rr_b"] == pytest.approx(177 / 200)
     # Clopper-Pearson from its definition through the beta quantiles
     low, high = r["rr_a_ci"]
@@ -81,10 +82,20 @@ def test_paired_errors_signed_rank_against_a_hand_count(tool, tmp_path, capsys):
     # = 2 * 2 / 64. RTE lower on all six: p = 2 / 64. A seventh pair only B registers is left out.
     rre_a = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 9.0]
     rre_b = [0.9, 1.2, 1.3, 1.4, 1.5, 1.6, 0.5]
-    rows_a = [{"scene_id": f"p{i}", "rr": "1.0" if i < 6 else "0.0", "rre": rre_a[i], "rte": 0.01,
-               "overlap": 0.15 if i < 2 else 0.6} for i in range(7)]
-    rows_b = [{"scene_id": f"p{i}", "rr": "1.0", "rre": rre_b[i], "rte": 0.02 + 0.001 * i,
-               "overlap": 0.15 if i < 2 else 0.6} for i in range(7)]
+    rows_a = [
+        {
+            "scene_id": f"p{i}",
+            "rr": "1.0" if i < 6 else "0.0",
+            "rre": rre_a[i],
+            "rte": 0.01,
+            "overlap": 0.15 if i < 2 else 0.6,
+        }
+        for i in range(7)
+    ]
+    rows_b = [
+        {"scene_id": f"p{i}", "rr": "1.0", "rre": rre_b[i], "rte": 0.02 + 0.001 * i, "overlap": 0.15 if i < 2 else 0.6}
+        for i in range(7)
+    ]
     write_rows(tmp_path / "a.csv", rows_a)
     write_rows(tmp_path / "b.csv", rows_b)
     a, b = tool.read_rows(tmp_path / "a.csv"), tool.read_rows(tmp_path / "b.csv")

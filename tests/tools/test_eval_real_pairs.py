@@ -19,14 +19,18 @@ def test_correspondence_stats_counts_inliers_under_each_pose(tool):
     ref = src.copy()
     ref[:4, 0] += 1.0
     ref[4:, 1] += 1.0
-    ref[0] += [0.0, 0.0, 0.09]   # still inside 0.1 m
+    ref[0] += [0.0, 0.0, 0.09]  # still inside 0.1 m
     stats = tool.correspondence_stats(src, ref, T_gt, T_wrong)
     assert stats == {"num_corr": 10, "ir": pytest.approx(0.4), "inliers_gt": 4, "inliers_est": 6}
-    ref[0] += [0.0, 0.0, 0.02]   # now 0.11 m off: no longer an inlier
+    ref[0] += [0.0, 0.0, 0.02]  # now 0.11 m off: no longer an inlier
     assert tool.correspondence_stats(src, ref, T_gt, T_gt)["inliers_gt"] == 3
 
 
 def test_correspondence_stats_of_no_correspondences_is_zero_not_nan(tool):
     empty = np.zeros((0, 3))
     assert tool.correspondence_stats(empty, empty, np.eye(4), np.eye(4)) == {
-        "num_corr": 0, "ir": 0.0, "inliers_gt": 0, "inliers_est": 0}
+        "num_corr": 0,
+        "ir": 0.0,
+        "inliers_gt": 0,
+        "inliers_est": 0,
+    }

@@ -1,6 +1,7 @@
 """tools/geotransformer_reference.py: the loader of the official GeoTransformer code (the parity
 tests' oracle and the benchmarks' peer): its stand-ins for packages that are not installed and
 the benchmarks' ``load_reference`` / ``Reference.collate``."""
+
 from __future__ import annotations
 
 import subprocess
@@ -55,14 +56,14 @@ def test_stand_ins_build_the_official_model(geotransformer_official, tmp_path):
                     raise ImportError("blocked: " + name)
         sys.meta_path.insert(0, Block())
         import numpy as np
-        sys.path.insert(0, {str(g.helper.__file__.rsplit('/', 1)[0])!r})
+        sys.path.insert(0, {str(g.helper.__file__.rsplit("/", 1)[0])!r})
         import geotransformer_reference as ref
         ref.import_reference({str(g.root)!r}, {str(g.build_dir)!r})
         for name in BLOCKED:
             assert sys.modules[name].__spec__ is None, name  # a stand-in, not the package
         got = ref.Experiment({str(g.root)!r}, "3dmatch").build_model(seed=0)
         got = got.backbone.encoder1_1.KPConv.kernel_points.detach().numpy()
-        np.testing.assert_array_equal(got, np.load({str(tmp_path / 'want.npy')!r}))
+        np.testing.assert_array_equal(got, np.load({str(tmp_path / "want.npy")!r}))
         print("ok")
     """)
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
@@ -79,9 +80,19 @@ def test_load_reference_collate_is_the_official_preparation(geotransformer_offic
     a = torch.load(d / "cloud_bin_0.pth", weights_only=False).astype(np.float32)[::4]
     b = torch.load(d / "cloud_bin_5.pth", weights_only=False).astype(np.float32)[::4]
     limits = [38, 36, 36, 38]
-    batch = ref.collate([dict(ref_points=a, src_points=b, ref_feats=np.ones((len(a), 1), np.float32),
-                              src_feats=np.ones((len(b), 1), np.float32), transform=np.eye(4, dtype=np.float32))],
-                        cfg, limits)
+    batch = ref.collate(
+        [
+            dict(
+                ref_points=a,
+                src_points=b,
+                ref_feats=np.ones((len(a), 1), np.float32),
+                src_feats=np.ones((len(b), 1), np.float32),
+                transform=np.eye(4, dtype=np.float32),
+            )
+        ],
+        cfg,
+        limits,
+    )
     want = g.precompute(torch.from_numpy(np.concatenate([a, b])), torch.tensor([len(a), len(b)]), cfg, limits)
     for key in ("points", "lengths", "neighbors", "subsampling", "upsampling"):
         assert len(batch[key]) == len(want[key]), key

@@ -1,4 +1,5 @@
 """tools/tune_pose.py: option parsing, the forward cache and the failure analysis (no network)."""
+
 import dataclasses
 
 import numpy as np
@@ -58,8 +59,12 @@ def test_failures_tell_an_outvoting_cluster_from_the_truth(tune_pose, capsys):
         ref = src.copy()  # ground truth: the identity
         R = _rotation_z(30.0)
         ref[n_true:] = src[n_true:] @ R.T + np.array([0.3, 0.0, 0.0])
-        return {"src_corr_points": src.astype(np.float32), "ref_corr_points": ref.astype(np.float32),
-                "corr_scores": np.ones(len(src), np.float32), "transform_gt": np.eye(4)}
+        return {
+            "src_corr_points": src.astype(np.float32),
+            "ref_corr_points": ref.astype(np.float32),
+            "corr_scores": np.ones(len(src), np.float32),
+            "transform_gt": np.eye(4),
+        }
 
     pose = dataclasses.replace(cfg.pose, acceptance_radius=0.05)
     tune_pose.print_failures([record(40, 60), record(60, 40)], pose, 0.05, cfg.eval)
@@ -72,10 +77,12 @@ def test_failures_tell_an_outvoting_cluster_from_the_truth(tune_pose, capsys):
 def test_coarse_match_summary_reports_median_and_fallbacks(tune_pose):
     cfg = load_config("synthetic-scenes")
     assert cfg.model.soft_matching
-    records = [{"coarse_matches": np.zeros((n, 2)), "coarse_fallback": fb}
-               for n, fb in ((3, False), (256, True), (400, False), (256, True), (600, False))]
+    records = [
+        {"coarse_matches": np.zeros((n, 2)), "coarse_fallback": fb}
+        for n, fb in ((3, False), (256, True), (400, False), (256, True), (600, False))
+    ]
     text = tune_pose.coarse_match_summary(records, cfg)
     assert "median 256 " in text and f"tau={cfg.coarse_matching.tau:g}" in text
     assert "fallback on 2 of 5 pairs" in text
-    old = [{"coarse_matches": np.zeros((5, 2))}]   # records cached before the flag was stored
+    old = [{"coarse_matches": np.zeros((5, 2))}]  # records cached before the flag was stored
     assert "fallback" not in tune_pose.coarse_match_summary(old, cfg)

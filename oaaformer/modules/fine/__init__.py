@@ -5,15 +5,26 @@
 * :mod:`.rope` -- ``rope_cos_sin``, ``apply_rope``, ``absolute_position_embedding``.
 * :mod:`.ltm` -- ``LinearTransformer`` (``[self, cross] x 3``), ``fine_pe_scale(cfg)``.
 """
+
 from .linear_attention import MultiHeadLinearAttention, elu_feature_map, kernel_scores, linear_attention
 from .ltm import LinearTransformer, LinearTransformerLayer, fine_pe_scale
 from .region import RegionSelection, region_from_nodes, select_region
 from .rope import absolute_position_embedding, apply_rope, position_frequencies, rope_cos_sin, rope_num_pairs
 
 __all__ = [
-    "MultiHeadLinearAttention", "elu_feature_map", "kernel_scores", "linear_attention",
-    "LinearTransformer", "LinearTransformerLayer", "fine_pe_scale",
-    "RegionSelection", "region_from_nodes", "select_region",
-    "absolute_position_embedding", "apply_rope", "position_frequencies", "rope_cos_sin",
+    "MultiHeadLinearAttention",
+    "elu_feature_map",
+    "kernel_scores",
+    "linear_attention",
+    "LinearTransformer",
+    "LinearTransformerLayer",
+    "fine_pe_scale",
+    "RegionSelection",
+    "region_from_nodes",
+    "select_region",
+    "absolute_position_embedding",
+    "apply_rope",
+    "position_frequencies",
+    "rope_cos_sin",
     "rope_num_pairs",
 ]

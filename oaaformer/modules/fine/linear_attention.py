@@ -17,6 +17,7 @@ positive):
 
 Low-precision inputs (fp16/bf16, or autocast) are computed in float32 and cast back.
 """
+
 from __future__ import annotations
 
 import torch
@@ -35,9 +36,15 @@ def elu_feature_map(x: Tensor) -> Tensor:
     return F.elu(x) + 1.0
 
 
-def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: RopeCode | None = None,
-                     k_rope: RopeCode | None = None, eps: float = 1e-6,
-                     key_mask: Tensor | None = None) -> Tensor:
+def linear_attention(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    q_rope: RopeCode | None = None,
+    k_rope: RopeCode | None = None,
+    eps: float = 1e-6,
+    key_mask: Tensor | None = None,
+) -> Tensor:
     """Multi-head linear attention on pre-projected heads (``phi`` applied inside).
 
     Args:
@@ -54,11 +61,14 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: RopeCode | None = 
         ``(..., L, H, Dv)`` of ``q.dtype``. With ``S == 0`` the result is zeros.
     """
     if q.dim() < 3 or k.dim() != q.dim() or v.dim() != q.dim():
-        raise ValueError(f"linear_attention: q, k, v must be (..., N, H, D) with equal rank, got "
-                         f"{tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}")
+        raise ValueError(
+            f"linear_attention: q, k, v must be (..., N, H, D) with equal rank, got "
+            f"{tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}"
+        )
     if k.shape[-3:-1] != v.shape[-3:-1] or q.shape[-2] != k.shape[-2] or q.shape[-1] != k.shape[-1]:
-        raise ValueError(f"linear_attention: shapes do not agree: q {tuple(q.shape)}, "
-                         f"k {tuple(k.shape)}, v {tuple(v.shape)}")
+        raise ValueError(
+            f"linear_attention: shapes do not agree: q {tuple(q.shape)}, k {tuple(k.shape)}, v {tuple(v.shape)}"
+        )
     if (q_rope is None) != (k_rope is None):
         raise ValueError("linear_attention: q_rope and k_rope must both be given or both be None")
     out_dtype = q.dtype
@@ -72,8 +82,9 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_rope: RopeCode | None = 
         count = S
         if key_mask is not None:
             if key_mask.shape != k.shape[:-2]:
-                raise ValueError(f"linear_attention: key_mask must be {tuple(k.shape[:-2])}, "
-                                 f"got {tuple(key_mask.shape)}")
+                raise ValueError(
+                    f"linear_attention: key_mask must be {tuple(k.shape[:-2])}, got {tuple(key_mask.shape)}"
+                )
             phi_k = phi_k * key_mask[..., None, None].to(work)  # padding adds nothing to any sum
             count = key_mask.sum(-1).clamp(min=1).to(work)[..., None, None, None]
         denom = torch.einsum("...lhd,...hd->...lh", phi_q, phi_k.sum(dim=-3)) + eps
@@ -103,8 +114,10 @@ class MultiHeadLinearAttention(nn.Module):
     def __init__(self, d_model: int = 256, num_heads: int = 4, eps: float = 1e-6):
         super().__init__()
         if num_heads < 1 or d_model % num_heads != 0:
-            raise ValueError(f"MultiHeadLinearAttention: d_model must be divisible by num_heads, got "
-                             f"d_model={d_model}, num_heads={num_heads}")
+            raise ValueError(
+                f"MultiHeadLinearAttention: d_model must be divisible by num_heads, got "
+                f"d_model={d_model}, num_heads={num_heads}"
+            )
         self.d_model, self.num_heads, self.eps = d_model, num_heads, eps
         self.head_dim = d_model // num_heads
         self.q_proj = nn.Linear(d_model, d_model, bias=False)
@@ -112,15 +125,23 @@ class MultiHeadLinearAttention(nn.Module):
         self.v_proj = nn.Linear(d_model, d_model, bias=False)
         self.merge = nn.Linear(d_model, d_model, bias=False)
 
-    def forward(self, x: Tensor, m: Tensor, x_rope: RopeCode | None = None,
-                m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
-                m_pe: Tensor | None = None) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        m: Tensor,
+        x_rope: RopeCode | None = None,
+        m_rope: RopeCode | None = None,
+        x_pe: Tensor | None = None,
+        m_pe: Tensor | None = None,
+    ) -> Tensor:
         """Args: ``x (L, d)`` queries, ``m (S, d)`` keys/values (``m is x`` for self-attention),
         ``x_rope``/``m_rope`` ``(cos, sin)`` each ``(L, P)``/``(S, P)`` or None,
         ``x_pe (L, d)``/``m_pe (S, d)`` or None. Returns the message ``(L, d)``."""
         if x.dim() != 2 or m.dim() != 2 or x.shape[1] != self.d_model or m.shape[1] != self.d_model:
-            raise ValueError(f"MultiHeadLinearAttention.forward: x and m must be (N, {self.d_model}), "
-                             f"got {tuple(x.shape)} and {tuple(m.shape)}")
+            raise ValueError(
+                f"MultiHeadLinearAttention.forward: x and m must be (N, {self.d_model}), "
+                f"got {tuple(x.shape)} and {tuple(m.shape)}"
+            )
         h, dh = self.num_heads, self.head_dim
         q = self.q_proj(x if x_pe is None else x + x_pe).view(x.shape[0], h, dh)
         k = self.k_proj(m if m_pe is None else m + m_pe).view(m.shape[0], h, dh)
@@ -128,9 +149,16 @@ class MultiHeadLinearAttention(nn.Module):
         out = linear_attention(q, k, v, x_rope, m_rope, eps=self.eps)  # (L, h, dh)
         return self.merge(out.reshape(x.shape[0], self.d_model))
 
-    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: RopeCode | None = None,
-                       m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
-                       m_pe: Tensor | None = None) -> Tensor:
+    def forward_padded(
+        self,
+        x: Tensor,
+        m: Tensor,
+        key_mask: Tensor,
+        x_rope: RopeCode | None = None,
+        m_rope: RopeCode | None = None,
+        x_pe: Tensor | None = None,
+        m_pe: Tensor | None = None,
+    ) -> Tensor:
         """Zero-padded batch: ``x (B, L, d)``, ``m (B, S, d)``, ``key_mask (B, S)`` bool, RoPE
         ``(B, L, P)``/``(B, S, P)``, codes ``(B, L, d)``/``(B, S, d)``. Returns ``(B, L, d)``;
         every real row equals :meth:`forward` of its own sequence."""
@@ -145,8 +173,7 @@ class MultiHeadLinearAttention(nn.Module):
         return f"d_model={self.d_model}, num_heads={self.num_heads}, eps={self.eps}"
 
 
-def kernel_scores(q: Tensor, k: Tensor, q_rope: RopeCode | None = None,
-                  k_rope: RopeCode | None = None) -> Tensor:
+def kernel_scores(q: Tensor, k: Tensor, q_rope: RopeCode | None = None, k_rope: RopeCode | None = None) -> Tensor:
     """Unnormalised numerator scores ``(R_i phi(q_i)) . (R_j phi(k_j))`` as ``(H, L, S)``.
 
     O(L S) memory: for tests and diagnostics on small inputs only (``q (L,H,D)``, ``k (S,H,D)``).

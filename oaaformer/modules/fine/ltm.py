@@ -26,6 +26,7 @@ Usage::
     ltm = LinearTransformer(d=256, num_heads=4, pe="rope", pe_scale=0.05)
     ref_f, src_f = ltm(ref_feats, src_feats, ref_points, src_points)  # (m,256), (n,256)
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -62,16 +63,29 @@ class LinearTransformerLayer(nn.Module):
         )
         self.norm2 = nn.LayerNorm(d_model)
 
-    def forward(self, x: Tensor, m: Tensor, x_rope: RopeCode | None = None,
-                m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
-                m_pe: Tensor | None = None) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        m: Tensor,
+        x_rope: RopeCode | None = None,
+        m_rope: RopeCode | None = None,
+        x_pe: Tensor | None = None,
+        m_pe: Tensor | None = None,
+    ) -> Tensor:
         """``x (L, d)`` queries, ``m (S, d)`` keys/values; optional RoPE ``(cos, sin)`` each
         ``(L, P)``/``(S, P)`` and absolute codes ``(L, d)``/``(S, d)``. Returns ``(L, d)``."""
         return self._update(x, self.attention(x, m, x_rope, m_rope, x_pe, m_pe))
 
-    def forward_padded(self, x: Tensor, m: Tensor, key_mask: Tensor, x_rope: RopeCode | None = None,
-                       m_rope: RopeCode | None = None, x_pe: Tensor | None = None,
-                       m_pe: Tensor | None = None) -> Tensor:
+    def forward_padded(
+        self,
+        x: Tensor,
+        m: Tensor,
+        key_mask: Tensor,
+        x_rope: RopeCode | None = None,
+        m_rope: RopeCode | None = None,
+        x_pe: Tensor | None = None,
+        m_pe: Tensor | None = None,
+    ) -> Tensor:
         """Zero-padded batch ``x (B, L, d)``, ``m (B, S, d)``, ``key_mask (B, S)`` -> ``(B, L, d)``
         (see :meth:`MultiHeadLinearAttention.forward_padded`)."""
         return self._update(x, self.attention.forward_padded(x, m, key_mask, x_rope, m_rope, x_pe, m_pe))
@@ -97,31 +111,39 @@ class LinearTransformer(nn.Module):
         eps: linear-attention denominator epsilon.
     """
 
-    def __init__(self, d: int = 256, num_heads: int = 4,
-                 blocks: Sequence[str] = ("self", "cross") * 3, pe: str = "rope",
-                 pe_scale: float = 0.05, rope_in_cross: bool = False,
-                 abs_pe_num_frequencies: int | None = None, eps: float = 1e-6):
+    def __init__(
+        self,
+        d: int = 256,
+        num_heads: int = 4,
+        blocks: Sequence[str] = ("self", "cross") * 3,
+        pe: str = "rope",
+        pe_scale: float = 0.05,
+        rope_in_cross: bool = False,
+        abs_pe_num_frequencies: int | None = None,
+        eps: float = 1e-6,
+    ):
         super().__init__()
         blocks = list(blocks)
         bad = [b for b in blocks if b not in ("self", "cross")]
         if bad or not blocks:
-            raise ValueError(f"LinearTransformer: blocks must be a non-empty list of 'self'/'cross', "
-                             f"got {blocks!r}")
+            raise ValueError(f"LinearTransformer: blocks must be a non-empty list of 'self'/'cross', got {blocks!r}")
         if pe not in _PE_TYPES:
             raise ValueError(f"LinearTransformer: pe must be one of {_PE_TYPES}, got {pe!r}")
         if not (isinstance(pe_scale, (int, float)) and pe_scale > 0):
             raise ValueError(f"LinearTransformer: pe_scale must be a positive number, got {pe_scale!r}")
         if num_heads < 1 or d % num_heads != 0:
-            raise ValueError(f"LinearTransformer: d must be divisible by num_heads, got d={d}, "
-                             f"num_heads={num_heads}")
+            raise ValueError(f"LinearTransformer: d must be divisible by num_heads, got d={d}, num_heads={num_heads}")
         self.d, self.num_heads, self.blocks = d, num_heads, blocks
         self.head_dim = d // num_heads
         self.pe, self.pe_scale, self.rope_in_cross = pe, float(pe_scale), bool(rope_in_cross)
-        self.abs_pe_num_frequencies = (rope_num_pairs(self.head_dim) if abs_pe_num_frequencies is None
-                                       else int(abs_pe_num_frequencies))
+        self.abs_pe_num_frequencies = (
+            rope_num_pairs(self.head_dim) if abs_pe_num_frequencies is None else int(abs_pe_num_frequencies)
+        )
         if pe == "absolute" and 6 * self.abs_pe_num_frequencies > d:
-            raise ValueError(f"LinearTransformer: abs_pe_num_frequencies must be <= d // 6 = {d // 6}, "
-                             f"got {self.abs_pe_num_frequencies}")
+            raise ValueError(
+                f"LinearTransformer: abs_pe_num_frequencies must be <= d // 6 = {d // 6}, "
+                f"got {self.abs_pe_num_frequencies}"
+            )
         self.layers = nn.ModuleList(LinearTransformerLayer(d, num_heads, eps) for _ in blocks)
         self.reset_parameters()
 
@@ -135,22 +157,28 @@ class LinearTransformer(nn.Module):
     def from_config(cls, cfg) -> LinearTransformer:
         """Build from a :class:`oaaformer.config.Config` (``cfg.fine``, ``cfg.model.position_embedding``)."""
         f = cfg.fine
-        return cls(d=f.hidden_dim, num_heads=f.num_heads, blocks=f.blocks,
-                   pe=cfg.model.position_embedding, pe_scale=fine_pe_scale(cfg),
-                   rope_in_cross=f.rope_in_cross,
-                   abs_pe_num_frequencies=getattr(f, "abs_pe_num_frequencies", None),
-                   eps=getattr(f, "attention_eps", 1e-6))
+        return cls(
+            d=f.hidden_dim,
+            num_heads=f.num_heads,
+            blocks=f.blocks,
+            pe=cfg.model.position_embedding,
+            pe_scale=fine_pe_scale(cfg),
+            rope_in_cross=f.rope_in_cross,
+            abs_pe_num_frequencies=getattr(f, "abs_pe_num_frequencies", None),
+            eps=getattr(f, "attention_eps", 1e-6),
+        )
 
     def _check(self, feats: Tensor, points: Tensor, name: str) -> None:
         if feats.dim() != 2 or feats.shape[1] != self.d:
-            raise ValueError(f"LinearTransformer.forward: {name}_feats must be (N, {self.d}), "
-                             f"got {tuple(feats.shape)}")
+            raise ValueError(f"LinearTransformer.forward: {name}_feats must be (N, {self.d}), got {tuple(feats.shape)}")
         if points.dim() != 2 or points.shape != (feats.shape[0], 3):
-            raise ValueError(f"LinearTransformer.forward: {name}_points must be ({feats.shape[0]}, 3), "
-                             f"got {tuple(points.shape)}")
+            raise ValueError(
+                f"LinearTransformer.forward: {name}_points must be ({feats.shape[0]}, 3), got {tuple(points.shape)}"
+            )
 
-    def forward(self, ref_feats: Tensor, src_feats: Tensor, ref_points: Tensor,
-                src_points: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, ref_feats: Tensor, src_feats: Tensor, ref_points: Tensor, src_points: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """Update the region features of one pair.
 
         Args:
@@ -172,10 +200,12 @@ class LinearTransformer(nn.Module):
                 src_rope = rope_cos_sin(src_points.detach(), self.head_dim, self.pe_scale, origin)
             else:
                 nf = self.abs_pe_num_frequencies
-                ref_pe = absolute_position_embedding(ref_points.detach(), self.d, self.pe_scale, nf,
-                                                     origin).to(ref_feats.dtype)
-                src_pe = absolute_position_embedding(src_points.detach(), self.d, self.pe_scale, nf,
-                                                     origin).to(src_feats.dtype)
+                ref_pe = absolute_position_embedding(ref_points.detach(), self.d, self.pe_scale, nf, origin).to(
+                    ref_feats.dtype
+                )
+                src_pe = absolute_position_embedding(src_points.detach(), self.d, self.pe_scale, nf, origin).to(
+                    src_feats.dtype
+                )
         cross_rope = self.rope_in_cross
         for block, layer in zip(self.blocks, self.layers):
             if block == "self":
@@ -187,8 +217,13 @@ class LinearTransformer(nn.Module):
                 src_feats = layer(src_feats, ref_feats, sr, rr, src_pe, ref_pe)
         return ref_feats, src_feats
 
-    def forward_pairs(self, ref_feats: Sequence[Tensor], src_feats: Sequence[Tensor],
-                      ref_points: Sequence[Tensor], src_points: Sequence[Tensor]) -> list[tuple[Tensor, Tensor]]:
+    def forward_pairs(
+        self,
+        ref_feats: Sequence[Tensor],
+        src_feats: Sequence[Tensor],
+        ref_points: Sequence[Tensor],
+        src_points: Sequence[Tensor],
+    ) -> list[tuple[Tensor, Tensor]]:
         """:meth:`forward` of B pairs (lists of per-pair region tensors) -> ``[(ref, src)] * B``.
 
         With B > 1 the 2B regions run as one zero-padded batch with key masks: each layer launches
@@ -206,14 +241,16 @@ class LinearTransformer(nn.Module):
         feats = list(ref_feats) + list(src_feats)
         sizes = [f.shape[0] for f in feats]
         mask = sequence_mask(sizes, feats[0].device)
-        x = pad_rows(torch.cat(feats), mask)                                   # (2B, L, d)
+        x = pad_rows(torch.cat(feats), mask)  # (2B, L, d)
         rope = pe = None
         rr = sr = rp = sp = None  # the ref / src halves used by the cross layers
         if self.pe != "none":
             # coordinates relative to each pair's minimum corner (as forward), then one call for all
             corners = [_pair_corner(r, s) for r, s in zip(ref_points, src_points)]
-            flat = torch.cat([r.detach() - o for r, o in zip(ref_points, corners)]
-                             + [s.detach() - o for s, o in zip(src_points, corners)])
+            flat = torch.cat(
+                [r.detach() - o for r, o in zip(ref_points, corners)]
+                + [s.detach() - o for s, o in zip(src_points, corners)]
+            )
             zero = flat.new_zeros(3)
             if self.pe == "rope":
                 rope = tuple(pad_rows(c, mask) for c in rope_cos_sin(flat, self.head_dim, self.pe_scale, zero))
@@ -235,8 +272,10 @@ class LinearTransformer(nn.Module):
         return [(out[b], out[num_pairs + b]) for b in range(num_pairs)]
 
     def extra_repr(self) -> str:
-        return (f"d={self.d}, num_heads={self.num_heads}, blocks={self.blocks}, pe={self.pe!r}, "
-                f"pe_scale={self.pe_scale}, rope_in_cross={self.rope_in_cross}")
+        return (
+            f"d={self.d}, num_heads={self.num_heads}, blocks={self.blocks}, pe={self.pe!r}, "
+            f"pe_scale={self.pe_scale}, rope_in_cross={self.rope_in_cross}"
+        )
 
 
 def _pair_corner(ref_points: Tensor, src_points: Tensor) -> Tensor:

@@ -21,6 +21,7 @@ Usage::
     sel = select_region(patch_idx, patch_mask, overlap_scores=O, theta_o=0.5)
     ref_region = sel.indices            # (r,) int64 into the fine points
 """
+
 from __future__ import annotations
 
 import math
@@ -41,6 +42,7 @@ class RegionSelection(NamedTuple):
     node_selection: ``(a,)`` bool, the superpoints whose patches were taken.
     guard_used: True when the empty-region guard fired (log it).
     """
+
     indices: Tensor
     node_selection: Tensor
     guard_used: bool
@@ -48,11 +50,11 @@ class RegionSelection(NamedTuple):
 
 def _check_patches(patch_idx: Tensor, patch_mask: Tensor, fn: str) -> None:
     if patch_idx.dim() != 2 or patch_idx.dtype != torch.int64:
-        raise ValueError(f"{fn}: patch_idx must be (a, K) int64, got {tuple(patch_idx.shape)} "
-                         f"{patch_idx.dtype}")
+        raise ValueError(f"{fn}: patch_idx must be (a, K) int64, got {tuple(patch_idx.shape)} {patch_idx.dtype}")
     if patch_mask.shape != patch_idx.shape or patch_mask.dtype != torch.bool:
-        raise ValueError(f"{fn}: patch_mask must be {tuple(patch_idx.shape)} bool, got "
-                         f"{tuple(patch_mask.shape)} {patch_mask.dtype}")
+        raise ValueError(
+            f"{fn}: patch_mask must be {tuple(patch_idx.shape)} bool, got {tuple(patch_mask.shape)} {patch_mask.dtype}"
+        )
 
 
 def region_from_nodes(node_selection: Tensor, patch_idx: Tensor, patch_mask: Tensor) -> Tensor:
@@ -68,8 +70,10 @@ def region_from_nodes(node_selection: Tensor, patch_idx: Tensor, patch_mask: Ten
     """
     _check_patches(patch_idx, patch_mask, "region_from_nodes")
     if node_selection.shape != patch_idx.shape[:1] or node_selection.dtype != torch.bool:
-        raise ValueError(f"region_from_nodes: node_selection must be ({patch_idx.shape[0]},) bool, "
-                         f"got {tuple(node_selection.shape)} {node_selection.dtype}")
+        raise ValueError(
+            f"region_from_nodes: node_selection must be ({patch_idx.shape[0]},) bool, "
+            f"got {tuple(node_selection.shape)} {node_selection.dtype}"
+        )
     idx = patch_idx[node_selection][patch_mask[node_selection]]
     return torch.unique(idx, sorted=True)
 
@@ -77,17 +81,24 @@ def region_from_nodes(node_selection: Tensor, patch_idx: Tensor, patch_mask: Ten
 def _membership(nodes: Tensor, a: int, device, name: str) -> Tensor:
     nodes = torch.as_tensor(nodes, device=device).reshape(-1).long()
     if nodes.numel() and (int(nodes.min()) < 0 or int(nodes.max()) >= a):
-        raise ValueError(f"select_region: {name} must index [0, {a}), got range "
-                         f"[{int(nodes.min())}, {int(nodes.max())}]")
+        raise ValueError(
+            f"select_region: {name} must index [0, {a}), got range [{int(nodes.min())}, {int(nodes.max())}]"
+        )
     sel = torch.zeros(a, dtype=torch.bool, device=device)
     sel[nodes] = True
     return sel
 
 
-def select_region(patch_idx: Tensor, patch_mask: Tensor, overlap_scores: Tensor | None = None,
-                  theta_o: float = 0.5, gt_nodes: Tensor | None = None,
-                  matched_nodes: Tensor | None = None, source: str = "pred",
-                  guard_ratio: float = 0.1) -> RegionSelection:
+def select_region(
+    patch_idx: Tensor,
+    patch_mask: Tensor,
+    overlap_scores: Tensor | None = None,
+    theta_o: float = 0.5,
+    gt_nodes: Tensor | None = None,
+    matched_nodes: Tensor | None = None,
+    source: str = "pred",
+    guard_ratio: float = 0.1,
+) -> RegionSelection:
     """Fine points of one cloud that enter the LTM.
 
     Args:

@@ -25,13 +25,13 @@ Usage::
     x_rot = apply_rope(x, cos, sin)            # x (N, H, 64) -> (N, H, 64)
     pe = absolute_position_embedding(points, dim=256, scale=0.05, num_frequencies=10)  # (N, 256)
 """
+
 from __future__ import annotations
 
 import torch
 from torch import Tensor
 
-__all__ = ["rope_num_pairs", "position_frequencies", "rope_cos_sin", "apply_rope",
-           "absolute_position_embedding"]
+__all__ = ["rope_num_pairs", "position_frequencies", "rope_cos_sin", "apply_rope", "absolute_position_embedding"]
 
 
 def rope_num_pairs(head_dim: int) -> int:
@@ -49,8 +49,10 @@ def position_frequencies(num_frequencies: int, device=None, dtype=torch.float32)
 
 def _scaled_coordinates(points: Tensor, scale: float, origin: Tensor | None, fn: str) -> Tensor:
     if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] != 3:
-        raise ValueError(f"{fn}: points must be a (N, 3) tensor, got "
-                         f"{tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__}")
+        raise ValueError(
+            f"{fn}: points must be a (N, 3) tensor, got "
+            f"{tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__}"
+        )
     if not points.is_floating_point():
         raise TypeError(f"{fn}: points must be floating point, got {points.dtype}")
     if not (isinstance(scale, (int, float)) and scale > 0):
@@ -65,8 +67,7 @@ def _scaled_coordinates(points: Tensor, scale: float, origin: Tensor | None, fn:
     return (pts - origin) / float(scale)
 
 
-def rope_cos_sin(points: Tensor, head_dim: int, scale: float,
-                 origin: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def rope_cos_sin(points: Tensor, head_dim: int, scale: float, origin: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Rotation angles of the 3D RoPE for each point, as cosines and sines.
 
     Args:
@@ -98,14 +99,16 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
         ``[2P, D)`` returned unchanged (bit-exact). Norms of every pair are preserved.
     """
     if cos.shape != sin.shape:
-        raise ValueError(f"apply_rope: cos and sin must have the same shape, got {tuple(cos.shape)} "
-                         f"and {tuple(sin.shape)}")
+        raise ValueError(
+            f"apply_rope: cos and sin must have the same shape, got {tuple(cos.shape)} and {tuple(sin.shape)}"
+        )
     P = cos.shape[-1]
     D = x.shape[-1]
     if x.dim() < 3 or 2 * P > D or x.shape[-3] != cos.shape[-2]:
-        raise ValueError(f"apply_rope: x must be (..., N, H, D) with N = {cos.shape[-2]} and "
-                         f"D >= {2 * P}, got {tuple(x.shape)}")
-    rot, rest = x[..., : 2 * P], x[..., 2 * P:]
+        raise ValueError(
+            f"apply_rope: x must be (..., N, H, D) with N = {cos.shape[-2]} and D >= {2 * P}, got {tuple(x.shape)}"
+        )
+    rot, rest = x[..., : 2 * P], x[..., 2 * P :]
     x0, x1 = rot[..., 0::2], rot[..., 1::2]  # (..., N, H, P)
     c = cos.unsqueeze(-2).to(x.dtype)
     s = sin.unsqueeze(-2).to(x.dtype)
@@ -113,8 +116,9 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     return torch.cat([y, rest], dim=-1) if rest.shape[-1] else y
 
 
-def absolute_position_embedding(points: Tensor, dim: int, scale: float, num_frequencies: int,
-                                origin: Tensor | None = None) -> Tensor:
+def absolute_position_embedding(
+    points: Tensor, dim: int, scale: float, num_frequencies: int, origin: Tensor | None = None
+) -> Tensor:
     """Absolute 3D sinusoidal code (the ``fine.pe = absolute`` ablation).
 
     Args:
@@ -130,8 +134,10 @@ def absolute_position_embedding(points: Tensor, dim: int, scale: float, num_freq
         ``sin(u_a omega_m)``, channel ``2aF + 2m + 1`` is ``cos(u_a omega_m)``, the rest zeros.
     """
     if not isinstance(num_frequencies, int) or num_frequencies < 0 or 6 * num_frequencies > dim:
-        raise ValueError(f"absolute_position_embedding: num_frequencies must be an int in "
-                         f"[0, dim // 6 = {dim // 6}], got {num_frequencies!r}")
+        raise ValueError(
+            f"absolute_position_embedding: num_frequencies must be an int in "
+            f"[0, dim // 6 = {dim // 6}], got {num_frequencies!r}"
+        )
     u = _scaled_coordinates(points, scale, origin, "absolute_position_embedding")
     omega = position_frequencies(num_frequencies, device=u.device, dtype=u.dtype)
     theta = u[:, :, None] * omega[None, None, :]  # (N, 3, F)

@@ -25,6 +25,7 @@ tables (the table rows are ordinary autograd outputs of the weights; :class:`_Ta
 their gradient). ``cfg.coarse.embedding_table``: ``inference`` (default: the table on the CPU when
 no gradient is needed, the exact path in training and on other devices), ``always`` or ``off``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -69,7 +70,7 @@ def angle_knn(points: torch.Tensor, k: int, lengths: torch.Tensor | None = None)
     out = []
     chunk = max(1, (1 << 24) // max(1, 3 * n * S))
     for s in range(0, n, chunk):
-        d2 = ((points[:, s:s + chunk, None, :] - points[:, None, :, :]) ** 2).sum(-1)  # (S, c, n)
+        d2 = ((points[:, s : s + chunk, None, :] - points[:, None, :, :]) ** 2).sum(-1)  # (S, c, n)
         rows = torch.arange(s, min(s + chunk, n), device=points.device)
         d2[:, torch.arange(rows.numel(), device=points.device), rows] = float("inf")
         if lengths is not None:
@@ -79,8 +80,9 @@ def angle_knn(points: torch.Tensor, k: int, lengths: torch.Tensor | None = None)
 
 
 @torch.no_grad()
-def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: int, sigma_d: float,
-                      sigma_a: float) -> tuple[torch.Tensor, torch.Tensor]:
+def embedding_indices(
+    points: torch.Tensor, knn: torch.Tensor, start: int, end: int, sigma_d: float, sigma_a: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance and angle indices of rows ``start:end``.
 
     Args:
@@ -94,14 +96,14 @@ def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: 
     if points.dim() == 2:
         rho, alpha = embedding_indices(points.unsqueeze(0), knn.unsqueeze(0), start, end, sigma_d, sigma_a)
         return rho[0], alpha[0]
-    anchors = points[:, start:end]                                         # (S, c, 3)
-    b = points.unsqueeze(1) - anchors.unsqueeze(2)                         # (S, c, n, 3)
+    anchors = points[:, start:end]  # (S, c, 3)
+    b = points.unsqueeze(1) - anchors.unsqueeze(2)  # (S, c, n, 3)
     rho = torch.linalg.norm(b, dim=-1) / sigma_d
     near = torch.gather(points, 1, knn[:, start:end].reshape(points.shape[0], -1, 1).expand(-1, -1, 3))
-    a = near.view(*knn[:, start:end].shape, 3) - anchors.unsqueeze(2)      # (S, c, k, 3)
-    a = a.unsqueeze(2)                                                     # (S, c, 1, k, 3)
-    bb = b.unsqueeze(3)                                                    # (S, c, n, 1, 3)
-    sin = torch.linalg.norm(torch.linalg.cross(a, bb), dim=-1)            # (S, c, n, k)
+    a = near.view(*knn[:, start:end].shape, 3) - anchors.unsqueeze(2)  # (S, c, k, 3)
+    a = a.unsqueeze(2)  # (S, c, 1, k, 3)
+    bb = b.unsqueeze(3)  # (S, c, n, 1, 3)
+    sin = torch.linalg.norm(torch.linalg.cross(a, bb), dim=-1)  # (S, c, n, k)
     cos = (a * bb).sum(-1)
     alpha = torch.atan2(sin, cos) * (180.0 / (math.pi * sigma_a))
     return rho, alpha
@@ -109,19 +111,28 @@ def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: 
 
 class GeometricStructureEmbedding(nn.Module):
     """Args:
-        hidden_dim: d_h (256; KITTI 128).
-        sigma_d: distance temperature (0.2 m; KITTI 4.8 m).
-        sigma_a: angle temperature in degrees (15).
-        angle_k: k_a (3).
-        reduction_a: ``max`` (GeoTransformer's) or ``mean``.
-        table: ``inference`` (interpolated tables when no gradient is needed), ``always`` or ``off``
-            (see the module docstring).
-        table_tol: bound on each term's interpolation error (embedding units).
-        table_max_size: largest grid (rows) of a table; a cloud needing more uses the exact path.
+    hidden_dim: d_h (256; KITTI 128).
+    sigma_d: distance temperature (0.2 m; KITTI 4.8 m).
+    sigma_a: angle temperature in degrees (15).
+    angle_k: k_a (3).
+    reduction_a: ``max`` (GeoTransformer's) or ``mean``.
+    table: ``inference`` (interpolated tables when no gradient is needed), ``always`` or ``off``
+        (see the module docstring).
+    table_tol: bound on each term's interpolation error (embedding units).
+    table_max_size: largest grid (rows) of a table; a cloud needing more uses the exact path.
     """
 
-    def __init__(self, hidden_dim: int, sigma_d: float, sigma_a: float, angle_k: int, reduction_a: str = "max",
-                 table: str = "inference", table_tol: float = 1e-5, table_max_size: int = 1 << 16):
+    def __init__(
+        self,
+        hidden_dim: int,
+        sigma_d: float,
+        sigma_a: float,
+        angle_k: int,
+        reduction_a: str = "max",
+        table: str = "inference",
+        table_tol: float = 1e-5,
+        table_max_size: int = 1 << 16,
+    ):
         super().__init__()
         if reduction_a not in ("max", "mean"):
             raise ValueError(f"GeometricStructureEmbedding: reduction_a must be 'max' or 'mean', got {reduction_a!r}")
@@ -140,20 +151,37 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(hidden_dim, hidden_dim)
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
 
-    def embed(self, rho: torch.Tensor, alpha: torch.Tensor,
-              tables: EmbeddingTables | None = None) -> torch.Tensor:
+    def embed(self, rho: torch.Tensor, alpha: torch.Tensor, tables: EmbeddingTables | None = None) -> torch.Tensor:
         """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`;
         with ``tables``, interpolated: :class:`_TableLookup`)."""
         device_type = rho.device.type
-        dtype = (torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type)
-                 else self.proj_d.weight.dtype)
+        dtype = (
+            torch.get_autocast_dtype(device_type)
+            if torch.is_autocast_enabled(device_type)
+            else self.proj_d.weight.dtype
+        )
         if tables is not None:
-            out = _TableLookup.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), tables.t_d, tables.t_a,
-                                     tables.inv_d, tables.inv_a, self.reduction_a, dtype)
+            out = _TableLookup.apply(
+                rho.reshape(-1),
+                alpha.reshape(-1, alpha.shape[-1]),
+                tables.t_d,
+                tables.t_a,
+                tables.inv_d,
+                tables.inv_a,
+                self.reduction_a,
+                dtype,
+            )
             return out.view(*rho.shape, -1)
-        out = _EmbeddingProjection.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), self.proj_d.weight,
-                                         self.proj_d.bias, self.proj_a.weight, self.proj_a.bias, self.reduction_a,
-                                         dtype)
+        out = _EmbeddingProjection.apply(
+            rho.reshape(-1),
+            alpha.reshape(-1, alpha.shape[-1]),
+            self.proj_d.weight,
+            self.proj_d.bias,
+            self.proj_a.weight,
+            self.proj_a.bias,
+            self.reduction_a,
+            dtype,
+        )
         return out.view(*rho.shape, -1)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
@@ -311,8 +339,7 @@ class EmbeddingTables:
         self.t_d, self.t_a, self.inv_d, self.inv_a = t_d, t_a, inv_d, inv_a
 
     @staticmethod
-    def build(module: GeometricStructureEmbedding, rho_max: float,
-              device: torch.device) -> EmbeddingTables | None:
+    def build(module: GeometricStructureEmbedding, rho_max: float, device: torch.device) -> EmbeddingTables | None:
         """None when a grid would need more than ``module.table_max_size`` rows."""
         dtype = torch.float64 if module.proj_d.weight.dtype == torch.float64 else torch.float32
         parts = []
@@ -349,6 +376,7 @@ def _lookup_op():
     """``(float32, float64)`` C++ table lookups (``oaaformer._ext.embedding_table_lookup``), or None."""
     try:
         from oaaformer.ops._ext_loader import ext
+
         e = ext()
     except ImportError:  # pragma: no cover - only on a broken install
         return None
@@ -387,14 +415,30 @@ class _TableLookup(torch.autograd.Function):
         track = k > 0 and reduction == "max" and ctx.needs_input_grad[3]
         winner = torch.zeros(shape, dtype=torch.uint8, device=t_d.device) if track else None
         ops = _lookup_op()
-        if (ops is not None and not any(ctx.needs_input_grad[2:4]) and t_d.device.type == "cpu"
-                and dtype == t_d.dtype == t_a.dtype and dtype in (torch.float32, torch.float64)):
+        if (
+            ops is not None
+            and not any(ctx.needs_input_grad[2:4])
+            and t_d.device.type == "cpu"
+            and dtype == t_d.dtype == t_a.dtype
+            and dtype in (torch.float32, torch.float64)
+        ):
             # CPU inference: one C++ pass, the output written once (same formula; tested)
             def arr(t):
                 return t.detach().to(dtype).contiguous().numpy()
+
             op = ops[0 if dtype == torch.float32 else 1]
-            out = torch.from_numpy(op(arr(rho), arr(alpha), arr(t_d), arr(t_a), inv_d, inv_a,
-                                      0 if reduction == "max" else 1, torch.get_num_threads()))
+            out = torch.from_numpy(
+                op(
+                    arr(rho),
+                    arr(alpha),
+                    arr(t_d),
+                    arr(t_a),
+                    inv_d,
+                    inv_a,
+                    0 if reduction == "max" else 1,
+                    torch.get_num_threads(),
+                )
+            )
         else:
             out = torch.empty(shape, dtype=dtype, device=t_d.device)
             with torch.autocast(device_type=t_d.device.type, enabled=False):

@@ -1,4 +1,5 @@
 """Interleaved geometric transformer of the coarse level (paper Section 3.2)."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -32,25 +33,39 @@ class GeometricTransformer(nn.Module):
             ``always`` or ``off``) and its error bound (see ``embedding.py``).
     """
 
-    def __init__(self, input_dim: int, output_dim: int, hidden_dim: int, num_heads: int, blocks: Sequence[str],
-                 sigma_d: float, sigma_a: float, angle_k: int, reduction_a: str = "max",
-                 cache_elements: int = 1 << 28, embedding_table: str = "inference",
-                 embedding_table_tol: float = 1e-5):
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int,
+        hidden_dim: int,
+        num_heads: int,
+        blocks: Sequence[str],
+        sigma_d: float,
+        sigma_a: float,
+        angle_k: int,
+        reduction_a: str = "max",
+        cache_elements: int = 1 << 28,
+        embedding_table: str = "inference",
+        embedding_table_tol: float = 1e-5,
+    ):
         super().__init__()
         for b in blocks:
             if b not in ("self", "cross"):
                 raise ValueError(f"GeometricTransformer: blocks must be 'self' or 'cross', got {b!r}")
         self.blocks = list(blocks)
-        self.embedding = GeometricStructureEmbedding(hidden_dim, sigma_d, sigma_a, angle_k, reduction_a,
-                                                     table=embedding_table, table_tol=embedding_table_tol)
+        self.embedding = GeometricStructureEmbedding(
+            hidden_dim, sigma_d, sigma_a, angle_k, reduction_a, table=embedding_table, table_tol=embedding_table_tol
+        )
         self.in_proj = nn.Linear(input_dim, hidden_dim)
-        self.layers = nn.ModuleList([TransformerLayer(hidden_dim, num_heads, position=(b == "self"))
-                                     for b in self.blocks])
+        self.layers = nn.ModuleList(
+            [TransformerLayer(hidden_dim, num_heads, position=(b == "self")) for b in self.blocks]
+        )
         self.out_proj = nn.Linear(hidden_dim, output_dim)
         self.cache_elements = int(cache_elements)
 
-    def forward(self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor,
-                src_feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor, src_feats: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Args:
             ref_points ``(a, 3)``, src_points ``(b, 3)``: superpoints;
             ref_feats ``(a, C_c)``, src_feats ``(b, C_c)``: backbone coarse features.
@@ -62,9 +77,11 @@ class GeometricTransformer(nn.Module):
         need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.embedding.parameters())
         tables = self.embedding.tables_for([ref_points, src_points])  # one pair of tables for both clouds
         ref_emb = self.embedding.provider(
-            ref_points, cache=need_grad or ref_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables)
+            ref_points, cache=need_grad or ref_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables
+        )
         src_emb = self.embedding.provider(
-            src_points, cache=need_grad or src_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables)
+            src_points, cache=need_grad or src_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables
+        )
         ref = self.in_proj(ref_feats)
         src = self.in_proj(src_feats)
         for kind, layer in zip(self.blocks, self.layers):
@@ -76,9 +93,13 @@ class GeometricTransformer(nn.Module):
                 src = layer(src, ref)
         return self.out_proj(ref), self.out_proj(src)
 
-    def forward_pairs(self, ref_points: Sequence[torch.Tensor], src_points: Sequence[torch.Tensor],
-                      ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]
-                      ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def forward_pairs(
+        self,
+        ref_points: Sequence[torch.Tensor],
+        src_points: Sequence[torch.Tensor],
+        ref_feats: Sequence[torch.Tensor],
+        src_feats: Sequence[torch.Tensor],
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """:meth:`forward` of B pairs (lists of per-pair tensors) -> ``[(H^Q, H^P)] * B``.
 
         With B > 1 and every cloud's embedding cacheable, all 2B clouds run as one zero-padded
@@ -92,11 +113,11 @@ class GeometricTransformer(nn.Module):
         d = self.embedding.hidden_dim
         need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.embedding.parameters())
         n_max = max(p.shape[0] for p in clouds)
-        batched = num_pairs > 1 and (need_grad or len(clouds) * n_max ** 2 * d <= self.cache_elements)
+        batched = num_pairs > 1 and (need_grad or len(clouds) * n_max**2 * d <= self.cache_elements)
         if not batched:
             return [self(*args) for args in zip(ref_points, src_points, ref_feats, src_feats)]
         sizes = [p.shape[0] for p in clouds]
-        x = self.in_proj(torch.cat(list(ref_feats) + list(src_feats)))          # (sum n, d)
+        x = self.in_proj(torch.cat(list(ref_feats) + list(src_feats)))  # (sum n, d)
         mask = sequence_mask(sizes, x.device)
         # one padded embedding pass for all clouds where ops are what costs (GPU), else per cloud;
         # stacked, not slice-assigned into one zero tensor (whose backward clones the whole
@@ -104,9 +125,16 @@ class GeometricTransformer(nn.Module):
         tables = self.embedding.tables_for(clouds)
         emb = self.embedding.padded(clouds, tables) if fewest_ops(x.device) else None  # (2B, n_max, n_max, d)
         if emb is None:  # CPU, or a cloud of <= k_a superpoints
-            emb = torch.stack([F.pad(self.embedding.provider(pts, cache=True, tables=tables).full(),
-                                     (0, 0, 0, n_max - n, 0, n_max - n)) for pts, n in zip(clouds, sizes)])
-        h = pad_rows(x, mask)                                                   # (2B, n_max, d)
+            emb = torch.stack(
+                [
+                    F.pad(
+                        self.embedding.provider(pts, cache=True, tables=tables).full(),
+                        (0, 0, 0, n_max - n, 0, n_max - n),
+                    )
+                    for pts, n in zip(clouds, sizes)
+                ]
+            )
+        h = pad_rows(x, mask)  # (2B, n_max, d)
         for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":
                 h = layer.forward_padded(h, h, mask, emb)

@@ -8,6 +8,7 @@ For 3DMatch (L=4) this gives Unary(1536->512) at L3 and LastUnary(768->256) at L
 Unary(3072->1024), Unary(1536->512), LastUnary(768->256); for ModelNet (L=3, fine level 1)
 Unary(768->256) and LastUnary(384->256).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -20,19 +21,29 @@ from .blocks import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, neares
 
 class KPConvFPN(nn.Module):
     """Args:
-        num_stages: L (>= 2).
-        input_dim: input feature width (1: ones).
-        init_dim: c0 (64).
-        output_dim: fine feature width (256).
-        kernel_size: K (15).
-        init_radius, init_sigma: r and sigma of level 1.
-        group_norm: GroupNorm groups (32).
-        fine_level: 1-based level of the fine features (2 for 3DMatch/KITTI, 1 for ModelNet;
-            docs/design.md, Design decisions).
+    num_stages: L (>= 2).
+    input_dim: input feature width (1: ones).
+    init_dim: c0 (64).
+    output_dim: fine feature width (256).
+    kernel_size: K (15).
+    init_radius, init_sigma: r and sigma of level 1.
+    group_norm: GroupNorm groups (32).
+    fine_level: 1-based level of the fine features (2 for 3DMatch/KITTI, 1 for ModelNet;
+        docs/design.md, Design decisions).
     """
 
-    def __init__(self, num_stages: int, input_dim: int, init_dim: int, output_dim: int, kernel_size: int,
-                 init_radius: float, init_sigma: float, group_norm: int, fine_level: int):
+    def __init__(
+        self,
+        num_stages: int,
+        input_dim: int,
+        init_dim: int,
+        output_dim: int,
+        kernel_size: int,
+        init_radius: float,
+        init_sigma: float,
+        group_norm: int,
+        fine_level: int,
+    ):
         super().__init__()
         if num_stages < 2:
             raise ValueError(f"KPConvFPN: num_stages must be >= 2, got {num_stages}")
@@ -40,18 +51,28 @@ class KPConvFPN(nn.Module):
             raise ValueError(f"KPConvFPN: fine_level must be in [1, {num_stages - 1}], got {fine_level}")
         self.num_stages = num_stages
         self.fine_level = fine_level
-        c = [init_dim * 2 ** l for l in range(num_stages + 1)]  # c[l] = C_l, c[0] = c0
+        c = [init_dim * 2**l for l in range(num_stages + 1)]  # c[l] = C_l, c[0] = c0
         r, s = init_radius, init_sigma
-        enc = [nn.ModuleList([ConvBlock(input_dim, c[0], kernel_size, r, s, group_norm),
-                              ResidualBlock(c[0], c[1], kernel_size, r, s, group_norm)])]
+        enc = [
+            nn.ModuleList(
+                [
+                    ConvBlock(input_dim, c[0], kernel_size, r, s, group_norm),
+                    ResidualBlock(c[0], c[1], kernel_size, r, s, group_norm),
+                ]
+            )
+        ]
         for l in range(2, num_stages + 1):
             rp, sp = r * 2 ** (l - 2), s * 2 ** (l - 2)
             rl, sl = r * 2 ** (l - 1), s * 2 ** (l - 1)
-            enc.append(nn.ModuleList([
-                ResidualBlock(c[l - 1], c[l - 1], kernel_size, rp, sp, group_norm, strided=True),
-                ResidualBlock(c[l - 1], c[l], kernel_size, rl, sl, group_norm),
-                ResidualBlock(c[l], c[l], kernel_size, rl, sl, group_norm),
-            ]))
+            enc.append(
+                nn.ModuleList(
+                    [
+                        ResidualBlock(c[l - 1], c[l - 1], kernel_size, rp, sp, group_norm, strided=True),
+                        ResidualBlock(c[l - 1], c[l], kernel_size, rl, sl, group_norm),
+                        ResidualBlock(c[l], c[l], kernel_size, rl, sl, group_norm),
+                    ]
+                )
+            )
         self.encoder = nn.ModuleList(enc)
         dec = []
         latent = c[num_stages]
@@ -65,10 +86,16 @@ class KPConvFPN(nn.Module):
         self.coarse_dim = c[num_stages]
         self.output_dim = output_dim
 
-    def forward(self, feats: torch.Tensor, points: Sequence[torch.Tensor], neighbors: Sequence[torch.Tensor],
-                subsampling: Sequence[torch.Tensor], upsampling: Sequence[torch.Tensor],
-                segs: Sequence[torch.Tensor | None] | None = None,
-                num_segments: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        feats: torch.Tensor,
+        points: Sequence[torch.Tensor],
+        neighbors: Sequence[torch.Tensor],
+        subsampling: Sequence[torch.Tensor],
+        upsampling: Sequence[torch.Tensor],
+        segs: Sequence[torch.Tensor | None] | None = None,
+        num_segments: int = 1,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Args:
             feats: ``(n_0, input_dim)`` input features (ones).
             points, neighbors: per level l = 0..L-1, ``(n_l, 3)`` and ``(n_l, H_l)``.
@@ -80,9 +107,11 @@ class KPConvFPN(nn.Module):
         """
         num = self.num_stages
         if len(points) < num or len(neighbors) < num or len(subsampling) < num - 1 or len(upsampling) < num - 1:
-            raise ValueError(f"KPConvFPN.forward: batch must hold {num} levels of points/neighbors and "
-                             f"{num - 1} of subsampling/upsampling, got {len(points)}/{len(neighbors)}/"
-                             f"{len(subsampling)}/{len(upsampling)}")
+            raise ValueError(
+                f"KPConvFPN.forward: batch must hold {num} levels of points/neighbors and "
+                f"{num - 1} of subsampling/upsampling, got {len(points)}/{len(neighbors)}/"
+                f"{len(subsampling)}/{len(upsampling)}"
+            )
         segs = list(segs) if segs is not None else [None] * num
         skips: list[torch.Tensor] = []
         x = feats
@@ -92,8 +121,7 @@ class KPConvFPN(nn.Module):
                 x = blocks[0](x, points[0], points[0], neighbors[0], segs[0], num_segments)
                 x = blocks[1](x, points[0], points[0], neighbors[0], segs[0], num_segments)
             else:
-                x = blocks[0](x, points[l], points[l - 1], subsampling[l - 1], segs[l], num_segments,
-                              s_seg=segs[l - 1])
+                x = blocks[0](x, points[l], points[l - 1], subsampling[l - 1], segs[l], num_segments, s_seg=segs[l - 1])
                 x = blocks[1](x, points[l], points[l], neighbors[l], segs[l], num_segments)
                 x = blocks[2](x, points[l], points[l], neighbors[l], segs[l], num_segments)
             skips.append(x)

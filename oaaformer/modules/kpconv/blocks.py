@@ -5,6 +5,7 @@ Features are ``(N, C)`` rows of a stacked batch. GroupNorm statistics are taken 
 (``seg`` gives each row's pair id), so a pair's features do not depend on the other pairs of the
 batch; with one pair this is exactly ``GroupNorm`` over ``(1, C, N)``.
 """
+
 from __future__ import annotations
 
 import torch
@@ -17,9 +18,15 @@ from .kpconv import KPConv, _fused_available
 LEAKY_SLOPE = 0.1
 
 
-def segment_group_norm(x: torch.Tensor, num_groups: int, weight: torch.Tensor, bias: torch.Tensor,
-                       seg: torch.Tensor | None = None, num_segments: int = 1,
-                       eps: float = 1e-5) -> torch.Tensor:
+def segment_group_norm(
+    x: torch.Tensor,
+    num_groups: int,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    seg: torch.Tensor | None = None,
+    num_segments: int = 1,
+    eps: float = 1e-5,
+) -> torch.Tensor:
     """GroupNorm of ``x (N, C)`` with statistics per (segment, group).
 
     Args:
@@ -42,8 +49,9 @@ def segment_group_norm(x: torch.Tensor, num_groups: int, weight: torch.Tensor, b
     # the mean is summed in float64: a float32 sum over 10^4 rows loses ~1e-4 of the mean, which is
     # most of the spread of a group whose mean is far from zero (early KPConv layers)
     sums = torch.zeros((num_segments, g), dtype=torch.float64, device=x.device).index_add_(
-        0, seg, xg.sum(-1, dtype=torch.float64))
-    mean = (sums / count.unsqueeze(1).double()).to(x.dtype)                              # (S, G)
+        0, seg, xg.sum(-1, dtype=torch.float64)
+    )
+    mean = (sums / count.unsqueeze(1).double()).to(x.dtype)  # (S, G)
     centred = xg - mean[seg].unsqueeze(-1)
     var = x.new_zeros((num_segments, g)).index_add_(0, seg, (centred * centred).sum(-1)) / count.unsqueeze(1)
     out = centred * torch.rsqrt(var + eps)[seg].unsqueeze(-1)
@@ -56,8 +64,7 @@ class GroupNorm(nn.Module):
     def __init__(self, num_groups: int, num_channels: int, eps: float = 1e-5):
         super().__init__()
         if num_channels % num_groups != 0:
-            raise ValueError(f"GroupNorm: num_channels ({num_channels}) must be divisible by "
-                             f"num_groups ({num_groups})")
+            raise ValueError(f"GroupNorm: num_channels ({num_channels}) must be divisible by num_groups ({num_groups})")
         self.num_groups = num_groups
         self.num_channels = num_channels
         self.eps = eps
@@ -105,26 +112,33 @@ def maxpool(s_feats: torch.Tensor, neighbors: torch.Tensor, chunk_elements: int 
     bit for bit); otherwise :func:`_maxpool_torch`."""
     if _fused_ok(s_feats):
         from oaaformer.ops._ext_loader import ext
+
         fn = ext().neighbor_max if s_feats.dtype == torch.float32 else ext().neighbor_max_f64
-        out = fn(s_feats.detach().contiguous().numpy(), neighbors.detach().to(torch.int64).contiguous().numpy(),
-                 torch.get_num_threads())
+        out = fn(
+            s_feats.detach().contiguous().numpy(),
+            neighbors.detach().to(torch.int64).contiguous().numpy(),
+            torch.get_num_threads(),
+        )
         return torch.from_numpy(out)
     return _maxpool_torch(s_feats, neighbors, chunk_elements)
 
 
 def _fused_ok(x: torch.Tensor) -> bool:
     """The C++ kernels serve CPU inference: no gradient, float32/float64, no autocast."""
-    return (x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
-            and not torch.is_autocast_enabled("cpu") and not (torch.is_grad_enabled() and x.requires_grad)
-            and _fused_available())
+    return (
+        x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.float64)
+        and not torch.is_autocast_enabled("cpu")
+        and not (torch.is_grad_enabled() and x.requires_grad)
+        and _fused_available()
+    )
 
 
 def _maxpool_torch(s_feats: torch.Tensor, neighbors: torch.Tensor, chunk_elements: int = 1 << 24) -> torch.Tensor:
     """:func:`maxpool` as torch ops (training, other devices; the C++ path's reference)."""
     padded = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
     chunk = max(1, chunk_elements // max(1, neighbors.shape[1] * s_feats.shape[1]))
-    outs = [index_rows(padded, neighbors[i:i + chunk]).max(dim=1)[0]
-            for i in range(0, neighbors.shape[0], chunk)]
+    outs = [index_rows(padded, neighbors[i : i + chunk]).max(dim=1)[0] for i in range(0, neighbors.shape[0], chunk)]
     if not outs:
         return s_feats.new_zeros((0, s_feats.shape[1]))
     return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
@@ -140,8 +154,9 @@ def nearest_upsample(s_feats: torch.Tensor, upsampling: torch.Tensor) -> torch.T
 class ConvBlock(nn.Module):
     """KPConv -> GroupNorm -> LeakyReLU(0.1)."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
-                 group_norm: int):
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float, group_norm: int
+    ):
         super().__init__()
         self.kpconv = KPConv(in_channels, out_channels, kernel_size, radius, sigma, bias=True)
         self.norm = GroupNorm(group_norm, out_channels)
@@ -162,8 +177,16 @@ class ResidualBlock(nn.Module):
     are the next (coarser) level and its neighbours are the ``subsampling`` list.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
-                 group_norm: int, strided: bool = False):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        group_norm: int,
+        strided: bool = False,
+    ):
         super().__init__()
         mid = out_channels // 4
         self.strided = strided
@@ -171,11 +194,11 @@ class ResidualBlock(nn.Module):
         self.kpconv = KPConv(mid, mid, kernel_size, radius, sigma, bias=True)
         self.norm_conv = GroupNorm(group_norm, mid)
         self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False)
-        self.unary_shortcut = (UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
-                               if in_channels != out_channels else None)
+        self.unary_shortcut = (
+            UnaryBlock(in_channels, out_channels, group_norm, has_relu=False) if in_channels != out_channels else None
+        )
 
-    def forward(self, s_feats, q_points, s_points, neighbors, seg=None, num_segments: int = 1,
-                s_seg=None):
+    def forward(self, s_feats, q_points, s_points, neighbors, seg=None, num_segments: int = 1, s_seg=None):
         """``s_feats (Ns, C_in)``, ``neighbors (Nq, H)`` into the support; ``seg (Nq,)`` pair ids of the
         queries and ``s_seg (Ns,)`` of the support (equal to ``seg`` unless strided) -> ``(Nq, C_out)``."""
         s_seg = seg if s_seg is None else s_seg

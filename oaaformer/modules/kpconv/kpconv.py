@@ -4,6 +4,7 @@ CPU inference (no gradient) runs the neighbour aggregation in the C++ core
 (``oaaformer._ext.kpconv_aggregate``: influences computed inside the neighbour loop, one pass, no
 gather); training and other devices use the torch formulation :meth:`KPConv._chunk`, which is also
 the reference the C++ path is tested against (float64)."""
+
 from __future__ import annotations
 
 import math
@@ -20,6 +21,7 @@ SHADOW_COORD = 1e6  # coordinate of the shadow support row (far from every kerne
 def _fused_available() -> bool:
     try:
         from oaaformer.ops._ext_loader import ext
+
         return hasattr(ext(), "kpconv_aggregate")
     except ImportError:  # pragma: no cover - only on a broken install
         return False
@@ -42,8 +44,16 @@ class KPConv(nn.Module):
             temporaries hold about this many floats (memory bound for 100k-point clouds).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
-                 bias: bool = True, chunk_elements: int = 1 << 24):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        bias: bool = True,
+        chunk_elements: int = 1 << 24,
+    ):
         super().__init__()
         if sigma <= 0:
             raise ValueError(f"KPConv: sigma must be positive, got {sigma}")
@@ -73,8 +83,9 @@ class KPConv(nn.Module):
             bound = 1.0 / math.sqrt(fan_in)
             nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
-                neighbors: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor
+    ) -> torch.Tensor:
         """Args:
             s_feats: ``(Ns, C_in)`` support features.
             q_points: ``(Nq, 3)`` query points.
@@ -87,8 +98,9 @@ class KPConv(nn.Module):
         if s_feats.dim() != 2 or s_feats.shape[1] != self.in_channels:
             raise ValueError(f"KPConv.forward: s_feats must be (Ns, {self.in_channels}), got {tuple(s_feats.shape)}")
         if neighbors.dim() != 2 or neighbors.shape[0] != q_points.shape[0]:
-            raise ValueError(f"KPConv.forward: neighbors must be (Nq={q_points.shape[0]}, H), "
-                             f"got {tuple(neighbors.shape)}")
+            raise ValueError(
+                f"KPConv.forward: neighbors must be (Nq={q_points.shape[0]}, H), got {tuple(neighbors.shape)}"
+            )
         if self._use_fused(s_feats):
             return self._forward_fused(s_feats, q_points, s_points, neighbors)
         s_points = torch.cat([s_points, s_points.new_full((1, 3), SHADOW_COORD)], 0)
@@ -100,8 +112,11 @@ class KPConv(nn.Module):
         weights = self.weights.reshape(k * self.in_channels, self.out_channels)
         outs = []
         for start in range(0, num_q, chunk):
-            outs.append(self._chunk(s_feats, s_points, q_points[start:start + chunk],
-                                    neighbors[start:start + chunk], weights))
+            outs.append(
+                self._chunk(
+                    s_feats, s_points, q_points[start : start + chunk], neighbors[start : start + chunk], weights
+                )
+            )
         out = torch.cat(outs, 0) if len(outs) != 1 else outs[0]
         if num_q == 0:
             out = s_feats.new_zeros((0, self.out_channels))
@@ -122,6 +137,7 @@ class KPConv(nn.Module):
         on the fly inside the neighbour loop (no ``(c, H, K)`` influence, ``(c, H, C_in)`` gather or
         count temporaries); the same formula as :meth:`_chunk` (tested against it in float64)."""
         from oaaformer.ops._ext_loader import ext
+
         dtype = s_feats.dtype
         fn = ext().kpconv_aggregate if dtype == torch.float32 else ext().kpconv_aggregate_f64
 
@@ -138,8 +154,7 @@ class KPConv(nn.Module):
         out = torch.empty((num_q, self.out_channels), dtype=dtype)
         for start in range(0, num_q, chunk):
             end = min(start + chunk, num_q)
-            agg, count = fn(arr(q_points[start:end]), s_np, f_np, sums, nb[start:end].numpy(), kp, self.sigma,
-                            threads)
+            agg, count = fn(arr(q_points[start:end]), s_np, f_np, sums, nb[start:end].numpy(), kp, self.sigma, threads)
             torch.mm(torch.from_numpy(agg).view(end - start, -1), weights, out=out[start:end])
             out[start:end].div_(torch.from_numpy(count).to(dtype).unsqueeze(1))
         if self.bias is not None:
@@ -147,20 +162,22 @@ class KPConv(nn.Module):
         return out
 
     def _chunk(self, s_feats, s_points, q_points, idx, weights):
-        y = s_points[idx] - q_points.unsqueeze(1)                              # (c, H, 3)
+        y = s_points[idx] - q_points.unsqueeze(1)  # (c, H, 3)
         # |y - x_k|^2 = |y|^2 - 2 y.x_k + |x_k|^2 without the (c, H, K, 3) difference tensor
         with torch.autocast(device_type=y.device.type, enabled=False):  # geometry stays float32
             y = y if y.dtype == torch.float64 else y.float()
             kp = self.kernel_points.to(y.dtype)
-            d2 = (y * y).sum(-1, keepdim=True) - 2.0 * (y @ kp.t()) + (kp * kp).sum(-1)   # (c, H, K)
+            d2 = (y * y).sum(-1, keepdim=True) - 2.0 * (y @ kp.t()) + (kp * kp).sum(-1)  # (c, H, K)
         influence = torch.clamp(1.0 - torch.sqrt(torch.clamp(d2, min=0.0)) / self.sigma, min=0.0)
-        nbr_feats = index_rows(s_feats, idx)                                   # (c, H, C_in)
-        weighted = torch.matmul(influence.transpose(1, 2), nbr_feats)          # (c, K, C_in)
-        out = weighted.reshape(weighted.shape[0], -1) @ weights                # (c, C_out)
-        count = (nbr_feats.sum(-1) > 0).sum(-1).clamp(min=1)                   # (c,)
+        nbr_feats = index_rows(s_feats, idx)  # (c, H, C_in)
+        weighted = torch.matmul(influence.transpose(1, 2), nbr_feats)  # (c, K, C_in)
+        out = weighted.reshape(weighted.shape[0], -1) @ weights  # (c, C_out)
+        count = (nbr_feats.sum(-1) > 0).sum(-1).clamp(min=1)  # (c,)
         return out / count.unsqueeze(1).to(out.dtype)
 
     def extra_repr(self) -> str:
-        return (f"kernel_size={self.kernel_size}, in_channels={self.in_channels}, "
-                f"out_channels={self.out_channels}, radius={self.radius:g}, sigma={self.sigma:g}, "
-                f"bias={self.bias is not None}")
+        return (
+            f"kernel_size={self.kernel_size}, in_channels={self.in_channels}, "
+            f"out_channels={self.out_channels}, radius={self.radius:g}, sigma={self.sigma:g}, "
+            f"bias={self.bias is not None}"
+        )

@@ -4,16 +4,25 @@
 * :mod:`.point_matching` -- ``gather_patches``, ``scatter_region_features``, ``patch_similarity``,
   ``extract_correspondences`` (top-k / threshold / mutual), ``PatchBatch``, ``Correspondences``.
 """
+
 from .point_matching import (
-                             PAD_COORDINATE,
-                             Correspondences,
-                             PatchBatch,
-                             extract_correspondences,
-                             gather_patches,
-                             patch_similarity,
-                             scatter_region_features,
+    PAD_COORDINATE,
+    Correspondences,
+    PatchBatch,
+    extract_correspondences,
+    gather_patches,
+    patch_similarity,
+    scatter_region_features,
 )
 from .sinkhorn import LearnableLogOptimalTransport
 
-__all__ = ["LearnableLogOptimalTransport", "PatchBatch", "Correspondences", "gather_patches",
-           "scatter_region_features", "patch_similarity", "extract_correspondences", "PAD_COORDINATE"]
+__all__ = [
+    "LearnableLogOptimalTransport",
+    "PatchBatch",
+    "Correspondences",
+    "gather_patches",
+    "scatter_region_features",
+    "patch_similarity",
+    "extract_correspondences",
+    "PAD_COORDINATE",
+]

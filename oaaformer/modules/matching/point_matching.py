@@ -19,6 +19,7 @@ Padding follows the package's convention (docs/design.md, Conventions): patch in
 the fine point count, shadow rows of zero features and coordinates ``1e6`` (far from everything,
 so an unmasked pad cannot match).
 """
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,15 @@ from torch import Tensor
 
 from ..precision import float32_region
 
-__all__ = ["PatchBatch", "Correspondences", "scatter_region_features", "gather_patches",
-           "patch_similarity", "extract_correspondences", "PAD_COORDINATE"]
+__all__ = [
+    "PatchBatch",
+    "Correspondences",
+    "scatter_region_features",
+    "gather_patches",
+    "patch_similarity",
+    "extract_correspondences",
+    "PAD_COORDINATE",
+]
 
 PAD_COORDINATE = 1e6  # coordinates of the shadow point
 
@@ -47,6 +55,7 @@ class PatchBatch(NamedTuple):
     ref_feats: ``(M, K, d)`` float (pads zero).
     src_feats: ``(M, L, d)`` float.
     """
+
     ref_points: Tensor
     src_points: Tensor
     ref_masks: Tensor
@@ -64,6 +73,7 @@ class Correspondences(NamedTuple):
     corr_scores: ``(C,)`` float ``Z^C``; ref_corr_indices / src_corr_indices: ``(C,)`` int64 into
     the fine points; corr_patch: ``(C,)`` int64, the coarse match each one came from.
     """
+
     ref_corr_points: Tensor
     src_corr_points: Tensor
     corr_scores: Tensor
@@ -72,8 +82,7 @@ class Correspondences(NamedTuple):
     corr_patch: Tensor
 
 
-def scatter_region_features(feats_f: Tensor, region: Tensor | None,
-                            region_feats: Tensor | None) -> Tensor:
+def scatter_region_features(feats_f: Tensor, region: Tensor | None, region_feats: Tensor | None) -> Tensor:
     """Backbone fine features with the region rows replaced by their LTM features.
 
     Args:
@@ -87,9 +96,11 @@ def scatter_region_features(feats_f: Tensor, region: Tensor | None,
     if region is None:
         return feats_f
     if region_feats is None or region_feats.shape != (region.shape[0], feats_f.shape[1]):
-        raise ValueError(f"scatter_region_features: region_feats must be ({region.shape[0]}, "
-                         f"{feats_f.shape[1]}), got "
-                         f"{None if region_feats is None else tuple(region_feats.shape)}")
+        raise ValueError(
+            f"scatter_region_features: region_feats must be ({region.shape[0]}, "
+            f"{feats_f.shape[1]}), got "
+            f"{None if region_feats is None else tuple(region_feats.shape)}"
+        )
     return feats_f.index_copy(0, region, region_feats.to(feats_f.dtype))
 
 
@@ -98,20 +109,30 @@ def _check_patch_tables(idx: Tensor, mask: Tensor, points: Tensor, feats: Tensor
     if idx.dim() != 2 or idx.dtype != torch.int64:
         raise ValueError(f"{fn}: {name}_patch_idx must be (a, K) int64, got {tuple(idx.shape)} {idx.dtype}")
     if mask.shape != idx.shape or mask.dtype != torch.bool:
-        raise ValueError(f"{fn}: {name}_patch_mask must be {tuple(idx.shape)} bool, got "
-                         f"{tuple(mask.shape)} {mask.dtype}")
+        raise ValueError(
+            f"{fn}: {name}_patch_mask must be {tuple(idx.shape)} bool, got {tuple(mask.shape)} {mask.dtype}"
+        )
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"{fn}: {name}_points_f must be (N, 3), got {tuple(points.shape)}")
     if feats.dim() != 2 or feats.shape[0] != points.shape[0]:
         raise ValueError(f"{fn}: {name}_feats_f must be ({points.shape[0]}, d), got {tuple(feats.shape)}")
 
 
-def gather_patches(coarse_matches: Tensor, ref_patch_idx: Tensor, ref_patch_mask: Tensor,
-                   src_patch_idx: Tensor, src_patch_mask: Tensor, ref_points_f: Tensor,
-                   src_points_f: Tensor, ref_feats_f: Tensor, src_feats_f: Tensor,
-                   ref_region: Tensor | None = None, ref_region_feats: Tensor | None = None,
-                   src_region: Tensor | None = None,
-                   src_region_feats: Tensor | None = None) -> PatchBatch:
+def gather_patches(
+    coarse_matches: Tensor,
+    ref_patch_idx: Tensor,
+    ref_patch_mask: Tensor,
+    src_patch_idx: Tensor,
+    src_patch_mask: Tensor,
+    ref_points_f: Tensor,
+    src_points_f: Tensor,
+    ref_feats_f: Tensor,
+    src_feats_f: Tensor,
+    ref_region: Tensor | None = None,
+    ref_region_feats: Tensor | None = None,
+    src_region: Tensor | None = None,
+    src_region_feats: Tensor | None = None,
+) -> PatchBatch:
     """Gather the patch points, masks, indices and features of each coarse match.
 
     Args:
@@ -129,20 +150,24 @@ def gather_patches(coarse_matches: Tensor, ref_patch_idx: Tensor, ref_patch_mask
     _check_patch_tables(ref_patch_idx, ref_patch_mask, ref_points_f, ref_feats_f, "ref")
     _check_patch_tables(src_patch_idx, src_patch_mask, src_points_f, src_feats_f, "src")
     if coarse_matches.dim() != 2 or coarse_matches.shape[1] != 2 or coarse_matches.dtype != torch.int64:
-        raise ValueError(f"gather_patches: coarse_matches must be (M, 2) int64, got "
-                         f"{tuple(coarse_matches.shape)} {coarse_matches.dtype}")
+        raise ValueError(
+            f"gather_patches: coarse_matches must be (M, 2) int64, got "
+            f"{tuple(coarse_matches.shape)} {coarse_matches.dtype}"
+        )
     if ref_feats_f.shape[1] != src_feats_f.shape[1]:
-        raise ValueError(f"gather_patches: ref and src features must have the same width, got "
-                         f"{ref_feats_f.shape[1]} and {src_feats_f.shape[1]}")
+        raise ValueError(
+            f"gather_patches: ref and src features must have the same width, got "
+            f"{ref_feats_f.shape[1]} and {src_feats_f.shape[1]}"
+        )
     ref_nodes, src_nodes = coarse_matches[:, 0], coarse_matches[:, 1]
     ref_feats = scatter_region_features(ref_feats_f, ref_region, ref_region_feats)
     src_feats = scatter_region_features(src_feats_f, src_region, src_region_feats)
 
     def gather(idx_table, mask_table, nodes, points, feats):
-        idx = idx_table[nodes]                          # (M, K), pads = N
+        idx = idx_table[nodes]  # (M, K), pads = N
         mask = mask_table[nodes]
         pad_pt = points.new_full((1, 3), PAD_COORDINATE)
-        pts = torch.cat([points, pad_pt], 0)[idx]       # shadow row for the pad index
+        pts = torch.cat([points, pad_pt], 0)[idx]  # shadow row for the pad index
         fts = torch.cat([feats, feats.new_zeros(1, feats.shape[1])], 0)[idx]
         return idx, mask, pts, fts
 
@@ -154,19 +179,21 @@ def gather_patches(coarse_matches: Tensor, ref_patch_idx: Tensor, ref_patch_mask
 def patch_similarity(ref_feats: Tensor, src_feats: Tensor) -> Tensor:
     """Scores ``F^Q F^P^T / sqrt(d)``: ``(M, K, d), (M, L, d) -> (M, K, L)``."""
     if ref_feats.dim() != 3 or src_feats.dim() != 3 or ref_feats.shape[::2] != src_feats.shape[::2]:
-        raise ValueError(f"patch_similarity: expected (M, K, d) and (M, L, d), got "
-                         f"{tuple(ref_feats.shape)} and {tuple(src_feats.shape)}")
+        raise ValueError(
+            f"patch_similarity: expected (M, K, d) and (M, L, d), got "
+            f"{tuple(ref_feats.shape)} and {tuple(src_feats.shape)}"
+        )
     # float32 even under a bf16 autocast: the scores feed 100 Sinkhorn rounds (run in float32) and a
     # bf16 product would round them by ~0.4 %; the product is small (M x K x L x d)
     with float32_region(ref_feats.device):
         dtype = torch.float64 if ref_feats.dtype == torch.float64 else torch.float32
-        return (torch.einsum("mkd,mld->mkl", ref_feats.to(dtype), src_feats.to(dtype))
-                / math.sqrt(ref_feats.shape[-1]))
+        return torch.einsum("mkd,mld->mkl", ref_feats.to(dtype), src_feats.to(dtype)) / math.sqrt(ref_feats.shape[-1])
 
 
 @torch.no_grad()
-def extract_correspondences(matching_scores: Tensor, patches: PatchBatch, topk: int = 3,
-                            threshold: float = 0.05, mutual: bool = True) -> Correspondences:
+def extract_correspondences(
+    matching_scores: Tensor, patches: PatchBatch, topk: int = 3, threshold: float = 0.05, mutual: bool = True
+) -> Correspondences:
     """Hard matching on the Sinkhorn output, without gradient.
 
     Args:
@@ -184,8 +211,10 @@ def extract_correspondences(matching_scores: Tensor, patches: PatchBatch, topk: 
     M, K = ref_masks.shape
     L = src_masks.shape[1]
     if matching_scores.shape != (M, K + 1, L + 1):
-        raise ValueError(f"extract_correspondences: matching_scores must be ({M}, {K + 1}, {L + 1}) "
-                         f"(with dustbins), got {tuple(matching_scores.shape)}")
+        raise ValueError(
+            f"extract_correspondences: matching_scores must be ({M}, {K + 1}, {L + 1}) "
+            f"(with dustbins), got {tuple(matching_scores.shape)}"
+        )
     if not (isinstance(topk, int) and topk >= 1):
         raise ValueError(f"extract_correspondences: topk must be a positive int, got {topk!r}")
     pi = torch.exp(matching_scores[:, :K, :L].float())  # (M, K, L)

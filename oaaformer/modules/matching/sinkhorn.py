@@ -26,6 +26,7 @@ Usage::
     ot = LearnableLogOptimalTransport(num_iterations=100)
     log_assign = ot(scores, ref_masks, src_masks)    # (M, K, K) -> (M, K+1, K+1)
 """
+
 from __future__ import annotations
 
 import torch
@@ -47,14 +48,14 @@ class LearnableLogOptimalTransport(nn.Module):
     def __init__(self, num_iterations: int = 100, inf: float = 1e12):
         super().__init__()
         if not isinstance(num_iterations, int) or num_iterations < 1:
-            raise ValueError(f"LearnableLogOptimalTransport: num_iterations must be a positive int, "
-                             f"got {num_iterations!r}")
+            raise ValueError(
+                f"LearnableLogOptimalTransport: num_iterations must be a positive int, got {num_iterations!r}"
+            )
         self.num_iterations = num_iterations
         self.inf = float(inf)
         self.alpha = nn.Parameter(torch.tensor(1.0))
 
-    def forward(self, scores: Tensor, row_masks: Tensor | None = None,
-                col_masks: Tensor | None = None) -> Tensor:
+    def forward(self, scores: Tensor, row_masks: Tensor | None = None, col_masks: Tensor | None = None) -> Tensor:
         """Args:
             scores: ``(M, K, L)`` float similarity scores (``F^Q F^P^T / sqrt(d)``).
             row_masks: ``(M, K)`` bool, valid ref patch points (None: all valid).
@@ -65,19 +66,24 @@ class LearnableLogOptimalTransport(nn.Module):
             and column are the dustbins. Invalid rows/columns hold about ``-1e12``.
         """
         if scores.dim() != 3:
-            raise ValueError(f"LearnableLogOptimalTransport.forward: scores must be (M, K, L), got "
-                             f"{tuple(scores.shape)}")
+            raise ValueError(
+                f"LearnableLogOptimalTransport.forward: scores must be (M, K, L), got {tuple(scores.shape)}"
+            )
         M, K, L = scores.shape
         if row_masks is None:
             row_masks = torch.ones(M, K, dtype=torch.bool, device=scores.device)
         if col_masks is None:
             col_masks = torch.ones(M, L, dtype=torch.bool, device=scores.device)
         if row_masks.shape != (M, K) or row_masks.dtype != torch.bool:
-            raise ValueError(f"LearnableLogOptimalTransport.forward: row_masks must be ({M}, {K}) bool, "
-                             f"got {tuple(row_masks.shape)} {row_masks.dtype}")
+            raise ValueError(
+                f"LearnableLogOptimalTransport.forward: row_masks must be ({M}, {K}) bool, "
+                f"got {tuple(row_masks.shape)} {row_masks.dtype}"
+            )
         if col_masks.shape != (M, L) or col_masks.dtype != torch.bool:
-            raise ValueError(f"LearnableLogOptimalTransport.forward: col_masks must be ({M}, {L}) bool, "
-                             f"got {tuple(col_masks.shape)} {col_masks.dtype}")
+            raise ValueError(
+                f"LearnableLogOptimalTransport.forward: col_masks must be ({M}, {L}) bool, "
+                f"got {tuple(col_masks.shape)} {col_masks.dtype}"
+            )
         with torch.autocast(device_type=scores.device.type, enabled=False):
             dtype = torch.float64 if scores.dtype == torch.float64 else torch.float32
             return self._transport(scores.to(dtype), row_masks, col_masks)
@@ -89,19 +95,30 @@ class LearnableLogOptimalTransport(nn.Module):
         # Padded masks: True = invalid; dustbins are valid.
         bad_rows = torch.cat([~row_masks, row_masks.new_zeros(M, 1)], dim=1)  # (M, K+1)
         bad_cols = torch.cat([~col_masks, col_masks.new_zeros(M, 1)], dim=1)  # (M, L+1)
-        z = torch.cat([torch.cat([scores, alpha.expand(M, K, 1)], dim=2),
-                       alpha.expand(M, 1, L + 1)], dim=1)                         # (M, K+1, L+1)
+        z = torch.cat(
+            [torch.cat([scores, alpha.expand(M, K, 1)], dim=2), alpha.expand(M, 1, L + 1)], dim=1
+        )  # (M, K+1, L+1)
         z = z.masked_fill(bad_rows.unsqueeze(2) | bad_cols.unsqueeze(1), -inf)
 
         n_r = row_masks.sum(dim=1).to(scores.dtype)  # (M,)
         n_c = col_masks.sum(dim=1).to(scores.dtype)
         total = n_r + n_c
-        norm = -torch.log(total.clamp(min=1.0))       # finite for empty pairs
+        norm = -torch.log(total.clamp(min=1.0))  # finite for empty pairs
         neg_inf = torch.full_like(norm, -inf)
-        log_mu = torch.cat([norm.unsqueeze(1).expand(M, K),
-                            torch.where(n_c > 0, torch.log(n_c.clamp(min=1.0)) + norm, neg_inf)[:, None]], 1)
-        log_nu = torch.cat([norm.unsqueeze(1).expand(M, L),
-                            torch.where(n_r > 0, torch.log(n_r.clamp(min=1.0)) + norm, neg_inf)[:, None]], 1)
+        log_mu = torch.cat(
+            [
+                norm.unsqueeze(1).expand(M, K),
+                torch.where(n_c > 0, torch.log(n_c.clamp(min=1.0)) + norm, neg_inf)[:, None],
+            ],
+            1,
+        )
+        log_nu = torch.cat(
+            [
+                norm.unsqueeze(1).expand(M, L),
+                torch.where(n_r > 0, torch.log(n_r.clamp(min=1.0)) + norm, neg_inf)[:, None],
+            ],
+            1,
+        )
         log_mu = log_mu.masked_fill(bad_rows, -inf)
         log_nu = log_nu.masked_fill(bad_cols, -inf)
 
@@ -111,8 +128,9 @@ class LearnableLogOptimalTransport(nn.Module):
         # CPU: the factored rounds (exp once, two batched mat-vecs per round) where they are exact
         # to rounding (see _scaled_rounds); every pair needs a valid row and column
         scaled = in_place and bool((n_r > 0).all()) and bool((n_c > 0).all())
-        return (_SinkhornIterations.apply(z, log_mu, log_nu, self.num_iterations, in_place, bad_cols, scaled)
-                - norm.view(M, 1, 1))
+        return _SinkhornIterations.apply(
+            z, log_mu, log_nu, self.num_iterations, in_place, bad_cols, scaled
+        ) - norm.view(M, 1, 1)
 
     def extra_repr(self) -> str:
         return f"num_iterations={self.num_iterations}"
@@ -147,11 +165,19 @@ class _SinkhornIterations(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, z: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int,
-                in_place: bool, bad_cols: Tensor | None = None, scaled: bool = False) -> Tensor:
+    def forward(
+        ctx,
+        z: Tensor,
+        log_mu: Tensor,
+        log_nu: Tensor,
+        num_iterations: int,
+        in_place: bool,
+        bad_cols: Tensor | None = None,
+        scaled: bool = False,
+    ) -> Tensor:
         M, R, C = z.shape
         kept = num_iterations if ctx.needs_input_grad[0] else 1
-        rows, us = z.new_empty(kept, M, R), z.new_empty(kept, M, R)     # r_t, u_t
+        rows, us = z.new_empty(kept, M, R), z.new_empty(kept, M, R)  # r_t, u_t
         cols, vs = z.new_empty(kept, M, C), z.new_empty(kept + 1, M, C)  # c_t, v_t (vs[0] = v_0 = 0)
         vs[0].zero_()
         # per-round views made once (each view op costs a dispatch on a host-bound GPU step)
@@ -220,27 +246,27 @@ def _scaled_rounds(z, log_mu, log_nu, num_iterations, kept, bad_cols, row_t, col
     floor = _SCALED_FLOOR.get(z.dtype)
     if floor is None or bad_cols is None:
         return False
-    top = z.amax(dim=2, keepdim=True)                              # (M, R, 1)
-    e = (z - top).exp_()                                           # (M, R, C)
+    top = z.amax(dim=2, keepdim=True)  # (M, R, 1)
+    e = (z - top).exp_()  # (M, R, C)
     # both sums as a row vector times a matrix (bmm of (M, 1, .) by (M, ., .): several times
     # faster on the CPU than a matrix times a column vector), so E is kept in both layouts
-    e_t = e.transpose(1, 2).contiguous()                           # (M, C, R)
-    top = top.squeeze(2)                                           # (M, R)
+    e_t = e.transpose(1, 2).contiguous()  # (M, C, R)
+    top = top.squeeze(2)  # (M, R)
     valid_cols = ~bad_cols
     lowest = z.new_full((), float("inf"))
     v = v_t[0]
     for t in range(num_iterations):
         i = min(t, kept - 1)
-        a = v.masked_fill(bad_cols, float("-inf")).amax(dim=1, keepdim=True)            # (M, 1)
-        s_row = torch.bmm((v - a).exp_().unsqueeze(1), e_t).squeeze(1)                  # (M, R)
+        a = v.masked_fill(bad_cols, float("-inf")).amax(dim=1, keepdim=True)  # (M, 1)
+        s_row = torch.bmm((v - a).exp_().unsqueeze(1), e_t).squeeze(1)  # (M, R)
         lowest = torch.minimum(lowest, s_row.amin())
         r = row_t[i]
         torch.add(s_row.log_(), top, out=r).add_(a)
         u = torch.sub(log_mu, r, out=u_t[i])
-        w = top + u                                                                      # (M, R)
+        w = top + u  # (M, R)
         b = w.amax(dim=1, keepdim=True)
         ew = (w - b).exp_()
-        s_col = torch.bmm(ew.unsqueeze(1), e).squeeze(1)                                 # (M, C)
+        s_col = torch.bmm(ew.unsqueeze(1), e).squeeze(1)  # (M, C)
         lowest = torch.minimum(lowest, s_col.masked_fill(~valid_cols, 1.0).amin())
         c = col_t[i]
         # masked columns: -inf + LSE_i(u_i), as the log-domain LSE_i(Z_ij + u_i) with Z_ij = -inf

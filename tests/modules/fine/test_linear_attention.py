@@ -1,4 +1,5 @@
 """Linear attention (paper Eq. 7, with and without RoPE) equals explicit attention with the same kernel."""
+
 import numpy as np
 import pytest
 import torch
@@ -95,8 +96,9 @@ def test_multihead_module_matches_manual_projection(rng):
     pe_x = torch.from_numpy(rng.normal(size=(5, 12)))
     pe_m = torch.from_numpy(rng.normal(size=(8, 12)))
     out = att(x, m, x_pe=pe_x, m_pe=pe_m).detach().numpy()
-    Wq, Wk, Wv, Wm = (p.detach().numpy() for p in (att.q_proj.weight, att.k_proj.weight,
-                                                    att.v_proj.weight, att.merge.weight))
+    Wq, Wk, Wv, Wm = (
+        p.detach().numpy() for p in (att.q_proj.weight, att.k_proj.weight, att.v_proj.weight, att.merge.weight)
+    )
     q = ((x.numpy() + pe_x.numpy()) @ Wq.T).reshape(5, 3, 4)
     k = ((m.numpy() + pe_m.numpy()) @ Wk.T).reshape(8, 3, 4)
     v = (m.numpy() @ Wv.T).reshape(8, 3, 4)  # values carry no position code

@@ -1,4 +1,5 @@
 """The fine linear transformer (paper Section 3.3): shapes, gradients, position codes, block order."""
+
 import math
 
 import pytest
@@ -10,8 +11,12 @@ from oaaformer.modules.fine.ltm import LinearTransformer, fine_pe_scale
 
 def _inputs(m=37, n=29, d=32, seed=0, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(m, d, generator=g, dtype=dtype), torch.randn(n, d, generator=g, dtype=dtype),
-            torch.rand(m, 3, generator=g, dtype=dtype) * 0.5, torch.rand(n, 3, generator=g, dtype=dtype) * 0.5)
+    return (
+        torch.randn(m, d, generator=g, dtype=dtype),
+        torch.randn(n, d, generator=g, dtype=dtype),
+        torch.rand(m, 3, generator=g, dtype=dtype) * 0.5,
+        torch.rand(n, 3, generator=g, dtype=dtype) * 0.5,
+    )
 
 
 def _twin(pe, other_pe, **kw):
@@ -184,12 +189,14 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients(pe, rope_in_cross, 
     ref_f = [torch.randn(n, 36, dtype=torch.float64) for n in ref_sizes]
     src_f = [torch.randn(n, 36, dtype=torch.float64) for n in src_sizes]
     weights = [torch.randn(n, 36, dtype=torch.float64) for n in ref_sizes + src_sizes]
-    assert_pairs_match_single(ltm, [ltm(*a) for a in zip(ref_f, src_f, ref_p, src_p)],
-                              ltm.forward_pairs(ref_f, src_f, ref_p, src_p), weights)
+    assert_pairs_match_single(
+        ltm, [ltm(*a) for a in zip(ref_f, src_f, ref_p, src_p)], ltm.forward_pairs(ref_f, src_f, ref_p, src_p), weights
+    )
 
 
 def test_linear_attention_key_mask_shape_is_checked():
     from oaaformer.modules.fine.linear_attention import linear_attention
+
     q = torch.randn(2, 4, 1, 6)
     with pytest.raises(ValueError, match="key_mask"):
         linear_attention(q, q, q, key_mask=torch.ones(2, 3, dtype=torch.bool))

@@ -1,4 +1,5 @@
 """Region selection against a brute-force python set construction."""
+
 import math
 
 import numpy as np
@@ -17,7 +18,7 @@ def _partition(rng, a=12, K=5, m=40):
     for j in range(a):
         cnt = 0 if j % 5 == 4 else int(rng.integers(1, K + 1))
         cnt = min(cnt, m - pos)
-        idx[j, :cnt] = perm[pos:pos + cnt]
+        idx[j, :cnt] = perm[pos : pos + cnt]
         mask[j, :cnt] = True
         pos += cnt
     return torch.from_numpy(idx), torch.from_numpy(mask)

@@ -1,4 +1,5 @@
 """3D rotary and absolute position codes against hand formulas in float64 numpy."""
+
 import math
 
 import numpy as np
@@ -18,7 +19,7 @@ def _np_rotation_blocks(point, head_dim, scale, origin):
         for m in range(M):
             th = u[a] * 10000.0 ** (-m / M)
             c = 2 * (a * M + m)
-            R[c:c + 2, c:c + 2] = [[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]
+            R[c : c + 2, c : c + 2] = [[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]
     return R
 
 
@@ -66,8 +67,7 @@ def test_relative_position_property(rng):
 def _rope_scores(q, k, qp, kp, head_dim, scale=0.05):
     both = torch.cat([qp, kp])
     origin = both.amin(0)
-    return kernel_scores(q, k, rope_cos_sin(qp, head_dim, scale, origin),
-                         rope_cos_sin(kp, head_dim, scale, origin))
+    return kernel_scores(q, k, rope_cos_sin(qp, head_dim, scale, origin), rope_cos_sin(kp, head_dim, scale, origin))
 
 
 def test_scores_translation_invariant_not_rotation_invariant(rng):
@@ -81,8 +81,12 @@ def test_scores_translation_invariant_not_rotation_invariant(rng):
     moved = _rope_scores(q, k, qp + t, kp + t, head_dim)
     torch.testing.assert_close(moved, base, rtol=1e-9, atol=1e-9)
     # Not relying on the min-corner: an explicit fixed origin gives the same scores too.
-    fixed = kernel_scores(q, k, rope_cos_sin(qp + t, head_dim, 0.05, torch.zeros(3, dtype=torch.float64)),
-                          rope_cos_sin(kp + t, head_dim, 0.05, torch.zeros(3, dtype=torch.float64)))
+    fixed = kernel_scores(
+        q,
+        k,
+        rope_cos_sin(qp + t, head_dim, 0.05, torch.zeros(3, dtype=torch.float64)),
+        rope_cos_sin(kp + t, head_dim, 0.05, torch.zeros(3, dtype=torch.float64)),
+    )
     torch.testing.assert_close(fixed, base, rtol=1e-7, atol=1e-7)
     # RoPE is not rotation invariant (docs/design.md, Design decisions).
     c, s = math.cos(0.7), math.sin(0.7)
@@ -122,7 +126,7 @@ def test_absolute_pe_hand_formula(rng):
                 expected[n, 2 * a * F + 2 * m] = math.sin(u[n, a] * w)
                 expected[n, 2 * a * F + 2 * m + 1] = math.cos(u[n, a] * w)
     np.testing.assert_allclose(pe, expected, rtol=1e-12, atol=1e-12)
-    assert np.all(pe[:, 6 * F:] == 0)
+    assert np.all(pe[:, 6 * F :] == 0)
 
 
 def test_absolute_pe_float32_and_errors():
@@ -142,5 +146,6 @@ def test_absolute_pe_float32_and_errors():
 def test_absolute_code_of_no_points_is_empty():
     """An empty overlap region (it happens) gets a (0, dim) code, not a reshape error."""
     from oaaformer.modules.fine.rope import absolute_position_embedding
+
     code = absolute_position_embedding(torch.zeros(0, 3), 36, 0.05, 5, torch.zeros(3))
     assert code.shape == (0, 36)

@@ -1,4 +1,5 @@
 """Patch gathering and hard matching against brute-force python/numpy references."""
+
 import math
 
 import numpy as np
@@ -23,7 +24,7 @@ def _cloud(rng, a, K, m, d):
     pos = 0
     for j in range(a):
         cnt = min(int(rng.integers(1, K + 1)), m - pos)
-        idx[j, :cnt] = perm[pos:pos + cnt]
+        idx[j, :cnt] = perm[pos : pos + cnt]
         mask[j, :cnt] = True
         pos += cnt
     pts = rng.normal(size=(m, 3)).astype(np.float32)
@@ -41,8 +42,19 @@ def test_gather_patches_vs_loops_with_region_fallback(rng):
     T = torch.from_numpy
     rf_t = T(rf).requires_grad_(True)
     rrf_t = T(ref_region_feats).requires_grad_(True)
-    pb = gather_patches(T(matches), T(ri), T(rm), T(si), T(sm), T(rp), T(sp), rf_t, T(sf),
-                        ref_region=T(ref_region), ref_region_feats=rrf_t)
+    pb = gather_patches(
+        T(matches),
+        T(ri),
+        T(rm),
+        T(si),
+        T(sm),
+        T(rp),
+        T(sp),
+        rf_t,
+        T(sf),
+        ref_region=T(ref_region),
+        ref_region_feats=rrf_t,
+    )
     assert isinstance(pb, PatchBatch)
     assert pb.ref_points.shape == (4, 4, 3) and pb.src_points.shape == (4, 3, 3)
     assert pb.ref_feats.shape == (4, 4, d) and pb.src_feats.shape == (4, 3, d)
@@ -93,8 +105,8 @@ def _brute_matches(pi, rmask, cmask, k, thr, mutual):
     out = []
     M, K, L = pi.shape
     for b in range(M):
-        row_sets = [set(np.argsort(-pi[b, i])[:min(k, L)]) for i in range(K)]
-        col_sets = [set(np.argsort(-pi[b, :, j])[:min(k, K)]) for j in range(L)]
+        row_sets = [set(np.argsort(-pi[b, i])[: min(k, L)]) for i in range(K)]
+        col_sets = [set(np.argsort(-pi[b, :, j])[: min(k, K)]) for j in range(L)]
         for i in range(K):
             for j in range(L):
                 r = j in row_sets[i] and pi[b, i, j] > thr
@@ -110,11 +122,10 @@ def _patches(rng, M, K, L):
     cmask = rng.random((M, L)) < 0.8
     rp = rng.normal(size=(M, K, 3)).astype(np.float32)
     sp = rng.normal(size=(M, L, 3)).astype(np.float32)
-    ridx = rng.permutation(1000)[:M * K].reshape(M, K)
-    sidx = rng.permutation(1000)[:M * L].reshape(M, L)
+    ridx = rng.permutation(1000)[: M * K].reshape(M, K)
+    sidx = rng.permutation(1000)[: M * L].reshape(M, L)
     T = torch.from_numpy
-    return PatchBatch(T(rp), T(sp), T(rmask), T(cmask), T(ridx), T(sidx),
-                      torch.zeros(M, K, 1), torch.zeros(M, L, 1))
+    return PatchBatch(T(rp), T(sp), T(rmask), T(cmask), T(ridx), T(sidx), torch.zeros(M, K, 1), torch.zeros(M, L, 1))
 
 
 @pytest.mark.parametrize("mutual", [True, False])
@@ -124,8 +135,7 @@ def test_extraction_vs_brute_force(rng, mutual, k, thr):
     pb = _patches(rng, M, K, L)
     # distinct random "probabilities" in (0, 0.3); dustbins hold arbitrary values
     log_assign = np.log(rng.uniform(1e-4, 0.3, size=(M, K + 1, L + 1)))
-    corr = extract_correspondences(torch.from_numpy(log_assign).float(), pb, topk=k, threshold=thr,
-                                   mutual=mutual)
+    corr = extract_correspondences(torch.from_numpy(log_assign).float(), pb, topk=k, threshold=thr, mutual=mutual)
     pi = np.exp(torch.from_numpy(log_assign).float().double().numpy())[:, :K, :L]
     expected = _brute_matches(pi, pb.ref_masks.numpy(), pb.src_masks.numpy(), k, thr, mutual)
     assert len(corr.corr_patch) == len(expected) > 0
@@ -144,8 +154,7 @@ def test_mutual_is_subset_and_end_to_end_on_sinkhorn(rng):
     pb = _patches(rng, M, K, K)
     feats_r = torch.from_numpy(rng.normal(size=(M, K, 16))).float()
     feats_s = feats_r + 0.1 * torch.from_numpy(rng.normal(size=(M, K, 16))).float()  # near-identity
-    log_assign = LearnableLogOptimalTransport(100)(patch_similarity(feats_r, feats_s) * 4,
-                                                   pb.ref_masks, pb.src_masks)
+    log_assign = LearnableLogOptimalTransport(100)(patch_similarity(feats_r, feats_s) * 4, pb.ref_masks, pb.src_masks)
     assert log_assign.requires_grad
     mutual = extract_correspondences(log_assign, pb, topk=3, threshold=0.05, mutual=True)
     union = extract_correspondences(log_assign, pb, topk=3, threshold=0.05, mutual=False)
@@ -153,8 +162,12 @@ def test_mutual_is_subset_and_end_to_end_on_sinkhorn(rng):
     key = lambda c: set(zip(c.corr_patch.tolist(), c.ref_corr_indices.tolist(), c.src_corr_indices.tolist()))
     assert key(mutual) <= key(union) and len(mutual.corr_patch) > 0
     # near-identical features -> (almost) every valid same-slot pair is a mutual match
-    both = [(b, int(pb.ref_indices[b, i]), int(pb.src_indices[b, i])) for b in range(M) for i in range(K)
-            if pb.ref_masks[b, i] and pb.src_masks[b, i]]
+    both = [
+        (b, int(pb.ref_indices[b, i]), int(pb.src_indices[b, i]))
+        for b in range(M)
+        for i in range(K)
+        if pb.ref_masks[b, i] and pb.src_masks[b, i]
+    ]
     assert sum(t in key(mutual) for t in both) >= 0.9 * len(both)
     assert torch.all(mutual.corr_scores > 0.05) and torch.all(mutual.corr_scores <= 1.0 + 1e-5)
 

@@ -1,4 +1,5 @@
 """Learnable log-domain Sinkhorn (GeoTransformer's, with dustbins) vs a float64 numpy Sinkhorn on the valid block."""
+
 import numpy as np
 import pytest
 import torch
@@ -60,8 +61,11 @@ def test_matches_numpy_reference(rng, dtype):
 
 def test_marginals_after_iterations(rng):
     scores, rmask, cmask = _random_case(rng, M=3, K=9, L=11)
-    out = LearnableLogOptimalTransport(100)(torch.from_numpy(scores), torch.from_numpy(rmask),
-                                            torch.from_numpy(cmask)).detach().numpy()
+    out = (
+        LearnableLogOptimalTransport(100)(torch.from_numpy(scores), torch.from_numpy(rmask), torch.from_numpy(cmask))
+        .detach()
+        .numpy()
+    )
     P = np.exp(out)
     for b in range(3):
         nr, nc = rmask[b].sum(), cmask[b].sum()
@@ -181,6 +185,7 @@ def test_no_grad_forward_equals_training_forward(rng):
 def test_fused_and_in_place_log_sum_exps_agree(rng):
     """The GPU form (fused log-sum-exps) and the CPU form (in place) of the rounds, both on the CPU."""
     import oaaformer.modules.matching.sinkhorn as sk
+
     z = torch.from_numpy(rng.normal(size=(4, 6, 5))).requires_grad_(True)
     z.data[1, 2] = -1e12  # a masked row
     log_mu = torch.full((4, 6), -np.log(11.0), dtype=torch.float64)
@@ -217,16 +222,20 @@ def test_padding_with_masked_slots_leaves_the_result_unchanged(rng):
     """Patch tables trimmed to the largest patch (partition) and padded again to a batch's widest
     pair (the model's batched transport) give the same log-assignment on the kept slots."""
     from oaaformer.models.oaaformer import _drop_padding
+
     scores, rmask, cmask = _random_case(rng, M=3, K=5, L=4)
     ot = LearnableLogOptimalTransport(60).double()
     s = torch.from_numpy(scores).requires_grad_(True)
     plain = ot(s, torch.from_numpy(rmask), torch.from_numpy(cmask))
     padded_scores = torch.nn.functional.pad(s, (0, 3, 0, 2), value=7.0)  # pads are masked
-    padded = ot(padded_scores, torch.nn.functional.pad(torch.from_numpy(rmask), (0, 2)),
-                torch.nn.functional.pad(torch.from_numpy(cmask), (0, 3)))
+    padded = ot(
+        padded_scores,
+        torch.nn.functional.pad(torch.from_numpy(rmask), (0, 2)),
+        torch.nn.functional.pad(torch.from_numpy(cmask), (0, 3)),
+    )
     assert padded.shape == (3, 8, 8)
     cropped = _drop_padding(padded, 5, 4)
     torch.testing.assert_close(cropped, plain, rtol=1e-12, atol=1e-12)
-    g_plain, = torch.autograd.grad(plain[:, :-1, :-1].clamp(min=-40).sum(), s)
-    g_pad, = torch.autograd.grad(cropped[:, :-1, :-1].clamp(min=-40).sum(), s)
+    (g_plain,) = torch.autograd.grad(plain[:, :-1, :-1].clamp(min=-40).sum(), s)
+    (g_pad,) = torch.autograd.grad(cropped[:, :-1, :-1].clamp(min=-40).sum(), s)
     torch.testing.assert_close(g_pad, g_plain, rtol=1e-12, atol=1e-12)

@@ -1,6 +1,7 @@
 """The CPU's factored Sinkhorn rounds (``sinkhorn._scaled_rounds``: exp once, two batched mat-vecs
 per round) against the log-domain rounds they replace, in float64: outputs on the valid block and
 the dustbins, gradients of the scores and alpha, masked entries, the fallback on wide scores."""
+
 import pytest
 import torch
 
@@ -14,7 +15,7 @@ def problem(M=12, K=9, L=11, scale=3.0, seed=0, dtype=torch.float64):
     rows = torch.rand(M, K, generator=g) > 0.3
     cols = torch.rand(M, L, generator=g) > 0.3
     rows[:, 0] = cols[:, 0] = True
-    rows[1, 1:] = False   # a patch with a single valid row
+    rows[1, 1:] = False  # a patch with a single valid row
     return scores, rows, cols
 
 
@@ -30,6 +31,7 @@ def run(monkeypatch, scaled, scores, rows, cols, grad=False, iterations=100):
     def spy(*args):
         calls.append(True)
         return original(*args) if scaled else False
+
     monkeypatch.setattr(sk, "_scaled_rounds", spy)
     torch.manual_seed(0)
     ot = LearnableLogOptimalTransport(iterations).to(scores.dtype)
@@ -109,6 +111,7 @@ def _args(scores, rows, cols):
     def grab(z, log_mu, log_nu, T, in_place, bad_cols, scaled):
         captured.update(z=z, log_mu=log_mu, log_nu=log_nu, bad_cols=bad_cols)
         return original(z, log_mu, log_nu, T, in_place, bad_cols, False)
+
     sk._SinkhornIterations.apply = grab
     try:
         with torch.no_grad():
