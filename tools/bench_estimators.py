@@ -31,6 +31,7 @@ Usage:  python tools/bench_estimators.py --json bench.json --md bench.md   (~15 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -83,6 +84,11 @@ def timed(fn):
     t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
     return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def transform_of(estimator, *args, **kwargs):
+    """A callable for :func:`timed`: ``estimator(*args, **kwargs).transform``, the arguments bound now."""
+    return lambda: estimator(*args, **kwargs).transform
 
 
 def make_draw(rng, src_pts, ref_pts, overlap_idx, T, n, ratio):
@@ -169,29 +175,18 @@ def real_part(args, log):
     for name in PAIRS:
         src_pts, ref_pts, T = load_pair(name)
         for voxel in args.voxels:
-            (src_c, ref_c, sf, rf), t_fpfh, _ = timed(lambda: fpfh_correspondences(src_pts, ref_pts, voxel))
+            (src_c, ref_c, sf, rf), t_fpfh, _ = timed(functools.partial(fpfh_correspondences, src_pts, ref_pts, voxel))
             ir = float((np.linalg.norm(apply(T, src_c) - ref_c, axis=1) < 0.1).mean())
             base = dict(pair=name, voxel=voxel, num_corr=len(src_c), inlier_ratio=ir, fpfh_time_s=t_fpfh)
             runs = [
-                ("fsr_feat", 0, lambda: fsr(src_c, ref_c, None, sf, rf).transform),
-                ("fsr_nofeat", 0, lambda: fsr(src_c, ref_c).transform),
+                ("fsr_feat", 0, transform_of(fsr, src_c, ref_c, None, sf, rf)),
+                ("fsr_nofeat", 0, transform_of(fsr, src_c, ref_c)),
             ]
             for seed in range(args.real_seeds):
+                ransac_args = (ransac, src_c, ref_c, RANSAC_DIST, 50000, 0.999)
                 if seed < args.real_plain_seeds:
-                    runs.append(
-                        (
-                            "ransac50k",
-                            seed,
-                            lambda s=seed: ransac(src_c, ref_c, RANSAC_DIST, 50000, 0.999, seed=s).transform,
-                        )
-                    )
-                runs.append(
-                    (
-                        "ransac_chk",
-                        seed,
-                        lambda s=seed: ransac(src_c, ref_c, RANSAC_DIST, 50000, 0.999, seed=s, checkers=True).transform,
-                    )
-                )
+                    runs.append(("ransac50k", seed, transform_of(*ransac_args, seed=seed)))
+                runs.append(("ransac_chk", seed, transform_of(*ransac_args, seed=seed, checkers=True)))
             for method, seed, fn in runs:
                 T_est, dt, ct = timed(fn)
                 e = rmse(T_est, T, src_pts)

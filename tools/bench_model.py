@@ -359,7 +359,9 @@ def section_large(args, cfg, device, item):
     for t in args.tiles:
         # a t-times larger scene: copies of both fragments 10 m apart (superpoints grow t times,
         # so the (n, n) coarse level is recomputed block by block instead of cached)
-        tile = lambda p: np.concatenate([p + np.array([10.0 * i, 0, 0], np.float32) for i in range(t)])  # noqa: E731
+        def tile(p, copies=t):
+            return np.concatenate([p + np.array([10.0 * i, 0, 0], np.float32) for i in range(copies)])
+
         big = dict(item, ref_points=tile(item["ref_points"]), src_points=tile(item["src_points"]))
         results.append((f"{t} tiles", run_forward(model, big, cfg, device, 1, f"tiles{t}")))
     print_stage_table(results, device)

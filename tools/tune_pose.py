@@ -38,7 +38,8 @@ def validation_records(model, cfg, overlap: str, num_pairs: int):
 
 
 def dataset_records(model, cfg, data):
-    """Network outputs of every pair of ``data`` (``SyntheticPairs`` items, e.g. a ``Subset``) -> list of record dicts."""
+    """Network outputs of every pair of ``data`` (``SyntheticPairs`` items, e.g. a ``Subset``) ->
+    list of record dicts."""
     from oaaformer.data import collate
     from oaaformer.evaluation.records import model_record
 

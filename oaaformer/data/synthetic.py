@@ -142,10 +142,10 @@ class SyntheticPairs(Dataset):
         ``cfg.data.seed``; the overlap setting ``cfg.data.train_overlap``, by default objects with
         p_keep 0.7 (one model serves both settings, docs/design.md, Design decisions) and scenes
         with overlap in [0.1, 0.7]; at most ``cfg.data.point_limit`` points per cloud (a random
-        subset); augmentation
-        when ``cfg.data.augment_rotation == "full"`` (the 3DMatch-based scene preset), noise
-        ``cfg.data.augment_noise``. Call ``set_epoch`` each epoch for fresh pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the
-        fixed evaluation set of that name (``benchmark_dataset``).
+        subset); augmentation when ``cfg.data.augment_rotation == "full"`` (the 3DMatch-based
+        scene preset), noise ``cfg.data.augment_noise``. Call ``set_epoch`` each epoch for fresh
+        pairs. val: ``VAL_PAIRS`` pairs of ``cfg.data.overlap``. test: the fixed evaluation set of
+        that name (``benchmark_dataset``).
         """
         name = cfg.data.dataset
         if name not in ("synthetic", "synthetic-scenes"):

@@ -40,7 +40,7 @@ _STOP_SIGNALS = ("SIGINT", "SIGTERM")
 
 def seed_everything(seed: int) -> None:
     random.seed(seed)
-    np.random.seed(seed % (2**32))
+    np.random.seed(seed % (2**32))  # noqa: NPY002 (the process-global generator that other code draws from)
     torch.manual_seed(seed)
 
 
@@ -389,7 +389,7 @@ class Trainer:
             self.scheduler._last_lr = [group["lr"] for group in self.optimizer.param_groups]
         self.init_weights = extra.get("init_weights")  # provenance survives resuming
         st = extra.get("train_state", {})
-        known = {f for f in TrainState.__dataclass_fields__}
+        known = set(TrainState.__dataclass_fields__)
         if not isinstance(st, dict) or set(st) - known:
             raise ValueError(
                 f"train --resume: the checkpoint's extra.train_state has unknown fields "
@@ -426,7 +426,7 @@ class Trainer:
     def _raw_rng(self):
         return (
             random.getstate(),
-            np.random.get_state(),
+            np.random.get_state(),  # noqa: NPY002 (the global generator's state is what a resume restores)
             torch.get_rng_state(),
             torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
         )

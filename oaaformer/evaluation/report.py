@@ -52,9 +52,10 @@ def _columns(protocol: str, s: Mapping[str, Any]) -> list[tuple[str, str]]:
 
 def _grid(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
-    fmt = lambda cells: "  ".join(
-        str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(cells, widths))
-    )
+
+    def fmt(cells):
+        return "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
     lines = [fmt(header), "  ".join("-" * w for w in widths)]
     return lines + [fmt(r) for r in rows]
 
@@ -108,17 +109,11 @@ def format_table(result: Mapping[str, Any]) -> str:
     t = result["timing"]
     lines.append("")
     stage = "FPFH" if result.get("method") == "fpfh" else "model"
+    data_s, model_s, pose_s = _num(t.get("data_s"), ".3f"), _num(t.get("model_s"), ".3f"), _num(t.get("pose_s"), ".4f")
+    hits, runs = result["cache"]["hits"], result["cache"]["model_runs"]
     lines.append(
-        "Time per pair (s, mean):  data %s  |  %s %s  |  pose %s   (%s cache: %d hits, %d runs)"
-        % (
-            _num(t.get("data_s"), ".3f"),
-            stage,
-            _num(t.get("model_s"), ".3f"),
-            _num(t.get("pose_s"), ".4f"),
-            stage,
-            result["cache"]["hits"],
-            result["cache"]["model_runs"],
-        )
+        f"Time per pair (s, mean):  data {data_s}  |  {stage} {model_s}  |  pose {pose_s}   "
+        f"({stage} cache: {hits:d} hits, {runs:d} runs)"
     )
     if t.get("cached_model_s") is not None and result["cache"]["hits"]:
         lines.append(
@@ -250,7 +245,7 @@ def format_combined(results: Sequence[Mapping[str, Any]]) -> str:
     blocks: list[str] = []
     for protocol, rs in groups.items():
 
-        def vary(key):
+        def vary(key, rs=rs):
             return len({str(r.get(key)) for r in rs}) > 1
 
         def name(r):

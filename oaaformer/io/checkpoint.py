@@ -76,7 +76,7 @@ def git_sha() -> str | None:
 
 def _unwrap(model) -> torch.nn.Module:
     # DistributedDataParallel / DataParallel keep the real model in .module
-    while hasattr(model, "module") and isinstance(getattr(model, "module"), torch.nn.Module):
+    while hasattr(model, "module") and isinstance(model.module, torch.nn.Module):
         model = model.module
     return model
 

@@ -82,7 +82,7 @@ def map_key(key: str, num_stages: int) -> str | None:
         return None
     for pattern, repl in KEY_RULES:
         if callable(repl):
-            key = re.sub(pattern, lambda m: repl(m, num_stages), key)
+            key = re.sub(pattern, lambda m, repl=repl: repl(m, num_stages), key)
         else:
             key = re.sub(pattern, repl, key)
     return key

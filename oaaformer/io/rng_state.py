@@ -31,7 +31,7 @@ def capture_rng_state(device: torch.device | None = None) -> dict[str, Any]:
     return plain_rng_state(
         {
             "python": random.getstate(),
-            "numpy": np.random.get_state(legacy=False),
+            "numpy": np.random.get_state(legacy=False),  # noqa: NPY002 (the global generator is the subject)
             "torch": torch.get_rng_state(),
             "cuda": cuda,
         }
@@ -102,7 +102,7 @@ def restore_rng_state(state: Mapping[str, Any], device: torch.device | None = No
         "key": np.asarray(numpy_state["state"]["key"], dtype=np.uint32),
         "pos": numpy_state["state"]["pos"],
     }
-    np.random.set_state(numpy_state)
+    np.random.set_state(numpy_state)  # noqa: NPY002 (the global generator is the subject)
     torch.set_rng_state(plain["torch"])
     device = torch.device(device) if device is not None else None
     if plain["cuda"] is not None and device is not None and device.type == "cuda" and torch.cuda.is_available():

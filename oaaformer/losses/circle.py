@@ -74,9 +74,10 @@ def overlap_aware_circle_loss_pairs(
     strict_mask: bool = False,
 ) -> torch.Tensor:
     """:func:`overlap_aware_circle_loss` of B pairs at once (lists of the per-pair arguments) ->
-    ``(B,)``, each entry the pair's loss (the single-pair function is this with B = 1). The pairs' distance matrices are zero-padded
-    to one ``(B, a_max, b_max)`` batch whose pads are left out of every log-sum-exp and mean, so a
-    batch costs a fixed number of kernels and no host synchronisation (GPU steps are host-bound)."""
+    ``(B,)``, each entry the pair's loss (the single-pair function is this with B = 1). The pairs'
+    distance matrices are zero-padded to one ``(B, a_max, b_max)`` batch whose pads are left out of
+    every log-sum-exp and mean, so a batch costs a fixed number of kernels and no host
+    synchronisation (GPU steps are host-bound)."""
     device = ref_feats[0].device
     R = torch.nn.utils.rnn.pad_sequence(list(ref_feats), batch_first=True)  # (B, a_max, d)
     S = torch.nn.utils.rnn.pad_sequence(list(src_feats), batch_first=True)  # (B, b_max, d)

@@ -33,7 +33,7 @@ class _Pairs(torch.utils.data.Dataset):
         return len(self.items)
 
     def __getitem__(self, i):
-        np.random.random()
+        np.random.random()  # noqa: NPY002 (moves the global generator, whose state a resume must restore)
         torch.rand(1)
         if self.kill_at == i:
             self.kill_at = None

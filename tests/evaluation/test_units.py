@@ -35,7 +35,7 @@ def test_cache_roundtrip_and_key(tmp_path):
     assert meta == {"scene": "s", "model_s": 0.5}
     np.testing.assert_array_equal(got["corr_scores"], arrays["corr_scores"])
     assert got["coarse_matches"].dtype == np.int64
-    assert not [p for p in c.dir.rglob(".tmp_*")]  # atomic writes leave no temporaries
+    assert not list(c.dir.rglob(".tmp_*"))  # atomic writes leave no temporaries
     assert json.loads((c.dir / "meta.json").read_text())["weights_sha256"] == "abc"
     # another material (other weights) is another key / folder
     other = OutputCache(tmp_path, {"weights_sha256": "abd", "benchmark": "synthetic"})

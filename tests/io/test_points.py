@@ -141,7 +141,8 @@ def test_corrupt_files(tmp_path):
     (tmp_path / "junk.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n")
     (tmp_path / "magic.ply").write_bytes(b"garbage")
     (tmp_path / "trunc.ply").write_bytes(
-        b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n"
+        b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n"
+        b"end_header\n1 2 3\n"
     )
     (tmp_path / "junk.pcd").write_bytes(b"garbage pcd")
     (tmp_path / "words.xyz").write_text("1 2 3\nfoo bar baz\n")

@@ -2,9 +2,9 @@
 
 They follow the estimators' definitions (FSR: paper Section 3.4 with the choices of
 docs/design.md, Design decisions; GeoTransformer's LGR and weighted SVD) line by line with plain
-loops/broadcasting and share no code with the package. Where the C++ core computes in float32 on purpose (the spatial compatibility M and
-the hypothesis residuals of FSR), the reference evaluates the same float32 expression in the
-same operation order, which numpy does exactly (IEEE, no fused multiply-add).
+loops/broadcasting and share no code with the package. Where the C++ core computes in float32 on
+purpose (the spatial compatibility M and the hypothesis residuals of FSR), the reference evaluates
+the same float32 expression in the same operation order, which numpy does exactly (IEEE, no fused multiply-add).
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@ thread invariance, batched hypotheses == single weighted SVDs, and the bad-input
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -219,7 +220,7 @@ def test_binding_validates_what_crosses_it():
 def test_result_is_frozen_and_readable(rng):
     src, ref, z, _, _, T, _ = synthetic(rng, 300, 0.3)
     res = fsr(src, ref, z)
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         res.num_inliers = 3
     with pytest.raises(ValueError):
         res.transform[0, 0] = 2.0  # read-only array

@@ -105,7 +105,7 @@ class MultiHeadAttention(nn.Module):
         """
         if (embedding is None) != (self.proj_p is None):
             raise ValueError("MultiHeadAttention.forward_padded: embedding must be given exactly when position=True")
-        S, n, m = x.shape[0], x.shape[1], memory.shape[1]
+        S, n = x.shape[0], x.shape[1]
 
         def heads(t):
             return t.reshape(S, t.shape[1], self.num_heads, self.head_dim).transpose(1, 2)  # (S, h, l, c)

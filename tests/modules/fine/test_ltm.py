@@ -32,7 +32,7 @@ def test_shapes_dtype_and_defaults():
     ltm = LinearTransformer()
     assert ltm.d == 256 and ltm.num_heads == 4 and ltm.blocks == ["self", "cross"] * 3
     assert ltm.pe == "rope" and not ltm.rope_in_cross and len(ltm.layers) == 6
-    for name, p in ltm.named_parameters():
+    for name, _ in ltm.named_parameters():
         assert "bias" not in name or "norm" in name, name  # only the LayerNorms have biases
     ref, src, rp, sp = _inputs(d=256)
     r, s = ltm(ref, src, rp, sp)

@@ -159,7 +159,10 @@ def test_mutual_is_subset_and_end_to_end_on_sinkhorn(rng):
     mutual = extract_correspondences(log_assign, pb, topk=3, threshold=0.05, mutual=True)
     union = extract_correspondences(log_assign, pb, topk=3, threshold=0.05, mutual=False)
     assert not mutual.corr_scores.requires_grad
-    key = lambda c: set(zip(c.corr_patch.tolist(), c.ref_corr_indices.tolist(), c.src_corr_indices.tolist()))
+
+    def key(c):
+        return set(zip(c.corr_patch.tolist(), c.ref_corr_indices.tolist(), c.src_corr_indices.tolist()))
+
     assert key(mutual) <= key(union) and len(mutual.corr_patch) > 0
     # near-identical features -> (almost) every valid same-slot pair is a mutual match
     both = [
