@@ -36,8 +36,9 @@ py::array_t<int64_t> radius_neighbors_py(const FloatArray& queries, const FloatA
   const LengthsView ql = lengths_view(query_lengths, f, "query_lengths");
   const LengthsView sl = lengths_view(support_lengths, f, "support_lengths");
   if (method < 0 || method > 2) {
-    throw std::invalid_argument("radius_neighbors: method must be 0 (auto), 1 (tree) or 2 (grid), got " +
-                                std::to_string(method));
+    throw std::invalid_argument(
+        "radius_neighbors: method must be 0 (auto), 1 (tree) or 2 (grid), got " +
+        std::to_string(method));
   }
   NeighborsResult r;
   {
@@ -45,11 +46,13 @@ py::array_t<int64_t> radius_neighbors_py(const FloatArray& queries, const FloatA
     r = radius_neighbors(q, s, ql, sl, radius, max_neighbors, num_threads,
                          static_cast<SearchMethod>(method));
   }
-  return to_numpy(std::move(r.indices), {static_cast<py::ssize_t>(r.rows), static_cast<py::ssize_t>(r.cols)});
+  return to_numpy(std::move(r.indices),
+                  {static_cast<py::ssize_t>(r.rows), static_cast<py::ssize_t>(r.cols)});
 }
 
-py::tuple knn_py(const FloatArray& queries, const FloatArray& supports, const IndexArray& query_lengths,
-                 const IndexArray& support_lengths, int64_t k, int num_threads, int method) {
+py::tuple knn_py(const FloatArray& queries, const FloatArray& supports,
+                 const IndexArray& query_lengths, const IndexArray& support_lengths, int64_t k,
+                 int num_threads, int method) {
   constexpr const char* f = "knn";
   const PointsView q = points_view(queries, f, "queries");
   const PointsView s = points_view(supports, f, "supports");

@@ -38,8 +38,7 @@ std::string shape_of(const py::array& a) {
 }
 
 py::tuple weighted_svd_py(const DoubleArray& src, const DoubleArray& ref,
-                          const std::optional<DoubleArray>& weights, double eps,
-                          int num_threads) {
+                          const std::optional<DoubleArray>& weights, double eps, int num_threads) {
   constexpr const char* f = "weighted_svd";
   if (src.ndim() != 3 || src.shape(2) != 3) bad_shape(f, "src", "(B, N, 3)", src);
   const Index B = src.shape(0), n = src.shape(1);
@@ -76,8 +75,7 @@ FsrKnnSpace parse_knn_space(const std::string& s) {
   if (s == "compat") return FsrKnnSpace::Compat;
   if (s == "xyz") return FsrKnnSpace::Xyz;
   if (s == "score") return FsrKnnSpace::Score;
-  throw std::invalid_argument("fsr: knn_space must be 'compat', 'xyz' or 'score', got '" + s +
-                              "'");
+  throw std::invalid_argument("fsr: knn_space must be 'compat', 'xyz' or 'score', got '" + s + "'");
 }
 
 template <class T>
@@ -86,13 +84,14 @@ py::array_t<T> vec_to_numpy(std::vector<T>&& v, std::vector<py::ssize_t> shape) 
 }
 
 py::dict fsr_py(const DoubleArray& src, const DoubleArray& ref,
-                const std::optional<DoubleArray>& scores, const std::optional<FloatArray>& src_feats,
+                const std::optional<DoubleArray>& scores,
+                const std::optional<FloatArray>& src_feats,
                 const std::optional<FloatArray>& ref_feats, double acceptance_radius,
-                double compat_radius, double nms_radius, double seed_ratio, Index k,
-                double sigma_s, int refine_steps, const std::string& seed_score,
-                const std::string& knn_space, int power_iterations, double power_tol,
-                bool cm_zero_diag, bool cm_length, Index max_corr, Index spectral_max,
-                double svd_eps, int num_threads, bool return_hypotheses) {
+                double compat_radius, double nms_radius, double seed_ratio, Index k, double sigma_s,
+                int refine_steps, const std::string& seed_score, const std::string& knn_space,
+                int power_iterations, double power_tol, bool cm_zero_diag, bool cm_length,
+                Index max_corr, Index spectral_max, double svd_eps, int num_threads,
+                bool return_hypotheses) {
   constexpr const char* f = "fsr";
   if (src.ndim() != 2 || src.shape(1) != 3) bad_shape(f, "src_corr", "(N, 3)", src);
   const Index n = src.shape(0);
@@ -157,8 +156,8 @@ py::dict fsr_py(const DoubleArray& src, const DoubleArray& ref,
   out["num_inliers"] = r.num_inliers;
   const auto S = static_cast<py::ssize_t>(r.seed_idx.size());
   const auto nk = static_cast<py::ssize_t>(r.k_used);
-  out["inlier_mask"] = vec_to_numpy(std::move(r.inlier_mask), {static_cast<py::ssize_t>(n)})
-                           .attr("astype")("bool");
+  out["inlier_mask"] =
+      vec_to_numpy(std::move(r.inlier_mask), {static_cast<py::ssize_t>(n)}).attr("astype")("bool");
   out["used_idx"] = vec_to_numpy(std::move(r.used_idx), {static_cast<py::ssize_t>(r.num_used)});
   out["seed_idx"] = vec_to_numpy(std::move(r.seed_idx), {S});
   out["hyp_inliers"] = vec_to_numpy(std::move(r.hyp_inliers), {S});
@@ -171,8 +170,7 @@ py::dict fsr_py(const DoubleArray& src, const DoubleArray& ref,
   out["spectral"] = vec_to_numpy(std::move(r.spectral), {ns});
   if (return_hypotheses) {
     out["hypotheses"] = vec_to_numpy(std::move(r.hypotheses), {S, 4, 4});
-    out["hypothesis_ok"] =
-        vec_to_numpy(std::move(r.hypothesis_ok), {S}).attr("astype")("bool");
+    out["hypothesis_ok"] = vec_to_numpy(std::move(r.hypothesis_ok), {S}).attr("astype")("bool");
     out["consensus"] = vec_to_numpy(std::move(r.consensus), {S, nk});
     out["consensus_weights"] = vec_to_numpy(std::move(r.consensus_weights), {S, nk});
   }
@@ -194,7 +192,8 @@ void bind_registration(py::module_& m) {
         "knn_space"_a = "compat", "power_iterations"_a = 10, "power_tol"_a = 1e-6,
         "cm_zero_diag"_a = false, "cm_length"_a = true, "max_corr"_a = 5000,
         "spectral_max"_a = 1000, "svd_eps"_a = kSvdEps, "num_threads"_a = 0,
-        "return_hypotheses"_a = false, "FSR (paper Section 3.4); returns a dict (see oaaformer.registration.fsr).");
+        "return_hypotheses"_a = false,
+        "FSR (paper Section 3.4); returns a dict (see oaaformer.registration.fsr).");
 }
 
 }  // namespace oaaformer::bindings

@@ -7,5 +7,5 @@ void register_all(pybind11::module_& m);
 
 void bind_ops(pybind11::module_& m);  // bind_ops.cpp: grid_subsample, radius_neighbors, knn
 void bind_registration(pybind11::module_& m);  // bind_registration.cpp: weighted_svd, fsr_register
-void bind_kpconv(pybind11::module_& m);  // bind_kpconv.cpp: kpconv_aggregate (CPU inference)
+void bind_kpconv(pybind11::module_& m);        // bind_kpconv.cpp: kpconv_aggregate (CPU inference)
 }  // namespace oaaformer::bindings

@@ -19,7 +19,8 @@ using IndexArray = py::array_t<int64_t, py::array::c_style | py::array::forcecas
 inline PointsView points_view(const FloatArray& a, const char* func, const char* arg) {
   if (a.ndim() != 2 || a.shape(1) != 3) {
     std::string got = "ndim " + std::to_string(a.ndim());
-    if (a.ndim() == 2) got = "shape (" + std::to_string(a.shape(0)) + ", " + std::to_string(a.shape(1)) + ")";
+    if (a.ndim() == 2)
+      got = "shape (" + std::to_string(a.shape(0)) + ", " + std::to_string(a.shape(1)) + ")";
     throw std::invalid_argument(std::string(func) + ": " + arg + " must be (N, 3), got " + got);
   }
   return PointsView{a.data(), static_cast<Index>(a.shape(0))};

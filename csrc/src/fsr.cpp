@@ -77,23 +77,23 @@ void validate(const double* src, const double* ref, Index n, const double* score
   if (dim > 0 && n > 0 && (src_feats == nullptr || ref_feats == nullptr)) {
     fail("src_feats and ref_feats must both be given (or both omitted)");
   }
-  check_option(std::isfinite(o.acceptance_radius) && o.acceptance_radius > 0,
-               "acceptance_radius", "a finite number > 0", o.acceptance_radius);
+  check_option(std::isfinite(o.acceptance_radius) && o.acceptance_radius > 0, "acceptance_radius",
+               "a finite number > 0", o.acceptance_radius);
   check_option(std::isfinite(o.compat_radius), "compat_radius",
                "finite (<= 0 means acceptance_radius)", o.compat_radius);
   check_option(std::isfinite(o.nms_radius), "nms_radius", "finite (< 0 means acceptance_radius)",
                o.nms_radius);
-  check_option(std::isfinite(o.seed_ratio) && o.seed_ratio > 0 && o.seed_ratio <= 1,
-               "seed_ratio", "in (0, 1]", o.seed_ratio);
+  check_option(std::isfinite(o.seed_ratio) && o.seed_ratio > 0 && o.seed_ratio <= 1, "seed_ratio",
+               "in (0, 1]", o.seed_ratio);
   check_option(o.k >= 3, "k", ">= 3", static_cast<double>(o.k));
   check_option(std::isfinite(o.sigma_s) && o.sigma_s >= 0, "sigma_s", "a finite number >= 0",
                o.sigma_s);
   check_option(o.refine_steps >= 0, "refine_steps", ">= 0", o.refine_steps);
   check_option(o.power_iterations >= 1, "power_iterations", ">= 1", o.power_iterations);
-  check_option(std::isfinite(o.power_tol) && o.power_tol >= 0, "power_tol",
-               "a finite number >= 0", o.power_tol);
-  check_option(o.spectral_max <= 0 || o.spectral_max >= 3, "spectral_max",
-               "<= 0 (exact) or >= 3", static_cast<double>(o.spectral_max));
+  check_option(std::isfinite(o.power_tol) && o.power_tol >= 0, "power_tol", "a finite number >= 0",
+               o.power_tol);
+  check_option(o.spectral_max <= 0 || o.spectral_max >= 3, "spectral_max", "<= 0 (exact) or >= 3",
+               static_cast<double>(o.spectral_max));
   check_option(std::isfinite(o.svd_eps) && o.svd_eps >= 0, "svd_eps", "a finite number >= 0",
                o.svd_eps);
   const int ss = static_cast<int>(o.seed_score), ks = static_cast<int>(o.knn_space);
@@ -157,9 +157,8 @@ std::vector<Index> top_by_z(const std::vector<double>& z, Index m) {
   std::vector<Index> order(z.size());
   std::iota(order.begin(), order.end(), Index(0));
   if (m < static_cast<Index>(order.size())) {
-    std::nth_element(order.begin(), order.begin() + m, order.end(), [&](Index a, Index b) {
-      return z[a] > z[b] || (z[a] == z[b] && a < b);
-    });
+    std::nth_element(order.begin(), order.begin() + m, order.end(),
+                     [&](Index a, Index b) { return z[a] > z[b] || (z[a] == z[b] && a < b); });
     order.resize(static_cast<size_t>(m));
   }
   std::sort(order.begin(), order.end());
@@ -168,8 +167,8 @@ std::vector<Index> top_by_z(const std::vector<double>& z, Index m) {
 
 // Leading eigenvector of M over the rows of `c` (the spectral step); see the header
 // comment for the anchor (Nystrom) variant used when n > spectral_max.
-std::vector<double> spectral_vector(const Soa& c, const std::vector<double>* z,
-                                    const FsrOptions& o, float inv_dc2, int threads) {
+std::vector<double> spectral_vector(const Soa& c, const std::vector<double>* z, const FsrOptions& o,
+                                    float inv_dc2, int threads) {
   const Index n = c.size();
   const SoaView cv = c.view();
   std::vector<double> v(static_cast<size_t>(n));
@@ -254,7 +253,8 @@ std::vector<double> spectral_vector(const Soa& c, const std::vector<double>* z,
   double sq = 0.0;
   for (Index i = 0; i < n; ++i) sq += v[i] * v[i];
   const double nrm = std::sqrt(sq);
-  if (nrm < 1e-12) {  // nothing compatible with the anchors: uniform, as power_iteration.h for A = 0
+  if (nrm <
+      1e-12) {  // nothing compatible with the anchors: uniform, as power_iteration.h for A = 0
     std::fill(v.begin(), v.end(), 1.0 / std::sqrt(static_cast<double>(n)));
   } else {
     for (auto& x : v) x /= nrm;
@@ -411,8 +411,8 @@ FsrResult fsr_register(const double* src, const double* ref, Index n, const doub
   }
   std::sort(seeds.begin(), seeds.end(),
             [&](Index a, Index b) { return s[a] > s[b] || (s[a] == s[b] && a < b); });
-  const Index max_seeds =
-      std::max<Index>(1, static_cast<Index>(std::ceil(o.seed_ratio * static_cast<double>(N) - 1e-9)));
+  const Index max_seeds = std::max<Index>(
+      1, static_cast<Index>(std::ceil(o.seed_ratio * static_cast<double>(N) - 1e-9)));
   if (static_cast<Index>(seeds.size()) > max_seeds) seeds.resize(static_cast<size_t>(max_seeds));
   const Index S = static_cast<Index>(seeds.size());
   const Index k = std::min(o.k, N);
@@ -491,8 +491,8 @@ FsrResult fsr_register(const double* src, const double* ref, Index n, const doub
         float p[3], q[3];
         W.point(sd, p, q);
         // M_ss = 1 - 0 = 1 > 0, so the seed is among the positive entries; rank it first.
-        const Index npos = fsr_detail::compat_row_positive(p, q, wv, N, inv_dc2, row.data(),
-                                                           cand.data());
+        const Index npos =
+            fsr_detail::compat_row_positive(p, q, wv, N, inv_dc2, row.data(), cand.data());
         row[sd] = std::numeric_limits<float>::infinity();
         auto better = [&](Index a, Index b) {
           return row[a] > row[b] || (row[a] == row[b] && (z[a] > z[b] || (z[a] == z[b] && a < b)));
@@ -510,8 +510,9 @@ FsrResult fsr_register(const double* src, const double* ref, Index n, const doub
             if (!(row[j] > 0.0f)) zero_rows.push_back(j);
           }
           const Index need = k - npos;
-          std::partial_sort(zero_rows.begin(), zero_rows.begin() + need, zero_rows.end(),
-                            [&](Index a, Index b) { return z[a] > z[b] || (z[a] == z[b] && a < b); });
+          std::partial_sort(
+              zero_rows.begin(), zero_rows.begin() + need, zero_rows.end(),
+              [&](Index a, Index b) { return z[a] > z[b] || (z[a] == z[b] && a < b); });
           std::copy(zero_rows.begin(), zero_rows.begin() + need, mem + npos);
         }
       }
@@ -536,12 +537,12 @@ FsrResult fsr_register(const double* src, const double* ref, Index n, const doub
           if (use_length && b != a) {
             const double* pb = src + 3 * rows[b];
             const double* qb = ref + 3 * rows[b];
-            const double dp = std::sqrt((pa[0] - pb[0]) * (pa[0] - pb[0]) +
-                                        (pa[1] - pb[1]) * (pa[1] - pb[1]) +
-                                        (pa[2] - pb[2]) * (pa[2] - pb[2]));
-            const double dq = std::sqrt((qa[0] - qb[0]) * (qa[0] - qb[0]) +
-                                        (qa[1] - qb[1]) * (qa[1] - qb[1]) +
-                                        (qa[2] - qb[2]) * (qa[2] - qb[2]));
+            const double dp =
+                std::sqrt((pa[0] - pb[0]) * (pa[0] - pb[0]) + (pa[1] - pb[1]) * (pa[1] - pb[1]) +
+                          (pa[2] - pb[2]) * (pa[2] - pb[2]));
+            const double dq =
+                std::sqrt((qa[0] - qb[0]) * (qa[0] - qb[0]) + (qa[1] - qb[1]) * (qa[1] - qb[1]) +
+                          (qa[2] - qb[2]) * (qa[2] - qb[2]));
             const double e = dp - dq;
             L = std::max(0.0, 1.0 - e * e / (dc * dc));
           }
@@ -622,8 +623,9 @@ FsrResult fsr_register(const double* src, const double* ref, Index n, const doub
     cur = weighted_svd(src, ref, z.data(), N, o.svd_eps, used.data());
     if (!cur.ok) {
       res.status = 2;
-      res.message = "degenerate input: every hypothesis and the weighted SVD on all "
-                    "correspondences are degenerate (collinear or coincident points)";
+      res.message =
+          "degenerate input: every hypothesis and the weighted SVD on all "
+          "correspondences are degenerate (collinear or coincident points)";
       return res;
     }
     res.status = 1;

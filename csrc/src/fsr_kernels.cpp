@@ -24,15 +24,14 @@ namespace oaaformer::fsr_detail {
 
 namespace {
 
-void compat_row_scalar(const float* pi, const float* qi, const SoaView& c, Index n,
-                       float inv_dc2, float* out) {
+void compat_row_scalar(const float* pi, const float* qi, const SoaView& c, Index n, float inv_dc2,
+                       float* out) {
   for (Index j = 0; j < n; ++j) {
     out[j] = compat_scalar(pi, qi, c.px[j], c.py[j], c.pz[j], c.qx[j], c.qy[j], c.qz[j], inv_dc2);
   }
 }
 
-Index count_inliers_scalar(const float* Rt, const SoaView& c, Index n, float tau2,
-                           uint8_t* flags) {
+Index count_inliers_scalar(const float* Rt, const SoaView& c, Index n, float tau2, uint8_t* flags) {
   Index count = 0;
   for (Index j = 0; j < n; ++j) {
     const bool in = inlier_scalar(Rt, c.px[j], c.py[j], c.pz[j], c.qx[j], c.qy[j], c.qz[j], tau2);
@@ -78,8 +77,8 @@ inline void store_flags(unsigned bits, Index lanes, uint8_t* flags) {
 #ifdef OAA_FSR_X86
 // AVX-512: 16 lanes, the tail through masked loads/stores so every element takes this path.
 __attribute__((target("avx512f"))) void compat_row_avx512(const float* pi, const float* qi,
-                                                          const SoaView& c, Index n,
-                                                          float inv_dc2, float* out) {
+                                                          const SoaView& c, Index n, float inv_dc2,
+                                                          float* out) {
   const __m512 pix = _mm512_set1_ps(pi[0]), piy = _mm512_set1_ps(pi[1]),
                piz = _mm512_set1_ps(pi[2]);
   const __m512 qix = _mm512_set1_ps(qi[0]), qiy = _mm512_set1_ps(qi[1]),
@@ -106,12 +105,11 @@ __attribute__((target("avx512f"))) void compat_row_avx512(const float* pi, const
 }
 
 __attribute__((target("avx512f"))) Index count_inliers_avx512(const float* Rt, const SoaView& c,
-                                                              Index n, float tau2,
-                                                              uint8_t* flags) {
+                                                              Index n, float tau2, uint8_t* flags) {
   __m512 r[9];
   for (int i = 0; i < 9; ++i) r[i] = _mm512_set1_ps(Rt[i]);
-  const __m512 t0 = _mm512_set1_ps(Rt[9]), t1 = _mm512_set1_ps(Rt[10]),
-               t2 = _mm512_set1_ps(Rt[11]), tau = _mm512_set1_ps(tau2);
+  const __m512 t0 = _mm512_set1_ps(Rt[9]), t1 = _mm512_set1_ps(Rt[10]), t2 = _mm512_set1_ps(Rt[11]),
+               tau = _mm512_set1_ps(tau2);
   Index count = 0;
   for (Index j = 0; j < n; j += 16) {
     const Index left = n - j;
@@ -142,10 +140,11 @@ __attribute__((target("avx512f"))) Index count_inliers_avx512(const float* Rt, c
   return count;
 }
 
-
-__attribute__((target("avx512f"))) Index compat_row_positive_avx512(
-    const float* pi, const float* qi, const SoaView& c, Index n, float inv_dc2, float* out,
-    int32_t* idx) {
+__attribute__((target("avx512f"))) Index compat_row_positive_avx512(const float* pi,
+                                                                    const float* qi,
+                                                                    const SoaView& c, Index n,
+                                                                    float inv_dc2, float* out,
+                                                                    int32_t* idx) {
   compat_row_avx512(pi, qi, c, n, inv_dc2, out);
   const __m512 zero = _mm512_setzero_ps();
   const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
@@ -153,8 +152,8 @@ __attribute__((target("avx512f"))) Index compat_row_positive_avx512(
   for (Index j = 0; j < n; j += 16) {
     const Index left = n - j;
     const __mmask16 k = left >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << left) - 1u);
-    const __mmask16 pos = _mm512_mask_cmp_ps_mask(k, _mm512_maskz_loadu_ps(k, out + j), zero,
-                                                  _CMP_GT_OQ);
+    const __mmask16 pos =
+        _mm512_mask_cmp_ps_mask(k, _mm512_maskz_loadu_ps(k, out + j), zero, _CMP_GT_OQ);
     const __m512i ids = _mm512_add_epi32(_mm512_set1_epi32(static_cast<int>(j)), lane);
     _mm512_mask_compressstoreu_epi32(idx + count, pos, ids);
     count += __builtin_popcount(static_cast<unsigned>(pos));
@@ -162,8 +161,7 @@ __attribute__((target("avx512f"))) Index compat_row_positive_avx512(
   return count;
 }
 
-__attribute__((target("avx512f"))) double dot16_avx512(const float* a, const double* x,
-                                                       Index n) {
+__attribute__((target("avx512f"))) double dot16_avx512(const float* a, const double* x, Index n) {
   __m512d lo = _mm512_setzero_pd(), hi = _mm512_setzero_pd();
   Index j = 0;
   for (; j + 16 <= n; j += 16) {
@@ -215,12 +213,12 @@ __attribute__((target("avx2"))) void compat_row_avx2(const float* pi, const floa
   }
 }
 
-__attribute__((target("avx2"))) Index count_inliers_avx2(const float* Rt, const SoaView& c,
-                                                         Index n, float tau2, uint8_t* flags) {
+__attribute__((target("avx2"))) Index count_inliers_avx2(const float* Rt, const SoaView& c, Index n,
+                                                         float tau2, uint8_t* flags) {
   __m256 r[9];
   for (int i = 0; i < 9; ++i) r[i] = _mm256_set1_ps(Rt[i]);
-  const __m256 t0 = _mm256_set1_ps(Rt[9]), t1 = _mm256_set1_ps(Rt[10]),
-               t2 = _mm256_set1_ps(Rt[11]), tau = _mm256_set1_ps(tau2);
+  const __m256 t0 = _mm256_set1_ps(Rt[9]), t1 = _mm256_set1_ps(Rt[10]), t2 = _mm256_set1_ps(Rt[11]),
+               tau = _mm256_set1_ps(tau2);
   Index count = 0;
   for (Index j = 0; j < n; j += 8) {
     const Index left = n - j;
@@ -251,7 +249,6 @@ __attribute__((target("avx2"))) Index count_inliers_avx2(const float* Rt, const 
   }
   return count;
 }
-
 
 __attribute__((target("avx2"))) Index compat_row_positive_avx2(const float* pi, const float* qi,
                                                                const SoaView& c, Index n,
@@ -314,9 +311,12 @@ void compat_row(const float* pi, const float* qi, const SoaView& c, Index n, flo
                 float* out) {
 #ifdef OAA_FSR_X86
   switch (path()) {
-    case Path::Avx512: return compat_row_avx512(pi, qi, c, n, inv_dc2, out);
-    case Path::Avx2: return compat_row_avx2(pi, qi, c, n, inv_dc2, out);
-    default: break;
+    case Path::Avx512:
+      return compat_row_avx512(pi, qi, c, n, inv_dc2, out);
+    case Path::Avx2:
+      return compat_row_avx2(pi, qi, c, n, inv_dc2, out);
+    default:
+      break;
   }
 #endif
   compat_row_scalar(pi, qi, c, n, inv_dc2, out);
@@ -325,9 +325,12 @@ void compat_row(const float* pi, const float* qi, const SoaView& c, Index n, flo
 Index count_inliers(const float* Rt, const SoaView& c, Index n, float tau2, uint8_t* flags) {
 #ifdef OAA_FSR_X86
   switch (path()) {
-    case Path::Avx512: return count_inliers_avx512(Rt, c, n, tau2, flags);
-    case Path::Avx2: return count_inliers_avx2(Rt, c, n, tau2, flags);
-    default: break;
+    case Path::Avx512:
+      return count_inliers_avx512(Rt, c, n, tau2, flags);
+    case Path::Avx2:
+      return count_inliers_avx2(Rt, c, n, tau2, flags);
+    default:
+      break;
   }
 #endif
   return count_inliers_scalar(Rt, c, n, tau2, flags);
@@ -337,9 +340,12 @@ Index compat_row_positive(const float* pi, const float* qi, const SoaView& c, In
                           float inv_dc2, float* out, int32_t* idx) {
 #ifdef OAA_FSR_X86
   switch (path()) {
-    case Path::Avx512: return compat_row_positive_avx512(pi, qi, c, n, inv_dc2, out, idx);
-    case Path::Avx2: return compat_row_positive_avx2(pi, qi, c, n, inv_dc2, out, idx);
-    default: break;
+    case Path::Avx512:
+      return compat_row_positive_avx512(pi, qi, c, n, inv_dc2, out, idx);
+    case Path::Avx2:
+      return compat_row_positive_avx2(pi, qi, c, n, inv_dc2, out, idx);
+    default:
+      break;
   }
 #endif
   return compat_row_positive_scalar(pi, qi, c, n, inv_dc2, out, idx);
@@ -348,9 +354,12 @@ Index compat_row_positive(const float* pi, const float* qi, const SoaView& c, In
 double dot16(const float* a, const double* x, Index n) {
 #ifdef OAA_FSR_X86
   switch (path()) {
-    case Path::Avx512: return dot16_avx512(a, x, n);
-    case Path::Avx2: return dot16_avx2(a, x, n);
-    default: break;
+    case Path::Avx512:
+      return dot16_avx512(a, x, n);
+    case Path::Avx2:
+      return dot16_avx2(a, x, n);
+    default:
+      break;
   }
 #endif
   return dot16_scalar(a, x, n);
@@ -372,9 +381,12 @@ bool force_simd_path(const char* name) {
 const char* simd_path() {
 #ifdef OAA_FSR_X86
   switch (path()) {
-    case Path::Avx512: return "avx512";
-    case Path::Avx2: return "avx2";
-    default: break;
+    case Path::Avx512:
+      return "avx512";
+    case Path::Avx2:
+      return "avx2";
+    default:
+      break;
   }
 #endif
   return "scalar";

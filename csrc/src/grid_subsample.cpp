@@ -36,8 +36,10 @@ void bounds(const float* p, Index n, int threads, float lo[3], float hi[3]) {
 #pragma omp parallel for num_threads(threads) if (threads > 1 && n > 65536) schedule(static) \
     reduction(min : lo0, lo1, lo2) reduction(max : hi0, hi1, hi2)
   for (Index i = 0; i < n; ++i) {
-    lo0 = std::min(lo0, p[3 * i]), lo1 = std::min(lo1, p[3 * i + 1]), lo2 = std::min(lo2, p[3 * i + 2]);
-    hi0 = std::max(hi0, p[3 * i]), hi1 = std::max(hi1, p[3 * i + 1]), hi2 = std::max(hi2, p[3 * i + 2]);
+    lo0 = std::min(lo0, p[3 * i]), lo1 = std::min(lo1, p[3 * i + 1]),
+    lo2 = std::min(lo2, p[3 * i + 2]);
+    hi0 = std::max(hi0, p[3 * i]), hi1 = std::max(hi1, p[3 * i + 1]),
+    hi2 = std::max(hi2, p[3 * i + 2]);
   }
   lo[0] = lo0, lo[1] = lo1, lo[2] = lo2, hi[0] = hi0, hi[1] = hi1, hi[2] = hi2;
 }
@@ -110,7 +112,8 @@ std::vector<std::pair<size_t, size_t>> rehash_points(size_t m) {
     std::unordered_map<std::size_t, char> probe;
     std::vector<std::pair<size_t, size_t>> t = {{0, probe.bucket_count()}};
     for (size_t i = 0; i < target; ++i) {
-      probe.emplace(i, 0);  // a rehash happens before the insertion: element i lands in the new buckets
+      probe.emplace(
+          i, 0);  // a rehash happens before the insertion: element i lands in the new buckets
       if (probe.bucket_count() == t.back().second) continue;
       if (t.back().first == i) {
         t.back().second = probe.bucket_count();
@@ -298,7 +301,8 @@ bool subsample_cloud(const float* p, Index n, float voxel, int threads, std::vec
     return true;
   }
   out.resize(voxels * 3);
-  for (size_t w = 0; w < voxels; ++w) std::copy_n(&sorted[3 * size_t(inserted[at[w]])], 3, &out[3 * w]);
+  for (size_t w = 0; w < voxels; ++w)
+    std::copy_n(&sorted[3 * size_t(inserted[at[w]])], 3, &out[3 * w]);
   return true;
 }
 
@@ -311,12 +315,14 @@ GridSubsampleResult grid_subsample(PointsView points, LengthsView lengths, doubl
   const float voxel = static_cast<float>(voxel_size);
   if (!(voxel > 0.f) || !std::isfinite(voxel)) {
     std::ostringstream os;
-    os << kFunc << ": voxel_size must be within the float32 range (the voxel arithmetic is float32), "
+    os << kFunc
+       << ": voxel_size must be within the float32 range (the voxel arithmetic is float32), "
        << "got " << voxel_size;
     throw std::invalid_argument(os.str());
   }
   check_points(kFunc, "points", points);
-  const std::vector<Index> offsets = check_lengths(kFunc, "lengths", lengths, points.rows, "points");
+  const std::vector<Index> offsets =
+      check_lengths(kFunc, "lengths", lengths, points.rows, "points");
   const int threads = resolve_threads(num_threads);
   const Index B = lengths.size;
   for (Index b = 0; b < B; ++b) {

@@ -13,17 +13,19 @@ namespace {
 void check_neighbors(const Index* neighbors, Index size, Index ns, const char* func) {
   for (Index i = 0; i < size; ++i) {
     if (neighbors[i] < 0 || neighbors[i] > ns) {
-      throw std::invalid_argument(std::string(func) + ": neighbour index " + std::to_string(neighbors[i]) +
-                                  " outside [0, " + std::to_string(ns) + "]");
+      throw std::invalid_argument(std::string(func) + ": neighbour index " +
+                                  std::to_string(neighbors[i]) + " outside [0, " +
+                                  std::to_string(ns) + "]");
     }
   }
 }
 }  // namespace
 
 template <class T>
-void kpconv_aggregate(const T* q_points, Index nq, const T* s_points, const T* feats, const T* feat_sums,
-                      Index ns, Index c, const Index* neighbors, Index h, const T* kernel_points, Index k,
-                      double sigma, T* out, Index* count, int num_threads) {
+void kpconv_aggregate(const T* q_points, Index nq, const T* s_points, const T* feats,
+                      const T* feat_sums, Index ns, Index c, const Index* neighbors, Index h,
+                      const T* kernel_points, Index k, double sigma, T* out, Index* count,
+                      int num_threads) {
   if (!(sigma > 0)) throw std::invalid_argument("kpconv_aggregate: sigma must be positive");
   check_neighbors(neighbors, nq * h, ns, "kpconv_aggregate");
   const int threads = resolve_threads(num_threads);
@@ -40,7 +42,8 @@ void kpconv_aggregate(const T* q_points, Index nq, const T* s_points, const T* f
       const Index j = neighbors[q * h + a];
       if (j == ns) continue;  // pad (the zero shadow row)
       if (feat_sums[j] > T(0)) ++n_valid;
-      const T yx = s_points[3 * j] - qx, yy = s_points[3 * j + 1] - qy, yz = s_points[3 * j + 2] - qz;
+      const T yx = s_points[3 * j] - qx, yy = s_points[3 * j + 1] - qy,
+              yz = s_points[3 * j + 2] - qz;
       const T* f = feats + j * c;
       for (Index b = 0; b < k; ++b) {
         const T dx = yx - kernel_points[3 * b], dy = yy - kernel_points[3 * b + 1],
@@ -59,8 +62,8 @@ void kpconv_aggregate(const T* q_points, Index nq, const T* s_points, const T* f
 }
 
 template <class T>
-void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Index nq, Index h, T* out,
-                  int num_threads) {
+void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Index nq, Index h,
+                  T* out, int num_threads) {
   check_neighbors(neighbors, nq * h, ns, "neighbor_max");
   const int threads = resolve_threads(num_threads);
 #ifdef OAAFORMER_HAVE_OPENMP
@@ -72,8 +75,10 @@ void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Ind
     bool has_pad = h == 0;
     Index first = -1;
     for (Index a = 0; a < h; ++a) {
-      if (nb[a] == ns) has_pad = true;
-      else if (first < 0) first = nb[a];
+      if (nb[a] == ns)
+        has_pad = true;
+      else if (first < 0)
+        first = nb[a];
     }
     if (first < 0) {  // only pads (or no neighbour): the zero row
       for (Index e = 0; e < c; ++e) row[e] = T(0);
@@ -97,11 +102,13 @@ void neighbor_max(const T* feats, Index ns, Index c, const Index* neighbors, Ind
 }
 
 template <class T>
-void embedding_table_lookup(const T* rho, const T* alpha, Index n, Index k, const T* t_d, Index g_d, const T* t_a,
-                            Index g_a, Index d, double inv_d, double inv_a, int reduction, T* out,
-                            int num_threads) {
-  if (g_d < 2 || g_a < 2) throw std::invalid_argument("embedding_table_lookup: tables need >= 2 rows");
-  if (reduction != 0 && reduction != 1) throw std::invalid_argument("embedding_table_lookup: reduction 0 or 1");
+void embedding_table_lookup(const T* rho, const T* alpha, Index n, Index k, const T* t_d, Index g_d,
+                            const T* t_a, Index g_a, Index d, double inv_d, double inv_a,
+                            int reduction, T* out, int num_threads) {
+  if (g_d < 2 || g_a < 2)
+    throw std::invalid_argument("embedding_table_lookup: tables need >= 2 rows");
+  if (reduction != 0 && reduction != 1)
+    throw std::invalid_argument("embedding_table_lookup: reduction 0 or 1");
   const int threads = resolve_threads(num_threads);
   const T id = static_cast<T>(inv_d), ia = static_cast<T>(inv_a);
   auto bin = [](T u, T inv, Index g, Index& left) {
@@ -148,18 +155,23 @@ void embedding_table_lookup(const T* rho, const T* alpha, Index n, Index k, cons
   }
 }
 
-template void embedding_table_lookup<float>(const float*, const float*, Index, Index, const float*, Index,
-                                            const float*, Index, Index, double, double, int, float*, int);
-template void embedding_table_lookup<double>(const double*, const double*, Index, Index, const double*, Index,
-                                             const double*, Index, Index, double, double, int, double*, int);
+template void embedding_table_lookup<float>(const float*, const float*, Index, Index, const float*,
+                                            Index, const float*, Index, Index, double, double, int,
+                                            float*, int);
+template void embedding_table_lookup<double>(const double*, const double*, Index, Index,
+                                             const double*, Index, const double*, Index, Index,
+                                             double, double, int, double*, int);
 
-template void neighbor_max<float>(const float*, Index, Index, const Index*, Index, Index, float*, int);
-template void neighbor_max<double>(const double*, Index, Index, const Index*, Index, Index, double*, int);
+template void neighbor_max<float>(const float*, Index, Index, const Index*, Index, Index, float*,
+                                  int);
+template void neighbor_max<double>(const double*, Index, Index, const Index*, Index, Index, double*,
+                                   int);
 
-template void kpconv_aggregate<float>(const float*, Index, const float*, const float*, const float*, Index, Index,
-                                      const Index*, Index, const float*, Index, double, float*, Index*, int);
-template void kpconv_aggregate<double>(const double*, Index, const double*, const double*, const double*, Index,
-                                       Index, const Index*, Index, const double*, Index, double, double*, Index*,
-                                       int);
+template void kpconv_aggregate<float>(const float*, Index, const float*, const float*, const float*,
+                                      Index, Index, const Index*, Index, const float*, Index,
+                                      double, float*, Index*, int);
+template void kpconv_aggregate<double>(const double*, Index, const double*, const double*,
+                                       const double*, Index, Index, const Index*, Index,
+                                       const double*, Index, double, double*, Index*, int);
 
 }  // namespace oaaformer

@@ -72,9 +72,12 @@ inline void sort_keys(uint64_t* keys, size_t n) {
 class BoundedTopK {
  public:
   BoundedTopK(uint64_t* keys, size_t cap, double r2)
-      : keys_(keys), cap_(cap), r2_(r2),
+      : keys_(keys),
+        cap_(cap),
+        r2_(r2),
         r2_loose_(std::isinf(r2) ? std::numeric_limits<float>::infinity() : loosen(float(r2))),
-        r2_threshold_(std::isinf(r2) ? std::numeric_limits<float>::infinity() : float_threshold(r2)) {}
+        r2_threshold_(std::isinf(r2) ? std::numeric_limits<float>::infinity()
+                                     : float_threshold(r2)) {}
   void reset() { count_ = 0, bound_ = r2_loose_, threshold_ = r2_threshold_; }
   size_t size() const { return count_; }
   float bound() const { return bound_; }  // loosened: only for pruning
@@ -163,7 +166,9 @@ struct CloudAdaptor {
   size_t kdtree_get_point_count() const { return n; }
   float kdtree_get_pt(uint32_t i, size_t d) const { return pts[3 * size_t(i) + d]; }
   template <class BBox>
-  bool kdtree_get_bbox(BBox&) const { return false; }
+  bool kdtree_get_bbox(BBox&) const {
+    return false;
+  }
 };
 using Metric = nanoflann::L2_Simple_Adaptor<float, CloudAdaptor, float, uint32_t>;
 using Tree = nanoflann::KDTreeSingleIndexAdaptor<Metric, CloudAdaptor, 3, uint32_t>;
@@ -280,7 +285,8 @@ class CellGrid {
     for (int k = 0; k < 3; ++k) {
       const double key = floor_exact(double(q[k]) / c_) - lo_[k];
       if (key - R > 0.0) m = std::min(m, double(q[k]) - (lo_[k] + key - R) * c_);
-      if (key + R < double(ext_[k] - 1)) m = std::min(m, (lo_[k] + key + R + 1.0) * c_ - double(q[k]));
+      if (key + R < double(ext_[k] - 1))
+        m = std::min(m, (lo_[k] + key + R + 1.0) * c_ - double(q[k]));
     }
     return std::isinf(m) ? m : m - 2e-5 * c_;
   }
@@ -292,7 +298,8 @@ class CellGrid {
 
  private:
   template <class Result>
-  void scan_column(const float* q, int64_t x, int64_t y, int64_t z0, int64_t z1, Result& result) const {
+  void scan_column(const float* q, int64_t x, int64_t y, int64_t z0, int64_t z1,
+                   Result& result) const {
     const size_t row = size_t((x * ext_[1] + y) * ext_[2]);
     scan(q, start_[row + size_t(z0)], start_[row + size_t(z1) + 1], result);
   }
@@ -341,9 +348,11 @@ double knn_cell_size(const float* pts, size_t n, Index k) {
   if (n < 64) return 0.0;
   float lo[3] = {pts[0], pts[1], pts[2]}, hi[3] = {pts[0], pts[1], pts[2]};
   for (size_t i = 1; i < n; ++i) {
-    for (int d = 0; d < 3; ++d) lo[d] = std::min(lo[d], pts[3 * i + d]), hi[d] = std::max(hi[d], pts[3 * i + d]);
+    for (int d = 0; d < 3; ++d)
+      lo[d] = std::min(lo[d], pts[3 * i + d]), hi[d] = std::max(hi[d], pts[3 * i + d]);
   }
-  const double ext = std::max({double(hi[0]) - lo[0], double(hi[1]) - lo[1], double(hi[2]) - lo[2]});
+  const double ext =
+      std::max({double(hi[0]) - lo[0], double(hi[1]) - lo[1], double(hi[2]) - lo[2]});
   if (!(ext > 0.0)) return 0.0;
   double vol = 1.0;
   for (int d = 0; d < 3; ++d) vol *= std::max(double(hi[d]) - lo[d], 1e-3 * ext);
@@ -374,7 +383,8 @@ struct CloudIndex {
     pts = p, n = count;
     if (n == 0) return;
     if (method != SearchMethod::kTree) {
-      use_grid = grid.build(pts, n, radius * 1.001, method == SearchMethod::kGrid ? HUGE_VAL : 24.0);
+      use_grid =
+          grid.build(pts, n, radius * 1.001, method == SearchMethod::kGrid ? HUGE_VAL : 24.0);
     }
     if (!use_grid) build_tree();
   }
@@ -413,7 +423,9 @@ struct CloudIndex {
   // Every point of the cloud (grid only): the exact answer for a few stray queries, cheaper
   // than building a tree for them.
   template <class Result>
-  void scan_all(const float* q, Result& result) const { grid.scan_all(q, result); }
+  void scan_all(const float* q, Result& result) const {
+    grid.scan_all(q, result);
+  }
 
   // Radius search (exact on either structure).
   template <class Result>
@@ -488,7 +500,8 @@ std::vector<Index> query_order(PointsView queries, PointsView supports, LengthsV
   for (Index i = 0; i < queries.rows; ++i) order[i] = i;
   if (!same) return order;
   for (Index b = 0; b < ql.size; ++b) {
-    for (Index j = 0; j < ql[b]; ++j) order[qoff[b] + j] = qoff[b] + Index(f.clouds[b]->slot(size_t(j)));
+    for (Index j = 0; j < ql[b]; ++j)
+      order[qoff[b] + j] = qoff[b] + Index(f.clouds[b]->slot(size_t(j)));
   }
   return order;
 }
@@ -501,8 +514,9 @@ inline Index cloud_of(const std::vector<Index>& qoff, Index i) {
 void check_cloud_sizes(const char* func, const char* arg, LengthsView l) {
   for (Index b = 0; b < l.size; ++b) {
     if (l[b] >= Index(std::numeric_limits<uint32_t>::max())) {
-      throw std::invalid_argument(std::string(func) + ": " + arg + " entries must be < 2^32 - 1, got " +
-                                  std::to_string(l[b]) + " at index " + std::to_string(b));
+      throw std::invalid_argument(std::string(func) + ": " + arg +
+                                  " entries must be < 2^32 - 1, got " + std::to_string(l[b]) +
+                                  " at index " + std::to_string(b));
     }
   }
 }
@@ -574,13 +588,13 @@ Index bounded_search(PointsView queries, const Forest& f, const std::vector<Inde
 
 }  // namespace
 
-NeighborsResult radius_neighbors(PointsView queries, PointsView supports,
-                                 LengthsView query_lengths, LengthsView support_lengths,
-                                 double radius, Index max_neighbors, int num_threads,
-                                 SearchMethod method) {
+NeighborsResult radius_neighbors(PointsView queries, PointsView supports, LengthsView query_lengths,
+                                 LengthsView support_lengths, double radius, Index max_neighbors,
+                                 int num_threads, SearchMethod method) {
   constexpr const char* kFunc = "radius_neighbors";
   check_positive_finite(kFunc, "radius", radius);
-  const BatchOffsets offsets = check_search_inputs(kFunc, queries, supports, query_lengths, support_lengths);
+  const BatchOffsets offsets =
+      check_search_inputs(kFunc, queries, supports, query_lengths, support_lengths);
   const std::vector<Index>& qoff = offsets.queries;
   const std::vector<Index>& soff = offsets.supports;
   const double r2 = radius * radius;
@@ -611,8 +625,8 @@ NeighborsResult radius_neighbors(PointsView queries, PointsView supports,
   }
 
   res.indices.resize(size_t(nq) * cap);
-  const Index found = bounded_search(queries, forest, order, qoff, soff, cap, r2, threads, pad,
-                                     res.indices.data());
+  const Index found =
+      bounded_search(queries, forest, order, qoff, soff, cap, r2, threads, pad, res.indices.data());
   const size_t cols = size_t(std::max<Index>(found, 1));
   if (cols < cap) {
     // Shrink rows in place to the width actually used (row i moves left; sequential is safe).
@@ -630,15 +644,18 @@ void knn(PointsView queries, PointsView supports, LengthsView query_lengths,
          LengthsView support_lengths, Index k, int num_threads, Index* out_indices,
          float* out_sq_distances, SearchMethod method) {
   constexpr const char* kFunc = "knn";
-  if (k < 1) throw std::invalid_argument(std::string(kFunc) + ": k must be >= 1, got " + std::to_string(k));
-  const BatchOffsets offsets = check_search_inputs(kFunc, queries, supports, query_lengths, support_lengths);
+  if (k < 1)
+    throw std::invalid_argument(std::string(kFunc) + ": k must be >= 1, got " + std::to_string(k));
+  const BatchOffsets offsets =
+      check_search_inputs(kFunc, queries, supports, query_lengths, support_lengths);
   const std::vector<Index>& qoff = offsets.queries;
   const std::vector<Index>& soff = offsets.supports;
   const int threads = resolve_threads(num_threads);
   const Index nq = queries.rows, pad = supports.rows;
   if (nq == 0) return;
   if (out_indices == nullptr || out_sq_distances == nullptr) {
-    throw std::invalid_argument(std::string(kFunc) + ": output buffers must be allocated, got null");
+    throw std::invalid_argument(std::string(kFunc) +
+                                ": output buffers must be allocated, got null");
   }
   Forest forest;
   build_forest(forest, supports, soff, threads, 0.0, k, method);
@@ -653,7 +670,8 @@ void knn(PointsView queries, PointsView supports, LengthsView query_lengths,
     const size_t c = result.size();
     Index* row = out_indices + size_t(i) * kk;
     float* drow = out_sq_distances + size_t(i) * kk;
-    for (size_t j = 0; j < c; ++j) row[j] = soff[b] + Index(result.index(j)), drow[j] = result.distance(j);
+    for (size_t j = 0; j < c; ++j)
+      row[j] = soff[b] + Index(result.index(j)), drow[j] = result.distance(j);
     for (size_t j = c; j < kk; ++j) row[j] = pad, drow[j] = inf;
   };
   std::vector<char> failed(size_t(nq), 0);

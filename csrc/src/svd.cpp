@@ -18,8 +18,8 @@ Eigen::Matrix4d RigidFit::matrix() const {
   return T;
 }
 
-RigidFit weighted_svd(const double* src, const double* ref, const double* w, Index n,
-                      double eps, const Index* idx) {
+RigidFit weighted_svd(const double* src, const double* ref, const double* w, Index n, double eps,
+                      const Index* idx) {
   RigidFit fit;
   if (n < 3) return fit;
   auto row = [&](Index i) { return idx ? idx[i] : i; };
@@ -58,7 +58,7 @@ RigidFit weighted_svd(const double* src, const double* ref, const double* w, Ind
   }
   Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
   const Eigen::Vector3d s = svd.singularValues();  // descending
-  if (!(s[1] > 1e-9 * s[0])) return fit;            // collinear, coincident or H == 0
+  if (!(s[1] > 1e-9 * s[0])) return fit;           // collinear, coincident or H == 0
   const Eigen::Matrix3d& U = svd.matrixU();
   const Eigen::Matrix3d& V = svd.matrixV();
   const double det = (V * U.transpose()).determinant();
@@ -79,16 +79,16 @@ void check_finite_array(const char* arg, const double* a, Index count) {
   for (Index i = 0; i < count; ++i) {
     if (!std::isfinite(a[i])) {
       std::ostringstream os;
-      os << "weighted_svd: " << arg << " must have finite values, got " << a[i]
-         << " at flat index " << i;
+      os << "weighted_svd: " << arg << " must have finite values, got " << a[i] << " at flat index "
+         << i;
       throw std::invalid_argument(os.str());
     }
   }
 }
 }  // namespace
 
-void weighted_svd_batched(const double* src, const double* ref, const double* w, Index B,
-                          Index n, double eps, int num_threads, double* T_out, uint8_t* ok_out) {
+void weighted_svd_batched(const double* src, const double* ref, const double* w, Index B, Index n,
+                          double eps, int num_threads, double* T_out, uint8_t* ok_out) {
   if (B < 0 || n < 0) {
     throw std::invalid_argument("weighted_svd: src must be (B, N, 3) with B, N >= 0, got B=" +
                                 std::to_string(B) + ", N=" + std::to_string(n));

@@ -134,11 +134,12 @@ int main() {
     OAA_CHECK(k == 20 && static_cast<Index>(r.hypotheses.size()) == 16 * S);
     bool all_same = true;
     for (Index t = 0; t < S; ++t) {
-      const auto f = oaaformer::weighted_svd(p.src.data(), p.ref.data(),
-                                             r.consensus_weights.data() + t * k, k, 1e-5,
-                                             r.consensus.data() + t * k);
+      const auto f =
+          oaaformer::weighted_svd(p.src.data(), p.ref.data(), r.consensus_weights.data() + t * k, k,
+                                  1e-5, r.consensus.data() + t * k);
       const Eigen::Matrix4d M = f.matrix();
-      for (int e = 0; e < 16; ++e) all_same = all_same && M(e / 4, e % 4) == r.hypotheses[16 * t + e];
+      for (int e = 0; e < 16; ++e)
+        all_same = all_same && M(e / 4, e % 4) == r.hypotheses[16 * t + e];
       OAA_CHECK(r.consensus[t * k] == r.seed_idx[t]);  // the seed ranks first in its set
     }
     OAA_CHECK(all_same);
@@ -177,22 +178,23 @@ int main() {
   {
     const Problem p = make_problem(8, 50, 0.5);
     FsrOptions o;
-    const FsrResult two = oaaformer::fsr_register(p.src.data(), p.ref.data(), 2, nullptr, nullptr,
-                                                  nullptr, 0, o);
+    const FsrResult two =
+        oaaformer::fsr_register(p.src.data(), p.ref.data(), 2, nullptr, nullptr, nullptr, 0, o);
     OAA_CHECK(two.status == 2 && two.transform == Eigen::Matrix4d::Identity());
     OAA_CHECK(two.inlier_mask.size() == 2 && two.num_inliers == 0);
-    const FsrResult none = oaaformer::fsr_register(nullptr, nullptr, 0, nullptr, nullptr, nullptr,
-                                                   0, o);
+    const FsrResult none =
+        oaaformer::fsr_register(nullptr, nullptr, 0, nullptr, nullptr, nullptr, 0, o);
     OAA_CHECK(none.status == 2);
     std::vector<double> zeros(50, 0.0);
     const FsrResult z0 = oaaformer::fsr_register(p.src.data(), p.ref.data(), 50, zeros.data(),
                                                  nullptr, nullptr, 0, o);
     OAA_CHECK(z0.status == 2 && z0.transform == Eigen::Matrix4d::Identity());
     std::vector<double> line(150), same_pt(150, 1.0);
-    for (int i = 0; i < 50; ++i) line[3 * i] = 0.01 * i, line[3 * i + 1] = 0.02 * i, line[3 * i + 2] = 0;
+    for (int i = 0; i < 50; ++i)
+      line[3 * i] = 0.01 * i, line[3 * i + 1] = 0.02 * i, line[3 * i + 2] = 0;
     for (const auto* pts : {&line, &same_pt}) {
-      const FsrResult d = oaaformer::fsr_register(pts->data(), pts->data(), 50, nullptr, nullptr,
-                                                  nullptr, 0, o);
+      const FsrResult d =
+          oaaformer::fsr_register(pts->data(), pts->data(), 50, nullptr, nullptr, nullptr, 0, o);
       OAA_CHECK(d.status == 2 && d.transform == Eigen::Matrix4d::Identity());
       OAA_CHECK(!d.message.empty());
     }
@@ -229,8 +231,8 @@ int main() {
     OAA_CHECK_THROWS(call(bad), "power_iterations");
     bad = o, bad.seed_score = static_cast<oaaformer::FsrSeedScore>(7);
     OAA_CHECK_THROWS(call(bad), "seed_score");
-    OAA_CHECK_THROWS(oaaformer::fsr_register(p.src.data(), p.ref.data(), 30, nullptr,
-                                             p.fs.data(), nullptr, 8, o),
+    OAA_CHECK_THROWS(oaaformer::fsr_register(p.src.data(), p.ref.data(), 30, nullptr, p.fs.data(),
+                                             nullptr, 8, o),
                      "src_feats and ref_feats");
   }
   return oaaformer_test::finish("test_fsr");

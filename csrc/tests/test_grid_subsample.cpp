@@ -1,11 +1,11 @@
 // grid_subsample kernel vs a brute-force std::map oracle, plus degenerate and bad inputs.
 #include <algorithm>
 #include <array>
-#include <cstdint>
 #include <cmath>
+#include <cstdint>
 #include <limits>
-#include <unordered_map>
 #include <random>
+#include <unordered_map>
 #include <vector>
 
 #include "oaaformer/grid_subsample.h"
@@ -80,8 +80,10 @@ std::vector<float> sorted_rows(const std::vector<float>& p) {
   return out;
 }
 
-void check_same(const std::vector<float>& pts, const std::vector<Index>& lens, double v, int threads) {
-  const auto got = grid_subsample({pts.data(), Index(pts.size() / 3)}, {lens.data(), Index(lens.size())}, v, threads);
+void check_same(const std::vector<float>& pts, const std::vector<Index>& lens, double v,
+                int threads) {
+  const auto got = grid_subsample({pts.data(), Index(pts.size() / 3)},
+                                  {lens.data(), Index(lens.size())}, v, threads);
   const auto ref = brute_force(pts, lens, v);
   OAA_CHECK(got.lengths == ref.lengths);
   OAA_CHECK(got.points == ref.points);
@@ -139,7 +141,8 @@ int main() {
     const std::vector<Index> l = {3};
     auto r = grid_subsample({p.data(), 3}, {l.data(), 1}, 0.1, 1);
     OAA_CHECK(r.lengths == std::vector<Index>{2});
-    const std::vector<float> want = {1.f, 0.f, 0.f, (0.9f + 1.25f) * 0.5f, (0.95f + 0.85f) * 0.5f, 0.95f};
+    const std::vector<float> want = {1.f,  0.f, 0.f, (0.9f + 1.25f) * 0.5f, (0.95f + 0.85f) * 0.5f,
+                                     0.95f};
     OAA_CHECK(sorted_rows(r.points) == sorted_rows(want));
     check_same(p, l, 0.1, 2);
   }
@@ -161,9 +164,11 @@ int main() {
   // The official size_t key wraps here too (without two of these voxels meeting): the voxels are
   // the official ones, the order ascending (i, j, k), the official key being no order to follow.
   {
-    std::vector<float> p = {-4e9f, 0.f, 0.f, 4e9f, 4e9f, 4e9f, 4e9f, 4e9f, 4e9f, 0.f, 0.f, 0.f, -4e9f, -1.f, 0.f};
+    std::vector<float> p = {-4e9f, 0.f, 0.f, 4e9f, 4e9f,  4e9f, 4e9f, 4e9f,
+                            4e9f,  0.f, 0.f, 0.f,  -4e9f, -1.f, 0.f};
     const std::vector<Index> l = {5};
-    const auto got = grid_subsample({p.data(), 5}, {l.data(), 1}, 1.0, 1), ref = brute_force(p, l, 1.0);
+    const auto got = grid_subsample({p.data(), 5}, {l.data(), 1}, 1.0, 1),
+               ref = brute_force(p, l, 1.0);
     OAA_CHECK(got.lengths == ref.lengths && got.lengths == std::vector<Index>{4});
     OAA_CHECK(got.points == sorted_rows(ref.points));
   }
@@ -190,23 +195,30 @@ int main() {
   std::vector<float> p = {0.f, 0.f, 0.f, 1.f, 1.f, 1.f};
   const std::vector<Index> good = {2}, neg = {-1, 3}, short_sum = {1}, long_sum = {5};
   const PointsView pv{p.data(), 2};
-  OAA_CHECK_THROWS(grid_subsample(pv, {good.data(), 1}, 0.0, 1), "voxel_size must be a finite number > 0");
+  OAA_CHECK_THROWS(grid_subsample(pv, {good.data(), 1}, 0.0, 1),
+                   "voxel_size must be a finite number > 0");
   OAA_CHECK_THROWS(grid_subsample(pv, {good.data(), 1}, -1.0, 1), "voxel_size");
   OAA_CHECK_THROWS(grid_subsample(pv, {good.data(), 1}, std::nan(""), 1), "voxel_size");
   OAA_CHECK_THROWS(grid_subsample(pv, {good.data(), 1}, INFINITY, 1), "voxel_size");
   OAA_CHECK_THROWS(grid_subsample(pv, {neg.data(), 2}, 0.1, 1), "lengths entries must be >= 0");
-  OAA_CHECK_THROWS(grid_subsample(pv, {short_sum.data(), 1}, 0.1, 1), "lengths must sum to the rows of points (2), got sum 1");
-  OAA_CHECK_THROWS(grid_subsample(pv, {long_sum.data(), 1}, 0.1, 1), "lengths must sum to the rows of points");
+  OAA_CHECK_THROWS(grid_subsample(pv, {short_sum.data(), 1}, 0.1, 1),
+                   "lengths must sum to the rows of points (2), got sum 1");
+  OAA_CHECK_THROWS(grid_subsample(pv, {long_sum.data(), 1}, 0.1, 1),
+                   "lengths must sum to the rows of points");
   OAA_CHECK_THROWS(grid_subsample({nullptr, 2}, {good.data(), 1}, 0.1, 1), "null pointer");
   std::vector<float> bad = {0.f, std::numeric_limits<float>::quiet_NaN(), 0.f};
   const std::vector<Index> one = {1};
-  OAA_CHECK_THROWS(grid_subsample({bad.data(), 1}, {one.data(), 1}, 0.1, 1), "points must have finite coordinates, got nan at row 0, column 1");
+  OAA_CHECK_THROWS(grid_subsample({bad.data(), 1}, {one.data(), 1}, 0.1, 1),
+                   "points must have finite coordinates, got nan at row 0, column 1");
   bad[1] = -INFINITY;
   OAA_CHECK_THROWS(grid_subsample({bad.data(), 1}, {one.data(), 1}, 0.1, 1), "finite");
   std::vector<float> huge = {3e38f, 0.f, 0.f};
-  OAA_CHECK_THROWS(grid_subsample({huge.data(), 1}, {one.data(), 1}, 1e-30, 2), "voxel_size too small");
+  OAA_CHECK_THROWS(grid_subsample({huge.data(), 1}, {one.data(), 1}, 1e-30, 2),
+                   "voxel_size too small");
   // the voxel size is used as a float32 (as the official extension takes it)
-  OAA_CHECK_THROWS(grid_subsample({p.data(), 1}, {one.data(), 1}, 1e-50, 1), "within the float32 range");
-  OAA_CHECK_THROWS(grid_subsample({p.data(), 1}, {one.data(), 1}, 1e39, 1), "within the float32 range");
+  OAA_CHECK_THROWS(grid_subsample({p.data(), 1}, {one.data(), 1}, 1e-50, 1),
+                   "within the float32 range");
+  OAA_CHECK_THROWS(grid_subsample({p.data(), 1}, {one.data(), 1}, 1e39, 1),
+                   "within the float32 range");
   return oaaformer_test::finish("test_grid_subsample");
 }

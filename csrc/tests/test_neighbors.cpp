@@ -36,7 +36,8 @@ std::vector<std::vector<std::pair<float, Index>>> all_pairs(const Batch& q, cons
   Index qs = 0, ss = 0;
   for (size_t b = 0; b < q.lens.size(); ++b) {
     for (Index i = qs; i < qs + q.lens[b]; ++i) {
-      for (Index j = ss; j < ss + s.lens[b]; ++j) rows[i].push_back({sq_dist(&q.pts[3 * i], &s.pts[3 * j]), j});
+      for (Index j = ss; j < ss + s.lens[b]; ++j)
+        rows[i].push_back({sq_dist(&q.pts[3 * i], &s.pts[3 * j]), j});
       std::sort(rows[i].begin(), rows[i].end());
     }
     qs += q.lens[b], ss += s.lens[b];
@@ -48,7 +49,9 @@ NeighborsResult radius_ref(const Batch& q, const Batch& s, double r, Index maxn)
   auto rows = all_pairs(q, s);
   Index found = 0;
   for (auto& row : rows) {
-    row.erase(std::remove_if(row.begin(), row.end(), [&](auto& e) { return !(double(e.first) < r * r); }), row.end());
+    row.erase(
+        std::remove_if(row.begin(), row.end(), [&](auto& e) { return !(double(e.first) < r * r); }),
+        row.end());
     found = std::max(found, Index(row.size()));
   }
   NeighborsResult res;
@@ -56,7 +59,8 @@ NeighborsResult radius_ref(const Batch& q, const Batch& s, double r, Index maxn)
   res.cols = std::max<Index>(maxn > 0 ? std::min(found, maxn) : found, 1);
   res.indices.assign(size_t(res.rows * res.cols), Index(s.pts.size() / 3));
   for (Index i = 0; i < res.rows; ++i)
-    for (Index j = 0; j < std::min<Index>(res.cols, Index(rows[i].size())); ++j) res.indices[i * res.cols + j] = rows[i][j].second;
+    for (Index j = 0; j < std::min<Index>(res.cols, Index(rows[i].size())); ++j)
+      res.indices[i * res.cols + j] = rows[i][j].second;
   return res;
 }
 
@@ -117,7 +121,8 @@ int main() {
     const Batch s = random_batch(gen, {400, 0, 300}, -1.f, 1.f);
     const Batch q = random_batch(gen, {300, 50, 0}, -1.f, 1.f);
     for (double r : {0.1, 0.3})
-      for (Index m : {Index(0), Index(1), Index(10), Index(200)}) check_radius(q, s, r, m), check_radius(s, s, r, m);
+      for (Index m : {Index(0), Index(1), Index(10), Index(200)})
+        check_radius(q, s, r, m), check_radius(s, s, r, m);
     for (Index k : {1, 5, 32, 500}) check_knn(q, s, k);
   }
   {  // ties and duplicates, huge coordinates, a single point
@@ -185,22 +190,34 @@ int main() {
   const LengthsView lv2{two.data(), 2}, lvneg{neg.data(), 2}, lvwrong{wrong.data(), 1};
   std::vector<Index> oi(8);
   std::vector<float> od(8);
-  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), 0.0, 4, 1), "radius must be a finite number > 0");
+  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), 0.0, 4, 1),
+                   "radius must be a finite number > 0");
   OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), -2.0, 4, 1), "radius");
-  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), std::nan(""), 4, 1), "radius");
-  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), 1e300, 4, 1), "radius must be < ");
-  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), lv2, 0.1, 4, 1), "must describe the same number of clouds");
-  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), lvneg, lv2, 0.1, 4, 1), "query_lengths entries must be >= 0");
-  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), lvwrong, 0.1, 4, 1), "support_lengths must sum to the rows of supports (4)");
-  OAA_CHECK_THROWS(knn(s.view(), s.view(), s.lv(), s.lv(), 0, 1, oi.data(), od.data()), "k must be >= 1");
-  OAA_CHECK_THROWS(knn(s.view(), s.view(), lv2, s.lv(), 2, 1, oi.data(), od.data()), "must describe the same number of clouds");
-  OAA_CHECK_THROWS(knn(s.view(), s.view(), s.lv(), s.lv(), 2, 1, nullptr, nullptr), "output buffers");
+  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), std::nan(""), 4, 1),
+                   "radius");
+  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), s.lv(), 1e300, 4, 1),
+                   "radius must be < ");
+  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), lv2, 0.1, 4, 1),
+                   "must describe the same number of clouds");
+  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), lvneg, lv2, 0.1, 4, 1),
+                   "query_lengths entries must be >= 0");
+  OAA_CHECK_THROWS(radius_neighbors(s.view(), s.view(), s.lv(), lvwrong, 0.1, 4, 1),
+                   "support_lengths must sum to the rows of supports (4)");
+  OAA_CHECK_THROWS(knn(s.view(), s.view(), s.lv(), s.lv(), 0, 1, oi.data(), od.data()),
+                   "k must be >= 1");
+  OAA_CHECK_THROWS(knn(s.view(), s.view(), lv2, s.lv(), 2, 1, oi.data(), od.data()),
+                   "must describe the same number of clouds");
+  OAA_CHECK_THROWS(knn(s.view(), s.view(), s.lv(), s.lv(), 2, 1, nullptr, nullptr),
+                   "output buffers");
   Batch nan = s;
   nan.pts[7] = std::numeric_limits<float>::quiet_NaN();
-  OAA_CHECK_THROWS(radius_neighbors(nan.view(), s.view(), s.lv(), s.lv(), 0.1, 4, 1), "queries must have finite coordinates");
-  OAA_CHECK_THROWS(knn(s.view(), nan.view(), s.lv(), s.lv(), 2, 1, oi.data(), od.data()), "supports must have finite coordinates");
+  OAA_CHECK_THROWS(radius_neighbors(nan.view(), s.view(), s.lv(), s.lv(), 0.1, 4, 1),
+                   "queries must have finite coordinates");
+  OAA_CHECK_THROWS(knn(s.view(), nan.view(), s.lv(), s.lv(), 2, 1, oi.data(), od.data()),
+                   "supports must have finite coordinates");
   Batch huge = s;
   huge.pts[0] = 1e20f;
-  OAA_CHECK_THROWS(knn(s.view(), huge.view(), s.lv(), s.lv(), 2, 1, oi.data(), od.data()), "|x| <= 1e+18");
+  OAA_CHECK_THROWS(knn(s.view(), huge.view(), s.lv(), s.lv(), 2, 1, oi.data(), od.data()),
+                   "|x| <= 1e+18");
   return oaaformer_test::finish("test_neighbors");
 }

@@ -110,7 +110,8 @@ int main() {
     std::vector<Index> idx(10);
     std::vector<double> wrev(10);
     for (Index i = 0; i < 10; ++i) idx[i] = 9 - i, wrev[i] = w[9 - i];
-    const RigidFit d = oaaformer::weighted_svd(P.data(), Q.data(), wrev.data(), 10, 0.0, idx.data());
+    const RigidFit d =
+        oaaformer::weighted_svd(P.data(), Q.data(), wrev.data(), 10, 0.0, idx.data());
     OAA_CHECK_NEAR((d.R - a.R).cwiseAbs().maxCoeff(), 0.0, 1e-12);
   }
   // 3. Reflection fix: q = mirror(p) would be fit best by a reflection; R must be a rotation.
@@ -189,8 +190,8 @@ int main() {
       oaaformer::weighted_svd_batched(P.data(), Q.data(), W.data(), B, n, 1e-5, threads, T.data(),
                                       ok.data());
       for (Index b = 0; b < B; ++b) {
-        const RigidFit f =
-            oaaformer::weighted_svd(P.data() + 3 * n * b, Q.data() + 3 * n * b, W.data() + n * b, n);
+        const RigidFit f = oaaformer::weighted_svd(P.data() + 3 * n * b, Q.data() + 3 * n * b,
+                                                   W.data() + n * b, n);
         const Eigen::Matrix4d Tf = f.matrix();
         bool same = true;
         for (int r = 0; r < 4; ++r)

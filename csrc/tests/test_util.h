@@ -14,22 +14,22 @@ inline int& failures() {
   return n;
 }
 
-#define OAA_CHECK(cond)                                                           \
-  do {                                                                            \
-    if (!(cond)) {                                                                \
+#define OAA_CHECK(cond)                                                             \
+  do {                                                                              \
+    if (!(cond)) {                                                                  \
       std::fprintf(stderr, "%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #cond); \
-      ++oaaformer_test::failures();                                               \
-    }                                                                             \
+      ++oaaformer_test::failures();                                                 \
+    }                                                                               \
   } while (0)
 
-#define OAA_CHECK_NEAR(a, b, tol)                                                          \
-  do {                                                                                     \
-    const double _a = (a), _b = (b);                                                       \
-    if (!(std::fabs(_a - _b) <= (tol))) {                                                  \
+#define OAA_CHECK_NEAR(a, b, tol)                                                            \
+  do {                                                                                       \
+    const double _a = (a), _b = (b);                                                         \
+    if (!(std::fabs(_a - _b) <= (tol))) {                                                    \
       std::fprintf(stderr, "%s:%d: CHECK_NEAR failed: %s=%.10g %s=%.10g tol=%g\n", __FILE__, \
-                   __LINE__, #a, _a, #b, _b, (double)(tol));                               \
-      ++oaaformer_test::failures();                                                        \
-    }                                                                                      \
+                   __LINE__, #a, _a, #b, _b, (double)(tol));                                 \
+      ++oaaformer_test::failures();                                                          \
+    }                                                                                        \
   } while (0)
 
 // Expect fn() to throw std::invalid_argument whose message contains `needle`.

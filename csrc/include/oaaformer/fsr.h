@@ -60,11 +60,11 @@ struct FsrOptions {
 
 struct FsrResult {
   Eigen::Matrix4d transform = Eigen::Matrix4d::Identity();
-  int status = 2;               // 0 ok, 1 fallback weighted SVD, 2 identity (failed)
-  std::string message;          // human-readable reason for status != 0 ("" when ok)
-  Index num_correspondences = 0;  // N given
-  Index num_used = 0;             // after max_corr
-  Index num_inliers = 0;          // over all N with the final transform (double precision)
+  int status = 2;                    // 0 ok, 1 fallback weighted SVD, 2 identity (failed)
+  std::string message;               // human-readable reason for status != 0 ("" when ok)
+  Index num_correspondences = 0;     // N given
+  Index num_used = 0;                // after max_corr
+  Index num_inliers = 0;             // over all N with the final transform (double precision)
   std::vector<uint8_t> inlier_mask;  // (N,)
   std::vector<Index> used_idx;       // (num_used,) rows of the input that were used
   std::vector<Index> seed_idx;       // (N_s,) input rows of the seeds, in seed order

@@ -13,9 +13,9 @@ struct GridSubsampleResult {
 
 // One barycentre per occupied voxel, per cloud: the official GeoTransformer / KPConv grid
 // subsampling (grid_subsampling_cpu.cpp), its float32 arithmetic reproduced bit for bit. With v =
-// float(voxel_size) and per axis the cloud's minimum `min`: origin o = floor(min * float(1 / v)) * v
-// and voxel index i = floor((p - o) / v), all in float32 (so a point lying on a voxel face goes to
-// the side its rounding picks, as in the official code). A point whose index rounds to -1 (o an
+// float(voxel_size) and per axis the cloud's minimum `min`: origin o = floor(min * float(1 / v)) *
+// v and voxel index i = floor((p - o) / v), all in float32 (so a point lying on a voxel face goes
+// to the side its rounding picks, as in the official code). A point whose index rounds to -1 (o an
 // ulp above the minimum) joins the voxel its official linear key iX + nX * iY + nX * nY * iZ wraps
 // to (nX, nY: the indices of the maximum + 1). The barycentre is the float32 sum of the voxel's
 // points in input order times float(1.0 / count).

@@ -32,10 +32,9 @@ struct NeighborsResult {
 // max_neighbors) when max_neighbors > 0, else the largest count; K >= 1. Rows keep their K
 // nearest. Throws std::invalid_argument on bad input (non-finite points, bad lengths, batch
 // mismatch, radius <= 0 or non-finite).
-NeighborsResult radius_neighbors(PointsView queries, PointsView supports,
-                                 LengthsView query_lengths, LengthsView support_lengths,
-                                 double radius, Index max_neighbors, int num_threads,
-                                 SearchMethod method = SearchMethod::kAuto);
+NeighborsResult radius_neighbors(PointsView queries, PointsView supports, LengthsView query_lengths,
+                                 LengthsView support_lengths, double radius, Index max_neighbors,
+                                 int num_threads, SearchMethod method = SearchMethod::kAuto);
 
 // The k nearest supports of each query. Writes (queries.rows, k) entries to out_indices and
 // out_sq_distances (caller-allocated). Throws std::invalid_argument on bad input or k < 1.

@@ -22,7 +22,7 @@ struct PowerIterationInfo {
   double norm = 0.0;       // ||A v|| of the last matvec (an estimate of the leading eigenvalue)
 };
 
-constexpr int kPowerMaxIters = 10;      // SC2-PCR value
+constexpr int kPowerMaxIters = 10;  // SC2-PCR value
 constexpr double kPowerTol = 1e-6;
 
 // matvec(const double* v, double* y) computes y = A v for vectors of length n.

@@ -34,7 +34,7 @@ RigidFit weighted_svd(const double* src, const double* ref, const double* w, Ind
 // Batched: src, ref (B, n, 3), w (B, n) or nullptr. Writes T_out (B, 4, 4) row-major and
 // ok_out (B,) (1 = ok). Parallel over the batch; item b equals weighted_svd on item b alone.
 // Throws std::invalid_argument on B < 0, n < 0, or non-finite src/ref/w values.
-void weighted_svd_batched(const double* src, const double* ref, const double* w, Index B,
-                          Index n, double eps, int num_threads, double* T_out, uint8_t* ok_out);
+void weighted_svd_batched(const double* src, const double* ref, const double* w, Index B, Index n,
+                          double eps, int num_threads, double* T_out, uint8_t* ok_out);
 
 }  // namespace oaaformer
