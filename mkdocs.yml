@@ -49,7 +49,6 @@ plugins:
             docstring_options:
               warn_unknown_params: false
               warn_missing_types: false
-              warnings: false  # the docstrings are not all Google-style yet; parse what parses
 validation:
   omitted_files: warn
   absolute_links: warn

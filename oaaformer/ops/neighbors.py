@@ -42,8 +42,11 @@ def radius_neighbors(
         ``(Nq, K)`` int64 neighbour indices, numpy or torch like ``queries``.
 
     Raises:
-        TypeError / ValueError on bad input (shapes, dtypes, lengths, batch mismatch, NaN/Inf,
-        ``|x| > 1e18``, radius <= 0 or non-finite).
+        TypeError: an input that is neither a numpy array nor a CPU tensor, non-float points,
+            non-integer lengths, a radius that is not a number or a max_neighbors that is not an int.
+        ValueError: a tensor on another device, wrong shapes, negative lengths or lengths that do
+            not sum to the point counts, two batch sizes B, NaN/Inf or ``|x| > 1e18`` coordinates,
+            a radius <= 0 or non-finite.
     """
     f = "radius_neighbors"
     kind = array_kind(queries, f, "queries")
@@ -79,8 +82,11 @@ def knn(
         ``queries``.
 
     Raises:
-        TypeError / ValueError on bad input (shapes, dtypes, lengths, batch mismatch, NaN/Inf,
-        ``|x| > 1e18``, k < 1).
+        TypeError: an input that is neither a numpy array nor a CPU tensor, non-float points,
+            non-integer lengths or a k that is not an int.
+        ValueError: a tensor on another device, wrong shapes, only one of the two lengths given,
+            negative lengths or lengths that do not sum to the point counts, two batch sizes B,
+            NaN/Inf or ``|x| > 1e18`` coordinates, k < 1.
     """
     f = "knn"
     kind = array_kind(queries, f, "queries")
