@@ -16,11 +16,12 @@ if ! "$PY" -c "import cmeel" 2>/dev/null; then
 fi
 
 echo "== lint =="
-# Strict: syntax errors and undefined names. The configured rule set ([tool.ruff] in pyproject)
-# and the formatters are reported, not enforced, until the tree passes them.
-"$PY" -m ruff check --no-cache --select E9,F63,F7,F82 .
-"$PY" -m ruff check --no-cache --exit-zero --statistics .
-"$PY" -m ruff format --no-cache --check . 2>/dev/null | tail -n 1 || true
+# ruff's rules and formatter as configured in pyproject.toml, clang-format (.clang-format) over
+# csrc/ except the vendored csrc/third_party/; the dev extra pins both tools.
+"$PY" -m ruff check --no-cache .
+"$PY" -m ruff format --no-cache --check .
+find csrc -path csrc/third_party -prune -o -type f \( -name '*.h' -o -name '*.hpp' -o -name '*.cpp' -o -name '*.cc' \) \
+  -print0 | sort -z | xargs -0 "$PY" -c 'import clang_format; clang_format.clang_format()' --dry-run -Werror
 
 echo "== docs =="
 "$PY" -m mkdocs build --strict --quiet --site-dir build/site
