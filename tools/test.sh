@@ -26,14 +26,17 @@ find csrc -path csrc/third_party -prune -o -type f \( -name '*.h' -o -name '*.hp
 echo "== docs =="
 "$PY" -m mkdocs build --strict --quiet --site-dir build/site
 
+# CMake finds Eigen through this interpreter's cmeel (PYTHON may be a venv that is not on PATH)
+PY_EXE=$("$PY" -c "import sys; print(sys.executable)")
+
 echo "== ctest (Release) =="
-cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release >/dev/null
+cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE="$PY_EXE" >/dev/null
 cmake --build build/ctest -j "$JOBS" >/dev/null
 ctest --test-dir build/ctest --output-on-failure
 
 echo "== ctest (AddressSanitizer + UBSan) =="
 cmake -S . -B build/ctest-asan -DOAAFORMER_BUILD_TESTS=ON -DOAAFORMER_SANITIZE=ON \
-  -DCMAKE_BUILD_TYPE=RelWithDebInfo >/dev/null
+  -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPython_EXECUTABLE="$PY_EXE" >/dev/null
 cmake --build build/ctest-asan -j "$JOBS" >/dev/null
 ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=halt_on_error=1:print_stacktrace=1 \
   ctest --test-dir build/ctest-asan --output-on-failure
