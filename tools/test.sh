@@ -16,23 +16,27 @@ if ! "$PY" -c "import cmeel" 2>/dev/null; then
 fi
 
 echo "== lint =="
-# Strict: syntax errors and undefined names. The configured rule set ([tool.ruff] in pyproject)
-# and the formatters are reported, not enforced, until the tree passes them.
-"$PY" -m ruff check --no-cache --select E9,F63,F7,F82 .
-"$PY" -m ruff check --no-cache --exit-zero --statistics .
-"$PY" -m ruff format --no-cache --check . 2>/dev/null | tail -n 1 || true
+# ruff's rules and formatter as configured in pyproject.toml, clang-format (.clang-format) over
+# csrc/ except the vendored csrc/third_party/; the dev extra pins both tools.
+"$PY" -m ruff check --no-cache .
+"$PY" -m ruff format --no-cache --check .
+find csrc -path csrc/third_party -prune -o -type f \( -name '*.h' -o -name '*.hpp' -o -name '*.cpp' -o -name '*.cc' \) \
+  -print0 | sort -z | xargs -0 "$PY" -c 'import clang_format; clang_format.clang_format()' --dry-run -Werror
 
 echo "== docs =="
 "$PY" -m mkdocs build --strict --quiet --site-dir build/site
 
+# CMake finds Eigen through this interpreter's cmeel (PYTHON may be a venv that is not on PATH)
+PY_EXE=$("$PY" -c "import sys; print(sys.executable)")
+
 echo "== ctest (Release) =="
-cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release >/dev/null
+cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE="$PY_EXE" >/dev/null
 cmake --build build/ctest -j "$JOBS" >/dev/null
 ctest --test-dir build/ctest --output-on-failure
 
 echo "== ctest (AddressSanitizer + UBSan) =="
 cmake -S . -B build/ctest-asan -DOAAFORMER_BUILD_TESTS=ON -DOAAFORMER_SANITIZE=ON \
-  -DCMAKE_BUILD_TYPE=RelWithDebInfo >/dev/null
+  -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPython_EXECUTABLE="$PY_EXE" >/dev/null
 cmake --build build/ctest-asan -j "$JOBS" >/dev/null
 ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=halt_on_error=1:print_stacktrace=1 \
   ctest --test-dir build/ctest-asan --output-on-failure

@@ -1,10 +1,10 @@
 """Run logging: a plain-text log file, TensorBoard scalars and a JSON-lines history in the run folder."""
+
 from __future__ import annotations
 
 import json
 import time
 from pathlib import Path
-from typing import Dict, Optional
 
 
 class RunLogger:
@@ -20,6 +20,7 @@ class RunLogger:
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
+
                 self._tb = SummaryWriter(str(self.run_dir / "tb"))
             except Exception as exc:  # tensorboard missing: keep the text logs
                 self.info(f"TensorBoard disabled ({exc.__class__.__name__}: {exc})")
@@ -35,7 +36,8 @@ class RunLogger:
             try:
                 record = json.loads(line)
                 late = int(record.get("step", 0)) > step or (
-                    record.get("tag") == "val" and int(record.get("epoch", -1)) >= epoch)
+                    record.get("tag") == "val" and int(record.get("epoch", -1)) >= epoch
+                )
             except (ValueError, TypeError, AttributeError):
                 late = True
             if late:
@@ -44,6 +46,7 @@ class RunLogger:
                 kept.append(line)
         if dropped:
             from ..io.atomic import atomic_write
+
             with atomic_write(path, "w") as fh:
                 fh.write("".join(line + "\n" for line in kept))
         self._history = open(path, "a", buffering=1)
@@ -52,7 +55,7 @@ class RunLogger:
     def info(self, message: str) -> None:
         self._text.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
 
-    def scalars(self, tag: str, values: Dict[str, float], step: int, extra: Optional[dict] = None) -> None:
+    def scalars(self, tag: str, values: dict[str, float], step: int, extra: dict | None = None) -> None:
         record = {"tag": tag, "step": int(step), **{k: float(v) for k, v in values.items()}}
         if extra:
             record.update(extra)

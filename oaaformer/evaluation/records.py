@@ -17,19 +17,40 @@ metrics need), ``meta`` JSON-able values (pair identity, GT, timings). Stored pe
   ``info (6,6)`` when the benchmark has one;
 * object benchmarks (CD): ``src_points, ref_points, raw_points``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Dict, Optional, Tuple
+from typing import Any
 
 import numpy as np
 
-__all__ = ["to_numpy", "unwrap_pair_output", "model_record", "fpfh_record", "item_record",
-           "feature_sqdist", "META_KEYS"]
+__all__ = [
+    "to_numpy",
+    "unwrap_pair_output",
+    "model_record",
+    "fpfh_record",
+    "item_record",
+    "feature_sqdist",
+    "META_KEYS",
+]
 
 # item keys copied into meta when present (identity of the pair)
-META_KEYS = ("scene", "scene_name", "seq_id", "src_frame", "ref_frame", "frag_id0", "frag_id1", "frame0",
-             "frame1", "overlap", "index", "name", "pair_id")
+META_KEYS = (
+    "scene",
+    "scene_name",
+    "seq_id",
+    "src_frame",
+    "ref_frame",
+    "frag_id0",
+    "frag_id1",
+    "frame0",
+    "frame1",
+    "overlap",
+    "index",
+    "name",
+    "pair_id",
+)
 
 # item keys that may hold the clean raw cloud X (ModelNet CD)
 _RAW_KEYS = ("raw_points", "points_raw", "clean_points", "ref_clean_points")
@@ -62,23 +83,25 @@ def feature_sqdist(src_feats, ref_feats) -> np.ndarray:
     a = to_numpy(src_feats).astype(np.float64)
     b = to_numpy(ref_feats).astype(np.float64)
     if a.shape != b.shape or a.ndim != 2:
-        raise ValueError(f"feature_sqdist: src_feats and ref_feats expected equal (K, D) shapes, "
-                         f"got {a.shape} and {b.shape}")
+        raise ValueError(
+            f"feature_sqdist: src_feats and ref_feats expected equal (K, D) shapes, got {a.shape} and {b.shape}"
+        )
     return np.sum((a - b) ** 2, axis=1).astype(np.float32)
 
 
 def _req(out: Mapping[str, Any], key: str, func: str) -> Any:
     if key not in out:
-        raise KeyError(f"{func}: model output lacks {key!r} (docs/design.md, Model output contract); "
-                       f"got keys {sorted(out)}")
+        raise KeyError(
+            f"{func}: model output lacks {key!r} (docs/design.md, Model output contract); got keys {sorted(out)}"
+        )
     return out[key]
 
 
-def model_record(out: Mapping[str, Any]) -> Dict[str, np.ndarray]:
+def model_record(out: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """Arrays of one pair's model output (see the module docstring)."""
     f = "model_record"
     out = unwrap_pair_output(out)
-    rec: Dict[str, np.ndarray] = {
+    rec: dict[str, np.ndarray] = {
         "src_corr_points": to_numpy(_req(out, "src_corr_points", f)).astype(np.float32).reshape(-1, 3),
         "ref_corr_points": to_numpy(_req(out, "ref_corr_points", f)).astype(np.float32).reshape(-1, 3),
         "corr_scores": to_numpy(_req(out, "corr_scores", f)).astype(np.float32).reshape(-1),
@@ -113,7 +136,7 @@ def model_record(out: Mapping[str, Any]) -> Dict[str, np.ndarray]:
     return rec
 
 
-def fpfh_record(src_corr, ref_corr, src_feats, ref_feats) -> Dict[str, np.ndarray]:
+def fpfh_record(src_corr, ref_corr, src_feats, ref_feats) -> dict[str, np.ndarray]:
     """Arrays of an FPFH baseline pair. FPFH has no confidence: the #samples protocol ranks the
     correspondences by feature distance (``corr_scores = 1 / (1 + ||f^P - f^Q||)``) and the
     estimators get no scores (``has_scores`` false in the meta)."""
@@ -126,19 +149,19 @@ def fpfh_record(src_corr, ref_corr, src_feats, ref_feats) -> Dict[str, np.ndarra
     }
 
 
-def _first(item: Mapping[str, Any], keys) -> Optional[Any]:
+def _first(item: Mapping[str, Any], keys) -> Any | None:
     for k in keys:
         if k in item and item[k] is not None:
             return item[k]
     return None
 
 
-def item_record(item: Mapping[str, Any], keep_clouds: bool) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
+def item_record(item: Mapping[str, Any], keep_clouds: bool) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """GT arrays and identity meta of a dataset item (see the module docstring)."""
     f = "item_record"
     if "transform" not in item or item["transform"] is None:
         raise ValueError(f"{f}: the benchmark item has no ground-truth 'transform'; got keys {sorted(item)}")
-    arrays: Dict[str, np.ndarray] = {"transform_gt": to_numpy(item["transform"]).astype(np.float64).reshape(4, 4)}
+    arrays: dict[str, np.ndarray] = {"transform_gt": to_numpy(item["transform"]).astype(np.float64).reshape(4, 4)}
     if item.get("info") is not None:
         arrays["info"] = to_numpy(item["info"]).astype(np.float64).reshape(6, 6)
     rq, rp = _first(item, _ROT_REF_KEYS), _first(item, _ROT_SRC_KEYS)
@@ -154,7 +177,7 @@ def item_record(item: Mapping[str, Any], keep_clouds: bool) -> Tuple[Dict[str, n
         raw = _first(item, _RAW_KEYS)
         if raw is not None:
             arrays["raw_points"] = to_numpy(raw).astype(np.float32).reshape(-1, 3)
-    meta: Dict[str, Any] = {}
+    meta: dict[str, Any] = {}
     for k in META_KEYS:
         if k in item and item[k] is not None:
             v = item[k]

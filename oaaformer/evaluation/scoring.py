@@ -1,9 +1,10 @@
 """Per-pair metrics and the per-benchmark summary from cached records."""
+
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, Dict, List
+from typing import Any
 
 import numpy as np
 
@@ -45,8 +46,14 @@ def pair_key3(meta: Mapping[str, Any], index: int, protocol: str = "3dmatch"):
     return (pair_scene(meta, protocol), int(id0), int(id1))
 
 
-def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: Mapping[str, np.ndarray],
-               T_est: np.ndarray, protocol: str, cfg) -> Dict[str, Any]:
+def score_pair(
+    arrays: Mapping[str, np.ndarray],
+    meta: Mapping[str, Any],
+    sel: Mapping[str, np.ndarray],
+    T_est: np.ndarray,
+    protocol: str,
+    cfg,
+) -> dict[str, Any]:
     """Every metric of one pair that its record supports.
 
     Args:
@@ -60,7 +67,7 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
     """
     ev = cfg.eval
     T_gt = arrays["transform_gt"]
-    row: Dict[str, Any] = {"num_corr": int(len(sel["corr_scores"]))}
+    row: dict[str, Any] = {"num_corr": int(len(sel["corr_scores"]))}
     ir = M.inlier_ratio(sel["src_corr_points"], sel["ref_corr_points"], T_gt, ev.inlier_radius)
     row["ir"] = ir
     row["fmr"] = float(M.feature_match_success(ir, ev.fmr_threshold))
@@ -73,7 +80,7 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
             T_b = unrotate(T_est, arrays["rotation_ref"], arrays["rotation_src"])
         e2 = M.info_rmse_squared(T_b, T_gt_b, arrays["info"])
         row["rmse"] = math.sqrt(e2) if math.isfinite(e2) else float("inf")
-        row["rr"] = float(e2 < ev.rmse_threshold ** 2)
+        row["rr"] = float(e2 < ev.rmse_threshold**2)
     elif protocol == "kitti":
         row["rr"] = float(M.kitti_success(rre, rte, ev.rre_threshold, ev.rte_threshold))
     else:
@@ -81,30 +88,37 @@ def score_pair(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], sel: M
     iso_rre, iso_rte = M.isotropic_errors(T_est, T_gt)
     row["rre_iso"], row["rte_iso"] = iso_rre, iso_rte
     if "raw_points" in arrays and "src_points" in arrays:
-        row["cd"] = M.modified_chamfer_distance(arrays["src_points"], arrays["ref_points"],
-                                                arrays["raw_points"], T_est, T_gt)
+        row["cd"] = M.modified_chamfer_distance(
+            arrays["src_points"], arrays["ref_points"], arrays["raw_points"], T_est, T_gt
+        )
     if "coarse_matches" in arrays and "gt_node_corr" in arrays:
-        row["pir"] = M.patch_inlier_ratio(arrays["coarse_matches"], arrays["gt_node_corr"],
-                                          arrays.get("gt_node_overlaps"))
+        row["pir"] = M.patch_inlier_ratio(
+            arrays["coarse_matches"], arrays["gt_node_corr"], arrays.get("gt_node_overlaps")
+        )
         if {"ref_overlap", "src_overlap"} <= set(arrays):
             if {"ref_overlap_labels", "src_overlap_labels"} <= set(arrays):  # the model's overlap labels
                 ref_l, src_l = arrays["ref_overlap_labels"], arrays["src_overlap_labels"]
             else:
-                ref_l, src_l = M.overlap_labels_from_corr(arrays["gt_node_corr"], len(arrays["ref_overlap"]),
-                                                          len(arrays["src_overlap"]), arrays.get("gt_node_overlaps"))
-            row["pop"] = M.patch_overlap_precision(arrays["ref_overlap"], ref_l, arrays["src_overlap"], src_l,
-                                                   cfg.overlap.theta_o)
+                ref_l, src_l = M.overlap_labels_from_corr(
+                    arrays["gt_node_corr"],
+                    len(arrays["ref_overlap"]),
+                    len(arrays["src_overlap"]),
+                    arrays.get("gt_node_overlaps"),
+                )
+            row["pop"] = M.patch_overlap_precision(
+                arrays["ref_overlap"], ref_l, arrays["src_overlap"], src_l, cfg.overlap.theta_o
+            )
     if "coarse_matches" in arrays:
         row["num_coarse"] = int(len(arrays["coarse_matches"]))
     return row
 
 
-def _mean(values: List[float]) -> float:
+def _mean(values: list[float]) -> float:
     v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
     return float(np.mean(v)) if v else float("nan")
 
 
-def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
+def summarize(rows: list[dict[str, Any]], protocol: str, cfg) -> dict[str, Any]:
     """Benchmark summary from the per-pair rows (each row carries ``scene`` and ``key3``).
 
     3DMatch-type protocols average per scene, then over scenes (FMR / IR on every pair, RR only on
@@ -113,15 +127,16 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
     ``rr_by_overlap`` gives RR per overlap band (pooled, not per scene). Fractions are in [0, 1]
     here (the printed table shows percentages).
     """
-    out: Dict[str, Any] = {"num_pairs": len(rows)}
+    out: dict[str, Any] = {"num_pairs": len(rows)}
     if not rows:
         return out
     scenes = [r["scene"] for r in rows]
     ir = M.per_scene_mean([r["ir"] for r in rows], scenes)
     fmr = M.per_scene_mean([r["fmr"] for r in rows], scenes)
     out["ir"], out["fmr"] = ir["mean"], fmr["mean"]
-    per_scene: Dict[str, Dict[str, float]] = {s: {"ir": ir["per_scene"][s], "fmr": fmr["per_scene"][s]}
-                                               for s in ir["per_scene"]}
+    per_scene: dict[str, dict[str, float]] = {
+        s: {"ir": ir["per_scene"][s], "fmr": fmr["per_scene"][s]} for s in ir["per_scene"]
+    }
     for key in ("pir", "pop"):
         if any(key in r for r in rows):
             agg = M.per_scene_mean([r.get(key, float("nan")) for r in rows], scenes)
@@ -132,7 +147,7 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
     rr_rows = rows  # the pairs RR is computed on
     if protocol in ("3dmatch", "synthetic-scenes") and has_info:
         evaluated = rr_rows = [r for r in rows if M.is_evaluated_pair(r["key3"][1], r["key3"][2])]
-        hits: Dict[str, List[float]] = {}
+        hits: dict[str, list[float]] = {}
         for r in evaluated:
             hits.setdefault(r["scene"], []).append(r["rr"])
         rr_scene = {s: float(np.mean(v)) for s, v in hits.items()}
@@ -143,10 +158,11 @@ def summarize(rows: List[Dict[str, Any]], protocol: str, cfg) -> Dict[str, Any]:
         ok = [r for r in evaluated if r["rr"] > 0]
         out["rre_success"] = _mean([r["rre"] for r in ok])
         out["rte_success"] = _mean([r["rte"] for r in ok])
-        out["rr_protocol"] = "info-matrix RMSE < %.2f (id1 > id0 + 1)" % cfg.eval.rmse_threshold
+        out["rr_protocol"] = f"info-matrix RMSE < {cfg.eval.rmse_threshold:.2f} (id1 > id0 + 1)"
     elif protocol == "kitti":
-        k = M.kitti_metrics([r["rre"] for r in rows], [r["rte"] for r in rows], cfg.eval.rre_threshold,
-                            cfg.eval.rte_threshold)
+        k = M.kitti_metrics(
+            [r["rre"] for r in rows], [r["rte"] for r in rows], cfg.eval.rre_threshold, cfg.eval.rte_threshold
+        )
         out.update({"rr": k["rr"], "rre": k["rre"], "rte_cm": k["rte_cm"], "num_rr_pairs": k["num_pairs"]})
         out["rr_protocol"] = f"RRE < {cfg.eval.rre_threshold} deg and RTE < {cfg.eval.rte_threshold} m"
     else:

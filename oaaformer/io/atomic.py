@@ -1,11 +1,13 @@
 """Atomic file replacement: write a temporary file in the target's folder, then ``os.replace``."""
+
 from __future__ import annotations
 
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Iterator, Optional, Union
+from typing import IO
 
 __all__ = ["atomic_write"]
 
@@ -17,9 +19,16 @@ def _umask_mode() -> int:
 
 
 @contextlib.contextmanager
-def atomic_write(path: Union[str, os.PathLike], mode: str = "wb", *, prefix: Optional[str] = None,
-                 suffix: str = ".tmp", newline: Optional[str] = None, fsync: bool = False,
-                 chmod: Optional[int] = None) -> Iterator[IO]:
+def atomic_write(
+    path: str | os.PathLike,
+    mode: str = "wb",
+    *,
+    prefix: str | None = None,
+    suffix: str = ".tmp",
+    newline: str | None = None,
+    fsync: bool = False,
+    chmod: int | None = None,
+) -> Iterator[IO]:
     """Open a temporary file next to ``path``; a clean exit moves it onto ``path``.
 
     Readers see the old file or the new one, never a partial one (``os.replace`` is atomic on
@@ -29,8 +38,7 @@ def atomic_write(path: Union[str, os.PathLike], mode: str = "wb", *, prefix: Opt
     disk before the rename.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}." if prefix is None else prefix, suffix=suffix,
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}." if prefix is None else prefix, suffix=suffix, dir=path.parent)
     try:
         with os.fdopen(fd, mode, newline=newline) as fh:
             yield fh

@@ -1,8 +1,9 @@
 """Zero-padded batches of variable-length sequences (the clouds or regions of a training batch),
 so that a layer runs once per batch instead of once per cloud."""
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

@@ -1,8 +1,9 @@
 """Exact radius and k-nearest-neighbour search on packed batches (C++ core: a cell grid per cloud,
 with the nanoflann kd-tree where the grid does not suit or cannot prove a kNN answer exact)."""
+
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -12,12 +13,13 @@ from ._threads import get_num_threads
 
 
 class KnnResult(NamedTuple):
-    indices: Any       # (Nq, k) int64, padded with Ns
+    indices: Any  # (Nq, k) int64, padded with Ns
     sq_distances: Any  # (Nq, k) float32, padded with +inf
 
 
-def radius_neighbors(queries: Any, supports: Any, query_lengths: Any, support_lengths: Any,
-                     radius: float, max_neighbors: int = 0) -> Any:
+def radius_neighbors(
+    queries: Any, supports: Any, query_lengths: Any, support_lengths: Any, radius: float, max_neighbors: int = 0
+) -> Any:
     """Supports of the same cloud strictly within ``radius`` of each query.
 
     A support ``s`` qualifies for query ``q`` when ``d2 < radius**2`` with
@@ -40,8 +42,11 @@ def radius_neighbors(queries: Any, supports: Any, query_lengths: Any, support_le
         ``(Nq, K)`` int64 neighbour indices, numpy or torch like ``queries``.
 
     Raises:
-        TypeError / ValueError on bad input (shapes, dtypes, lengths, batch mismatch, NaN/Inf,
-        ``|x| > 1e18``, radius <= 0 or non-finite).
+        TypeError: an input that is neither a numpy array nor a CPU tensor, non-float points,
+            non-integer lengths, a radius that is not a number or a max_neighbors that is not an int.
+        ValueError: a tensor on another device, wrong shapes, negative lengths or lengths that do
+            not sum to the point counts, two batch sizes B, NaN/Inf or ``|x| > 1e18`` coordinates,
+            a radius <= 0 or non-finite.
     """
     f = "radius_neighbors"
     kind = array_kind(queries, f, "queries")
@@ -57,8 +62,9 @@ def radius_neighbors(queries: Any, supports: Any, query_lengths: Any, support_le
     return to_kind(out, kind)
 
 
-def knn(queries: Any, supports: Any, k: int, query_lengths: Optional[Any] = None,
-        support_lengths: Optional[Any] = None) -> KnnResult:
+def knn(
+    queries: Any, supports: Any, k: int, query_lengths: Any | None = None, support_lengths: Any | None = None
+) -> KnnResult:
     """The ``k`` nearest supports of each query (same cloud only when lengths are given).
 
     Exact search; rows sorted by increasing float32 ``d2 = (dx*dx + dy*dy) + dz*dz``, ties to
@@ -76,8 +82,11 @@ def knn(queries: Any, supports: Any, k: int, query_lengths: Optional[Any] = None
         ``queries``.
 
     Raises:
-        TypeError / ValueError on bad input (shapes, dtypes, lengths, batch mismatch, NaN/Inf,
-        ``|x| > 1e18``, k < 1).
+        TypeError: an input that is neither a numpy array nor a CPU tensor, non-float points,
+            non-integer lengths or a k that is not an int.
+        ValueError: a tensor on another device, wrong shapes, only one of the two lengths given,
+            negative lengths or lengths that do not sum to the point counts, two batch sizes B,
+            NaN/Inf or ``|x| > 1e18`` coordinates, k < 1.
     """
     f = "knn"
     kind = array_kind(queries, f, "queries")
@@ -86,8 +95,10 @@ def knn(queries: Any, supports: Any, k: int, query_lengths: Optional[Any] = None
     s = as_points(supports, f, "supports")
     kk = as_int(k, f, "k", minimum=1)
     if (query_lengths is None) != (support_lengths is None):
-        raise ValueError(f"{f}: query_lengths and support_lengths must be given together, got "
-                         f"only {'query_lengths' if support_lengths is None else 'support_lengths'}")
+        raise ValueError(
+            f"{f}: query_lengths and support_lengths must be given together, got "
+            f"only {'query_lengths' if support_lengths is None else 'support_lengths'}"
+        )
     if query_lengths is None:
         ql = np.array([len(q)], dtype=np.int64)
         sl = np.array([len(s)], dtype=np.int64)
@@ -101,5 +112,6 @@ def knn(queries: Any, supports: Any, k: int, query_lengths: Optional[Any] = None
 
 def _check_same_batch(f: str, ql: np.ndarray, sl: np.ndarray) -> None:
     if len(ql) != len(sl):
-        raise ValueError(f"{f}: query_lengths and support_lengths must have the same length B, "
-                         f"got {len(ql)} and {len(sl)}")
+        raise ValueError(
+            f"{f}: query_lengths and support_lengths must have the same length B, got {len(ql)} and {len(sl)}"
+        )

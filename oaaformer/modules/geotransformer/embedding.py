@@ -25,11 +25,12 @@ tables (the table rows are ordinary autograd outputs of the weights; :class:`_Ta
 their gradient). ``cfg.coarse.embedding_table``: ``inference`` (default: the table on the CPU when
 no gradient is needed, the exact path in training and on other devices), ``always`` or ``off``.
 """
+
 from __future__ import annotations
 
 import functools
 import math
-from typing import Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
@@ -56,7 +57,7 @@ def sinusoidal_embedding(u: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def angle_knn(points: torch.Tensor, k: int, lengths: Optional[torch.Tensor] = None) -> torch.Tensor:
+def angle_knn(points: torch.Tensor, k: int, lengths: torch.Tensor | None = None) -> torch.Tensor:
     """Indices ``(n, k') int64`` of the k' = min(k, n-1) nearest other points of each point
     (self excluded, ties to the lower index). ``points (S, n, 3)`` gives ``(S, n, k')``; with
     ``lengths (S,)`` only the first ``lengths[s]`` points of cloud s can be neighbours (padding)."""
@@ -69,7 +70,7 @@ def angle_knn(points: torch.Tensor, k: int, lengths: Optional[torch.Tensor] = No
     out = []
     chunk = max(1, (1 << 24) // max(1, 3 * n * S))
     for s in range(0, n, chunk):
-        d2 = ((points[:, s:s + chunk, None, :] - points[:, None, :, :]) ** 2).sum(-1)  # (S, c, n)
+        d2 = ((points[:, s : s + chunk, None, :] - points[:, None, :, :]) ** 2).sum(-1)  # (S, c, n)
         rows = torch.arange(s, min(s + chunk, n), device=points.device)
         d2[:, torch.arange(rows.numel(), device=points.device), rows] = float("inf")
         if lengths is not None:
@@ -79,8 +80,9 @@ def angle_knn(points: torch.Tensor, k: int, lengths: Optional[torch.Tensor] = No
 
 
 @torch.no_grad()
-def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: int, sigma_d: float,
-                      sigma_a: float) -> Tuple[torch.Tensor, torch.Tensor]:
+def embedding_indices(
+    points: torch.Tensor, knn: torch.Tensor, start: int, end: int, sigma_d: float, sigma_a: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance and angle indices of rows ``start:end``.
 
     Args:
@@ -94,14 +96,14 @@ def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: 
     if points.dim() == 2:
         rho, alpha = embedding_indices(points.unsqueeze(0), knn.unsqueeze(0), start, end, sigma_d, sigma_a)
         return rho[0], alpha[0]
-    anchors = points[:, start:end]                                         # (S, c, 3)
-    b = points.unsqueeze(1) - anchors.unsqueeze(2)                         # (S, c, n, 3)
+    anchors = points[:, start:end]  # (S, c, 3)
+    b = points.unsqueeze(1) - anchors.unsqueeze(2)  # (S, c, n, 3)
     rho = torch.linalg.norm(b, dim=-1) / sigma_d
     near = torch.gather(points, 1, knn[:, start:end].reshape(points.shape[0], -1, 1).expand(-1, -1, 3))
-    a = near.view(*knn[:, start:end].shape, 3) - anchors.unsqueeze(2)      # (S, c, k, 3)
-    a = a.unsqueeze(2)                                                     # (S, c, 1, k, 3)
-    bb = b.unsqueeze(3)                                                    # (S, c, n, 1, 3)
-    sin = torch.linalg.norm(torch.linalg.cross(a, bb), dim=-1)            # (S, c, n, k)
+    a = near.view(*knn[:, start:end].shape, 3) - anchors.unsqueeze(2)  # (S, c, k, 3)
+    a = a.unsqueeze(2)  # (S, c, 1, k, 3)
+    bb = b.unsqueeze(3)  # (S, c, n, 1, 3)
+    sin = torch.linalg.norm(torch.linalg.cross(a, bb), dim=-1)  # (S, c, n, k)
     cos = (a * bb).sum(-1)
     alpha = torch.atan2(sin, cos) * (180.0 / (math.pi * sigma_a))
     return rho, alpha
@@ -109,19 +111,28 @@ def embedding_indices(points: torch.Tensor, knn: torch.Tensor, start: int, end: 
 
 class GeometricStructureEmbedding(nn.Module):
     """Args:
-        hidden_dim: d_h (256; KITTI 128).
-        sigma_d: distance temperature (0.2 m; KITTI 4.8 m).
-        sigma_a: angle temperature in degrees (15).
-        angle_k: k_a (3).
-        reduction_a: ``max`` (GeoTransformer's) or ``mean``.
-        table: ``inference`` (interpolated tables when no gradient is needed), ``always`` or ``off``
-            (see the module docstring).
-        table_tol: bound on each term's interpolation error (embedding units).
-        table_max_size: largest grid (rows) of a table; a cloud needing more uses the exact path.
+    hidden_dim: d_h (256; KITTI 128).
+    sigma_d: distance temperature (0.2 m; KITTI 4.8 m).
+    sigma_a: angle temperature in degrees (15).
+    angle_k: k_a (3).
+    reduction_a: ``max`` (GeoTransformer's) or ``mean``.
+    table: ``inference`` (interpolated tables when no gradient is needed), ``always`` or ``off``
+        (see the module docstring).
+    table_tol: bound on each term's interpolation error (embedding units).
+    table_max_size: largest grid (rows) of a table; a cloud needing more uses the exact path.
     """
 
-    def __init__(self, hidden_dim: int, sigma_d: float, sigma_a: float, angle_k: int, reduction_a: str = "max",
-                 table: str = "inference", table_tol: float = 1e-5, table_max_size: int = 1 << 16):
+    def __init__(
+        self,
+        hidden_dim: int,
+        sigma_d: float,
+        sigma_a: float,
+        angle_k: int,
+        reduction_a: str = "max",
+        table: str = "inference",
+        table_tol: float = 1e-5,
+        table_max_size: int = 1 << 16,
+    ):
         super().__init__()
         if reduction_a not in ("max", "mean"):
             raise ValueError(f"GeometricStructureEmbedding: reduction_a must be 'max' or 'mean', got {reduction_a!r}")
@@ -140,27 +151,44 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(hidden_dim, hidden_dim)
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
 
-    def embed(self, rho: torch.Tensor, alpha: torch.Tensor,
-              tables: Optional["EmbeddingTables"] = None) -> torch.Tensor:
+    def embed(self, rho: torch.Tensor, alpha: torch.Tensor, tables: EmbeddingTables | None = None) -> torch.Tensor:
         """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`;
         with ``tables``, interpolated: :class:`_TableLookup`)."""
         device_type = rho.device.type
-        dtype = (torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type)
-                 else self.proj_d.weight.dtype)
+        dtype = (
+            torch.get_autocast_dtype(device_type)
+            if torch.is_autocast_enabled(device_type)
+            else self.proj_d.weight.dtype
+        )
         if tables is not None:
-            out = _TableLookup.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), tables.t_d, tables.t_a,
-                                     tables.inv_d, tables.inv_a, self.reduction_a, dtype)
+            out = _TableLookup.apply(
+                rho.reshape(-1),
+                alpha.reshape(-1, alpha.shape[-1]),
+                tables.t_d,
+                tables.t_a,
+                tables.inv_d,
+                tables.inv_a,
+                self.reduction_a,
+                dtype,
+            )
             return out.view(*rho.shape, -1)
-        out = _EmbeddingProjection.apply(rho.reshape(-1), alpha.reshape(-1, alpha.shape[-1]), self.proj_d.weight,
-                                         self.proj_d.bias, self.proj_a.weight, self.proj_a.bias, self.reduction_a,
-                                         dtype)
+        out = _EmbeddingProjection.apply(
+            rho.reshape(-1),
+            alpha.reshape(-1, alpha.shape[-1]),
+            self.proj_d.weight,
+            self.proj_d.bias,
+            self.proj_a.weight,
+            self.proj_a.bias,
+            self.reduction_a,
+            dtype,
+        )
         return out.view(*rho.shape, -1)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``points (n, 3)`` -> full embedding ``(n, n, d_h)``."""
         return self.provider(points, cache=True).full()
 
-    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO) -> "GeometricEmbedding":
+    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO) -> GeometricEmbedding:
         """Row access to ``points``' embedding; ``tables``: from :meth:`tables_for` (shared by the
         clouds of a pair), None for the exact path, default: :meth:`tables_for` of this cloud."""
         return GeometricEmbedding(self, points, cache, tables)
@@ -173,7 +201,7 @@ class GeometricStructureEmbedding(nn.Module):
             return True
         return not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
 
-    def tables_for(self, clouds: Sequence[torch.Tensor]) -> Optional["EmbeddingTables"]:
+    def tables_for(self, clouds: Sequence[torch.Tensor]) -> EmbeddingTables | None:
         """Tables covering every distance within ``clouds`` (a list of ``(n, 3)``), or None where the
         exact path is to be used (mode, or a grid above ``table_max_size``)."""
         if not self.uses_tables() or not clouds:
@@ -186,7 +214,7 @@ class GeometricStructureEmbedding(nn.Module):
             span = max(float((p.amax(0) - p.amin(0)).norm()) if p.shape[0] else 0.0 for p in clouds)
         return EmbeddingTables.build(self, span / self.sigma_d, clouds[0].device)
 
-    def padded(self, clouds: Sequence[torch.Tensor], tables=AUTO) -> Optional[torch.Tensor]:
+    def padded(self, clouds: Sequence[torch.Tensor], tables=AUTO) -> torch.Tensor | None:
         """Full embeddings of S clouds as one zero-padded batch ``(S, n_max, n_max, d_h)``, in one
         pass (a handful of kernels instead of a pass per cloud); None when a cloud has no more
         than ``angle_k`` points (its angle code has fewer neighbours: use :meth:`provider`).
@@ -208,7 +236,7 @@ def _frequencies(d: int, device: torch.device, dtype: torch.dtype) -> torch.Tens
     return torch.exp(torch.arange(0, d, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / d)).to(dtype)
 
 
-def _sinusoid_codes(u: torch.Tensor, d: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+def _sinusoid_codes(u: torch.Tensor, d: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """The sin and cos halves of the interleaved code of ``u (N,)``: two ``(N, d/2)`` in ``dtype``."""
     phase = u.unsqueeze(1) * _frequencies(d, u.device, u.dtype)
     return torch.sin(phase).to(dtype), torch.cos(phase).to(dtype)
@@ -311,8 +339,7 @@ class EmbeddingTables:
         self.t_d, self.t_a, self.inv_d, self.inv_a = t_d, t_a, inv_d, inv_a
 
     @staticmethod
-    def build(module: "GeometricStructureEmbedding", rho_max: float,
-              device: torch.device) -> Optional["EmbeddingTables"]:
+    def build(module: GeometricStructureEmbedding, rho_max: float, device: torch.device) -> EmbeddingTables | None:
         """None when a grid would need more than ``module.table_max_size`` rows."""
         dtype = torch.float64 if module.proj_d.weight.dtype == torch.float64 else torch.float32
         parts = []
@@ -331,11 +358,11 @@ class EmbeddingTables:
         return EmbeddingTables(t_d, t_a, inv_d, inv_a)
 
     @property
-    def sizes(self) -> Tuple[int, int]:
+    def sizes(self) -> tuple[int, int]:
         return self.t_d.shape[0], self.t_a.shape[0]
 
 
-def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """Interpolation rows and weights of ``u (c,)`` on a grid of ``size`` rows: ``(c, 2) int64``
     (left, right) and ``(c, 2)`` (1 - f, f) in ``dtype``."""
     x = (u.to(dtype) * inv).clamp_(0.0, size - 1)
@@ -344,11 +371,12 @@ def _bins(u: torch.Tensor, inv: float, size: int, dtype: torch.dtype) -> Tuple[t
     return torch.stack([left, left + 1], 1), torch.stack([1.0 - f, f], 1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lookup_op():
     """``(float32, float64)`` C++ table lookups (``oaaformer._ext.embedding_table_lookup``), or None."""
     try:
         from oaaformer.ops._ext_loader import ext
+
         e = ext()
     except ImportError:  # pragma: no cover - only on a broken install
         return None
@@ -387,14 +415,30 @@ class _TableLookup(torch.autograd.Function):
         track = k > 0 and reduction == "max" and ctx.needs_input_grad[3]
         winner = torch.zeros(shape, dtype=torch.uint8, device=t_d.device) if track else None
         ops = _lookup_op()
-        if (ops is not None and not any(ctx.needs_input_grad[2:4]) and t_d.device.type == "cpu"
-                and dtype == t_d.dtype == t_a.dtype and dtype in (torch.float32, torch.float64)):
+        if (
+            ops is not None
+            and not any(ctx.needs_input_grad[2:4])
+            and t_d.device.type == "cpu"
+            and dtype == t_d.dtype == t_a.dtype
+            and dtype in (torch.float32, torch.float64)
+        ):
             # CPU inference: one C++ pass, the output written once (same formula; tested)
             def arr(t):
                 return t.detach().to(dtype).contiguous().numpy()
+
             op = ops[0 if dtype == torch.float32 else 1]
-            out = torch.from_numpy(op(arr(rho), arr(alpha), arr(t_d), arr(t_a), inv_d, inv_a,
-                                      0 if reduction == "max" else 1, torch.get_num_threads()))
+            out = torch.from_numpy(
+                op(
+                    arr(rho),
+                    arr(alpha),
+                    arr(t_d),
+                    arr(t_a),
+                    inv_d,
+                    inv_a,
+                    0 if reduction == "max" else 1,
+                    torch.get_num_threads(),
+                )
+            )
         else:
             out = torch.empty(shape, dtype=dtype, device=t_d.device)
             with torch.autocast(device_type=t_d.device.type, enabled=False):
@@ -465,7 +509,7 @@ class GeometricEmbedding:
         self.n = points.shape[0]
         self.tables = module.tables_for([self.points]) if tables is AUTO else tables
         self.knn = angle_knn(self.points, module.angle_k)
-        self._full: Optional[torch.Tensor] = None
+        self._full: torch.Tensor | None = None
         if cache:
             self._full = self.rows(0, self.n, use_cache=False)
 
