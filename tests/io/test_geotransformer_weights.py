@@ -108,7 +108,10 @@ def test_import_cli_loads_and_gives_the_official_outputs(
         with geotransformer_official.helper.cpu_only():
             want = official(data)
     matches = torch.stack([want["ref_node_corr_indices"], want["src_node_corr_indices"]], 1)
-    assert torch.equal(out["coarse_matches"], matches)
+    # the same superpoint matches; both sides order them by a float32 score, and two scores a few
+    # ulps apart can trade places between builds, so the order is not compared
+    assert out["coarse_matches"].shape == matches.shape
+    assert sorted(map(tuple, out["coarse_matches"].tolist())) == sorted(map(tuple, matches.tolist()))
     assert out["ref_corr_points"].shape == want["ref_corr_points"].shape
     torch.testing.assert_close(out["ref_feats_c"], want["ref_feats_c"], rtol=0, atol=1e-4)
     torch.testing.assert_close(out["transform"], want["estimated_transform"], rtol=0, atol=1e-4)
