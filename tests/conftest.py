@@ -137,3 +137,11 @@ def pytest_collection_modifyitems(config, items):
         for item in items:
             if "gpu" in item.keywords:
                 item.add_marker(skip)
+    # the optional dependencies (extras): tools/test.sh installs them all, so these run in CI
+    import importlib.util
+    for marker, module, extra in (("open3d", "open3d", "open3d"), ("viz", "matplotlib", "viz")):
+        if importlib.util.find_spec(module) is None:
+            skip = pytest.mark.skip(reason=f'needs {module}, not installed (pip install "oaaformer[{extra}]")')
+            for item in items:
+                if item.get_closest_marker(marker) is not None:
+                    item.add_marker(skip)

@@ -340,7 +340,7 @@ def _as_points(func: str, path: Path, arr, what: str) -> np.ndarray:
 def load_fragment(path: PathLike) -> np.ndarray:
     """Load a point file as ``(N,3) float32``: ``.pth`` (``torch.save`` of a numpy/torch (N,3)
     array, read by the restricted unpickler: numeric arrays only), ``.npy`` (no pickles), ``.bin``
-    (KITTI velodyne) or ``.ply`` (Open3D, imported lazily).
+    (KITTI velodyne) or ``.ply`` (:func:`oaaformer.io.read_points`: numpy, no Open3D).
 
     Raises:
         UnsafeFileError: the ``.pth`` holds other pickled objects (nothing from it runs).
@@ -361,8 +361,8 @@ def load_fragment(path: PathLike) -> np.ndarray:
         elif suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
         elif suffix == ".ply":
-            import open3d as o3d
-            arr = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+            from oaaformer.io import read_points
+            arr = read_points(path)
         else:
             raise ValueError(f"{func}: {path}: expected a .pth, .npy, .bin or .ply file, got suffix {suffix!r}")
     except UnsafeFileError:  # names the file and what was refused; nothing from it ran

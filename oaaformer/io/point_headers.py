@@ -1,9 +1,9 @@
 """Header checks for PLY and PCD files: what the header declares against what the file holds.
 
-Open3D reads the declared number of points even when the file ends early (the missing ones are
-uninitialised memory), so a truncated file is caught here, before Open3D reads it. Each check
+A file that ends before the points its header declares is caught here, before its data is read
+(Open3D, for one, returns the declared count padded with uninitialised memory). Each check
 returns the declared point count and raises :class:`PointCloudFileError` naming the file, the
-declared count and the count the file has data for.
+declared count and the count the file has data for; :mod:`.plypcd` then reads the data.
 """
 from __future__ import annotations
 

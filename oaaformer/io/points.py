@@ -3,7 +3,8 @@
 Readers return ``(N, 3) float64`` arrays (the file's own precision is kept; the model casts to
 float32 later, after the API has centred the coordinates). Supported:
 
-- ``.ply``, ``.pcd``: Open3D (imported lazily);
+- ``.ply`` (ascii, binary little/big endian), ``.pcd`` (ascii, binary, binary_compressed): the
+  numpy readers of :mod:`.plypcd` (no Open3D);
 - ``.xyz``, ``.txt``, ``.csv``: whitespace/comma separated text, first three columns x, y, z;
 - ``.npy``: an ``(N, 3+)`` array; ``.npz``: the key ``points`` (or ``xyz``, ``pcd``, or the only array);
 - ``.pth``/``.pt``: a ``torch.save``d ``(N, 3+)`` numpy array or tensor (3DMatch fragments from
@@ -18,7 +19,6 @@ one readable line naming the file, what was expected and what was found.
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 from typing import Union
 
@@ -79,7 +79,7 @@ def read_points(path: PathLike, *, columns: int = 3) -> np.ndarray:
     if path.stat().st_size == 0:
         raise PointCloudFileError(f"read_points: {str(path)!r} is empty (0 bytes)")
     reader = {
-        ".ply": _read_open3d, ".pcd": _read_open3d,
+        ".ply": _read_ply, ".pcd": _read_pcd,
         ".xyz": _read_text, ".txt": _read_text, ".csv": _read_text,
         ".npy": _read_npy, ".npz": _read_npz,
         ".pth": _read_torch, ".pt": _read_torch,
@@ -126,71 +126,14 @@ def check_points(points, what: str = "points", *, columns: int = 3) -> np.ndarra
     return arr
 
 
-def _read_open3d(path: Path) -> np.ndarray:
-    try:
-        import open3d as o3d  # lazy: Open3D is only needed for .ply/.pcd
-    except ImportError as exc:  # pragma: no cover - open3d is a declared dependency
-        raise PointCloudFileError(
-            f"read_points: reading {path.suffix} files needs Open3D (pip install open3d): {exc}") from None
-    from .point_headers import check_pcd, check_ply
-    expected = check_ply(path) if path.suffix.lower() == ".ply" else check_pcd(path)
-    # Open3D logs warnings and its PLY parser (RPly) prints to the C stderr; keep both out of the
-    # user's terminal and report problems as one error instead.
-    # On a truncated file Open3D returns the declared number of points (partly uninitialised
-    # memory) and only logs "Read PLY failed", so its log is the failure signal.
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Warning), _captured_output() as log:
-        pcd = o3d.io.read_point_cloud(str(path), format="auto", print_progress=False)
-    points = np.asarray(pcd.points)
-    text = " ".join(log.text().replace("\x1b[1;33m", "").replace("\x1b[0;m", "").split())
-    if (expected is not None and points.size and len(points) != expected) or (points.size and "failed" in text.lower()):
-        raise PointCloudFileError(
-            f"read_points: {str(path)!r} is truncated or corrupt: its header declares {expected} points, "
-            f"Open3D read {len(points)}" + (f" ({text[:160]})" if text else ""))
-    if points.size == 0:
-        # Open3D only logs a warning for unreadable files; tell a bad header from an empty cloud.
-        raise PointCloudFileError(
-            f"read_points: {str(path)!r} could not be read as {path.suffix} or holds no points "
-            f"(Open3D found 0 vertices)")
-    return points
+def _read_ply(path: Path) -> np.ndarray:
+    from .plypcd import read_ply  # numpy only: no Open3D
+    return read_ply(path)
 
 
-class _captured_output:
-    """Capture what a C library prints for the duration: the process-level stdout and stderr
-    (fds 1, 2; RPly writes there) and Python's sys.stdout/sys.stderr (Open3D's logger prints
-    through Python)."""
-
-    def __enter__(self):
-        import io
-        import tempfile
-        self._buf = tempfile.TemporaryFile()
-        self._py = io.StringIO()
-        self._saved = []
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except Exception:  # pragma: no cover
-                pass
-        for fd in (1, 2):
-            try:
-                saved = os.dup(fd)
-            except OSError:  # no usable fd (embedded interpreters): just don't capture it
-                continue
-            os.dup2(self._buf.fileno(), fd)
-            self._saved.append((fd, saved))
-        self._streams = (sys.stdout, sys.stderr)
-        sys.stdout = sys.stderr = self._py
-        return self
-
-    def __exit__(self, *exc):
-        sys.stdout, sys.stderr = self._streams
-        for fd, saved in self._saved:
-            os.dup2(saved, fd)
-            os.close(saved)
-        return False
-
-    def text(self) -> str:
-        self._buf.seek(0)
-        return self._py.getvalue() + self._buf.read().decode(errors="replace")
+def _read_pcd(path: Path) -> np.ndarray:
+    from .plypcd import read_pcd
+    return read_pcd(path)
 
 
 def _read_text(path: Path) -> np.ndarray:

@@ -195,9 +195,8 @@ def test_corrupt_point_files(tmp_path):
 
 
 def test_load_fragment_ply_full_resolution(shared_data):
-    """The TEASER full-resolution fragment (.ply via Open3D); RegTR's cloud_bin_0.pth is an exact
-    subset of it (README)."""
-    pytest.importorskip("open3d", reason="open3d reads .ply")
+    """The TEASER full-resolution fragment (.ply, read without Open3D); RegTR's cloud_bin_0.pth is
+    an exact subset of it (README)."""
     full = F.load_fragment(shared_data / "3dmatch/pairs/teaser_fullres_redkitchen_0_4/cloud_bin_0.ply")
     sub = F.load_fragment(shared_data / "3dmatch/pairs/regtr_redkitchen_0_5/cloud_bin_0.pth")
     assert full.shape == (258342, 3) and full.dtype == np.float32

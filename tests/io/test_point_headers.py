@@ -1,6 +1,6 @@
 """PLY and PCD files whose header declares more points than the file holds are refused with both
 counts (Open3D alone returns the declared count, padded with uninitialised memory); complete
-files, Open3D's own output and the real sample files still read."""
+files, Open3D's own output and the real sample files still read (as Open3D reads them)."""
 from __future__ import annotations
 
 import glob
@@ -53,6 +53,7 @@ def test_truncated_binary_pcd_gives_both_counts(tmp_path):
     np.testing.assert_array_equal(read_points(path), PTS.astype(np.float64))
 
 
+@pytest.mark.open3d
 def test_truncated_compressed_pcd(tmp_path, rng):
     cloud = rng.normal(size=(500, 3))
     good = _o3d_write(tmp_path / "c.pcd", cloud, compressed=True)
@@ -63,6 +64,7 @@ def test_truncated_compressed_pcd(tmp_path, rng):
         read_points(tmp_path / "cut.pcd")
 
 
+@pytest.mark.open3d
 @pytest.mark.parametrize("ascii_", [False, True])
 def test_open3d_pcd_files_pass_the_check(tmp_path, rng, ascii_):
     cloud = rng.normal(size=(300, 3))
@@ -116,6 +118,7 @@ def test_ply_with_a_face_list_after_the_vertices(tmp_path):
         read_points(path)
 
 
+@pytest.mark.open3d
 def test_real_ply_and_pcd_files_read(shared_data):
     files = sorted(glob.glob(str(shared_data / "**" / "*.p[cl][dy]"), recursive=True))
     assert len(files) >= 5

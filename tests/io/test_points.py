@@ -21,6 +21,7 @@ def _o3d_write(path, pts, **kw):
     assert o3d.io.write_point_cloud(str(path), pcd, **kw)
 
 
+@pytest.mark.open3d
 @pytest.mark.parametrize("ascii_", [False, True])
 @pytest.mark.parametrize("ext", [".ply", ".pcd"])
 def test_open3d_formats_roundtrip(tmp_path, cloud, ext, ascii_):
@@ -150,12 +151,11 @@ def test_corrupt_files(tmp_path):
         read_points(tmp_path / "magic.ply")
     with pytest.raises(PointCloudFileError, match="truncated or corrupt: its header declares 5 vertices"):
         read_points(tmp_path / "trunc.ply")  # header says 5 vertices, body holds 1
-    good = tmp_path / "good.ply"
-    _o3d_write(good, np.random.default_rng(0).normal(size=(100, 3)))
+    good = write_points(tmp_path / "good.ply", np.random.default_rng(0).normal(size=(100, 3)))
     (tmp_path / "cut.ply").write_bytes(good.read_bytes()[:-50])  # binary body cut short
     with pytest.raises(PointCloudFileError, match="truncated or corrupt"):
         read_points(tmp_path / "cut.ply")
-    with pytest.raises(PointCloudFileError, match="0 vertices"):
+    with pytest.raises(PointCloudFileError, match="junk.pcd' is not a PCD file: no header ending in a DATA line"):
         read_points(tmp_path / "junk.pcd")
     with pytest.raises(PointCloudFileError, match="line 2 is not numeric"):
         read_points(tmp_path / "words.xyz")
