@@ -384,6 +384,9 @@ def register_many(pairs: Sequence, batch_size: int = 4, weights=None, estimator:
     """
     from .data import collate
     estimator = check_estimator(estimator)
+    if estimator == "ransac":  # before the model loads
+        from .errors import require_extra
+        require_extra("open3d", "register(estimator='ransac')")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise RegistrationInputError(f"register_many: batch_size must be an int >= 1, got {batch_size!r}")
     check_voxel_size(voxel_size)

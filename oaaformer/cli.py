@@ -54,13 +54,13 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _input_error_types() -> tuple:
-    from oaaformer.errors import RegistrationInputError
+    from oaaformer.errors import MissingExtraError, RegistrationInputError
     from oaaformer.io import CheckpointError, ExportError, PointCloudError
     from oaaformer.io.outputs import OutputLocationError
     from oaaformer.pretrained import WeightsNotAvailableError
     return (UsageError, PointCloudError, CheckpointError, RegistrationInputError,
             WeightsNotAvailableError, FileNotFoundError, FileExistsError, IsADirectoryError,
-            PermissionError, OutputLocationError, ExportError)
+            PermissionError, OutputLocationError, ExportError, MissingExtraError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -251,8 +251,10 @@ def _cmd_info(args) -> int:
     lines.append("cuda       " + (f"yes: {', '.join(cuda['devices'])} (CUDA {cuda['torch_cuda']})"
                                   if cuda["available"] else
                                   f"no (torch built with CUDA {cuda['torch_cuda'] or 'none'})"))
-    lines.append(f"open3d     {info['open3d'] or 'not installed (needed for .ply/.pcd files)'}")
-    lines.append(f"numpy      {info['numpy']}; matplotlib {info['matplotlib'] or 'not installed'}")
+    no_o3d = 'not installed (FPFH, RANSAC, KITTI ICP cache: pip install "oaaformer[open3d]")'
+    no_mpl = 'not installed (--viz figures: pip install "oaaformer[viz]")'
+    lines.append(f"open3d     {info['open3d'] or no_o3d}")
+    lines.append(f"numpy      {info['numpy']}; matplotlib {info['matplotlib'] or no_mpl}")
     lines.append("weights    " + (", ".join(f"{k} ({v})" for k, v in info["bundled_weights"].items())
                                   or "none bundled yet (pass --weights CHECKPOINT.pth)"))
     lines.append(f"presets    {', '.join(info['presets'])}")
@@ -287,6 +289,16 @@ def _check_outputs(args, names: Sequence[str]) -> None:
         if key in seen:
             raise UsageError(f"oaaformer: {flags[seen[key]]} and {flags[name]} name the same file {value!r}")
         seen[key] = name
+
+
+def _check_extras(args, command: str) -> None:
+    """The optional dependencies the chosen options need, before any work is done: matplotlib for
+    --viz (the ``viz`` extra), Open3D for --estimator ransac (the ``open3d`` extra)."""
+    from oaaformer.errors import require_extra
+    if getattr(args, "viz", None):
+        require_extra("matplotlib", f"oaaformer {command} --viz")
+    if getattr(args, "estimator", None) == "ransac":
+        require_extra("open3d", f"oaaformer {command} --estimator ransac")
 
 
 def _write_transform(path: Path, T) -> None:
@@ -347,6 +359,7 @@ def _cmd_register(args) -> int:
     from oaaformer import api
     from oaaformer.io import read_points, write_points
     _check_outputs(args, ("out", "save_aligned", "viz"))
+    _check_extras(args, "register")
     if args.voxel_size is not None and not (args.voxel_size > 0 and np.isfinite(args.voxel_size)):
         raise UsageError(f"oaaformer register: --voxel-size must be a positive number, got {args.voxel_size}")
     device = _device(args, "oaaformer register")
@@ -384,6 +397,7 @@ def _cmd_register(args) -> int:
 def _cmd_demo(args) -> int:
     from oaaformer.demo import run_demo
     _check_outputs(args, ("viz",))
+    _check_extras(args, "demo")
     device = _device(args, "oaaformer demo")
     with _LiveWarnings():
         demo = run_demo(seed=args.seed, estimator=args.estimator, device=device)
@@ -455,6 +469,7 @@ def _cmd_bench(args) -> int:
     for flag, value, minimum in (("--repeats", args.repeats, 1), ("--points", args.points, 100)):
         if value < minimum:
             raise UsageError(f"oaaformer bench: {flag} must be >= {minimum}, got {value}")
+    _check_extras(args, "bench")
     device = _device(args, "oaaformer bench")
     with _LiveWarnings():
         result = run_bench(args.sections, repeats=args.repeats, points=args.points, pair=args.pair,

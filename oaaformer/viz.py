@@ -3,8 +3,8 @@
 Panels, left to right: (a) the input clouds as given, (b) the predicted overlap of both clouds as a
 colour map, (c) the correspondences (green/red = inlier/outlier when the ground truth is given,
 else coloured by confidence) and (d) the registration result (source moved by the estimate).
-Clouds are subsampled for speed. matplotlib is used with the Agg backend and never opens a window;
-no global matplotlib state is changed.
+Clouds are subsampled for speed. matplotlib (the ``viz`` extra) is used with the Agg backend and
+never opens a window; no global matplotlib state is changed.
 
 Every panel is drawn in the reference's principal-axes frame (largest spread left-right, smallest
 into the screen), so scans and objects are seen face-on whatever their coordinate convention.
@@ -152,8 +152,11 @@ def render_registration(path: PathLike, src, ref, transform, *, gt_transform=Non
 
     Returns:
         The written path.
+    Raises:
+        MissingExtraError: matplotlib is not installed (``pip install "oaaformer[viz]"``).
     """
-    import matplotlib
+    from oaaformer.errors import require_extra
+    matplotlib = require_extra("matplotlib", "render_registration (--viz figures)")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -9,7 +9,9 @@ JOBS=${OAAFORMER_BUILD_JOBS:-2}
 if ! "$PY" -c "import torch" 2>/dev/null; then
   "$PY" -m pip install torch==2.13.0   # the CPU wheel; a bare 'torch' pulls a multi-GB CUDA build
 fi
-"$PY" -m pip install -e ".[dev,docs]" -Cbuild-dir=build/py
+# every extra: the tests of Open3D (FPFH, RANSAC, reading against Open3D) and matplotlib (--viz)
+# features skip without them
+"$PY" -m pip install -e ".[dev,docs,open3d,viz,train]" -Cbuild-dir=build/py
 # the C++ tests configure outside pip's isolated build env: they need Eigen (cmeel-eigen) here too
 if ! "$PY" -c "import cmeel" 2>/dev/null; then
   "$PY" -m pip install "cmeel-eigen>=3.4"

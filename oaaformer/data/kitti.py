@@ -12,7 +12,8 @@ Without a GeoTransformer pkl the pairs come from the D3Feat/Predator walk (:func
 and the ground truth ``M = Tr^-1 P_t1^-1 P_t0 Tr`` (scan t0 = src onto scan t1 = ref) is refined
 once by Open3D point-to-point ICP on the raw scans (0.2 m, 200 iterations) and cached in a
 GeoTransformer-format pkl (``<root>/icp_cache/<split>.pkl`` unless ``cache_path`` is given),
-which later runs (and other tools) reuse. Open3D is imported only while building that cache.
+which later runs (and other tools) reuse. Open3D (the ``open3d`` extra) is imported only while
+building that cache.
 """
 from __future__ import annotations
 
@@ -282,7 +283,9 @@ def icp_refine(src: np.ndarray, ref: np.ndarray, init: np.ndarray, threshold: fl
     """Refine ``init`` (src -> ref) by Open3D point-to-point ICP on the raw points:
     ``T_icp`` aligns ``init(src)`` to ``ref`` and the result is ``T_icp @ init`` (points are column
     vectors; Predator's ``init @ T_icp`` composes the other way round)."""
-    import open3d as o3d  # lazily: only the ICP cache needs it
+    from oaaformer.errors import require_extra
+    o3d = require_extra("open3d", "the KITTI ICP ground-truth cache (KittiOdometry without a GeoTransformer "
+                                  "metadata pkl; refine='none' uses the raw poses)")
 
     def cloud(p):
         pc = o3d.geometry.PointCloud()

@@ -22,7 +22,8 @@ class RunLogger:
                 from torch.utils.tensorboard import SummaryWriter
                 self._tb = SummaryWriter(str(self.run_dir / "tb"))
             except Exception as exc:  # tensorboard missing: keep the text logs
-                self.info(f"TensorBoard disabled ({exc.__class__.__name__}: {exc})")
+                hint = '; pip install "oaaformer[train]" installs it' if isinstance(exc, ImportError) else ""
+                self.info(f"TensorBoard disabled ({exc.__class__.__name__}: {exc}){hint}")
 
     def drop_history_after(self, step: int, epoch: int) -> int:
         """Resuming at ``step`` (``epoch``): remove the records a run wrote after its last saved

@@ -238,6 +238,7 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
     import oaaformer
     from oaaformer.config import config_to_dict
     from oaaformer.device import resolve_device
+    from oaaformer.errors import MissingExtraError, require_extra
 
     from .weights import choose_weights
 
@@ -254,6 +255,11 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
         raise EvalError(f"config {cfg.name!r} sets pose.method={estimator!r}; expected one of {ESTIMATORS}")
     if opts.method == "fpfh" and estimator not in ("ransac", "fsr"):
         estimator = "ransac"
+    if opts.method == "fpfh" or estimator == "ransac":  # before any work: Open3D is an extra
+        try:
+            require_extra("open3d", "--method fpfh" if opts.method == "fpfh" else "--estimator ransac")
+        except MissingExtraError as exc:
+            raise EvalError(str(exc)) from None
     is_synthetic = not spec.needs_data
     if opts.method == "oaaformer":
         choice = choose_weights(opts.weights, cfg, opts.benchmark, allow_untrained=is_synthetic,
@@ -263,10 +269,10 @@ def run_evaluation(opts: EvalOptions, model_builder: Optional[Callable] = None) 
         choice, model_cfg = None, cfg
     untrained = choice is not None and choice.untrained
 
-    try:
+    try:  # MissingExtraError: the KITTI ICP cache needs Open3D
         dataset = build_dataset(spec, opts.data_root, rotated=opts.rotated, data_cfg=cfg.data, scenes=opts.scenes,
                                 benchmarks_dir=opts.benchmarks_dir)
-    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+    except (FileNotFoundError, ValueError, KeyError, OSError, MissingExtraError) as exc:
         raise EvalError(f"cannot open benchmark {opts.benchmark} under {opts.data_root!r}: {exc}") from None
     coverage = getattr(dataset, "coverage", None)
     if spec.protocol == "3dmatch" and len(dataset) == 0:

@@ -1,5 +1,6 @@
 """Hand-crafted correspondences: Open3D FPFH descriptors + mutual nearest neighbours in feature
-space, so FSR / RANSAC can run with no learned model. Open3D is imported lazily."""
+space, so FSR / RANSAC can run with no learned model. Open3D (the ``open3d`` extra) is
+imported lazily."""
 from __future__ import annotations
 
 from typing import Tuple
@@ -18,8 +19,11 @@ def fpfh_features(points, voxel_size: float, normal_radius_factor: float = 2.0,
 
     Returns:
         ``(points (M, 3) float64, feats (M, 33) float32)``, features L2-normalised.
+    Raises:
+        MissingExtraError: Open3D is not installed (``pip install "oaaformer[open3d]"``).
     """
-    import open3d as o3d
+    from oaaformer.errors import require_extra
+    o3d = require_extra("open3d", "fpfh_features (FPFH descriptors)")
     v = as_real(voxel_size, "fpfh_features", "voxel_size")
     pts = f64(points, "fpfh_features", "points", (None, 3))
     if not np.isfinite(pts).all():

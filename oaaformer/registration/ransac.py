@@ -1,5 +1,5 @@
 """RANSAC baseline: a thin wrapper over Open3D's ``registration_ransac_based_on_correspondence``.
-Open3D is imported lazily."""
+Open3D (the ``open3d`` extra) is imported lazily."""
 from __future__ import annotations
 
 import time
@@ -41,9 +41,13 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
         in FSR: when all correspondences, or the inliers of the best hypothesis, are collinear
         or coincident (the weighted SVD's test), the rotation about that line or point is
         undetermined and any pose RANSAC picked would be arbitrary.
+    Raises:
+        MissingExtraError: Open3D is not installed (``pip install "oaaformer[open3d]"``).
     """
+    from oaaformer.errors import require_extra
     t0 = time.perf_counter()
     func = "ransac"
+    o3d = require_extra("open3d", "the RANSAC estimator")
     src = f64(src_corr, func, "src_corr", (None, 3))
     n = len(src)
     ref = f64(ref_corr, func, "ref_corr", (n, 3))
@@ -67,7 +71,6 @@ def ransac(src_corr, ref_corr, inlier_threshold: float, max_iterations: int = 50
     if not _well_posed(src, ref):
         return failed("degenerate input: the correspondences are collinear or coincident (the "
                       "rotation is undetermined)")
-    import open3d as o3d
     reg = o3d.pipelines.registration
     if seed is not None:
         o3d.utility.random.seed(as_int(seed, func, "seed", minimum=0))

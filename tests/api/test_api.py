@@ -114,22 +114,30 @@ def test_diagnostics_recomputed_independently(result):
     np.testing.assert_allclose(r.apply(r.src_points), moved)
 
 
-def test_every_input_kind_gives_the_same_answer(tiny, pair, result, tmp_path):
-    import open3d as o3d
-    src, ref = pair["src_points"], pair["ref_points"]
-    np.save(tmp_path / "src.npy", src)
-    torch.save(torch.from_numpy(ref), tmp_path / "ref.pth")
-    o3d_ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
-    o3d_t_src = o3d.t.geometry.PointCloud(o3d.core.Tensor(src))
-    kinds = [(o3d_t_src, o3d_ref),                                   # Open3D (tensor and legacy)
-             (str(tmp_path / "src.npy"), tmp_path / "ref.pth"),          # file paths (str, Path)
-             (np.hstack([src, np.ones((len(src), 2))]).tolist(),         # lists, extra columns dropped
-              torch.from_numpy(ref).float())]                            # a float32 tensor
+def _same_answer(tiny, result, kinds):
     for s, r in kinds:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", OAAFormerWarning)
             other = oaaformer.register(s, r, model=tiny, estimator="svd")
         np.testing.assert_allclose(other.transform, result.transform, atol=1e-5)
+
+
+def test_every_input_kind_gives_the_same_answer(tiny, pair, result, tmp_path):
+    src, ref = pair["src_points"], pair["ref_points"]
+    np.save(tmp_path / "src.npy", src)
+    torch.save(torch.from_numpy(ref), tmp_path / "ref.pth")
+    _same_answer(tiny, result, [(str(tmp_path / "src.npy"), tmp_path / "ref.pth"),      # file paths (str, Path)
+                                (np.hstack([src, np.ones((len(src), 2))]).tolist(),     # lists, extra columns dropped
+                                 torch.from_numpy(ref).float())])                        # a float32 tensor
+
+
+@pytest.mark.open3d
+def test_open3d_clouds_give_the_same_answer(tiny, pair, result):
+    import open3d as o3d
+    src, ref = pair["src_points"], pair["ref_points"]
+    o3d_ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
+    o3d_t_src = o3d.t.geometry.PointCloud(o3d.core.Tensor(src))
+    _same_answer(tiny, result, [(o3d_t_src, o3d_ref)])                                  # tensor and legacy clouds
 
 
 def test_similarity_equivariance_units_and_offsets(tiny, pair, result):

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from matplotlib import colors as mcolors
-from matplotlib import image as mimage
 
-from oaaformer.viz import INLIER_COLOR, OUTLIER_COLOR, REF_COLOR, SRC_COLOR, is_png, render_registration
+mcolors = pytest.importorskip("matplotlib.colors", reason='needs matplotlib (pip install "oaaformer[viz]")')
+mimage = pytest.importorskip("matplotlib.image", reason='needs matplotlib (pip install "oaaformer[viz]")')
+
+from oaaformer.viz import INLIER_COLOR, OUTLIER_COLOR, REF_COLOR, SRC_COLOR, is_png, render_registration  # noqa: E402
 
 
 def _rot(axis, deg):

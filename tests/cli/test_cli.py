@@ -200,6 +200,7 @@ def test_console_script_subprocess(clouds, tmp_path):
 
 # --------------------------------------------------------------------------------- real runs
 
+@pytest.mark.viz
 def test_register_writes_outputs(capfd, clouds, tmp_path, tiny_weights):
     src, ref = clouds
     out_t, out_a, out_v = tmp_path / "T.txt", tmp_path / "aligned.ply", tmp_path / "fig.png"

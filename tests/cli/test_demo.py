@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-from matplotlib import image as mimage
 
 from oaaformer import api
 from oaaformer.cli import main
@@ -24,6 +23,7 @@ def demo_run(tmp_path_factory):
     return code, stdout.getvalue(), stderr.getvalue(), out / "demo.png"
 
 
+@pytest.mark.viz
 def test_demo_end_to_end(demo_run):
     code, out, err, png = demo_run
     assert code == 0, err
@@ -41,11 +41,13 @@ def test_demo_end_to_end(demo_run):
     if not trained:
         assert doc["weights"] == "UNTRAINED" and "UNTRAINED" in err
     # the figure
+    from matplotlib import image as mimage
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     img = mimage.imread(png)
     assert img.shape[1] > 1000 and (img[..., :3] < 0.95).any(axis=-1).mean() > 0.02
 
 
+@pytest.mark.viz
 def test_demo_refuses_to_overwrite(demo_run, capfd):
     png = demo_run[3]
     before = png.read_bytes()
@@ -55,6 +57,7 @@ def test_demo_refuses_to_overwrite(demo_run, capfd):
     assert png.read_bytes() == before
 
 
+@pytest.mark.viz
 def test_demo_accuracy_with_bundled_weights(demo_run):
     if "objects" not in api.bundled_weights():
         pytest.skip("needs bundled weights oaaformer/weights/objects.pth (absent from this checkout): "

@@ -124,6 +124,7 @@ def test_items_are_voxelised_raw_scans(shared_data, tmp_path):
     np.testing.assert_allclose(sort_rows_per_cloud(it["ref_points"], n), ref, atol=1e-5)
 
 
+@pytest.mark.open3d
 def test_icp_refinement_cached_and_reused(shared_data, tmp_path, monkeypatch):
     a = np.radians(0.3)
     D = np.eye(4)

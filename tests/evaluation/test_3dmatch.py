@@ -40,6 +40,7 @@ def _build_tree(root, shared_data):
     return root, T_gt, info
 
 
+@pytest.mark.open3d
 @pytest.mark.parametrize("rotated", [False, True])
 def test_3dmatch_protocol_on_a_real_pair(tree, tmp_path, capsys, rotated):
     root, T_gt, info = tree
@@ -73,6 +74,7 @@ def test_3dmatch_protocol_on_a_real_pair(tree, tmp_path, capsys, rotated):
     assert res["summary"]["fmr"] == float(row["ir"] >= 0.05)
 
 
+@pytest.mark.open3d
 def test_a_benchmark_file_fixed_in_place_is_read_again(shared_data, tmp_path):
     """The cache holds each pair's ground truth; replacing gt.info in place (the remedy for
     a bad entry), even with the same size and mtime, must not leave the old Σ in use."""
@@ -170,6 +172,7 @@ def _fpfh_argv(root, out, *extra):
             "--device", "cpu", "--no-progress", "--out", str(out), "--set", "backbone.init_voxel_size=0.05", *extra]
 
 
+@pytest.mark.open3d
 def test_eval_on_a_partial_predator_root_prints_the_per_scene_count(shared_data, tmp_path, capsys):
     root = _predator_root(tmp_path / "pred", shared_data)
     out = tmp_path / "r.json"
@@ -188,6 +191,7 @@ def test_eval_on_a_partial_predator_root_prints_the_per_scene_count(shared_data,
     assert [c["scene"] for c in res["coverage"]] == [SCENE] and res["summary"]["num_pairs"] == 1
 
 
+@pytest.mark.open3d
 def test_data_dir_and_metadata_dir_overrides_take_effect(shared_data, tmp_path, capsys):
     """--set data.data_dir / data.metadata_dir (GeoTransformer-style folders elsewhere than the root)."""
     frags = tmp_path / "elsewhere/frags"
@@ -206,6 +210,7 @@ def test_data_dir_and_metadata_dir_overrides_take_effect(shared_data, tmp_path, 
     (["--scenes", "no-such-scene"], "scenes ['no-such-scene'] are not scenes of 3DMatch"),
     (["--benchmarks-dir", "/nonexistent/bench"], "--benchmarks-dir '/nonexistent/bench' does not exist"),
 ])
+@pytest.mark.open3d
 def test_eval_errors_name_the_fix(shared_data, tmp_path, capsys, argv, expected):
     root = _predator_root(tmp_path / "pred", shared_data)
     assert main(_fpfh_argv(root, tmp_path / "r.json", *argv)) == 2
@@ -213,6 +218,7 @@ def test_eval_errors_name_the_fix(shared_data, tmp_path, capsys, argv, expected)
     assert err.count("\n") == 0 and expected in err
 
 
+@pytest.mark.open3d
 def test_a_root_without_any_benchmark_fragment_says_where_to_look(shared_data, tmp_path, capsys):
     root = _predator_root(tmp_path / "pred", shared_data, frames=(0,))
     assert main(_fpfh_argv(root, tmp_path / "r.json")) == 2

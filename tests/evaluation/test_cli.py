@@ -188,6 +188,7 @@ def test_protocol_sections_come_from_the_evaluation_config(tmp_path):
         assert choice.model_cfg.point_matching.num_iterations == 7  # the network's, from the checkpoint
 
 
+@pytest.mark.open3d
 def test_fpfh_baseline_and_its_cache(tmp_path):
     out = tmp_path / "fpfh.json"
     rc = _run(BASE + ["--method", "fpfh", "--estimator", "fsr", "--out", str(out)])
@@ -323,6 +324,7 @@ def test_a_failing_pair_is_reported_and_scored_as_failure(first_run, tmp_path, m
         [p["rre"] for k, p in enumerate(res["pairs"]) if k != 1]
 
 
+@pytest.mark.open3d
 def test_synthetic_scenes_use_the_3dmatch_rr_protocol(tmp_path):
     from oaaformer.data.synthetic import benchmark_dataset
     from oaaformer.metrics import info_rmse_squared, overlap_information_matrix

@@ -31,6 +31,7 @@ def kitti_root(shared_data, tmp_path_factory):
     return root, T
 
 
+@pytest.mark.open3d
 def test_kitti_protocol_with_fpfh(kitti_root, tmp_path, capsys):
     root, T_gt = kitti_root
     out = tmp_path / "k.json"

@@ -36,6 +36,7 @@ def _brute_cd(src, ref, raw, T_est, T_gt):
             + mean_min_sq(ref, raw @ A[:3, :3].T + A[:3, 3]))
 
 
+@pytest.mark.open3d
 @pytest.mark.parametrize("bench,overlap", [("modelnet", "normal"), ("modellonet", "lo")])
 def test_modelnet_protocol_with_fpfh(modelnet_root, tmp_path, capsys, bench, overlap):
     out = tmp_path / "m.json"

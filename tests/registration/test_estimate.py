@@ -24,7 +24,7 @@ def test_fsr_config_fields_are_fsr_keywords():
         assert getattr(FSRConfig(), f.name) == params[f.name].default, f.name
 
 
-@pytest.mark.parametrize("method", ["fsr", "lgr", "svd", "ransac"])
+@pytest.mark.parametrize("method", ["fsr", "lgr", "svd", pytest.param("ransac", marks=pytest.mark.open3d)])
 def test_every_method(rng, method):
     src, ref, z, fs, fr, T, inl = synthetic(rng, 600, 0.6, noise=0.005)
     patch = np.arange(600) // 10  # inliers come first: the first 36 patches are clean

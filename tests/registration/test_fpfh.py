@@ -3,10 +3,13 @@ correspondences carry enough true matches for FSR to register the pair."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from oaaformer.registration import fpfh_correspondences, fpfh_features, fsr
 
 from ._cases import apply, load_pair, rmse
+
+pytestmark = pytest.mark.open3d
 
 
 def test_fpfh_correspondences_real_pair(shared_data):

@@ -8,6 +8,8 @@ from oaaformer.registration import ransac
 
 from ._cases import rmse, synthetic
 
+pytestmark = pytest.mark.open3d
+
 
 def test_recovers_and_reports(rng):
     src, ref, _, _, _, T, inl = synthetic(rng, 400, 0.5, noise=0.005)
