@@ -82,6 +82,10 @@ def _ply_header(path: Path) -> Tuple[str, List[Element], int]:
 
 def _xyz_columns(path: Path, props: List[Prop]) -> List[int]:
     names = [name for name, _ in props]
+    missing = [axis for axis in "xyz" if axis not in names]
+    if missing:
+        raise _fail(path, f"PLY vertices lack the propert{'y' if len(missing) == 1 else 'ies'} "
+                          f"{', '.join(missing)} (found {names[:8]})")
     cols = []
     for axis in "xyz":
         i = names.index(axis)

@@ -206,6 +206,9 @@ BODY = b"1 2 3\n4 5 6\n7 8 9\n"
     (XYZ, BODY, r"PLY header has no 'format <ascii\|binary_little_endian\|binary_big_endian> 1.0' line"),
     ("format ascii 1.0\nelement vertex 3\nproperty list uchar float x\nproperty float y\nproperty float z\n",
      b"1 1 2 3\n1 4 5 6\n1 7 8 9\n", r"PLY vertex property 'x' is a list; expected a number"),
+    # x, y, z named, but in another element than the vertices
+    ("format ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float w\n"
+     "element normal 1\nproperty float z\n", BODY + b"1\n", r"PLY vertices lack the property z \(found \['x', 'y', 'w'\]\)"),
     ("format ascii 1.0\n" + XYZ + "propertyx float w\n", BODY, r"malformed PLY header line 7: 'propertyx float w'"),
     ("format ascii 1.0\n" + XYZ, b"1 2 3\n4 5 6 6.5\n7 8 9\n",
      r"is corrupt: vertex row 2 of 3 has 4 values, the header declares 3 per vertex"),
