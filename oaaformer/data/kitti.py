@@ -38,6 +38,9 @@ from .pair_dataset import PairDataset
 __all__ = ["KittiOdometry", "kitti_pair_walk", "SPLIT_SEQUENCES", "TR_VELO_TO_CAM", "relative_velodyne_pose"]
 
 SPLIT_SEQUENCES = {"train": (0, 1, 2, 3, 4, 5), "val": (6, 7), "test": (8, 9, 10)}
+# what needs Open3D (the open3d extra), for its missing-extra message
+_ICP_FEATURE = ("the KITTI ICP ground-truth cache (KittiOdometry without a GeoTransformer metadata pkl; "
+                "refine='none' uses the raw poses)")
 _DROPPED = {"test": {(8, 15, 58)}}  # known-bad test pair (Predator/D3Feat)
 
 # The fixed velodyne -> camera0 calibration used by D3Feat/Predator for every sequence
@@ -213,6 +216,8 @@ class KittiOdometry(PairDataset):
             stored = {(r["seq"], r["src_frame"], r["ref_frame"]): r for r in read_geotr_kitti_pkl(cache)}
         todo = [r for r in walked if (r["seq"], r["src_frame"], r["ref_frame"]) not in stored]
         if todo:
+            from oaaformer.errors import require_extra
+            require_extra("open3d", _ICP_FEATURE)  # before any scan is read
             try:
                 cache.parent.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
@@ -284,8 +289,7 @@ def icp_refine(src: np.ndarray, ref: np.ndarray, init: np.ndarray, threshold: fl
     ``T_icp`` aligns ``init(src)`` to ``ref`` and the result is ``T_icp @ init`` (points are column
     vectors; Predator's ``init @ T_icp`` composes the other way round)."""
     from oaaformer.errors import require_extra
-    o3d = require_extra("open3d", "the KITTI ICP ground-truth cache (KittiOdometry without a GeoTransformer "
-                                  "metadata pkl; refine='none' uses the raw poses)")
+    o3d = require_extra("open3d", _ICP_FEATURE)
 
     def cloud(p):
         pc = o3d.geometry.PointCloud()

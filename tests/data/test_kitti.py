@@ -1,6 +1,7 @@
 """KittiOdometry: the pair walk on the real poses, and tiny trees in the official layout built from
 synthetic scans of a synthetic world placed along the real sequence-00 trajectory."""
 import pickle
+import sys
 
 import numpy as np
 import pytest
@@ -150,6 +151,21 @@ def test_icp_refinement_cached_and_reused(shared_data, tmp_path, monkeypatch):
     monkeypatch.setattr(kitti_mod, "icp_refine", lambda *a, **k: pytest.fail("ICP ran again"))
     again = KittiOdometry(root, "train", sequences=[0], calibration="file", cache_path=cache)
     np.testing.assert_array_equal(again.pairs[1]["transform"], ds.pairs[1]["transform"])
+
+
+def test_icp_cache_without_open3d_names_the_extra(shared_data, tmp_path, monkeypatch):
+    from oaaformer.errors import MissingExtraError
+    make_kitti_tree(shared_data, tmp_path / "kitti")
+    monkeypatch.setitem(sys.modules, "open3d", None)
+    import oaaformer.data.kitti as kitti_mod
+    monkeypatch.setattr(kitti_mod, "read_velodyne_bin", lambda *a: pytest.fail("a scan was read"))
+    with pytest.raises(MissingExtraError, match=r"^the KITTI ICP ground-truth cache .*refine='none' uses the raw "
+                                                r'poses\) needs Open3D, which is not installed: pip install '
+                                                r'"oaaformer\[open3d\]"$'):
+        KittiOdometry(tmp_path / "kitti", "train", sequences=[0], calibration="file", cache_path=tmp_path / "c.pkl")
+    assert not (tmp_path / "c.pkl").exists()
+    # the raw poses need no Open3D
+    assert len(KittiOdometry(tmp_path / "kitti", "train", sequences=[0], refine="none", calibration="file"))
 
 
 def test_geotr_metadata_preferred(shared_data, tmp_path):
