@@ -19,10 +19,11 @@ loaded under unique module names.
 
 Stand-ins replace packages that the reference imports but the project does not depend on, only
 where they cannot be imported: ``easydict`` (attribute dict), ``einops.rearrange`` (the patterns
-of its attention layers), ``ipdb`` and ``IPython.embed`` (unused imports) and ``open3d``, whose
+of its attention layers), ``ipdb`` and ``IPython.embed`` (unused imports), ``matplotlib.pyplot``
+(imported by its kernel-point module for plots it never draws here) and ``open3d``, whose
 ``io.read_point_cloud`` reads the kernel-disposition PLY of its KPConv (GPU machines often have
-no Open3D). ``ensure_dir`` is replaced while a ``config.py`` runs (it would create output folders
-inside the checkout).
+no Open3D; both are optional extras of oaaformer). ``ensure_dir`` is replaced while a
+``config.py`` runs (it would create output folders inside the checkout).
 """
 from __future__ import annotations
 
@@ -139,6 +140,11 @@ def install_shims() -> None:
         mod = types.ModuleType("open3d")
         mod.io = types.SimpleNamespace(read_point_cloud=read_binary_ply)
         sys.modules["open3d"] = mod
+    if not _importable("matplotlib"):
+        # imported by kernel_points.py, used only to plot kernels it generates (verbose mode)
+        mod, pyplot = types.ModuleType("matplotlib"), types.ModuleType("matplotlib.pyplot")
+        mod.pyplot = pyplot
+        sys.modules["matplotlib"], sys.modules["matplotlib.pyplot"] = mod, pyplot
 
 
 # ------------------------------------------------------------------------------ extension, import

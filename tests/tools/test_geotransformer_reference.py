@@ -40,7 +40,7 @@ def test_einops_stand_in_matches_einops(tool):
 
 
 def test_stand_ins_build_the_official_model(geotransformer_official, tmp_path):
-    """With easydict, einops, ipdb, IPython and Open3D unimportable (a fresh process), the official
+    """With easydict, einops, ipdb, IPython, matplotlib and Open3D unimportable (a fresh process), the official
     3DMatch model builds on the stand-ins, its kernel points read through the PLY stand-in and
     equal to those of a build with the real packages (same seed)."""
     g = geotransformer_official
@@ -48,7 +48,7 @@ def test_stand_ins_build_the_official_model(geotransformer_official, tmp_path):
     np.save(tmp_path / "want.npy", want)
     script = textwrap.dedent(f"""
         import sys, importlib.abc
-        BLOCKED = {{"easydict", "einops", "ipdb", "IPython", "open3d"}}
+        BLOCKED = {{"easydict", "einops", "ipdb", "IPython", "open3d", "matplotlib"}}
         class Block(importlib.abc.MetaPathFinder):
             def find_spec(self, name, path=None, target=None):
                 if name.split(".")[0] in BLOCKED:
