@@ -12,10 +12,12 @@ fi
 # every extra: the tests of Open3D (FPFH, RANSAC, reading against Open3D) and matplotlib (--viz)
 # features skip without them
 "$PY" -m pip install -e ".[dev,docs,open3d,viz,train]" -Cbuild-dir=build/py
-# the C++ tests configure outside pip's isolated build env: they need Eigen (cmeel-eigen) here too
+# the C++ tests configure outside pip's isolated build env: they need Eigen (cmeel-eigen) here too,
+# found through this interpreter (also when $PYTHON is a venv's python that is not on PATH)
 if ! "$PY" -c "import cmeel" 2>/dev/null; then
   "$PY" -m pip install "cmeel-eigen>=3.4"
 fi
+PYEXE=$("$PY" -c "import sys; print(sys.executable)")
 
 echo "== lint =="
 # Strict: syntax errors and undefined names. The configured rule set ([tool.ruff] in pyproject)
@@ -28,13 +30,13 @@ echo "== docs =="
 "$PY" -m mkdocs build --strict --quiet --site-dir build/site
 
 echo "== ctest (Release) =="
-cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release >/dev/null
+cmake -S . -B build/ctest -DOAAFORMER_BUILD_TESTS=ON -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE="$PYEXE" >/dev/null
 cmake --build build/ctest -j "$JOBS" >/dev/null
 ctest --test-dir build/ctest --output-on-failure
 
 echo "== ctest (AddressSanitizer + UBSan) =="
 cmake -S . -B build/ctest-asan -DOAAFORMER_BUILD_TESTS=ON -DOAAFORMER_SANITIZE=ON \
-  -DCMAKE_BUILD_TYPE=RelWithDebInfo >/dev/null
+  -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPython_EXECUTABLE="$PYEXE" >/dev/null
 cmake --build build/ctest-asan -j "$JOBS" >/dev/null
 ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=halt_on_error=1:print_stacktrace=1 \
   ctest --test-dir build/ctest-asan --output-on-failure
