@@ -478,6 +478,10 @@ def register_many(
     from .data import collate
 
     estimator = check_estimator(estimator)
+    if estimator == "ransac":  # before the model loads
+        from .errors import require_extra
+
+        require_extra("open3d", "register(estimator='ransac')")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise RegistrationInputError(f"register_many: batch_size must be an int >= 1, got {batch_size!r}")
     check_voxel_size(voxel_size)

@@ -312,7 +312,7 @@ def main(argv=None) -> int:
     p.add_argument("--ref", type=int, default=0, help="reference fragment index (default 0)")
     p.add_argument("--threads", type=int, default=2, help="torch (and C++ op) threads (default 2)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per row after one warm-up (default 5)")
-    p.add_argument("--weights", default=None, help="oaaformer weights (default: the bundled 'scenes')")
+    p.add_argument("--weights", default=None, help="oaaformer weights (default: register's default, 'indoor')")
     p.add_argument("--exact", action="store_true", help="add a row with the exact structure embedding")
     p.add_argument("--cli", action="store_true", help="add the console script as a subprocess (startup included)")
     p.add_argument("--no-official", action="store_true", help="skip the official GeoTransformer row")

@@ -12,7 +12,8 @@ Without a GeoTransformer pkl the pairs come from the D3Feat/Predator walk (:func
 and the ground truth ``M = Tr^-1 P_t1^-1 P_t0 Tr`` (scan t0 = src onto scan t1 = ref) is refined
 once by Open3D point-to-point ICP on the raw scans (0.2 m, 200 iterations) and cached in a
 GeoTransformer-format pkl (``<root>/icp_cache/<split>.pkl`` unless ``cache_path`` is given),
-which later runs (and other tools) reuse. Open3D is imported only while building that cache.
+which later runs (and other tools) reuse. Open3D (the ``open3d`` extra) is imported only while
+building that cache.
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ from .pair_dataset import PairDataset
 __all__ = ["KittiOdometry", "kitti_pair_walk", "SPLIT_SEQUENCES", "TR_VELO_TO_CAM", "relative_velodyne_pose"]
 
 SPLIT_SEQUENCES = {"train": (0, 1, 2, 3, 4, 5), "val": (6, 7), "test": (8, 9, 10)}
+# what needs Open3D (the open3d extra), for its missing-extra message
+_ICP_FEATURE = (
+    "the KITTI ICP ground-truth cache (KittiOdometry without a GeoTransformer metadata pkl; "
+    "refine='none' uses the raw poses)"
+)
 _DROPPED = {"test": {(8, 15, 58)}}  # known-bad test pair (Predator/D3Feat)
 
 # The fixed velodyne -> camera0 calibration used by D3Feat/Predator for every sequence
@@ -245,6 +251,9 @@ class KittiOdometry(PairDataset):
             stored = {(r["seq"], r["src_frame"], r["ref_frame"]): r for r in read_geotr_kitti_pkl(cache)}
         todo = [r for r in walked if (r["seq"], r["src_frame"], r["ref_frame"]) not in stored]
         if todo:
+            from oaaformer.errors import require_extra
+
+            require_extra("open3d", _ICP_FEATURE)  # before any scan is read
             try:
                 cache.parent.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
@@ -340,7 +349,9 @@ def icp_refine(
     """Refine ``init`` (src -> ref) by Open3D point-to-point ICP on the raw points:
     ``T_icp`` aligns ``init(src)`` to ``ref`` and the result is ``T_icp @ init`` (points are column
     vectors; Predator's ``init @ T_icp`` composes the other way round)."""
-    import open3d as o3d  # lazily: only the ICP cache needs it
+    from oaaformer.errors import require_extra
+
+    o3d = require_extra("open3d", _ICP_FEATURE)
 
     def cloud(p):
         pc = o3d.geometry.PointCloud()

@@ -37,6 +37,7 @@ def _brute_cd(src, ref, raw, T_est, T_gt):
     return mean_min_sq(src @ T_est[:3, :3].T + T_est[:3, 3], raw) + mean_min_sq(ref, raw @ A[:3, :3].T + A[:3, 3])
 
 
+@pytest.mark.open3d
 @pytest.mark.parametrize("bench,overlap", [("modelnet", "normal"), ("modellonet", "lo")])
 def test_modelnet_protocol_with_fpfh(modelnet_root, tmp_path, capsys, bench, overlap):
     out = tmp_path / "m.json"
