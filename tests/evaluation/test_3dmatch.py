@@ -48,24 +48,8 @@ def _build_tree(root, shared_data):
 def test_3dmatch_protocol_on_a_real_pair(tree, tmp_path, capsys, rotated):
     root, T_gt, info = tree
     out = tmp_path / "r.json"
-    argv = [
-        "--benchmark",
-        "3dmatch",
-        "--data-root",
-        str(root),
-        "--method",
-        "fpfh",
-        "--estimator",
-        "fsr",
-        "--device",
-        "cpu",
-        "--no-progress",
-        "--out",
-        str(out),
-        "--set",
-        "backbone.init_voxel_size=0.05",
-    ]  # FPFH at 5 cm: faster, still a real pair
-    argv += ["--rotated"] if rotated else []
+    # FPFH at 5 cm: faster, still a real pair
+    argv = _fpfh_argv(root, out, *(["--rotated"] if rotated else []))
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "3DMatch" + ("-rot" if rotated else "") in text and "RR (%)" in text
