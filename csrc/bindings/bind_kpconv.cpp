@@ -77,7 +77,7 @@ py::array_t<T> neighbor_max_py(const Arr<T>& feats, const IndexArray& neighbors,
 template <class T>
 py::array_t<T> table_lookup_py(const Arr<T>& rho, const Arr<T>& alpha, const Arr<T>& t_d,
                                const Arr<T>& t_a, double inv_d, double inv_a, int reduction,
-                               int num_threads) {
+                               int num_threads, const py::object& out_arg) {
   constexpr const char* f = "embedding_table_lookup";
   check_2d(alpha, -1, "alpha", f);
   check_2d(t_d, -1, "t_d", f);
@@ -86,7 +86,24 @@ py::array_t<T> table_lookup_py(const Arr<T>& rho, const Arr<T>& alpha, const Arr
   if (rho.ndim() != 1 || rho.shape(0) != n) {
     throw std::invalid_argument("embedding_table_lookup: rho must be (N,) for alpha (N, k)");
   }
-  py::array_t<T> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(d)});
+  py::array_t<T> out;
+  if (out_arg.is_none()) {
+    out = py::array_t<T>({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(d)});
+  } else {
+    // written in place: a converted copy would silently drop the result, so no conversion
+    if (!py::isinstance<py::array>(out_arg)) {
+      throw std::invalid_argument("embedding_table_lookup: out must be a numpy array or None");
+    }
+    auto arr = py::reinterpret_borrow<py::array>(out_arg);
+    const bool ok = arr.dtype().is(py::dtype::of<T>()) && arr.ndim() == 2 && arr.shape(0) == n &&
+                    arr.shape(1) == d && (arr.flags() & py::array::c_style) && arr.writeable();
+    if (!ok) {
+      throw std::invalid_argument(
+          "embedding_table_lookup: out must be a writeable C-contiguous (N, d) array of the "
+          "tables' dtype");
+    }
+    out = py::reinterpret_borrow<py::array_t<T>>(out_arg);
+  }
   T* po = out.mutable_data();
   {
     py::gil_scoped_release release;
@@ -117,13 +134,14 @@ void bind_kpconv(py::module_& m) {
   m.def("neighbor_max_f64", &neighbor_max_py<double>, "feats"_a, "neighbors"_a, "num_threads"_a = 0,
         doc_max);
   const char* doc_table =
-      "(N,) rho, (N,k) alpha, (G_d,d) t_d, (G_a,d) t_a, inv_d, inv_a, reduction (0 max, 1 mean) -> "
-      "(N,d) "
+      "(N,) rho, (N,k) alpha, (G_d,d) t_d, (G_a,d) t_a, inv_d, inv_a, reduction (0 max, 1 mean), "
+      "threads, optional (N,d) out written in place -> (N,d) "
       "interpolated structure embedding; see oaaformer/modules/geotransformer/embedding.py";
   m.def("embedding_table_lookup", &table_lookup_py<float>, "rho"_a, "alpha"_a, "t_d"_a, "t_a"_a,
-        "inv_d"_a, "inv_a"_a, "reduction"_a, "num_threads"_a = 0, doc_table);
+        "inv_d"_a, "inv_a"_a, "reduction"_a, "num_threads"_a = 0, "out"_a = py::none(), doc_table);
   m.def("embedding_table_lookup_f64", &table_lookup_py<double>, "rho"_a, "alpha"_a, "t_d"_a,
-        "t_a"_a, "inv_d"_a, "inv_a"_a, "reduction"_a, "num_threads"_a = 0, doc_table);
+        "t_a"_a, "inv_d"_a, "inv_a"_a, "reduction"_a, "num_threads"_a = 0, "out"_a = py::none(),
+        doc_table);
 }
 
 }  // namespace oaaformer::bindings

@@ -85,6 +85,10 @@ class CoarseConfig:
     # gradient is needed) | always | off; each term's interpolation error is at most embedding_table_tol
     embedding_table: str = "inference"
     embedding_table_tol: float = 1e-5
+    # speed knob (not a paper value): in CPU inference each cloud's interpolated embedding is
+    # written into a buffer kept for the next forward when it holds at most this many floats
+    # (2^26 = 256 MiB: n <= 512 at d_h = 256); 0 allocates a fresh tensor every forward
+    embedding_scratch_elements: int = 1 << 26
 
 
 @dataclass

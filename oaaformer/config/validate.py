@@ -81,6 +81,7 @@ _INT_AT_LEAST_0 = (
     "train.warmup_steps",
     "pose.fsr.refine_steps",
     "pose.lgr_refine_steps",
+    "coarse.embedding_scratch_elements",
 )
 _INT_AT_LEAST_1_OR_NONE = (
     "data.point_limit",

@@ -92,6 +92,7 @@ class OAAFormer(nn.Module):
             cache_elements=co.embedding_cache_elements,
             embedding_table=co.embedding_table,
             embedding_table_tol=co.embedding_table_tol,
+            scratch_elements=co.embedding_scratch_elements,
         )
         self.overlap_head = (
             build_overlap_head(sw.overlap_head, co.output_dim, co.num_heads, cfg.overlap.logit_scale)

@@ -222,3 +222,97 @@ def test_cpp_lookup_equals_torch_lookup(reduction, dtype):
         ref0, None, rho, alpha[:, :0], tables.t_d.detach(), tables.t_a.detach(), tables.inv_d, tables.inv_a, reduction
     )
     assert (torch.from_numpy(none) - ref0).abs().max().item() <= tol
+
+
+def test_cpp_lookup_writes_into_out_and_refuses_a_wrong_buffer():
+    """``out=``: the result lands in the given array (the same memory, the same values as a fresh
+    result); a buffer of another dtype, shape or layout is refused, never silently copied."""
+    import numpy as np
+
+    from oaaformer.modules.geotransformer.embedding import _lookup_op
+
+    m = gse("max", 1e-4).float()
+    pts = cloud(30, 2.0).float()
+    tables = m.tables_for([pts])
+    rho, alpha = embedding_indices(pts, angle_knn(pts, 3), 0, 30, m.sigma_d, m.sigma_a)
+    args = (
+        rho.reshape(-1).numpy(),
+        alpha.reshape(-1, 3).contiguous().numpy(),
+        tables.t_d.detach().numpy(),
+        tables.t_a.detach().numpy(),
+        tables.inv_d,
+        tables.inv_a,
+        0,
+        1,
+    )
+    op = _lookup_op()[0]
+    fresh = op(*args)
+    buf = np.full(fresh.shape, np.nan, np.float32)
+    got = op(*args, out=buf)
+    assert np.shares_memory(got, buf)
+    assert np.array_equal(buf, fresh)
+    n, d = fresh.shape
+    for bad in (
+        np.empty((n, d), np.float64),
+        np.empty((n, d + 1), np.float32),
+        np.empty((d, n), np.float32).T,
+        np.empty((n, d), np.float32)[:, ::-1],
+    ):
+        with pytest.raises(ValueError, match="out must be a writeable C-contiguous"):
+            op(*args, out=bad)
+    ro = np.empty((n, d), np.float32)
+    ro.flags.writeable = False
+    with pytest.raises(ValueError, match="out must be"):
+        op(*args, out=ro)
+
+
+def test_transformer_reuses_embedding_buffers_between_forwards():
+    """CPU inference writes each cloud's interpolated embedding into a kept buffer: the same
+    memory on the next forward, the same outputs as fresh tensors; nothing kept in training,
+    above the limit, or in a copy of the module."""
+    import copy
+    import pickle
+
+    torch.manual_seed(0)
+    blocks = ["self", "cross", "self", "cross"]
+    tr = GeometricTransformer(8, 16, 32, 4, blocks, sigma_d=0.2, sigma_a=15.0, angle_k=3, scratch_elements=1 << 20)
+    fresh = copy.deepcopy(tr)
+    fresh.scratch.max_elements = 0
+    ref, src = cloud(25, 2.0, seed=4).float(), cloud(30, 2.0, seed=5).float()
+    rf, sf = torch.randn(25, 8), torch.randn(30, 8)
+    with torch.no_grad():
+        a = tr(ref, src, rf, sf)
+        held = tr.scratch.nbytes()
+        assert held == (25 * 25 + 30 * 30) * 32 * 4
+        ptrs = {k: v.data_ptr() for k, v in tr.scratch._store().items()}
+        b = tr(ref, src, rf, sf)
+        assert {k: v.data_ptr() for k, v in tr.scratch._store().items()} == ptrs
+        c = fresh(ref, src, rf, sf)
+        assert fresh.scratch.nbytes() == 0
+    for x, y, z in zip(a, b, c):
+        assert torch.equal(x, y) and torch.equal(x, z)
+    assert copy.deepcopy(tr).scratch.nbytes() == 0
+    assert pickle.loads(pickle.dumps(tr)).scratch.nbytes() == 0
+    tr.scratch.clear()
+    out = tr(ref, src, rf, sf)  # training: the exact path, no buffer
+    assert tr.scratch.nbytes() == 0 and out[0].requires_grad
+    tr.scratch.max_elements = 25 * 25 * 32  # the larger cloud no longer fits
+    with torch.no_grad():
+        tr(ref, src, rf, sf)
+    assert tr.scratch.nbytes() == 25 * 25 * 32 * 4
+
+
+def test_scratch_buffers_contract():
+    from oaaformer.modules.scratch import ScratchBuffers
+
+    s = ScratchBuffers(100)
+    a = s.get("x", (4, 5), torch.float32)
+    assert a.shape == (4, 5) and a.is_contiguous()
+    assert s.get("x", (2, 5), torch.float32).data_ptr() == a.data_ptr()  # smaller: the same memory
+    assert s.get("x", (10, 10), torch.float32).numel() == 100  # grown
+    assert s.get("x", (101,), torch.float32) is None  # above the limit
+    assert s.get("x", (3,), torch.float64).dtype == torch.float64
+    assert s.get("x", (0, 3), torch.float32) is None
+    for bad in (-1, 1.5, True, None):
+        with pytest.raises(ValueError, match="max_elements must be an int >= 0"):
+            ScratchBuffers(bad)

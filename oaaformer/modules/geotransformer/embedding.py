@@ -151,9 +151,16 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(hidden_dim, hidden_dim)
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
 
-    def embed(self, rho: torch.Tensor, alpha: torch.Tensor, tables: EmbeddingTables | None = None) -> torch.Tensor:
+    def embed(
+        self,
+        rho: torch.Tensor,
+        alpha: torch.Tensor,
+        tables: EmbeddingTables | None = None,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """``rho (..., n)``, ``alpha (..., n, k)`` -> ``(..., n, d_h)`` (see :class:`_EmbeddingProjection`;
-        with ``tables``, interpolated: :class:`_TableLookup`)."""
+        with ``tables``, interpolated: :class:`_TableLookup`, written into ``out (N, d_h)`` when it
+        fits: N entries, the compute dtype, the tables' device)."""
         device_type = rho.device.type
         dtype = (
             torch.get_autocast_dtype(device_type)
@@ -170,6 +177,7 @@ class GeometricStructureEmbedding(nn.Module):
                 tables.inv_a,
                 self.reduction_a,
                 dtype,
+                out,
             )
             return out.view(*rho.shape, -1)
         out = _EmbeddingProjection.apply(
@@ -188,10 +196,11 @@ class GeometricStructureEmbedding(nn.Module):
         """``points (n, 3)`` -> full embedding ``(n, n, d_h)``."""
         return self.provider(points, cache=True).full()
 
-    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO) -> GeometricEmbedding:
+    def provider(self, points: torch.Tensor, cache: bool, tables=AUTO, out=None) -> GeometricEmbedding:
         """Row access to ``points``' embedding; ``tables``: from :meth:`tables_for` (shared by the
-        clouds of a pair), None for the exact path, default: :meth:`tables_for` of this cloud."""
-        return GeometricEmbedding(self, points, cache, tables)
+        clouds of a pair), None for the exact path, default: :meth:`tables_for` of this cloud;
+        ``out``: an ``(n * n, d_h)`` buffer the cached interpolated embedding may be written into."""
+        return GeometricEmbedding(self, points, cache, tables, out)
 
     def uses_tables(self) -> bool:
         """Whether this call should interpolate (``table`` mode and whether a gradient is needed)."""
@@ -409,9 +418,11 @@ class _TableLookup(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, rho, alpha, t_d, t_a, inv_d: float, inv_a: float, reduction: str, dtype: torch.dtype):
+    def forward(ctx, rho, alpha, t_d, t_a, inv_d: float, inv_a: float, reduction: str, dtype: torch.dtype, out=None):
         n, k = alpha.shape
         shape = (n, t_d.shape[1])
+        if out is not None and (out.shape != shape or out.dtype != dtype or out.device != t_d.device):
+            out = None  # not a buffer for this call: allocate
         track = k > 0 and reduction == "max" and ctx.needs_input_grad[3]
         winner = torch.zeros(shape, dtype=torch.uint8, device=t_d.device) if track else None
         ops = _lookup_op()
@@ -427,20 +438,21 @@ class _TableLookup(torch.autograd.Function):
                 return t.detach().to(dtype).contiguous().numpy()
 
             op = ops[0 if dtype == torch.float32 else 1]
-            out = torch.from_numpy(
-                op(
-                    arr(rho),
-                    arr(alpha),
-                    arr(t_d),
-                    arr(t_a),
-                    inv_d,
-                    inv_a,
-                    0 if reduction == "max" else 1,
-                    torch.get_num_threads(),
-                )
+            result = op(
+                arr(rho),
+                arr(alpha),
+                arr(t_d),
+                arr(t_a),
+                inv_d,
+                inv_a,
+                0 if reduction == "max" else 1,
+                torch.get_num_threads(),
+                out=None if out is None else out.numpy(),
             )
+            out = torch.from_numpy(result) if out is None else out
         else:
-            out = torch.empty(shape, dtype=dtype, device=t_d.device)
+            if out is None:
+                out = torch.empty(shape, dtype=dtype, device=t_d.device)
             with torch.autocast(device_type=t_d.device.type, enabled=False):
                 _TableLookup._run(out, winner, rho, alpha, t_d, t_a, inv_d, inv_a, reduction)
         ctx.save_for_backward(rho, alpha, winner)
@@ -489,7 +501,7 @@ class _TableLookup(torch.autograd.Function):
                     _interp_grad(g_m, alpha[s:e, m], inv_a, g_a)
         if g_a is None and ctx.needs_input_grad[3]:
             g_a = grad.new_zeros(shape_a, dtype=tdtype)
-        return None, None, g_d, g_a, None, None, None, None
+        return None, None, g_d, g_a, None, None, None, None, None
 
 
 class GeometricEmbedding:
@@ -501,9 +513,10 @@ class GeometricEmbedding:
         cache: compute ``(n, n, d_h)`` once (training; small n) instead of per block.
         tables: :class:`EmbeddingTables` (interpolated path), None (exact) or ``AUTO``
             (:meth:`GeometricStructureEmbedding.tables_for` of this cloud).
+        out: buffer for the cached interpolated embedding (see :meth:`GeometricStructureEmbedding.embed`).
     """
 
-    def __init__(self, module: GeometricStructureEmbedding, points: torch.Tensor, cache: bool, tables=None):
+    def __init__(self, module: GeometricStructureEmbedding, points: torch.Tensor, cache: bool, tables=None, out=None):
         self.module = module
         self.points = points.detach()
         self.n = points.shape[0]
@@ -511,7 +524,7 @@ class GeometricEmbedding:
         self.knn = angle_knn(self.points, module.angle_k)
         self._full: torch.Tensor | None = None
         if cache:
-            self._full = self.rows(0, self.n, use_cache=False)
+            self._full = self.rows(0, self.n, use_cache=False, out=out)
 
     @property
     def cached(self) -> bool:
@@ -522,13 +535,13 @@ class GeometricEmbedding:
         per_row = max(1, self.n * self.module.hidden_dim * 3)
         return max(1, budget_elements // per_row)
 
-    def rows(self, start: int, end: int, use_cache: bool = True) -> torch.Tensor:
+    def rows(self, start: int, end: int, use_cache: bool = True, out=None) -> torch.Tensor:
         """Embedding rows ``start:end`` -> ``(end-start, n, d_h)``."""
         if use_cache and self._full is not None:
             return self._full[start:end]
         m = self.module
         rho, alpha = embedding_indices(self.points, self.knn, start, end, m.sigma_d, m.sigma_a)
-        return m.embed(rho, alpha, self.tables)
+        return m.embed(rho, alpha, self.tables, out)
 
     def full(self) -> torch.Tensor:
         return self._full if self._full is not None else self.rows(0, self.n)

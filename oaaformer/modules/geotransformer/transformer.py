@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from ..device_strategy import fewest_ops
 from ..padding import pad_rows, sequence_mask
+from ..scratch import ScratchBuffers
 from .attention import TransformerLayer
 from .embedding import GeometricStructureEmbedding
 
@@ -31,6 +32,9 @@ class GeometricTransformer(nn.Module):
             floats (or gradients are needed); otherwise it is recomputed block by block.
         embedding_table, embedding_table_tol: interpolated structure embedding (``inference``,
             ``always`` or ``off``) and its error bound (see ``embedding.py``).
+        scratch_elements: in inference the interpolated embedding of each cloud is written into a
+            buffer kept for the next forward when it holds at most this many floats
+            (:class:`~oaaformer.modules.scratch.ScratchBuffers`; 0: a fresh tensor every time).
     """
 
     def __init__(
@@ -47,6 +51,7 @@ class GeometricTransformer(nn.Module):
         cache_elements: int = 1 << 28,
         embedding_table: str = "inference",
         embedding_table_tol: float = 1e-5,
+        scratch_elements: int = 0,
     ):
         super().__init__()
         for b in blocks:
@@ -62,6 +67,7 @@ class GeometricTransformer(nn.Module):
         )
         self.out_proj = nn.Linear(hidden_dim, output_dim)
         self.cache_elements = int(cache_elements)
+        self.scratch = ScratchBuffers(int(scratch_elements))
 
     def forward(
         self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor, src_feats: torch.Tensor
@@ -76,12 +82,18 @@ class GeometricTransformer(nn.Module):
         d = self.embedding.hidden_dim
         need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.embedding.parameters())
         tables = self.embedding.tables_for([ref_points, src_points])  # one pair of tables for both clouds
-        ref_emb = self.embedding.provider(
-            ref_points, cache=need_grad or ref_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables
-        )
-        src_emb = self.embedding.provider(
-            src_points, cache=need_grad or src_points.shape[0] ** 2 * d <= self.cache_elements, tables=tables
-        )
+
+        def provider(points: torch.Tensor, slot: str):
+            n = points.shape[0]
+            cache = need_grad or n * n * d <= self.cache_elements
+            # the buffers outlive the forward, so only where nothing keeps a reference (no autograd)
+            out = None
+            if cache and tables is not None and not need_grad and points.device.type == "cpu":
+                out = self.scratch.get(slot, (n * n, d), tables.t_d.dtype)
+            return self.embedding.provider(points, cache=cache, tables=tables, out=out)
+
+        ref_emb = provider(ref_points, "ref")
+        src_emb = provider(src_points, "src")
         ref = self.in_proj(ref_feats)
         src = self.in_proj(src_feats)
         for kind, layer in zip(self.blocks, self.layers):
