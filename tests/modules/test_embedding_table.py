@@ -316,3 +316,13 @@ def test_scratch_buffers_contract():
     for bad in (-1, 1.5, True, None):
         with pytest.raises(ValueError, match="max_elements must be an int >= 0"):
             ScratchBuffers(bad)
+
+
+def test_scratch_limit_comes_from_the_config_and_is_validated():
+    from oaaformer.config import load_config
+    from oaaformer.models import build_model
+
+    cfg = load_config("tiny", "coarse.embedding_scratch_elements=1234")
+    assert build_model(cfg).transformer.scratch.max_elements == 1234
+    with pytest.raises(ValueError, match="coarse.embedding_scratch_elements must be"):
+        load_config("tiny", "coarse.embedding_scratch_elements=-1")
