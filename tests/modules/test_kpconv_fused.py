@@ -62,6 +62,33 @@ def test_kpconv_fused_chunks_and_threads():
     assert (a - torch_path(conv, feats, q, s, nb)).abs().max().item() < 1e-12
 
 
+def test_kpconv_fused_chunk_cap_keeps_the_result(monkeypatch):
+    """The C++ path's own chunk cap (``FUSED_CHUNK_ELEMENTS``) bounds the chunks below the memory
+    knob and leaves the values as they are."""
+    import oaaformer.modules.kpconv.kpconv as kp
+
+    torch.manual_seed(0)
+    conv = KPConv(6, 4, 15, 0.3, 0.25).double()
+    q, s, nb = neighbourhood(50, 200, 0.3, 20, seed=3)
+    feats = torch.rand(200, 6, dtype=torch.float64)
+    calls = []
+    real = kp.torch.mm
+
+    def counting_mm(*args, **kwargs):
+        calls.append(args[0].shape[0])
+        return real(*args, **kwargs)
+
+    with torch.no_grad():
+        whole = conv(feats, q, s, nb)
+        monkeypatch.setattr(kp, "FUSED_CHUNK_ELEMENTS", 15 * 6 * 8)  # chunks of 8 queries
+        monkeypatch.setattr(kp.torch, "mm", counting_mm)
+        capped = conv(feats, q, s, nb)
+    monkeypatch.undo()
+    assert calls == [8] * 6 + [2]
+    assert (capped - whole).abs().max().item() < 1e-12
+    assert (capped - torch_path(conv, feats, q, s, nb)).abs().max().item() < 1e-12
+
+
 def test_kpconv_fused_rejects_bad_neighbours():
     conv = KPConv(2, 2, 15, 0.3, 0.25)
     q, s, nb = neighbourhood(10, 30, 0.3, 8)

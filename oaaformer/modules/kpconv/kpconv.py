@@ -16,6 +16,11 @@ from ..indexing import index_rows
 from .kernel_points import kernel_points
 
 SHADOW_COORD = 1e6  # coordinate of the shadow support row (far from every kernel point)
+# floats per chunk of the C++ path's (c, K * C_in) aggregate: small enough to stay in cache for
+# the matrix product that follows and far below the C allocator's mmap threshold (32 MB), so
+# freed chunks are reused instead of being mapped and zeroed again (0.60 -> 0.48 s of backbone
+# on a 3DMatch pair, 2 threads, against 2^24)
+FUSED_CHUNK_ELEMENTS = 1 << 20
 
 
 def _fused_available() -> bool:
@@ -149,7 +154,7 @@ class KPConv(nn.Module):
         nb = neighbors.detach().to(torch.int64).contiguous()
         num_q, k = nb.shape[0], self.kernel_size
         weights = self.weights.detach().reshape(k * self.in_channels, self.out_channels).to(dtype)
-        chunk = max(1, self.chunk_elements // max(1, k * self.in_channels))
+        chunk = max(1, min(self.chunk_elements, FUSED_CHUNK_ELEMENTS) // max(1, k * self.in_channels))
         threads = torch.get_num_threads()
         out = torch.empty((num_q, self.out_channels), dtype=dtype)
         for start in range(0, num_q, chunk):
