@@ -30,34 +30,54 @@ void kpconv_aggregate(const T* q_points, Index nq, const T* s_points, const T* f
   check_neighbors(neighbors, nq * h, ns, "kpconv_aggregate");
   const int threads = resolve_threads(num_threads);
   const T inv_sigma = static_cast<T>(1.0 / sigma);
+  // a kernel point farther than sigma has no influence: the squared distances of one neighbour
+  // to all kernel points are one vectorisable loop, and only the few within reach take a sqrt.
+  // The bound has a margin over sigma^2 so that every point with w > 0 passes it (w itself is
+  // computed exactly as before, so the sums are bit for bit the same).
+  const T reach2 = static_cast<T>(sigma * sigma * (1.0 + 1e-3));
+  std::vector<T> kx(k), ky(k), kz(k);
+  for (Index b = 0; b < k; ++b) {
+    kx[b] = kernel_points[3 * b];
+    ky[b] = kernel_points[3 * b + 1];
+    kz[b] = kernel_points[3 * b + 2];
+  }
 #ifdef OAAFORMER_HAVE_OPENMP
-#pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
+#pragma omp parallel num_threads(threads) if (threads > 1)
 #endif
-  for (Index q = 0; q < nq; ++q) {
-    T* acc = out + q * k * c;
-    for (Index i = 0; i < k * c; ++i) acc[i] = T(0);
-    const T qx = q_points[3 * q], qy = q_points[3 * q + 1], qz = q_points[3 * q + 2];
-    Index n_valid = 0;
-    for (Index a = 0; a < h; ++a) {
-      const Index j = neighbors[q * h + a];
-      if (j == ns) continue;  // pad (the zero shadow row)
-      if (feat_sums[j] > T(0)) ++n_valid;
-      const T yx = s_points[3 * j] - qx, yy = s_points[3 * j + 1] - qy,
-              yz = s_points[3 * j + 2] - qz;
-      const T* f = feats + j * c;
-      for (Index b = 0; b < k; ++b) {
-        const T dx = yx - kernel_points[3 * b], dy = yy - kernel_points[3 * b + 1],
-                dz = yz - kernel_points[3 * b + 2];
-        const T w = T(1) - std::sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma;
-        if (!(w > T(0))) continue;
-        T* row = acc + b * c;
+  {
+    std::vector<T> d2(k);
+#ifdef OAAFORMER_HAVE_OPENMP
+#pragma omp for schedule(static)
+#endif
+    for (Index q = 0; q < nq; ++q) {
+      T* acc = out + q * k * c;
+      for (Index i = 0; i < k * c; ++i) acc[i] = T(0);
+      const T qx = q_points[3 * q], qy = q_points[3 * q + 1], qz = q_points[3 * q + 2];
+      Index n_valid = 0;
+      for (Index a = 0; a < h; ++a) {
+        const Index j = neighbors[q * h + a];
+        if (j == ns) continue;  // pad (the zero shadow row)
+        if (feat_sums[j] > T(0)) ++n_valid;
+        const T yx = s_points[3 * j] - qx, yy = s_points[3 * j + 1] - qy,
+                yz = s_points[3 * j + 2] - qz;
+        const T* f = feats + j * c;
+        for (Index b = 0; b < k; ++b) {
+          const T dx = yx - kx[b], dy = yy - ky[b], dz = yz - kz[b];
+          d2[b] = dx * dx + dy * dy + dz * dz;
+        }
+        for (Index b = 0; b < k; ++b) {
+          if (!(d2[b] < reach2)) continue;  // also skips NaN, as w > 0 below does
+          const T w = T(1) - std::sqrt(d2[b]) * inv_sigma;
+          if (!(w > T(0))) continue;
+          T* row = acc + b * c;
 #ifdef OAAFORMER_HAVE_OPENMP
 #pragma omp simd
 #endif
-        for (Index e = 0; e < c; ++e) row[e] += w * f[e];
+          for (Index e = 0; e < c; ++e) row[e] += w * f[e];
+        }
       }
+      count[q] = n_valid > 0 ? n_valid : 1;
     }
-    count[q] = n_valid > 0 ? n_valid : 1;
   }
 }
 

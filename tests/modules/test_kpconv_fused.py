@@ -2,6 +2,7 @@
 ``neighbor_max``) against the torch formulation they replace (``KPConv._chunk``,
 ``blocks._maxpool_torch``), in float64 (values) and float32, through blocks and the whole FPN."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -87,6 +88,31 @@ def test_kpconv_fused_chunk_cap_keeps_the_result(monkeypatch):
     assert calls == [8] * 6 + [2]
     assert (capped - whole).abs().max().item() < 1e-12
     assert (capped - torch_path(conv, feats, q, s, nb)).abs().max().item() < 1e-12
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_kpconv_aggregate_influence_at_the_edge_of_reach(dtype):
+    """Neighbours just inside sigma of a kernel point contribute their tiny influence
+    ``1 - |y - x_k| / sigma``; those at or beyond sigma contribute nothing (hand-computed)."""
+    from oaaformer.ops._ext_loader import ext
+
+    fn = ext().kpconv_aggregate if dtype == np.float32 else ext().kpconv_aggregate_f64
+    sigma = 0.05
+    eps = 1e-5 if dtype == np.float32 else 1e-9
+    dist = np.array([sigma * (1 - eps), sigma, sigma * (1 + eps)])
+    s = np.zeros((3, 3), dtype)
+    s[:, 0] = dist
+    feats = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]], dtype)
+    q = np.zeros((1, 3), dtype)
+    kp = np.zeros((2, 3), dtype)
+    kp[1] = [10.0, 0.0, 0.0]  # out of everyone's reach
+    agg, count = fn(q, s, feats, feats.sum(1), np.arange(3, dtype=np.int64)[None], kp, sigma, 1)
+    w = np.maximum(0.0, 1.0 - s[:, 0].astype(np.float64) / sigma)
+    assert w[0] > 0 and w[1] == w[2] == 0.0
+    expect = (w[:, None] * feats.astype(np.float64)).sum(0)
+    agg = agg.reshape(2, 2)
+    np.testing.assert_allclose(agg[0], expect, rtol=0.05 if dtype == np.float32 else 1e-6)
+    assert np.all(agg[0] > 0) and np.all(agg[1] == 0) and count[0] == 3
 
 
 def test_kpconv_fused_rejects_bad_neighbours():
