@@ -172,7 +172,7 @@ def read_gt_overlap(path: PathLike) -> tuple:
     path = _require_file(func, path, "a gt_overlap.log file")
     pairs, values = [], []
     for lineno, text in _numbered_lines(func, path):
-        fields = list(text.replace(",", " ").split())
+        fields = text.replace(",", " ").split()
         try:
             a, b, v = int(fields[0]), int(fields[1]), float(fields[2])
             ok = len(fields) == 3 and a >= 0 and b >= 0 and np.isfinite(v)

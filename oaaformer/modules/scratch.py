@@ -9,6 +9,7 @@ long-lived process that registers many pairs keeps one buffer per slot instead.
 
 from __future__ import annotations
 
+import math
 import threading
 
 import torch
@@ -34,9 +35,7 @@ class ScratchBuffers:
 
     def get(self, slot: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor | None:
         """A contiguous CPU tensor of ``shape`` and ``dtype`` (uninitialised), or None above the limit."""
-        numel = 1
-        for s in shape:
-            numel *= int(s)
+        numel = math.prod(shape)
         if numel == 0 or numel > self.max_elements:
             return None
         store = self._store()

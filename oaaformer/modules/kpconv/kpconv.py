@@ -18,8 +18,7 @@ from .kernel_points import kernel_points
 SHADOW_COORD = 1e6  # coordinate of the shadow support row (far from every kernel point)
 # floats per chunk of the C++ path's (c, K * C_in) aggregate: small enough to stay in cache for
 # the matrix product that follows and far below the C allocator's mmap threshold (32 MB), so
-# freed chunks are reused instead of being mapped and zeroed again (0.60 -> 0.48 s of backbone
-# on a 3DMatch pair, 2 threads, against 2^24)
+# freed chunks are reused instead of being mapped and zeroed again (docs/benchmarks.md)
 FUSED_CHUNK_ELEMENTS = 1 << 20
 
 
