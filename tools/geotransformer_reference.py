@@ -1,7 +1,7 @@
 """The official GeoTransformer code (qinzheng93/GeoTransformer, MIT), imported from a local checkout
 as it is: the test oracle (tests/conftest.py's ``geotransformer_official`` fixture) and the peer of
 the benchmarks that run it next to ours (bench_train, bench_geotransformer_parity,
-bench_register_cpu). Nothing of it is copied into the library.
+bench_register). Nothing of it is copied into the library.
 
     ref = load_reference("path/to/GeoTransformer", "3dmatch")       # benchmarks
     cfg = ref.make_cfg(); model = ref.create_model(cfg); loss = ref.OverallLoss(cfg)

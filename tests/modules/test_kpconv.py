@@ -213,3 +213,33 @@ def test_backbone_batch_independent(rng):
     torch.testing.assert_close(c2[s0 : s0 + lc[1]], c1[lc[0] :], rtol=1e-9, atol=1e-9)
     s0 = int(lf2[:2].sum())
     torch.testing.assert_close(f2[s0 : s0 + lf[1]], f1[lf[0] :], rtol=1e-9, atol=1e-9)
+
+
+def test_kpconv_chunk_budget_by_device(monkeypatch):
+    """Without an explicit chunk_elements the torch path chunks by the device's budget: small on
+    the CPU (memory), large where launches are the cost; both give the same numbers (float64)."""
+    from oaaformer.modules import device_strategy
+    from oaaformer.modules.kpconv import kpconv as kp
+
+    torch.manual_seed(0)
+    conv = KPConv(8, 5, 15, 0.3, 0.25).double()
+    n, h = 400, 9
+    s_points, q_points = torch.rand(n, 3, dtype=torch.float64), torch.rand(n, 3, dtype=torch.float64)
+    feats = torch.rand(n, 8, dtype=torch.float64, requires_grad=True)  # grad: the torch path
+    nbrs = torch.randint(0, n + 1, (n, h))
+    per_query = h * (15 + 3) + 15 * 8
+    chunks = []
+    monkeypatch.setattr(kp.KPConv, "_chunk", lambda self, *a, _f=kp.KPConv._chunk: chunks.append(1) or _f(self, *a))
+    monkeypatch.setattr(kp, "CHUNK_ELEMENTS", 100 * per_query)  # 4 chunks of 100 queries
+    monkeypatch.setattr(kp, "FEWEST_OPS_CHUNK_ELEMENTS", 1000 * per_query)
+    small = conv(feats, q_points, s_points, nbrs)
+    assert len(chunks) == 4
+    chunks.clear()
+    monkeypatch.setattr(device_strategy, "CACHE_FRIENDLY_DEVICES", set())  # the CPU takes the GPU's form
+    large = conv(feats, q_points, s_points, nbrs)
+    assert len(chunks) == 1
+    torch.testing.assert_close(large, small, rtol=1e-12, atol=1e-12)
+    chunks.clear()
+    conv.chunk_elements = 200 * per_query  # an explicit budget holds on every device
+    conv(feats, q_points, s_points, nbrs)
+    assert len(chunks) == 2

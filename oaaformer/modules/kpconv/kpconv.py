@@ -12,6 +12,7 @@ import math
 import torch
 import torch.nn as nn
 
+from ..device_strategy import fewest_ops
 from ..indexing import index_rows
 from .kernel_points import kernel_points
 
@@ -20,6 +21,12 @@ SHADOW_COORD = 1e6  # coordinate of the shadow support row (far from every kerne
 # the matrix product that follows and far below the C allocator's mmap threshold (32 MB), so
 # freed chunks are reused instead of being mapped and zeroed again (docs/benchmarks.md)
 FUSED_CHUNK_ELEMENTS = 1 << 20
+# floats per chunk of the torch path's temporaries when ``chunk_elements`` is not given: on the
+# CPU small enough to bound the memory of 100k-point clouds; on a GPU, where each chunk costs its
+# ~25 kernel launches and memory is plentiful, large enough for one chunk per layer at 3DMatch
+# size (38k points at the first level)
+CHUNK_ELEMENTS = 1 << 24
+FEWEST_OPS_CHUNK_ELEMENTS = 1 << 26
 
 
 def _fused_available() -> bool:
@@ -45,7 +52,8 @@ class KPConv(nn.Module):
         sigma: influence radius of each kernel point.
         bias: add a learnable bias (every KPConv of the backbone has one).
         chunk_elements: queries are processed in chunks so that a chunk's (c, H, K, 3) influence
-            temporaries hold about this many floats (memory bound for 100k-point clouds).
+            temporaries hold about this many floats (memory bound for 100k-point clouds); None
+            (default): ``CHUNK_ELEMENTS`` on the CPU, ``FEWEST_OPS_CHUNK_ELEMENTS`` on a GPU.
     """
 
     def __init__(
@@ -56,7 +64,7 @@ class KPConv(nn.Module):
         radius: float,
         sigma: float,
         bias: bool = True,
-        chunk_elements: int = 1 << 24,
+        chunk_elements: int | None = None,
     ):
         super().__init__()
         if sigma <= 0:
@@ -66,7 +74,7 @@ class KPConv(nn.Module):
         self.kernel_size = kernel_size
         self.radius = float(radius)
         self.sigma = float(sigma)
-        self.chunk_elements = int(chunk_elements)
+        self.chunk_elements = None if chunk_elements is None else int(chunk_elements)
         self.weights = nn.Parameter(torch.zeros(kernel_size, in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         self.register_buffer("kernel_points", kernel_points(radius, kernel_size), persistent=False)
@@ -112,7 +120,7 @@ class KPConv(nn.Module):
         num_q, h = neighbors.shape
         k = self.kernel_size
         per_query = max(1, h * max(k + 3, self.in_channels) + k * self.in_channels)
-        chunk = max(1, self.chunk_elements // per_query)
+        chunk = max(1, self._chunk_budget(s_feats.device) // per_query)
         weights = self.weights.reshape(k * self.in_channels, self.out_channels)
         outs = []
         for start in range(0, num_q, chunk):
@@ -127,6 +135,11 @@ class KPConv(nn.Module):
         if self.bias is not None:
             out = out + self.bias
         return out
+
+    def _chunk_budget(self, device: torch.device) -> int:
+        if self.chunk_elements is not None:
+            return self.chunk_elements
+        return FEWEST_OPS_CHUNK_ELEMENTS if fewest_ops(device) else CHUNK_ELEMENTS
 
     def _use_fused(self, s_feats: torch.Tensor) -> bool:
         """The C++ aggregation serves CPU inference (no gradient, float32/float64, no autocast)."""
@@ -153,7 +166,7 @@ class KPConv(nn.Module):
         nb = neighbors.detach().to(torch.int64).contiguous()
         num_q, k = nb.shape[0], self.kernel_size
         weights = self.weights.detach().reshape(k * self.in_channels, self.out_channels).to(dtype)
-        chunk = max(1, min(self.chunk_elements, FUSED_CHUNK_ELEMENTS) // max(1, k * self.in_channels))
+        chunk = max(1, min(self._chunk_budget(s_feats.device), FUSED_CHUNK_ELEMENTS) // max(1, k * self.in_channels))
         threads = torch.get_num_threads()
         out = torch.empty((num_q, self.out_channels), dtype=dtype)
         for start in range(0, num_q, chunk):
