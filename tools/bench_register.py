@@ -60,15 +60,11 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 from measure import cpu_name, cuda_sync  # noqa: E402
-from sample_data import data_root  # noqa: E402
+from sample_data import fragment  # noqa: E402
 
 REFERENCE = Path(os.environ.get("GEOTRANSFORMER_REFERENCE", REPO.parent / "shared" / "reference" / "geotransformer"))
 GEOTR_LIMITS = [38, 36, 36, 38]  # GeoTransformer's 3DMatch demo neighbour limits
 STAGES = ("read", "prepare", "backbone", "coarse", "fine", "pose")
-
-
-def fragment(scene: str, index: int) -> Path:
-    return data_root() / "3dmatch" / "test" / scene / f"cloud_bin_{index}.pth"
 
 
 def vm_kib(key: str) -> int:

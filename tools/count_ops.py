@@ -77,7 +77,7 @@ def count_inference(a) -> None:
     from oaaformer.data import collate
     from oaaformer.io import read_points
 
-    from sample_data import data_root
+    from sample_data import fragment
 
     model = oaaformer.load_model(a.weights, device="cpu")
     if a.gpu_path:
@@ -87,10 +87,9 @@ def count_inference(a) -> None:
         kpconv.KPConv._use_fused = lambda self, s_feats: False
         blocks._fused_ok = lambda x: False
     scene, src, ref = a.pair.split(":")
-    folder = data_root() / "3dmatch" / "test" / scene
     item = {
-        "src_points": np.asarray(read_points(folder / f"cloud_bin_{src}.pth"), np.float32),
-        "ref_points": np.asarray(read_points(folder / f"cloud_bin_{ref}.pth"), np.float32),
+        "src_points": np.asarray(read_points(fragment(scene, int(src))), np.float32),
+        "ref_points": np.asarray(read_points(fragment(scene, int(ref))), np.float32),
         "transform": np.eye(4),
     }
     batch = collate([item], model.cfg)

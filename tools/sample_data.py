@@ -18,6 +18,11 @@ def data_root() -> Path:
     return Path(env) if env else REPO.parent / "shared" / "data"
 
 
+def fragment(scene: str, index: int) -> Path:
+    """A 3DMatch test fragment of the sample data: ``<data_root>/3dmatch/test/<scene>/cloud_bin_<index>.pth``."""
+    return data_root() / "3dmatch" / "test" / scene / f"cloud_bin_{index}.pth"
+
+
 def read_real_pair(folder: Path) -> dict:
     """A real pair folder (``gt.json`` + two fragments, .pth or .ply): ``src_points (N,3)`` and
     ``ref_points (M,3)`` float64 (source = ``gt["source"]``), ``transform (4,4)`` float64
