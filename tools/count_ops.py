@@ -10,7 +10,8 @@ kernel launch. Not a test.
 
 ``--gpu-path`` counts the ops a CUDA step dispatches where the CPU path differs
 (``oaaformer/modules/device_strategy.py``: one padded embedding pass, fused log-sum-exps; with
-``--inference`` also the exact structure embedding and the torch KPConv/pooling the GPU runs).
+``--inference`` also the exact structure embedding, the torch KPConv/pooling the GPU runs, and
+a CUDA graph replay counted as one launch plus its copies).
 
 ``--inference`` counts one eval forward (``--weights``, default the bundled ``indoor``) on a real
 pair, per stage, and the ops among them that wait for the device on a GPU (``.item()``,
@@ -46,10 +47,31 @@ class _Count(TorchDispatchMode):
     def __init__(self, counts, phase):
         super().__init__()
         self.counts, self.phase = counts, phase
+        self.paused = False  # inside a CUDA graph replay: its kernels are not dispatched one by one
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.counts[self.phase[0]] += 1
+        if not self.paused:
+            self.counts[self.phase[0]] += 1
         return func(*args, **(kwargs or {}))
+
+
+def _count_graph_replays(mode: _Count) -> None:
+    """Make ``GraphCache`` (``oaaformer/modules/cuda_graphs.py``) behave on the CPU as on a GPU:
+    its work runs eagerly with the counting paused, and counts as what a replay dispatches (the
+    input copies, the replay and the output copy)."""
+    from oaaformer.modules import cuda_graphs
+
+    def replay(self, *inputs):
+        mode.paused = True
+        try:
+            out = self.fn(*inputs)
+        finally:
+            mode.paused = False
+        mode.counts[mode.phase[0]] += len(inputs) + 2
+        return out
+
+    cuda_graphs.GraphCache.applies = staticmethod(lambda *inputs: cuda_graphs.cuda_graphs_enabled())
+    cuda_graphs.GraphCache.__call__ = replay
 
 
 class _CountSyncs(_Count):
@@ -64,7 +86,7 @@ class _CountSyncs(_Count):
         boolean_index = name == "aten.index.Tensor" and any(
             isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1]
         )
-        if name in SYNCING_OPS or boolean_index:
+        if (name in SYNCING_OPS or boolean_index) and not self.paused:
             self.syncs[(self.phase[0], "boolean index" if boolean_index else name)] += 1
         return super().__torch_dispatch__(func, types, args, kwargs)
 
@@ -107,7 +129,10 @@ def count_inference(a) -> None:
     with torch.no_grad():
         model(batch)  # warm-up: lazily built tables and caches
         counts.clear()
-        with _CountSyncs(counts, phase, syncs):
+        mode = _CountSyncs(counts, phase, syncs)
+        if a.gpu_path:
+            _count_graph_replays(mode)
+        with mode:
             out = model(batch)
     path = "GPU path" if a.gpu_path else "CPU path"
     print(

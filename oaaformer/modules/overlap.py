@@ -13,8 +13,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .device_strategy import fewest_ops
 from .geotransformer.attention import TransformerLayer
-from .padding import pad_rows, sequence_mask
+from .padding import pad_rows, sequence_mask, unpad_rows
 from .precision import at_least_float32, float32_region
 
 
@@ -58,23 +59,24 @@ class OverlapRegionDetection(nn.Module):
 
     def forward_pairs(self, ref_feats: Sequence[torch.Tensor], src_feats: Sequence[torch.Tensor]) -> list[tuple]:
         """:meth:`forward` of B pairs (lists) -> ``[(H_o^Q, H_o^P, O^Q, O^P)] * B``: the 2B clouds
-        run as one zero-padded batch (one kernel launch per op instead of 2B); equal results."""
+        run as one zero-padded batch (one kernel launch per op instead of 2B; on a GPU also for a
+        single pair, whose two clouds then share the launches); equal results."""
         num_pairs = len(ref_feats)
         if len(src_feats) != num_pairs:
             raise ValueError("OverlapRegionDetection.forward_pairs: ref_feats and src_feats need one entry per pair")
-        if num_pairs <= 1:
+        if num_pairs == 0 or (num_pairs == 1 and not fewest_ops(ref_feats[0].device)):
             return [self(r, s) for r, s in zip(ref_feats, src_feats)]
         feats = list(ref_feats) + list(src_feats)
         sizes = [f.shape[0] for f in feats]
         mask = sequence_mask(sizes, feats[0].device)
-        x = pad_rows(torch.cat(feats), mask)  # (2B, L, d)
+        x = pad_rows(torch.cat(feats), sizes)  # (2B, L, d)
         pooled = x.masked_fill(~mask.unsqueeze(-1), float("-inf")).max(dim=1, keepdim=True)[0]
         tokens = self.token_layer.forward_padded(pooled, x, mask)  # (2B, 1, d)
         other = torch.cat([tokens[num_pairs:], tokens[:num_pairs]])  # the other cloud's token
         one_key = mask.new_ones(len(feats), 1)
         feats_o = self.feature_layer.forward_padded(x, other, one_key)  # (2B, L, d)
-        own = tokens.expand(-1, x.shape[1], -1)[mask]  # (sum n, d)
-        flat_o = feats_o[mask]
+        own = unpad_rows(tokens.expand(-1, x.shape[1], -1), sizes)  # (sum n, d)
+        flat_o = unpad_rows(feats_o, sizes)
         h, o = flat_o.split(sizes), self._scores(flat_o, own).split(sizes)
         return [(h[b], h[num_pairs + b], o[b], o[num_pairs + b]) for b in range(num_pairs)]
 

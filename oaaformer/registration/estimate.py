@@ -117,7 +117,7 @@ def _lgr(src_corr, ref_corr, scores, corr_patch, cfg) -> RegistrationResult:
     w = torch.ones(n, dtype=dtype, device=device) if scores is None else tensor(scores, dtype).to(device)
     patch = tensor(corr_patch, torch.int64).to(device)
     tau = float(cfg.acceptance_radius if cfg.lgr_acceptance_radius is None else cfg.lgr_acceptance_radius)
-    T = lgr(
+    T, n_hyp = lgr(
         ref,
         src,
         w,
@@ -125,14 +125,12 @@ def _lgr(src_corr, ref_corr, scores, corr_patch, cfg) -> RegistrationResult:
         acceptance_radius=tau,
         refine_steps=int(cfg.lgr_refine_steps),
         min_local_correspondences=int(cfg.lgr_min_local_correspondences),
+        return_num_hypotheses=True,
     )
     T = T.double().cpu().numpy()
     s, r = src.double().cpu().numpy(), ref.double().cpu().numpy()
     mask = _inliers(T, s, r, tau)
     failed = n < 3 or np.array_equal(T, np.eye(4))
-    n_hyp = (
-        int((torch.unique(patch, return_counts=True)[1] >= int(cfg.lgr_min_local_correspondences)).sum()) if n else 0
-    )
     return RegistrationResult(
         T,
         int(mask.sum()),

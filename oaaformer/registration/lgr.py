@@ -1,4 +1,4 @@
-"""GeoTransformer's local-to-global registration (LGR), in torch (any device).
+"""GeoTransformer's local-to-global registration (LGR).
 
 1. one weighted SVD (weights = scores) per coarse match with >= ``min_local_correspondences``
    correspondences (all patches batched);
@@ -7,6 +7,12 @@
 3. ``refine_steps`` weighted SVDs on all correspondences with weights
    ``scores * [residual < acceptance_radius]``, the first with the winner's inlier mask;
 4. no patch with enough correspondences: start from a weighted SVD on all of them.
+
+The inputs come to the host once: the grouping and every 3x3 solve run there (the C++ weighted
+SVD, float64), and only step 2, which scores up to ``max_coarse`` hypotheses on thousands of
+correspondences, runs on the inputs' device. On a GPU this leaves about 50 dispatched ops and one
+transfer each way of the roughly 800 ops and 18 device waits that six batched GPU SVDs and
+their checks took (``tools/count_ops.py --inference --gpu-path``).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ def lgr(
     acceptance_radius: float = 0.1,
     refine_steps: int = 5,
     min_local_correspondences: int = 3,
+    return_num_hypotheses: bool = False,
 ):
     """Local-to-global registration.
 
@@ -39,13 +46,16 @@ def lgr(
         acceptance_radius: ``tau_lgr`` (3DMatch 0.1, KITTI 0.6, ModelNet 0.1).
         refine_steps: global weighted-SVD refinements (GeoTransformer: 5 solves).
         min_local_correspondences: patches with fewer correspondences give no hypothesis.
+        return_num_hypotheses: also return the number of patches that gave a local hypothesis.
     Returns:
         ``(4, 4)`` torch transform mapping src onto ref (the inputs' dtype and device); the
-        identity for fewer than 3 correspondences or degenerate geometry.
+        identity for fewer than 3 correspondences or degenerate geometry. With
+        ``return_num_hypotheses``: ``(T, num_hypotheses)``.
     """
+    import numpy as np
     import torch
 
-    from .svd import weighted_svd_torch
+    from .svd import weighted_svd
 
     func = "lgr"
     for name, x in (
@@ -70,48 +80,53 @@ def lgr(
         )
     if corr_patch.dtype not in (torch.int64, torch.int32):
         raise TypeError(f"{func}: corr_patch must be int64, got {corr_patch.dtype}")
-    if not (torch.isfinite(src).all() and torch.isfinite(ref).all() and torch.isfinite(corr_scores).all()):
-        raise ValueError(f"{func}: points and scores must have finite values, got NaN or Inf")
     if not acceptance_radius > 0:
         raise ValueError(f"{func}: acceptance_radius must be > 0, got {acceptance_radius}")
     dtype, device = src.dtype, src.device
-    scores = corr_scores.to(dtype)
-    eye = torch.eye(4, dtype=dtype, device=device)
+    # one transfer of everything the host needs (float64 holds the patch ids exactly)
+    packed = torch.cat([src.detach(), ref.detach(), corr_scores.detach()[:, None]], 1).double()
+    host = torch.cat([packed, corr_patch[:, None].double()], 1).cpu().numpy()
+    if not np.isfinite(host[:, :7]).all():
+        raise ValueError(f"{func}: points and scores must have finite values, got NaN or Inf")
+    s, r, w, patch_ids = host[:, :3], host[:, 3:6], host[:, 6], host[:, 7].astype(np.int64)
+
+    def done(T, num_hypotheses=0):
+        T = torch.from_numpy(np.ascontiguousarray(T)).to(device=device, dtype=dtype)
+        return (T, num_hypotheses) if return_num_hypotheses else T
+
     if K < 3:
-        return eye
+        return done(np.eye(4))
+
+    def inliers(T):
+        return np.linalg.norm(s @ T[:3, :3].T + T[:3, 3] - r, axis=1) < acceptance_radius
 
     best_T = None
-    patches, inverse, counts = torch.unique(corr_patch, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(patch_ids, return_inverse=True, return_counts=True)
     valid = counts >= min_local_correspondences
-    if bool(valid.any()):
-        # pack every patch's correspondences into a zero-padded (P, C, 3) batch
-        P, C = patches.numel(), int(counts.max())
-        order = torch.argsort(inverse, stable=True)
+    num_hypotheses = int(valid.sum())
+    if num_hypotheses:
+        # every patch's correspondences in a zero-padded (P, C, 3) batch
+        P, C = counts.shape[0], int(counts.max())
+        order = np.argsort(inverse, kind="stable")
         group = inverse[order]
-        starts = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(K, device=device) - starts[group]
-        src_b = torch.zeros(P, C, 3, dtype=dtype, device=device)
-        ref_b = torch.zeros_like(src_b)
-        w_b = torch.zeros(P, C, dtype=dtype, device=device)
-        src_b[group, slot] = src[order]
-        ref_b[group, slot] = ref[order]
-        w_b[group, slot] = scores[order]
-        T_loc, ok = weighted_svd_torch(src_b[valid], ref_b[valid], w_b[valid], return_ok=True)
-        inl = _residuals(T_loc, src, ref) < acceptance_radius  # (P', K)
-        count = torch.where(ok, inl.sum(dim=1), torch.full_like(ok, -1, dtype=torch.long))
-        if int(count.max()) >= 0:
-            best = int(torch.argmax(count))  # first maximum: the lowest patch id
-            best_T, mask = T_loc[best], inl[best]
+        slot = np.arange(K) - (np.cumsum(counts) - counts)[group]
+        src_b, ref_b, w_b = np.zeros((P, C, 3)), np.zeros((P, C, 3)), np.zeros((P, C))
+        src_b[group, slot], ref_b[group, slot], w_b[group, slot] = s[order], r[order], w[order]
+        T_loc, ok = weighted_svd(src_b[valid], ref_b[valid], w_b[valid], return_ok=True)
+        T_loc = T_loc[ok]  # patch order kept: the first maximum below is the lowest patch id
+        if T_loc.shape[0]:
+            T_dev = torch.from_numpy(T_loc).to(device=device, dtype=dtype)
+            count = (_residuals(T_dev, src.detach(), ref.detach()) < acceptance_radius).sum(dim=1)
+            best_T = T_loc[int(torch.argmax(count))]
     if best_T is None:
-        best_T, ok = weighted_svd_torch(src, ref, scores, return_ok=True)
-        if not bool(ok):
-            return eye
-        mask = _residuals(best_T[None], src, ref)[0] < acceptance_radius
-    T = best_T
+        best_T, ok = weighted_svd(s, r, w, return_ok=True)
+        if not ok:
+            return done(np.eye(4), num_hypotheses)
+    T, mask = best_T, inliers(best_T)
     for _ in range(int(refine_steps)):
-        T_new, ok = weighted_svd_torch(src, ref, scores * mask.to(dtype), return_ok=True)
-        if not bool(ok):
+        T_new, ok = weighted_svd(s, r, w * mask, return_ok=True)
+        if not ok:
             break
         T = T_new
-        mask = _residuals(T[None], src, ref)[0] < acceptance_radius
-    return T
+        mask = inliers(T)
+    return done(T, num_hypotheses)

@@ -181,6 +181,8 @@ def test_padded_embedding_equals_per_cloud_embeddings(rng):
         ([5, 9, 2], [7, 3, 6], False),  # per-cloud embeddings (the CPU form)
         ([5, 9, 2], [7, 3, 6], True),  # GPU form, but clouds of <= k_a points: per cloud as well
         ([5, 9, 4], [7, 12, 6], True),
+        ([9], [6], True),  # one pair: on a GPU its two clouds form the padded batch too
+        ([9], [6], False),  # one pair on the CPU: the plain forward
     ],
 )  # GPU form: one padded embedding pass
 def test_forward_pairs_equals_per_pair_forward_and_gradients(
@@ -215,6 +217,8 @@ def test_forward_pairs_equals_per_pair_forward_and_gradients(
     )
     # which embedding form ran
     assert [c is not None for c in calls] == ([min(ref_sizes + src_sizes) > 3] if gpu_form else [])
+    if not gpu_form and len(ref_sizes) == 1:
+        assert not calls
 
 
 def test_forward_pairs_checks_its_lists():

@@ -91,13 +91,18 @@ def test_scores_keep_their_gradient_under_bf16_autocast(head):
 
 
 @pytest.mark.parametrize("head", ["odm", "mlp"])
-def test_forward_pairs_equals_per_pair_forward_and_gradients(head):
-    """The padded batch of 2B clouds (1 to 9 superpoints) gives every pair the same features,
-    scores and gradients as B separate forwards (float64)."""
+@pytest.mark.parametrize("ref_sizes,src_sizes,gpu_form", [((4, 9, 1), (6, 2, 5), False), ((7,), (3,), True)])
+def test_forward_pairs_equals_per_pair_forward_and_gradients(head, ref_sizes, src_sizes, gpu_form, monkeypatch):
+    """The padded batch of 2B clouds (1 to 9 superpoints; on a GPU also the two clouds of a single
+    pair) gives every pair the same features, scores and gradients as B separate forwards (float64)."""
+    from oaaformer.modules import device_strategy
+
+    if gpu_form:
+        monkeypatch.setattr(device_strategy, "CACHE_FRIENDLY_DEVICES", set())
     torch.manual_seed(2)
     module = build_overlap_head(head, 16, 4).double()
-    ref = [torch.randn(n, 16, dtype=torch.float64, requires_grad=True) for n in (4, 9, 1)]
-    src = [torch.randn(n, 16, dtype=torch.float64, requires_grad=True) for n in (6, 2, 5)]
+    ref = [torch.randn(n, 16, dtype=torch.float64, requires_grad=True) for n in ref_sizes]
+    src = [torch.randn(n, 16, dtype=torch.float64, requires_grad=True) for n in src_sizes]
     weights = [[torch.randn_like(t) for t in (r, s)] for r, s in zip(ref, src)]
 
     def objective(outputs):

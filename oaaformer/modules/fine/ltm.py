@@ -34,7 +34,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ..padding import pad_rows, sequence_mask
+from ..device_strategy import fewest_ops
+from ..padding import pad_rows, sequence_mask, unpad_rows
 from .linear_attention import MultiHeadLinearAttention, RopeCode
 from .rope import absolute_position_embedding, rope_cos_sin, rope_num_pairs
 
@@ -228,12 +229,13 @@ class LinearTransformer(nn.Module):
 
         With B > 1 the 2B regions run as one zero-padded batch with key masks: each layer launches
         its kernels once per batch instead of 4B times (GPU training is bound by kernel launches).
+        On a GPU a single pair runs so too: its two regions then share the self layers' launches.
         Each pair's result equals its own :meth:`forward`.
         """
         num_pairs = len(ref_feats)
         if not (len(src_feats) == len(ref_points) == len(src_points) == num_pairs):
             raise ValueError("LinearTransformer.forward_pairs: the four lists must have one entry per pair")
-        if num_pairs <= 1:
+        if num_pairs == 0 or (num_pairs == 1 and not fewest_ops(ref_feats[0].device)):
             return [self(*args) for args in zip(ref_feats, src_feats, ref_points, src_points)]
         for i in range(num_pairs):
             self._check(ref_feats[i], ref_points[i], "ref")
@@ -241,7 +243,7 @@ class LinearTransformer(nn.Module):
         feats = list(ref_feats) + list(src_feats)
         sizes = [f.shape[0] for f in feats]
         mask = sequence_mask(sizes, feats[0].device)
-        x = pad_rows(torch.cat(feats), mask)  # (2B, L, d)
+        x = pad_rows(torch.cat(feats), sizes)  # (2B, L, d)
         rope = pe = None
         rr = sr = rp = sp = None  # the ref / src halves used by the cross layers
         if self.pe != "none":
@@ -253,12 +255,12 @@ class LinearTransformer(nn.Module):
             )
             zero = flat.new_zeros(3)
             if self.pe == "rope":
-                rope = tuple(pad_rows(c, mask) for c in rope_cos_sin(flat, self.head_dim, self.pe_scale, zero))
+                rope = tuple(pad_rows(c, sizes) for c in rope_cos_sin(flat, self.head_dim, self.pe_scale, zero))
                 if self.rope_in_cross:
                     rr, sr = tuple(c[:num_pairs] for c in rope), tuple(c[num_pairs:] for c in rope)
             else:
                 code = absolute_position_embedding(flat, self.d, self.pe_scale, self.abs_pe_num_frequencies, zero)
-                pe = pad_rows(code.to(x.dtype), mask)
+                pe = pad_rows(code.to(x.dtype), sizes)
                 rp, sp = pe[:num_pairs], pe[num_pairs:]
 
         for block, layer in zip(self.blocks, self.layers):
@@ -268,7 +270,7 @@ class LinearTransformer(nn.Module):
                 ref = layer.forward_padded(x[:num_pairs], x[num_pairs:], mask[num_pairs:], rr, sr, rp, sp)
                 src = layer.forward_padded(x[num_pairs:], ref, mask[:num_pairs], sr, rr, sp, rp)
                 x = torch.cat([ref, src])
-        out = x[mask].split(sizes)
+        out = unpad_rows(x, sizes).split(sizes)
         return [(out[b], out[num_pairs + b]) for b in range(num_pairs)]
 
     def extra_repr(self) -> str:

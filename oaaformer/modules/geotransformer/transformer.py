@@ -9,7 +9,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..device_strategy import fewest_ops
-from ..padding import pad_rows, sequence_mask
+from ..padding import pad_rows, sequence_mask, unpad_rows
 from ..scratch import ScratchBuffers
 from .attention import TransformerLayer
 from .embedding import GeometricStructureEmbedding
@@ -125,7 +125,9 @@ class GeometricTransformer(nn.Module):
         d = self.embedding.hidden_dim
         need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.embedding.parameters())
         n_max = max(p.shape[0] for p in clouds)
-        batched = num_pairs > 1 and (need_grad or len(clouds) * n_max**2 * d <= self.cache_elements)
+        # a single pair too on a GPU: its two clouds then share every layer's launches
+        several = num_pairs > 1 or (num_pairs == 1 and fewest_ops(clouds[0].device))
+        batched = several and (need_grad or len(clouds) * n_max**2 * d <= self.cache_elements)
         if not batched:
             return [self(*args) for args in zip(ref_points, src_points, ref_feats, src_feats)]
         sizes = [p.shape[0] for p in clouds]
@@ -146,7 +148,7 @@ class GeometricTransformer(nn.Module):
                     for pts, n in zip(clouds, sizes)
                 ]
             )
-        h = pad_rows(x, mask)  # (2B, n_max, d)
+        h = pad_rows(x, sizes)  # (2B, n_max, d)
         for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":
                 h = layer.forward_padded(h, h, mask, emb)
@@ -154,5 +156,5 @@ class GeometricTransformer(nn.Module):
                 ref = layer.forward_padded(h[:num_pairs], h[num_pairs:], mask[num_pairs:])
                 src = layer.forward_padded(h[num_pairs:], ref, mask[:num_pairs])
                 h = torch.cat([ref, src])
-        out = self.out_proj(h[mask]).split(sizes)
+        out = self.out_proj(unpad_rows(h, sizes)).split(sizes)
         return [(out[b], out[num_pairs + b]) for b in range(num_pairs)]

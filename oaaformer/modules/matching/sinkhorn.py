@@ -19,7 +19,9 @@ log-sum-exp nodes: it keeps only the per-round log-sum-exps and potentials (``(T
 ``(T, M, L+1)`` each) and recomputes each round's softmax in the backward pass. Unrolled autograd would keep two full
 ``(M, K+1, L+1)`` inputs per round (6.8 GB for a batch of four ModelNet-preset pairs); the
 gradient is the same (tested against the unrolled graph in float64). On the CPU the rounds work
-in place in one buffer, which also saves the allocation of a full matrix per operation.
+in place in one buffer, which also saves the allocation of a full matrix per operation. GPU
+inference replays the rounds as one CUDA graph per bucket of patch-pair counts
+(:mod:`oaaformer.modules.cuda_graphs`): one launch instead of 600.
 
 Usage::
 
@@ -32,6 +34,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..cuda_graphs import GraphCache
 from ..device_strategy import fewest_ops
 
 __all__ = ["LearnableLogOptimalTransport"]
@@ -125,6 +128,8 @@ class LearnableLogOptimalTransport(nn.Module):
         # in place on the CPU; one fused op per log-sum-exp elsewhere (fewer dispatches for a
         # host-bound GPU step, and the caching allocator makes its temporaries cheap)
         in_place = not fewest_ops(z.device)
+        if not in_place and GraphCache.applies(z, log_mu, log_nu):  # GPU inference: one replay
+            return _graphed_rounds(self.num_iterations)(z, log_mu, log_nu) - norm.view(M, 1, 1)
         # CPU: the factored rounds (exp once, two batched mat-vecs per round) where they are exact
         # to rounding (see _scaled_rounds); every pair needs a valid row and column
         scaled = in_place and bool((n_r > 0).all()) and bool((n_c > 0).all())
@@ -134,6 +139,36 @@ class LearnableLogOptimalTransport(nn.Module):
 
     def extra_repr(self) -> str:
         return f"num_iterations={self.num_iterations}"
+
+
+def _inference_rounds(z: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int) -> Tensor:
+    """The log-domain rounds of :class:`_SinkhornIterations` without autograd bookkeeping:
+    ``z (M, R, C)``, ``log_mu (M, R)``, ``log_nu (M, C)`` -> ``Z + u_T + v_T`` ``(M, R, C)``.
+    Every batch entry is independent of the others and no step waits for the host, so the
+    rounds can be recorded as one CUDA graph."""
+    buf = torch.empty_like(z)
+    u = torch.empty_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    u_col, v_row = u.unsqueeze(2), v.unsqueeze(1)
+    for _ in range(num_iterations):
+        torch.add(z, v_row, out=buf)
+        torch.sub(log_mu, torch.logsumexp(buf, dim=2), out=u)
+        torch.add(z, u_col, out=buf)
+        torch.sub(log_nu, torch.logsumexp(buf, dim=1), out=v)
+    return torch.add(z, u_col, out=buf).add_(v_row)
+
+
+# one graph cache per round count; the graphs hold no parameter (alpha is part of z)
+_GRAPHED_ROUNDS: dict[int, GraphCache] = {}
+
+
+def _graphed_rounds(num_iterations: int) -> GraphCache:
+    cache = _GRAPHED_ROUNDS.get(num_iterations)
+    if cache is None:
+        cache = _GRAPHED_ROUNDS[num_iterations] = GraphCache(
+            lambda z, mu, nu: _inference_rounds(z, mu, nu, num_iterations)
+        )
+    return cache
 
 
 def _logsumexp_into(buf: Tensor, dim: int, out: Tensor, in_place: bool) -> Tensor:

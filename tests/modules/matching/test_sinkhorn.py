@@ -239,3 +239,48 @@ def test_padding_with_masked_slots_leaves_the_result_unchanged(rng):
     (g_plain,) = torch.autograd.grad(plain[:, :-1, :-1].clamp(min=-40).sum(), s)
     (g_pad,) = torch.autograd.grad(cropped[:, :-1, :-1].clamp(min=-40).sum(), s)
     torch.testing.assert_close(g_pad, g_plain, rtol=1e-12, atol=1e-12)
+
+
+def test_inference_rounds_equal_the_autograd_node(rng):
+    """The rounds that GPU inference records as a CUDA graph give the node's forward (float64)."""
+    import oaaformer.modules.matching.sinkhorn as sk
+
+    z = torch.from_numpy(rng.normal(size=(5, 7, 6)))
+    z[2, 3] = -1e12  # a masked row
+    z[4, :, 1] = -1e12  # a masked column
+    log_mu = torch.from_numpy(rng.normal(size=(5, 7)))
+    log_nu = torch.from_numpy(rng.normal(size=(5, 6)))
+    want = sk._SinkhornIterations.apply(z, log_mu, log_nu, 30, False)
+    torch.testing.assert_close(sk._inference_rounds(z, log_mu, log_nu, 30), want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.gpu
+def test_cuda_graph_replay_matches_the_eager_rounds(rng, monkeypatch):
+    """GPU inference replays the rounds as CUDA graphs, padded to 64-entry buckets: the same
+    log-assignment as the eager kernels for batch sizes in one bucket and across buckets, each
+    result its own tensor (the replay buffer is reused), and OAAFORMER_CUDA_GRAPHS=0 stays eager."""
+    import oaaformer.modules.matching.sinkhorn as sk
+
+    ot = LearnableLogOptimalTransport(100).cuda()
+    cases = []
+    for m in (70, 5, 70, 128, 129):
+        scores, rmask, cmask = _random_case(rng, M=m, K=9, L=8)
+        cases.append(
+            (torch.from_numpy(scores).float().cuda(), torch.from_numpy(rmask).cuda(), torch.from_numpy(cmask).cuda())
+        )
+    sk._GRAPHED_ROUNDS.clear()
+    with torch.no_grad():
+        monkeypatch.setenv("OAAFORMER_CUDA_GRAPHS", "0")
+        eager = [ot(*c) for c in cases]
+        assert not sk._GRAPHED_ROUNDS
+        monkeypatch.setenv("OAAFORMER_CUDA_GRAPHS", "1")
+        graphed = [ot(*c) for c in cases]
+    assert len(sk._GRAPHED_ROUNDS[100]) == 3  # buckets 64, 128 and 192
+    for got, want in zip(graphed, eager):
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(graphed[0], graphed[2], rtol=0, atol=0)  # one graph, two replays
+    assert graphed[0].data_ptr() != graphed[2].data_ptr()
+    # training (autograd) never replays a graph
+    s = torch.from_numpy(cases[1][0]).float().cuda().requires_grad_(True)
+    assert not sk.GraphCache.applies(s)
