@@ -36,6 +36,7 @@ import torch
 
 from .demo import demo_pair, run_demo
 from .errors import OAAFormerWarning, RegistrationInputError
+from .ops import get_num_threads
 from .prepare import (
     DEFAULT_MAX_POINTS,
     DEFAULT_MAX_SUPERPOINTS,
@@ -293,11 +294,18 @@ def _finish_pair(
     n_inl = int(inl.sum())
     ratio = float(n_inl / len(inl)) if len(inl) else 0.0
     src_m, ref_m = p.src_m.astype(np.float64), p.ref_m.astype(np.float64)
+    # one tree per cloud serves the spacing and the overlap in both directions (a rigid motion
+    # keeps distances: ref to the moved src is the inversely moved ref to src)
+    ref_tree, src_tree = cKDTree(ref_m), cKDTree(src_m)
     # the overlap radius must exceed the sampling spacing, else aligned clouds look disjoint
-    r_ov = max(float(cfg.data.matching_radius), 1.5 * median_spacing(ref_m), 1.5 * median_spacing(src_m))
-    moved = src_m @ R.T + t_m
-    d_src, _ = cKDTree(ref_m).query(moved, k=1, distance_upper_bound=r_ov)
-    d_ref, _ = cKDTree(moved).query(ref_m, k=1, distance_upper_bound=r_ov)
+    r_ov = max(
+        float(cfg.data.matching_radius),
+        1.5 * median_spacing(ref_m, tree=ref_tree),
+        1.5 * median_spacing(src_m, tree=src_tree),
+    )
+    workers = get_num_threads()
+    d_src, _ = ref_tree.query(src_m @ R.T + t_m, k=1, distance_upper_bound=r_ov, workers=workers)
+    d_ref, _ = src_tree.query((ref_m - t_m) @ R, k=1, distance_upper_bound=r_ov, workers=workers)
     ov_src, ov_ref = float(np.mean(d_src < r_ov)), float(np.mean(d_ref < r_ov))
     theta_o = float(cfg.overlap.theta_o)
     src_o, ref_o = _np(pair["src_overlap"]).astype(np.float64), _np(pair["ref_overlap"]).astype(np.float64)

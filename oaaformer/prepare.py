@@ -81,15 +81,18 @@ def as_points(x, name: str = "points") -> np.ndarray:
     return check_points(x, f"register: {name}")
 
 
-def median_spacing(points: np.ndarray, sample: int = SPACING_SAMPLE, seed: int = 0) -> float:
-    """Median distance from (a sample of) the points to their nearest other point."""
+def median_spacing(points: np.ndarray, sample: int = SPACING_SAMPLE, seed: int = 0, tree=None) -> float:
+    """Median distance from (a sample of) the points to their nearest other point; ``tree``: a
+    ``scipy.spatial.cKDTree`` of ``points`` already at hand (built here otherwise)."""
     from scipy.spatial import cKDTree
 
     if len(points) < 2:
         return float("nan")
     rng = np.random.default_rng(seed)
     q = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
-    d, _ = cKDTree(points).query(q, k=2)
+    from .ops import get_num_threads
+
+    d, _ = (cKDTree(points) if tree is None else tree).query(q, k=2, workers=get_num_threads())
     nz = d[:, 1][d[:, 1] > 0]  # duplicated points say nothing about the spacing
     return float(np.median(nz)) if len(nz) else 0.0
 

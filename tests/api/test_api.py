@@ -101,6 +101,8 @@ def test_diagnostics_recomputed_independently(result):
     moved = r.src_points @ R.T + t
     d = np.sqrt(((moved[:, None, :] - r.ref_points[None, :, :]) ** 2).sum(-1)).min(1)
     assert r.estimated_overlap == pytest.approx(float((d < r.overlap_radius).mean()), abs=1e-9)
+    d_ref = np.sqrt(((r.ref_points[:, None, :] - moved[None, :, :]) ** 2).sum(-1)).min(1)
+    assert r.estimated_overlap_ref == pytest.approx(float((d_ref < r.overlap_radius).mean()), abs=1e-9)
     theta = 0.5
     assert r.predicted_overlap_src == pytest.approx(float((r.src_overlap > theta).mean()))
     # the support margin: the competing pose may only use correspondences beyond 2x the radius
