@@ -266,6 +266,14 @@ class LinearTransformer(nn.Module):
         for block, layer in zip(self.blocks, self.layers):
             if block == "self":
                 x = layer.forward_padded(x, x, mask, rope, rope, pe, pe)
+            elif num_pairs == 1:  # one region per side: the unpadded layer needs no key mask
+                n_r, n_s = sizes
+                rr1, sr1 = (
+                    (None, None) if rr is None else (tuple(c[0, :n_r] for c in rr), tuple(c[0, :n_s] for c in sr))
+                )
+                rp1, sp1 = (None, None) if rp is None else (rp[0, :n_r], sp[0, :n_s])
+                ref = layer(x[0, :n_r], x[1, :n_s], rr1, sr1, rp1, sp1)
+                x = pad_rows(torch.cat([ref, layer(x[1, :n_s], ref, sr1, rr1, sp1, rp1)]), sizes)
             else:  # sequential, ref first
                 ref = layer.forward_padded(x[:num_pairs], x[num_pairs:], mask[num_pairs:], rr, sr, rp, sp)
                 src = layer.forward_padded(x[num_pairs:], ref, mask[:num_pairs], sr, rr, sp, rp)

@@ -152,6 +152,9 @@ class GeometricTransformer(nn.Module):
         for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":
                 h = layer.forward_padded(h, h, mask, emb)
+            elif num_pairs == 1:  # one sequence per side: the unpadded layer needs no key mask
+                ref = layer(h[0, : sizes[0]], h[1, : sizes[1]])
+                h = pad_rows(torch.cat([ref, layer(h[1, : sizes[1]], ref)]), sizes)
             else:  # sequential: Q <- layer(Q, P), then P <- layer(P, Q_updated)
                 ref = layer.forward_padded(h[:num_pairs], h[num_pairs:], mask[num_pairs:])
                 src = layer.forward_padded(h[num_pairs:], ref, mask[:num_pairs])

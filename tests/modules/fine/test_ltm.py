@@ -202,9 +202,11 @@ def test_linear_attention_key_mask_shape_is_checked():
         linear_attention(q, q, q, key_mask=torch.ones(2, 3, dtype=torch.bool))
 
 
-def test_a_single_pair_runs_as_a_padded_batch_on_a_gpu(assert_pairs_match_single, monkeypatch):
+@pytest.mark.parametrize("pe,rope_in_cross", [("rope", False), ("rope", True), ("absolute", False), ("none", False)])
+def test_a_single_pair_runs_as_a_padded_batch_on_a_gpu(pe, rope_in_cross, assert_pairs_match_single, monkeypatch):
     """On a GPU (its device form, taken here on the CPU) one pair's two regions of different sizes
-    run through the padded layers together; the result and gradients equal :meth:`forward`."""
+    run through each self layer together, the cross layers unpadded; the result and gradients
+    equal :meth:`forward`."""
     from oaaformer.modules import device_strategy
     from oaaformer.modules.fine.ltm import LinearTransformerLayer
 
@@ -213,10 +215,10 @@ def test_a_single_pair_runs_as_a_padded_batch_on_a_gpu(assert_pairs_match_single
     padded = LinearTransformerLayer.forward_padded
     monkeypatch.setattr(LinearTransformerLayer, "forward_padded", lambda *a: calls.append(1) or padded(*a))
     torch.manual_seed(3)
-    ltm = LinearTransformer(d=36, num_heads=2, pe="rope", pe_scale=0.05).double()
+    ltm = LinearTransformer(d=36, num_heads=2, pe=pe, pe_scale=0.05, rope_in_cross=rope_in_cross).double()
     ref_p, src_p = [torch.randn(13, 3, dtype=torch.float64) * 0.2], [torch.randn(8, 3, dtype=torch.float64) * 0.2]
     ref_f, src_f = [torch.randn(13, 36, dtype=torch.float64)], [torch.randn(8, 36, dtype=torch.float64)]
     weights = [torch.randn(13, 36, dtype=torch.float64), torch.randn(8, 36, dtype=torch.float64)]
     batched = ltm.forward_pairs(ref_f, src_f, ref_p, src_p)
-    assert len(calls) == 9  # 3 self layers (both regions at once) + 3 cross layers x 2 directions
+    assert len(calls) == 3  # the three self layers, both regions at once
     assert_pairs_match_single(ltm, [ltm(ref_f[0], src_f[0], ref_p[0], src_p[0])], batched, weights)
