@@ -531,7 +531,7 @@ def register_many(
     for start in range(0, len(prepared), batch_size):
         chunk = prepared[start : start + batch_size]
         t0 = time.perf_counter()
-        batch = collate([{"src_points": p.src_m, "ref_points": p.ref_m} for p in chunk], cfg)
+        batch = collate([{"src_points": p.src_m, "ref_points": p.ref_m} for p in chunk], cfg, full_upsampling=False)
         t_collate = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.inference_mode():

@@ -148,7 +148,7 @@ def bench_model(
     try:
         for r in range(repeats + 1):
             t0 = time.perf_counter()
-            batch = collate([item], cfg)
+            batch = collate([item], cfg, full_upsampling=False)
             t_in = time.perf_counter() - t0
             model.stage_stats = {}
             if dev.type == "cuda":

@@ -66,7 +66,7 @@ def _transform(func: str, item: dict, k: int) -> np.ndarray:
     return T
 
 
-def collate(items: Sequence[dict[str, Any]], cfg) -> dict[str, Any]:
+def collate(items: Sequence[dict[str, Any]], cfg, full_upsampling: bool = True) -> dict[str, Any]:
     """Collate B >= 1 pair items into the model batch.
 
     Args:
@@ -74,6 +74,10 @@ def collate(items: Sequence[dict[str, Any]], cfg) -> dict[str, Any]:
             optionally ``transform (4,4)`` (src -> ref); other keys are passed through in ``meta``.
         cfg: a :class:`oaaformer.config.Config` (uses ``cfg.backbone``: num_stages,
             init_voxel_size, init_radius, neighbor_limits, subsample_first_level).
+        full_upsampling: every level and column of ``upsampling`` (GeoTransformer's layout);
+            False: only what the model's decoder reads (the nearest point of the levels down
+            to ``cfg.fine.fine_level``; see :func:`~oaaformer.data.pyramid.build_pyramid`),
+            the same result for the model at less preparation time.
 
     Returns:
         ``points`` / ``lengths`` / ``neighbors`` (L lists), ``subsampling`` / ``upsampling``
@@ -101,6 +105,7 @@ def collate(items: Sequence[dict[str, Any]], cfg) -> dict[str, Any]:
         bb.init_radius,
         resolve_neighbor_limits(cfg),
         subsample_first_level=bb.subsample_first_level,
+        decoder_levels=None if full_upsampling else range(int(cfg.fine.fine_level) - 1, bb.num_stages - 1),
     )
 
     def _t(arrays):
@@ -122,11 +127,11 @@ def collate(items: Sequence[dict[str, Any]], cfg) -> dict[str, Any]:
 class Collate:
     """Picklable ``collate_fn`` for a ``DataLoader`` (works with ``num_workers > 0``)."""
 
-    def __init__(self, cfg):
-        self.cfg = cfg
+    def __init__(self, cfg, full_upsampling: bool = True):
+        self.cfg, self.full_upsampling = cfg, full_upsampling
 
     def __call__(self, items):
-        return collate(items, self.cfg)
+        return collate(items, self.cfg, self.full_upsampling)
 
 
 def worker_init_fn(worker_id: int) -> None:

@@ -9,6 +9,11 @@ points (grid-subsampled at ``v`` only when ``subsample_first_level``); level ``l
 * ``upsampling[l]  = radius_neighbors(pts[l],   pts[l+1], 2 r_l, limit_{l+1})`` ``(n_l, H)``
 
 Indices are global into the stacked support points of that call, padded with the support count.
+
+The KPConv decoder reads only the nearest coarse point (column 0) of ``upsampling[l]``, and only
+for the levels it decodes to (``l >= fine_level - 1``). ``decoder_levels`` builds just that:
+one column for those levels and ``(n_l, 0)`` arrays for the others, the same numbers for the
+model (the official layout, with every level and column, is the default).
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ def build_pyramid(
     radius: float,
     neighbor_limits: Sequence[int] | None = None,
     subsample_first_level: bool = False,
+    decoder_levels: Sequence[int] | None = None,
 ) -> dict[str, list[np.ndarray]]:
     """Subsampling pyramid and neighbour indices for a stacked batch.
 
@@ -63,6 +69,8 @@ def build_pyramid(
         neighbor_limits: L ints, the maximum neighbours kept per level (<= 0 means unlimited);
             None uses :func:`default_neighbor_limits`.
         subsample_first_level: grid-subsample the input at ``v`` for level 0.
+        decoder_levels: the levels ``l`` whose ``upsampling[l]`` a decoder reads, nearest point
+            only: those get ``(n_l, 1)``, the others ``(n_l, 0)``; None: every level in full.
 
     Returns:
         dict with ``points`` (L x ``(n_l, 3) float32``), ``lengths`` (L x ``(C,) int64``),
@@ -111,9 +119,12 @@ def build_pyramid(
             subsampling.append(
                 radius_neighbors(pts[level + 1], pts[level], lens[level + 1], lens[level], r, neighbor_limits[level])
             )
-            upsampling.append(
-                radius_neighbors(
-                    pts[level], pts[level + 1], lens[level], lens[level + 1], 2 * r, neighbor_limits[level + 1]
-                )
-            )
+            if decoder_levels is None:
+                limit = neighbor_limits[level + 1]
+            elif level in decoder_levels:
+                limit = 1  # the nearest, as column 0 of the full list (both ordered by distance, then index)
+            else:
+                upsampling.append(np.empty((len(pts[level]), 0), np.int64))
+                continue
+            upsampling.append(radius_neighbors(pts[level], pts[level + 1], lens[level], lens[level + 1], 2 * r, limit))
     return dict(points=pts, lengths=lens, neighbors=neighbors, subsampling=subsampling, upsampling=upsampling)

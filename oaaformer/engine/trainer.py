@@ -479,7 +479,7 @@ class Trainer:
             batch_size=batch_size,
             sampler=sampler,
             num_workers=workers,
-            collate_fn=partial(collate, cfg=self.cfg),
+            collate_fn=partial(collate, cfg=self.cfg, full_upsampling=False),
             generator=g,
             worker_init_fn=worker_init_fn if workers > 0 else None,
             persistent_workers=False,

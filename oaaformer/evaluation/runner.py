@@ -168,7 +168,7 @@ class _ModelStage:
         from oaaformer.data import collate
 
         self.ensure_model()
-        batch = _move(collate([item], self.cfg), self.device)
+        batch = _move(collate([item], self.cfg, full_upsampling=False), self.device)
         with torch.no_grad():
             # GT (set A, overlap labels) only feeds PIR / POP; the correspondences never read it.
             # The pose is estimated afterwards by the requested estimator, not inside the model.

@@ -108,3 +108,24 @@ def test_pyramid_bad_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         build_pyramid(**args)
+
+
+def test_decoder_levels_keep_the_nearest_point_of_the_full_lists(rng):
+    """``decoder_levels`` builds only column 0 (the nearest coarse point, what the decoder reads)
+    of the chosen levels' upsampling and empty arrays elsewhere; the rest of the pyramid is unchanged."""
+    points, lengths = random_clouds(rng, [300, 0, 240], extent=0.6)
+    args = (points, lengths, 4, 0.05, 0.125, [20, 18, 16, 16])
+    full = build_pyramid(*args)
+    lean = build_pyramid(*args, decoder_levels=range(1, 3))
+    for key in ("points", "lengths", "neighbors", "subsampling"):
+        for a, b in zip(full[key], lean[key]):
+            np.testing.assert_array_equal(a, b)
+    assert lean["upsampling"][0].shape == (len(full["points"][0]), 0)
+    for level in (1, 2):
+        up = lean["upsampling"][level]
+        assert up.shape == (len(full["points"][level]), 1) and up.dtype == np.int64
+        np.testing.assert_array_equal(up[:, 0], full["upsampling"][level][:, 0])
+        # and by brute force: the nearest support within 2 r_l (ties: the lower index), else the pad
+        P, L = full["points"], full["lengths"]
+        want = brute_radius(P[level], P[level + 1], L[level], L[level + 1], 2 * 0.125 * 2**level, 1)
+        np.testing.assert_array_equal(up, want)

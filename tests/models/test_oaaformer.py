@@ -405,3 +405,22 @@ def test_bf16_autocast_keeps_geometry_in_float32(make_batch):
     losses = compute_loss(out, batch, cfg)
     losses["loss"].backward()
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_decoder_only_upsampling_gives_the_same_forward(make_batch, pair_items):
+    """The batch that registration, evaluation and training collate (upsampling only where and as
+    far as the decoder reads it) gives the forward of the full batch, bit for bit."""
+    from oaaformer.data import collate
+
+    cfg = tiny_config()
+    model = build(cfg).eval()
+    full = make_batch([0, 1], cfg)
+    lean = collate([pair_items[0], pair_items[1]], cfg, full_upsampling=False)
+    assert [u.shape[1] for u in lean["upsampling"]] == [
+        1 if lv >= cfg.fine.fine_level - 1 else 0 for lv in range(cfg.backbone.num_stages - 1)
+    ]
+    with torch.no_grad():
+        a, b = model(full, estimate=False), model(lean, estimate=False)
+    for pa, pb in zip(a["pairs"], b["pairs"]):
+        for key in ("ref_feats_c", "coarse_matches", "matching_scores", "corr_scores", "ref_corr_points"):
+            assert torch.equal(pa[key], pb[key]), key
