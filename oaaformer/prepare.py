@@ -86,12 +86,12 @@ def median_spacing(points: np.ndarray, sample: int = SPACING_SAMPLE, seed: int =
     ``scipy.spatial.cKDTree`` of ``points`` already at hand (built here otherwise)."""
     from scipy.spatial import cKDTree
 
+    from .ops import get_num_threads
+
     if len(points) < 2:
         return float("nan")
     rng = np.random.default_rng(seed)
     q = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
-    from .ops import get_num_threads
-
     d, _ = (cKDTree(points) if tree is None else tree).query(q, k=2, workers=get_num_threads())
     nz = d[:, 1][d[:, 1] > 0]  # duplicated points say nothing about the spacing
     return float(np.median(nz)) if len(nz) else 0.0

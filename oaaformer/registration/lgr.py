@@ -55,6 +55,7 @@ def lgr(
     import numpy as np
     import torch
 
+    from .confidence import residuals
     from .svd import weighted_svd
 
     func = "lgr"
@@ -84,8 +85,8 @@ def lgr(
         raise ValueError(f"{func}: acceptance_radius must be > 0, got {acceptance_radius}")
     dtype, device = src.dtype, src.device
     # one transfer of everything the host needs (float64 holds the patch ids exactly)
-    packed = torch.cat([src.detach(), ref.detach(), corr_scores.detach()[:, None]], 1).double()
-    host = torch.cat([packed, corr_patch[:, None].double()], 1).cpu().numpy()
+    columns = (src, ref, corr_scores[:, None], corr_patch[:, None])
+    host = torch.cat([t.detach().double() for t in columns], 1).cpu().numpy()
     if not np.isfinite(host[:, :7]).all():
         raise ValueError(f"{func}: points and scores must have finite values, got NaN or Inf")
     s, r, w, patch_ids = host[:, :3], host[:, 3:6], host[:, 6], host[:, 7].astype(np.int64)
@@ -98,7 +99,7 @@ def lgr(
         return done(np.eye(4))
 
     def inliers(T):
-        return np.linalg.norm(s @ T[:3, :3].T + T[:3, 3] - r, axis=1) < acceptance_radius
+        return residuals(s, r, T) < acceptance_radius
 
     best_T = None
     _, inverse, counts = np.unique(patch_ids, return_inverse=True, return_counts=True)
